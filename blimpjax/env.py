@@ -1,0 +1,275 @@
+"""The paper's RL environment as a brax `Env` (tasks-and-training.md).
+
+One `BlimpEnv` is one blimp: `reset(key)` and `step(state, action)` are pure and unbatched,
+so `jax.vmap` gives thousands. A policy step is `ticks_per_step` physics ticks (0.5 s). Episodes
+end by truncation at `episode_steps` (bootstrap through it) or by termination on touching the
+ground (no bootstrap). With `auto_reset` (default) a finished env starts a new episode in the
+same step, with a freshly sampled target and freshly drawn conditions; the observation it
+ended on is kept in `info["final_obs"]` for bootstrapping.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+
+from blimpjax import dynamics
+from blimpjax.config import EnvConfig
+from blimpjax.dynamics import M0, M1, M2, SERVO, F0, F1, F2, F3, BlimpState
+from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
+from blimpjax.params import BlimpParams
+
+OBS_SIZE = 10
+# Observation layout, paper eq. (4): s_act' = (m0, m2, s, f0, f2), s_blimp = (l_r, psi_r, z_r, |V|, w)
+OBS_NAMES = ("m0", "m2", "servo", "f0", "f2", "planar_distance", "bearing", "altitude_difference", "speed", "vertical_speed")
+# Scales of the reference code: distances / 100 m (planar also / sqrt 2), angle / pi, speeds / 8 and / 2 m/s.
+OBS_SCALE = (1.0, 1.0, 1.0, 1.0, 1.0, 100.0 * 2.0**0.5, jnp.pi, 100.0, 8.0, 2.0)
+ACTION_NAMES = ("IDLE", "THRUST+", "THRUST-", "NOSE_UP", "NOSE_DOWN", "NOSE_LEFT", "NOSE_RIGHT", "SERVO+", "SERVO-")
+
+
+def action_table(config: EnvConfig) -> jax.Array:
+    """(num_actions, 8) command change per tick for each discrete action (paper Table of actions)."""
+    t, f, s = config.thrust_increment, config.fin_increment, config.servo_increment
+    z = jnp.zeros_like(t)
+
+    def row(m0=z, m1=z, m2=z, sv=z, f0=z, f1=z, f2=z, f3=z):
+        return jnp.stack([m0, m1, m2, sv, f0, f1, f2, f3])
+
+    rows = [
+        row(),
+        row(m0=t, m1=t),
+        row(m0=-t, m1=-t),
+        row(f0=f, f1=f),
+        row(f0=-f, f1=-f),
+        row(m2=f, f2=f, f3=f),
+        row(m2=-f, f2=-f, f3=-f),
+    ]
+    if config.preset == "full":
+        rows += [row(sv=s), row(sv=-s)]
+    return jnp.stack(rows)
+
+
+def continuous_basis(config: EnvConfig) -> jax.Array:
+    """(k, 8): command change per tick for a continuous action of +1 on each channel."""
+    table = action_table(config)
+    channels = [table[1], table[3], table[5]]  # thrust, nose up, nose left
+    if config.preset == "full":
+        channels.append(table[7])  # servo
+    return jnp.stack(channels)
+
+
+def command_limits(config: EnvConfig) -> tuple[jax.Array, jax.Array]:
+    """Lower and upper bound of each of the 8 actuator commands under the preset."""
+    one = jnp.ones(8)
+    low = -one.at[M0].set(-config.thrust_range[0]).at[M1].set(-config.thrust_range[0]).at[SERVO].set(-config.servo_range[0])
+    high = one.at[M0].set(config.thrust_range[1]).at[M1].set(config.thrust_range[1]).at[SERVO].set(config.servo_range[1])
+    return low, high
+
+
+def observe(blimp: BlimpState, target_ned: jax.Array) -> jax.Array:
+    """The paper's 10-value observation, scaled to [-1, 1] and clipped (noise-free)."""
+    act = blimp.actuators[jnp.array([M0, M2, SERVO, F0, F2])]
+    delta_ned = target_ned - blimp.position_ned
+    _, _, yaw = euler_from_quat(blimp.quaternion)
+    planar = jnp.sqrt(delta_ned[0] ** 2 + delta_ned[1] ** 2 + 1e-12)
+    bearing = wrap_angle(jnp.arctan2(delta_ned[1], delta_ned[0]) - yaw)  # + = target to the right
+    velocity_ned = rotation_matrix(blimp.quaternion) @ blimp.velocity_body
+    speed = jnp.sqrt(jnp.sum(velocity_ned**2) + 1e-12)
+    # NED throughout: altitude_difference > 0 means the target is below; vertical_speed > 0 is sinking.
+    raw = jnp.concatenate([act, jnp.stack([planar, bearing, delta_ned[2], speed, velocity_ned[2]])])
+    return jnp.clip(raw / jnp.asarray(OBS_SCALE, jnp.float32), -1.0, 1.0)
+
+
+def reward_terms(config: EnvConfig, obs: jax.Array, distance_m: jax.Array, command: jax.Array) -> dict[str, jax.Array]:
+    """Paper eq. (5)-(9) from a (scaled) observation; returns every term and the total."""
+    z_r, l_r, psi_r = jnp.abs(obs[7]), jnp.abs(obs[5]), jnp.abs(obs[6])
+    inside = distance_m <= config.success_radius_m
+    i, j = config.navigate_weights, config.hover_weights
+    r_success = inside.astype(jnp.float32)
+    r_navigate = -(i[0] * z_r + i[1] * l_r + i[2] * psi_r)
+    r_hover = -(j[0] * z_r + j[1] * l_r)
+    r_track = jnp.where(inside, r_hover, r_navigate)
+    r_act = -config.action_weight * jnp.sqrt(jnp.sum(command[:3] ** 2) + 1e-12)
+    total = config.w_success * r_success + config.w_track * r_track + config.w_act * r_act
+    if config.reward_clip:
+        total = jnp.clip(total, -1.0, 1.0)
+    return {
+        "reward": total,
+        "reward_success": r_success,
+        "reward_track": r_track,
+        "reward_navigate": r_navigate,
+        "reward_hover": r_hover,
+        "reward_act": r_act,
+    }
+
+
+class BlimpEnv(Env):
+    """The blimp navigation/hover task of the paper, for one blimp (vmap for many).
+
+    `state.pipeline_state` is the `BlimpState`; `state.info` holds the episode's `params`,
+    `target_ned`, actuator `command`, `steps`, `truncation`, `final_obs`, episode statistics
+    and the `key`; `state.metrics` holds every reward term and a few flight numbers.
+    """
+
+    def __init__(self, config: EnvConfig | None = None, base_params: BlimpParams | None = None):
+        self.config = config if config is not None else EnvConfig()
+        self.base_params = base_params if base_params is not None else BlimpParams()
+
+    # ----- brax Env interface -----
+    @property
+    def observation_size(self) -> int:
+        return OBS_SIZE
+
+    @property
+    def action_size(self) -> int:
+        return self.config.num_actions
+
+    @property
+    def backend(self) -> str:
+        return "blimpjax"
+
+    def reset(self, rng: jax.Array) -> State:
+        key, episode_key = jax.random.split(rng)
+        blimp, params, target_ned = self.sample_episode(episode_key)
+        command = jnp.zeros(dynamics.NUM_ACTUATORS, jnp.float32)
+        obs = observe(blimp, target_ned)
+        zero = jnp.float32(0.0)
+        info: dict[str, Any] = {
+            "params": params,
+            "target_ned": target_ned,
+            "command": command,
+            "steps": jnp.int32(0),
+            "truncation": zero,
+            "final_obs": obs,
+            "episode_return": zero,
+            "episode_reached": zero,
+            "key": key,
+        }
+        metrics = {name: zero for name in self._metric_names()}
+        return State(pipeline_state=blimp, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        cfg = self.config
+        info = state.info
+        key, k_obs, k_act, k_gust, k_reset = jax.random.split(info["key"], 5)
+        params: BlimpParams = info["params"]
+        delta = self._command_delta(action)
+        low, high = command_limits(cfg)
+        n = cfg.ticks_per_step
+        act_noise = cfg.action_noise_std * jax.random.normal(k_act, (n, dynamics.NUM_ACTUATORS))
+        gust_noise = jax.random.normal(k_gust, (n, 3))
+
+        def tick(carry, noise):
+            blimp, command = carry
+            if cfg.increment_per_tick:
+                command = jnp.clip(command + delta, low, high)
+            sent = jnp.clip(command + noise[0], low, high)
+            blimp = dynamics.step(params, blimp, sent, cfg.dt, gust_noise=noise[1])
+            return (blimp, command), None
+
+        command = info["command"] if cfg.increment_per_tick else jnp.clip(info["command"] + delta, low, high)
+        (blimp, command), _ = jax.lax.scan(tick, (state.pipeline_state, command), (act_noise, gust_noise))
+
+        target_ned = info["target_ned"]
+        true_obs = observe(blimp, target_ned)
+        noisy_obs = jnp.clip(true_obs + cfg.obs_noise_std * jax.random.normal(k_obs, (OBS_SIZE,)), -1.0, 1.0)
+        distance_m = jnp.sqrt(jnp.sum((target_ned - blimp.position_ned) ** 2))
+        terms = reward_terms(cfg, noisy_obs if cfg.reward_from_noisy_obs else true_obs, distance_m, command)
+        reward = terms["reward"]
+
+        steps = info["steps"] + 1
+        crashed = blimp.position_ned[2] >= 0.0
+        truncated = (steps >= cfg.episode_steps) & ~crashed
+        done = crashed | truncated
+        episode_return = info["episode_return"] + reward
+        reached = jnp.maximum(info["episode_reached"], terms["reward_success"])
+        metrics = {
+            **terms,
+            "distance_m": distance_m,
+            "altitude_error_m": blimp.position_ned[2] * -1.0 + target_ned[2],  # + = above the target
+            "crashed": crashed.astype(jnp.float32),
+            # Valid where `done`: the statistics of the episode that just ended.
+            "episode_return": episode_return,
+            "episode_reached": reached,
+            "episode_steps": steps.astype(jnp.float32),
+        }
+        new_info = {
+            **info,
+            "command": command,
+            "steps": steps,
+            "truncation": truncated.astype(jnp.float32),
+            "final_obs": noisy_obs,
+            "episode_return": episode_return,
+            "episode_reached": reached,
+            "key": key,
+        }
+        state = state.replace(pipeline_state=blimp, obs=noisy_obs, reward=reward, done=done.astype(jnp.float32), metrics=metrics, info=new_info)
+        if cfg.auto_reset:
+            state = self._reset_where_done(state, done, k_reset)
+        return state
+
+    # ----- pieces -----
+    def sample_episode(self, key: jax.Array) -> tuple[BlimpState, BlimpParams, jax.Array]:
+        """A fresh episode: spawn at rest with random heading, random target, random conditions."""
+        cfg = self.config
+        k = jax.random.split(key, 10)
+
+        def uniform(k_i, pair):
+            return jax.random.uniform(k_i, (), minval=pair[0], maxval=pair[1])
+
+        wind_speed = uniform(k[0], cfg.wind_speed_range_mps)
+        wind_dir = jax.random.uniform(k[1], (), minval=-jnp.pi, maxval=jnp.pi)
+        params = self.base_params.replace(
+            buoyancy=uniform(k[2], cfg.buoyancy_range),
+            trim_mass=uniform(k[3], cfg.trim_mass_range_kg),
+            temperature_offset=uniform(k[4], cfg.temperature_offset_range_k),
+            wind=jnp.stack([wind_speed * jnp.cos(wind_dir), wind_speed * jnp.sin(wind_dir), jnp.float32(0.0)]),
+            turbulence=uniform(k[5], cfg.turbulence_range_mps),
+            motor_constant=uniform(k[6], cfg.motor_constant_range),
+        )
+        target_xy = jax.random.uniform(k[7], (2,), minval=cfg.target_xy_range_m[0], maxval=cfg.target_xy_range_m[1])
+        target_alt = uniform(k[8], cfg.target_altitude_range_m)
+        target_ned = jnp.concatenate([target_xy, -target_alt[None]])
+        yaw = jax.random.uniform(k[9], (), minval=-jnp.pi, maxval=jnp.pi)
+        blimp = dynamics.rest_state(jnp.stack([0.0, 0.0, -cfg.spawn_altitude_m]), yaw)
+        return blimp, params, target_ned
+
+    def _command_delta(self, action: jax.Array) -> jax.Array:
+        if self.config.continuous:
+            return jnp.clip(action, -1.0, 1.0) @ continuous_basis(self.config)
+        return action_table(self.config)[action]
+
+    def _reset_where_done(self, state: State, done: jax.Array, key: jax.Array) -> State:
+        fresh = self.reset(key)
+        keep = ("final_obs", "truncation", "key")  # the ending step's view survives the reset
+        info = {name: (state.info[name] if name in keep else _where(done, fresh.info[name], state.info[name])) for name in state.info}
+        info["key"] = state.info["key"]
+        return state.replace(
+            pipeline_state=_where(done, fresh.pipeline_state, state.pipeline_state),
+            obs=jnp.where(done, fresh.obs, state.obs),
+            info=info,
+        )
+
+    @staticmethod
+    def _metric_names() -> tuple[str, ...]:
+        return (
+            "reward",
+            "reward_success",
+            "reward_track",
+            "reward_navigate",
+            "reward_hover",
+            "reward_act",
+            "distance_m",
+            "altitude_error_m",
+            "crashed",
+            "episode_return",
+            "episode_reached",
+            "episode_steps",
+        )
+
+
+def _where(condition: jax.Array, new: Any, old: Any) -> Any:
+    return jax.tree.map(lambda a, b: jnp.where(condition, a, b), new, old)

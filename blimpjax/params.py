@@ -1,0 +1,199 @@
+"""Physical parameters of the blimp and the per-episode conditions (model spec, `blimp-model.md`).
+
+One source of truth for every number of the physics: `BlimpParams()` is the nominal blimp of
+the paper's reference simulator. It is a `flax.struct` dataclass, so a batch of blimps is the
+same dataclass with a leading axis on its leaves and domain randomisation is a `vmap` over it.
+
+Values a user gives are checked here, where the mistake is made: `BlimpParams(buoyancy=-1)` or
+a NaN wind raises a `ValueError` naming the field and its allowed range, instead of producing
+NaN deep inside a jitted rollout. Traced values (inside `jit`/`vmap`) are not checked.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from blimpjax.validation import check_range, is_concrete
+
+
+def _vec(*values: float) -> jax.Array:
+    return jnp.asarray(values, dtype=jnp.float32)
+
+
+def _f(value: float) -> Any:
+    return struct.field(default_factory=lambda: jnp.float32(value))
+
+
+def _v(*values: float) -> Any:
+    return struct.field(default_factory=lambda: _vec(*values))
+
+
+@struct.dataclass
+class BlimpParams:
+    """Geometry, masses, coefficients and limits of one blimp, plus its flight conditions.
+
+    Frames: body FRD with origin at the centre of volume (CV), world NED. SI units throughout;
+    the per-episode condition fields keep the short names of the public interface
+    (`buoyancy`, `trim_mass`, `temperature_offset`, `wind`, `turbulence`, `motor_constant`).
+    """
+
+    # --- per-episode conditions (domain randomisation samples these) ---
+    buoyancy: jax.Array = _f(1.0)  # fraction of nominal gas lift (0.8 = 80 %)
+    trim_mass: jax.Array = _f(0.0)  # kg at the front of the gondola, + = nose heavy
+    temperature_offset: jax.Array = _f(0.0)  # K added to the ISA temperature
+    wind: jax.Array = _v(0.0, 0.0, 0.0)  # mean wind, NED, m/s
+    turbulence: jax.Array = _f(0.0)  # Dryden gust standard deviation per axis, m/s
+    motor_constant: jax.Array = _f(1.0)  # scale on the motors' thrust constants
+
+    # --- envelope (ref sim) ---
+    hull_length_m: jax.Array = _f(5.0)
+    hull_diameter_m: jax.Array = _f(2.0)
+    hull_volume_m3: jax.Array = _f(10.47)
+
+    # --- mass properties ---
+    structure_mass_kg: jax.Array = _f(10.90)  # structure + ballast + payload (weighed)
+    helium_mass_kg: jax.Array = _f(1.76)  # moves with the hull: inertia only, never weighed
+    # CG of the structure mass, FRD from the CV. The ref sim has x = -0.01 m; that trims 1.7 deg
+    # nose up and the barely damped swing after release peaks at 3.4 deg, against the spec's
+    # "essentially on it" and target 1 (< 2 deg). 5 mm aft halves both.
+    cg_body_m: jax.Array = _v(-0.005, 0.0, 0.33)
+    inertia_xx: jax.Array = _f(10.7)  # rigid inertia about the CV, kg m^2
+    inertia_yy: jax.Array = _f(29.0)
+    inertia_zz: jax.Array = _f(25.0)
+    inertia_xz: jax.Array = _f(0.0)  # product of inertia sum(m x z)
+    trim_position_m: jax.Array = _v(1.21, 0.0, 1.05)  # front of the gondola
+
+    # --- added mass: Lamb's coefficients for a prolate ellipsoid, L/D = 2.5 ---
+    added_mass_axial_k1: jax.Array = _f(0.156)
+    added_mass_lateral_k2: jax.Array = _f(0.762)
+    added_inertia_kprime: jax.Array = _f(0.365)
+    # Share of the potential-flow Munk moment that acts. 1.0 is inviscid theory; on real hulls
+    # the flow separates aft of the maximum-gradient station and the moment is a fraction of it
+    # (Jones & DeLaurier 1983). At 1.0, with these fins, the blimp is so unstable that it loops
+    # at full throttle (behaviour target 3 fails); 0.3 leaves it near neutral, like real airships.
+    munk_moment_factor: jax.Array = _f(0.3)
+
+    # --- hull aerodynamics ---
+    hull_axial_cd: jax.Array = _f(0.04)  # on V^(2/3)
+    parasitic_area_m2: jax.Array = _f(0.1)  # gondola, lines
+    hull_crossflow_cd: jax.Array = _f(1.0)
+    hull_crossflow_efficiency: jax.Array = _f(0.6)
+    # Linear rotational damping (N m s/rad) for what strip theory leaves out: skin friction,
+    # the gondola and its lines, the envelope's flexing. Cross-flow drag is quadratic, so near
+    # rest it damps nothing and the pendulum (m g z_G ~ 35 N m/rad) would swing for minutes;
+    # these values give it a damping ratio of about 0.3, as real blimps show.
+    roll_damping: jax.Array = _f(12.0)
+    pitch_yaw_damping: jax.Array = _f(20.0)
+
+    # --- fins: left, right (horizontal), top, bottom (vertical) ---
+    fin_x_m: jax.Array = _f(-1.75)
+    fin_offset_m: jax.Array = _f(0.83)  # distance of each fin's aerodynamic centre off the axis
+    fin_area_m2: jax.Array = _f(0.32)  # fixed 0.16 + flap 0.16 (ref sim)
+    # Per rad. A lone fin of aspect ratio ~0.8 gives ~1.6; each pair acts with the hull between
+    # its halves (carry-over), aspect ratio ~2: 2 pi AR / (2 + sqrt(4 + AR^2)) = 2.6.
+    fin_lift_slope: jax.Array = _f(2.5)
+    flap_effectiveness: jax.Array = _f(0.6)
+    fin_stall_rad: jax.Array = _f(math.radians(22.0))  # (ref sim)
+    fin_cd0: jax.Array = _f(0.05)
+    fin_induced_k: jax.Array = _f(0.3)
+    fin_max_deflection_rad: jax.Array = _f(math.radians(45.0))  # (ref sim)
+    fin_rate_rad_s: jax.Array = _f(2.0)  # (ref sim)
+
+    # --- main motors on the thrust-vectoring stick ---
+    motor_position_m: jax.Array = _v(0.92, 0.375, 1.10)  # right motor; the left mirrors y
+    motor_max_speed_rad_s: jax.Array = _f(50.0)
+    motor_thrust_coeff: jax.Array = _f(3.712e-3)  # N s^2 (ref sim): 9.28 N at full command
+    motor_time_constant_s: jax.Array = _f(1.0)  # (ref sim)
+    servo_max_rad: jax.Array = _f(math.pi / 2)
+    servo_rate_rad_s: jax.Array = _f(2.0)
+
+    # --- tail motor on the bottom fin, thrust along body y ---
+    tail_motor_position_m: jax.Array = _v(-1.57, 0.0, 0.86)
+    tail_motor_max_thrust_n: jax.Array = _f(1.0)
+
+    # --- environment ---
+    gravity_mps2: jax.Array = _f(9.81)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+
+# Allowed range of each field a user may set: (low, high), inclusive. Chosen wide enough for
+# any sensible study and narrow enough that the model stays physical (and finite).
+FIELD_RANGES: dict[str, tuple[float, float]] = {
+    "buoyancy": (0.0, 2.0),
+    "trim_mass": (-3.0, 3.0),
+    "temperature_offset": (-60.0, 60.0),
+    "wind": (-30.0, 30.0),
+    "turbulence": (0.0, 10.0),
+    "motor_constant": (0.0, 5.0),
+    "hull_length_m": (0.5, 100.0),
+    "hull_diameter_m": (0.1, 30.0),
+    "hull_volume_m3": (0.01, 1e5),
+    "structure_mass_kg": (0.01, 1e5),
+    "helium_mass_kg": (0.0, 1e5),
+    "cg_body_m": (-50.0, 50.0),
+    "inertia_xx": (1e-3, 1e7),
+    "inertia_yy": (1e-3, 1e7),
+    "inertia_zz": (1e-3, 1e7),
+    "inertia_xz": (-1e6, 1e6),
+    "trim_position_m": (-50.0, 50.0),
+    "added_mass_axial_k1": (0.0, 1.0),
+    "added_mass_lateral_k2": (0.0, 1.0),
+    "added_inertia_kprime": (0.0, 1.0),
+    "munk_moment_factor": (0.0, 1.0),
+    "hull_axial_cd": (0.0, 2.0),
+    "parasitic_area_m2": (0.0, 100.0),
+    "hull_crossflow_cd": (0.0, 5.0),
+    "hull_crossflow_efficiency": (0.0, 1.0),
+    "roll_damping": (0.0, 1e5),
+    "pitch_yaw_damping": (0.0, 1e5),
+    "fin_x_m": (-50.0, 50.0),
+    "fin_offset_m": (0.0, 50.0),
+    "fin_area_m2": (0.0, 100.0),
+    "fin_lift_slope": (0.0, 10.0),
+    "flap_effectiveness": (0.0, 1.0),
+    "fin_stall_rad": (0.0, 1.5),
+    "fin_cd0": (0.0, 2.0),
+    "fin_induced_k": (0.0, 5.0),
+    "fin_max_deflection_rad": (0.0, 1.5),
+    "fin_rate_rad_s": (1e-3, 100.0),
+    "motor_position_m": (-50.0, 50.0),
+    "motor_max_speed_rad_s": (0.0, 1e4),
+    "motor_thrust_coeff": (0.0, 10.0),
+    "motor_time_constant_s": (1e-3, 100.0),
+    "servo_max_rad": (0.0, math.pi),
+    "servo_rate_rad_s": (1e-3, 100.0),
+    "tail_motor_position_m": (-50.0, 50.0),
+    "tail_motor_max_thrust_n": (0.0, 1e4),
+    "gravity_mps2": (0.0, 100.0),
+}
+
+_VECTOR_FIELDS = ("wind", "cg_body_m", "trim_position_m", "motor_position_m", "tail_motor_position_m")
+
+
+def _validate(params: BlimpParams) -> None:
+    """Raise ValueError for a concrete field outside its range; traced values are skipped."""
+    for name, (low, high) in FIELD_RANGES.items():
+        value = getattr(params, name)
+        if name in _VECTOR_FIELDS and is_concrete(value) and np.shape(value)[-1:] != (3,):
+            raise ValueError(f"BlimpParams.{name} must have 3 components (x, y, z), got shape {np.shape(value)}")
+        check_range("BlimpParams", name, value, low, high)
+    for name in ("cg_body_m", "trim_position_m"):
+        value = getattr(params, name)
+        if is_concrete(value) and np.any(np.asarray(value)[..., 1] != 0.0):
+            raise ValueError(f"BlimpParams.{name}[1] (y) must be 0: the model assumes a blimp symmetric about its x-z plane")
+
+
+def neutral_structure_mass(params: BlimpParams, altitude_m: float | jax.Array) -> jax.Array:
+    """Structure mass (kg) that exactly balances the gas lift at `altitude_m` (with the trim mass)."""
+    from blimpjax.atmosphere import isa
+
+    rho_air, rho_he = isa(altitude_m, params.temperature_offset)
+    return params.buoyancy * (rho_air - rho_he) * params.hull_volume_m3 - params.trim_mass

@@ -1,0 +1,26 @@
+"""Range checks for values a user gives (params, env config): clear errors at the source."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import numpy as np
+
+
+def is_concrete(value: Any) -> bool:
+    """True for a number or array whose value is known now (not a tracer or a placeholder)."""
+    return not isinstance(value, jax.core.Tracer) and isinstance(
+        value, (bool, int, float, np.ndarray, np.generic, jax.Array)
+    )
+
+
+def check_range(owner: str, name: str, value: Any, low: float, high: float) -> None:
+    """Raise ValueError naming `owner.name` when a concrete value is non-finite or outside [low, high]."""
+    if not is_concrete(value):
+        return
+    array = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{owner}.{name} must be finite, got {array.tolist()}")
+    if np.any(array < low) or np.any(array > high):
+        raise ValueError(f"{owner}.{name} must be in [{low}, {high}], got {array.tolist()}")
