@@ -5,8 +5,8 @@
 `step(params, state, command, dt)` advances one blimp by one tick; `jax.vmap` makes it
 thousands. Frames: world NED, body FRD, origin at the CV. Actuators are advanced exactly
 (first-order lag, rate limits) and held constant inside the RK4 step, as are the wind and the
-air density. Like `forces`, the derivative is written on scalar components so that a batched
-tick compiles to a few fused loops (see the README's performance section).
+air density. Small matrix products are broadcasts and sums, never `@`, so that a batched tick stays in
+XLA's elementwise fusions (see the README's performance section).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from blimpjax.atmosphere import isa
-from blimpjax.forces import actuator_forces, add, components, cross, hull_forces, restoring_forces, scale
+from blimpjax.forces import actuator_forces, cross, hull_forces, restoring_forces
 from blimpjax.frames import euler_from_quat, quat_from_euler
 from blimpjax.params import BlimpParams
 
@@ -66,37 +66,45 @@ def euler_angles(state: BlimpState) -> tuple[jax.Array, jax.Array, jax.Array]:
 
 class MassProperties(NamedTuple):
     mass_kg: jax.Array  # rigid: structure + helium + trim
-    first_moment: tuple  # sum(m r) about the CV, (sx, sy, sz) kg m
-    inertia: tuple  # (Ixx, Iyy, Izz, Ixz) about the CV; the tensor's off-diagonal is -Ixz
-    added_mass: tuple  # (X_a, Y_a, Z_a, K_a, M_a, N_a), the diagonal of M_A
-    inverse_longitudinal: tuple  # 3x3 inverse of the (u, w, q) block, as rows
-    inverse_lateral: tuple  # 3x3 inverse of the (v, p, r) block, as rows
+    first_moment: jax.Array  # (3,) sum(m r) about the CV, kg m
+    inertia: jax.Array  # (3, 3) rigid inertia tensor about the CV
+    added_mass: jax.Array  # (6,) diagonal of M_A
+    inverse_longitudinal: jax.Array  # (3, 3) inverse of the (u, w, q) block
+    inverse_lateral: jax.Array  # (3, 3) inverse of the (v, p, r) block
 
 
-def _inverse3(a):
-    """Closed-form 3x3 inverse (cofactors) of a matrix given as rows of scalars."""
-    c00 = a[1][1] * a[2][2] - a[1][2] * a[2][1]
-    c01 = a[1][2] * a[2][0] - a[1][0] * a[2][2]
-    c02 = a[1][0] * a[2][1] - a[1][1] * a[2][0]
-    inv_det = 1.0 / (a[0][0] * c00 + a[0][1] * c01 + a[0][2] * c02)
-    rows = (
-        (c00, a[0][2] * a[2][1] - a[0][1] * a[2][2], a[0][1] * a[1][2] - a[0][2] * a[1][1]),
-        (c01, a[0][0] * a[2][2] - a[0][2] * a[2][0], a[0][2] * a[1][0] - a[0][0] * a[1][2]),
-        (c02, a[0][1] * a[2][0] - a[0][0] * a[2][1], a[0][0] * a[1][1] - a[0][1] * a[1][0]),
+def _inverse3(a: jax.Array) -> jax.Array:
+    """Closed-form 3x3 inverse (cofactors): elementwise, so it fuses under vmap."""
+    c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+    c01 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
+    c02 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
+    det = a[0, 0] * c00 + a[0, 1] * c01 + a[0, 2] * c02
+    adj = jnp.stack(
+        [
+            jnp.stack([c00, a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2], a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]]),
+            jnp.stack([c01, a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0], a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]]),
+            jnp.stack([c02, a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1], a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]]),
+        ]
     )
-    return tuple(tuple(c * inv_det for c in row) for row in rows)
+    return adj / det
 
 
 def _blocks(params: BlimpParams, rho_air):
-    """Rigid and added mass, and the two 3x3 blocks of M_RB + M_A, as scalars."""
+    """Rigid and added mass, and the two 3x3 blocks of M_RB + M_A."""
+    trim_r = params.trim_position_m
     mass = params.structure_mass_kg + params.helium_mass_kg + params.trim_mass
-    trim = components(params.trim_position_m)
-    first = add(scale(params.structure_mass_kg, components(params.cg_body_m)), scale(params.trim_mass, trim))
-    dm = params.trim_mass  # a point mass adds dm (|r|^2 I - r r^T)
-    ixx = params.inertia_xx + dm * (trim[1] ** 2 + trim[2] ** 2)
-    iyy = params.inertia_yy + dm * (trim[0] ** 2 + trim[2] ** 2)
-    izz = params.inertia_zz + dm * (trim[0] ** 2 + trim[1] ** 2)
-    ixz = params.inertia_xz + dm * trim[0] * trim[2]
+    first = params.structure_mass_kg * params.cg_body_m + params.trim_mass * trim_r
+    zero = 0.0 * mass
+    ixz = params.inertia_xz
+    rigid = jnp.stack(
+        [
+            jnp.stack([params.inertia_xx, zero, -ixz]),
+            jnp.stack([zero, params.inertia_yy, zero]),
+            jnp.stack([-ixz, zero, params.inertia_zz]),
+        ]
+    )
+    # The trim point mass adds dm (|r|^2 I - r r^T).
+    inertia = rigid + params.trim_mass * (jnp.sum(trim_r * trim_r) * jnp.eye(3) - trim_r[:, None] * trim_r[None, :])
 
     a, b = 0.5 * params.hull_length_m, 0.5 * params.hull_diameter_m
     m_a = rho_air * params.hull_volume_m3
@@ -104,12 +112,24 @@ def _blocks(params: BlimpParams, rho_air):
     x_a = params.added_mass_axial_k1 * m_a
     y_a = params.added_mass_lateral_k2 * m_a
     n_a = params.added_inertia_kprime * i_a
-    added = (x_a, y_a, y_a, 0.0 * x_a, n_a, n_a)
+    added = jnp.stack([x_a, y_a, y_a, zero, n_a, n_a])
 
     sx, sz = first[0], first[2]
-    longitudinal = ((mass + x_a, 0.0 * sx, sz), (0.0 * sx, mass + y_a, -sx), (sz, -sx, iyy + n_a))
-    lateral = ((mass + y_a, -sz, sx), (-sz, ixx, -ixz), (sx, -ixz, izz + n_a))
-    return mass, first, (ixx, iyy, izz, ixz), added, longitudinal, lateral
+    longitudinal = jnp.stack(  # rows/cols (u, w, q)
+        [
+            jnp.stack([mass + x_a, zero, sz]),
+            jnp.stack([zero, mass + y_a, -sx]),
+            jnp.stack([sz, -sx, inertia[1, 1] + n_a]),
+        ]
+    )
+    lateral = jnp.stack(  # rows/cols (v, p, r)
+        [
+            jnp.stack([mass + y_a, -sz, sx]),
+            jnp.stack([-sz, inertia[0, 0], inertia[0, 2]]),
+            jnp.stack([sx, inertia[2, 0], inertia[2, 2] + n_a]),
+        ]
+    )
+    return mass, first, inertia, added, longitudinal, lateral
 
 
 def mass_properties(params: BlimpParams, rho_air: jax.Array) -> MassProperties:
@@ -121,22 +141,21 @@ def mass_properties(params: BlimpParams, rho_air: jax.Array) -> MassProperties:
 def mass_matrix(params: BlimpParams, rho_air: jax.Array) -> jax.Array:
     """The full 6x6 M_RB + M_A, order (u, v, w, p, q, r) (for inspection and tests)."""
     *_, longitudinal, lateral = _blocks(params, rho_air)
-    m = jnp.zeros((6, 6))
-    for block, index in ((longitudinal, (0, 2, 4)), (lateral, (1, 3, 5))):
-        for i, row in enumerate(block):
-            for j, value in enumerate(row):
-                m = m.at[index[i], index[j]].set(value)
-    return m
+    m = jnp.zeros((6, 6), longitudinal.dtype)
+    m = m.at[jnp.ix_(jnp.array([0, 2, 4]), jnp.array([0, 2, 4]))].set(longitudinal)
+    return m.at[jnp.ix_(jnp.array([1, 3, 5]), jnp.array([1, 3, 5]))].set(lateral)
 
 
-def _solve(mp: MassProperties, force, moment):
+def _matvec(m: jax.Array, v: jax.Array) -> jax.Array:
+    """m @ v for a 3x3 matrix, as a broadcast and a sum (stays in the elementwise fusion)."""
+    return m @ v
+
+
+def _solve(mp: MassProperties, force: jax.Array, moment: jax.Array):
     """nu_dot = M^-1 tau with the two blocks."""
-    a, b = mp.inverse_longitudinal, mp.inverse_lateral
-    long = (force[0], force[2], moment[1])
-    lat = (force[1], moment[0], moment[2])
-    du, dw, dq = (row[0] * long[0] + row[1] * long[1] + row[2] * long[2] for row in a)
-    dv, dp, dr = (row[0] * lat[0] + row[1] * lat[1] + row[2] * lat[2] for row in b)
-    return (du, dv, dw), (dp, dq, dr)
+    long = _matvec(mp.inverse_longitudinal, jnp.stack([force[0], force[2], moment[1]]))
+    lat = _matvec(mp.inverse_lateral, jnp.stack([force[1], moment[0], moment[2]]))
+    return jnp.stack([long[0], lat[0], long[1]]), jnp.stack([lat[1], long[2], lat[2]])
 
 
 def _coriolis(mp: MassProperties, v, w, v_r, munk_factor):
@@ -145,57 +164,42 @@ def _coriolis(mp: MassProperties, v, w, v_r, munk_factor):
     The added-mass part carries the Munk moment (k2 - k1) rho V u w: counted here, once,
     scaled by `munk_moment_factor` (see BlimpParams).
     """
-    ixx, iyy, izz, ixz = mp.inertia
-    x_a, y_a, z_a, _, m_a, n_a = mp.added_mass
-    p_rb = add(scale(mp.mass_kg, v), cross(w, mp.first_moment))
-    h_rb = add((ixx * w[0] - ixz * w[2], iyy * w[1], izz * w[2] - ixz * w[0]), cross(mp.first_moment, v))
-    p_a = (x_a * v_r[0], y_a * v_r[1], z_a * v_r[2])
-    h_a = (0.0 * w[0], m_a * w[1], n_a * w[2])
-    force = cross(w, add(p_rb, p_a))
-    moment = add(cross(w, add(h_rb, h_a)), cross(v, p_rb), scale(munk_factor, cross(v_r, p_a)))
+    p_rb = mp.mass_kg * v + cross(w, mp.first_moment)
+    h_rb = _matvec(mp.inertia, w) + cross(mp.first_moment, v)
+    p_a = mp.added_mass[:3] * v_r
+    h_a = mp.added_mass[3:] * w
+    force = cross(w, p_rb + p_a)
+    moment = cross(w, h_rb + h_a) + cross(v, p_rb) + munk_factor * cross(v_r, p_a)
     return force, moment
 
 
-def _rotation(q):
-    """Rows of R (body -> NED) from a quaternion given as 4 scalars."""
-    w, x, y, z = q
-    return (
-        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
-        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
-        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+def _rotation(q: jax.Array) -> jax.Array:
+    """R (3, 3), v_ned = R v_body, from the quaternion [w, x, y, z]."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.stack(
+        [
+            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
+        ]
     )
-
-
-def _matvec(rows, v):
-    return tuple(r[0] * v[0] + r[1] * v[1] + r[2] * v[2] for r in rows)
-
-
-def _matvec_t(rows, v):
-    return tuple(rows[0][i] * v[0] + rows[1][i] * v[1] + rows[2][i] * v[2] for i in range(3))
 
 
 def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x):
     _, q, v, w = x
     rot = _rotation(q)
-    v_r = add(v, scale(-1.0, _matvec_t(rot, wind_ned)))
+    v_r = v - _matvec(rot.T, wind_ned)
     down_body = rot[2]  # R^T e_z: the world "down" direction in body axes
 
-    forces = (
-        restoring_forces(params, rho_air, rho_helium, down_body),
-        hull_forces(params, rho_air, v_r, w),
-        actuator_forces(params, rho_air, actuators, v_r, w),
-    )
-    c_force, c_moment = _coriolis(mp, v, w, v_r, params.munk_moment_factor)
-    force = add(*(f for f, _ in forces), scale(-1.0, c_force))
-    moment = add(*(m for _, m in forces), scale(-1.0, c_moment))
-    v_dot, w_dot = _solve(mp, force, moment)
-    qw, qx, qy, qz = q
-    p, qr, r = w
-    q_dot = (  # 0.5 q * [0, w]
-        0.5 * (-qx * p - qy * qr - qz * r),
-        0.5 * (qw * p + qy * r - qz * qr),
-        0.5 * (qw * qr - qx * r + qz * p),
-        0.5 * (qw * r + qx * qr - qy * p),
+    f_rest, m_rest = restoring_forces(params, rho_air, rho_helium, down_body)
+    f_hull, m_hull = hull_forces(params, rho_air, v_r, w)
+    f_act, m_act = actuator_forces(params, rho_air, actuators, v_r, w)
+    f_cor, m_cor = _coriolis(mp, v, w, v_r, params.munk_moment_factor)
+    v_dot, w_dot = _solve(mp, f_rest + f_hull + f_act - f_cor, m_rest + m_hull + m_act - m_cor)
+    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
+    p, qq, r = w[0], w[1], w[2]
+    q_dot = 0.5 * jnp.stack(  # q * [0, w]
+        [-qx * p - qy * qq - qz * r, qw * p + qy * r - qz * qq, qw * qq - qx * r + qz * p, qw * r + qx * qq - qy * p]
     )
     return _matvec(rot, v), q_dot, v_dot, w_dot
 
@@ -237,27 +241,21 @@ def step(
     """
     actuators = advance_actuators(params, state.actuators, command, dt)
     gust = advance_gust(params, state, dt, gust_noise)
-    wind_ned = components(params.wind + gust)
+    wind_ned = params.wind + gust
     # Air density is evaluated once per tick: it changes by ~1e-5 over the metres of one tick.
     rho_air, rho_helium = isa(-state.position_ned[2], params.temperature_offset)
     mp = mass_properties(params, rho_air)
-    act = tuple(actuators[i] for i in range(NUM_ACTUATORS))
 
     def f(x):
-        return _derivatives(params, mp, rho_air, rho_helium, act, wind_ned, x)
+        return _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x)
 
-    x0 = (
-        components(state.position_ned),
-        tuple(state.quaternion[i] for i in range(4)),
-        components(state.velocity_body),
-        components(state.angular_velocity_body),
-    )
+    x0 = (state.position_ned, state.quaternion, state.velocity_body, state.angular_velocity_body)
     k1 = f(x0)
     k2 = f(jax.tree.map(lambda x, k: x + 0.5 * dt * k, x0, k1))
     k3 = f(jax.tree.map(lambda x, k: x + 0.5 * dt * k, x0, k2))
     k4 = f(jax.tree.map(lambda x, k: x + dt * k, x0, k3))
-    position, quaternion, velocity, angular_velocity = (
-        jnp.stack(c) for c in jax.tree.map(lambda x, a, b, c, d: x + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d), x0, k1, k2, k3, k4)
+    position, quaternion, velocity, angular_velocity = jax.tree.map(
+        lambda x, a, b, c, d: x + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d), x0, k1, k2, k3, k4
     )
     quaternion = quaternion / jnp.sqrt(jnp.sum(quaternion**2))
     position, velocity = _ground_contact(position, quaternion, velocity)
@@ -274,9 +272,9 @@ def step(
 def _ground_contact(position_ned: jax.Array, quaternion: jax.Array, velocity_body: jax.Array):
     """The ground is z = 0 NED: an inelastic stop (no penetration, no sinking, no sliding)."""
     on_ground = position_ned[2] >= 0.0
-    rot = _rotation(tuple(quaternion[i] for i in range(4)))
-    down_speed = jnp.minimum(_matvec(rot, components(velocity_body))[2], 0.0)
-    stopped = jnp.stack(_matvec_t(rot, (0.0, 0.0, down_speed)))
+    rot = _rotation(quaternion)
+    down_speed = jnp.minimum(_matvec(rot, velocity_body)[2], 0.0)
+    stopped = rot[2] * down_speed  # R^T [0, 0, down_speed]
     velocity_body = jnp.where(on_ground, stopped, velocity_body)
     position_ned = position_ned.at[2].set(jnp.minimum(position_ned[2], 0.0))
     return position_ned, velocity_body

@@ -18,13 +18,24 @@ from brax.envs.base import Env, State
 
 from blimpjax import dynamics
 from blimpjax.config import EnvConfig
-from blimpjax.dynamics import M0, M1, M2, SERVO, F0, F1, F2, F3, BlimpState
+from blimpjax.dynamics import F0, F2, M0, M1, M2, SERVO, BlimpState
 from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
 from blimpjax.params import BlimpParams
 
 OBS_SIZE = 10
 # Observation layout, paper eq. (4): s_act' = (m0, m2, s, f0, f2), s_blimp = (l_r, psi_r, z_r, |V|, w)
-OBS_NAMES = ("m0", "m2", "servo", "f0", "f2", "planar_distance", "bearing", "altitude_difference", "speed", "vertical_speed")
+OBS_NAMES = (
+    "m0",
+    "m2",
+    "servo",
+    "f0",
+    "f2",
+    "planar_distance",
+    "bearing",
+    "altitude_difference",
+    "speed",
+    "vertical_speed",
+)
 # Scales of the reference code: distances / 100 m (planar also / sqrt 2), angle / pi, speeds / 8 and / 2 m/s.
 OBS_SCALE = (1.0, 1.0, 1.0, 1.0, 1.0, 100.0 * 2.0**0.5, jnp.pi, 100.0, 8.0, 2.0)
 ACTION_NAMES = ("IDLE", "THRUST+", "THRUST-", "NOSE_UP", "NOSE_DOWN", "NOSE_LEFT", "NOSE_RIGHT", "SERVO+", "SERVO-")
@@ -64,8 +75,17 @@ def continuous_basis(config: EnvConfig) -> jax.Array:
 def command_limits(config: EnvConfig) -> tuple[jax.Array, jax.Array]:
     """Lower and upper bound of each of the 8 actuator commands under the preset."""
     one = jnp.ones(8)
-    low = -one.at[M0].set(-config.thrust_range[0]).at[M1].set(-config.thrust_range[0]).at[SERVO].set(-config.servo_range[0])
-    high = one.at[M0].set(config.thrust_range[1]).at[M1].set(config.thrust_range[1]).at[SERVO].set(config.servo_range[1])
+    low = (
+        -one.at[M0]
+        .set(-config.thrust_range[0])
+        .at[M1]
+        .set(-config.thrust_range[0])
+        .at[SERVO]
+        .set(-config.servo_range[0])
+    )
+    high = (
+        one.at[M0].set(config.thrust_range[1]).at[M1].set(config.thrust_range[1]).at[SERVO].set(config.servo_range[1])
+    )
     return low, high
 
 
@@ -206,7 +226,14 @@ class BlimpEnv(Env):
             "episode_reached": reached,
             "key": key,
         }
-        state = state.replace(pipeline_state=blimp, obs=noisy_obs, reward=reward, done=done.astype(jnp.float32), metrics=metrics, info=new_info)
+        state = state.replace(
+            pipeline_state=blimp,
+            obs=noisy_obs,
+            reward=reward,
+            done=done.astype(jnp.float32),
+            metrics=metrics,
+            info=new_info,
+        )
         if cfg.auto_reset:
             state = self._reset_where_done(state, done, k_reset)
         return state
@@ -245,7 +272,10 @@ class BlimpEnv(Env):
     def _reset_where_done(self, state: State, done: jax.Array, key: jax.Array) -> State:
         fresh = self.reset(key)
         keep = ("final_obs", "truncation", "key")  # the ending step's view survives the reset
-        info = {name: (state.info[name] if name in keep else _where(done, fresh.info[name], state.info[name])) for name in state.info}
+        info = {
+            name: (state.info[name] if name in keep else _where(done, fresh.info[name], state.info[name]))
+            for name in state.info
+        }
         info["key"] = state.info["key"]
         return state.replace(
             pipeline_state=_where(done, fresh.pipeline_state, state.pipeline_state),
