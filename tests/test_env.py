@@ -1,0 +1,500 @@
+"""Tests of the RL environment: observation, actions, reward, episodes, config validation, jit/vmap.
+
+Compilation dominates the runtime, so every env and jitted function is built once per module
+(`scope="module"` fixtures) and reused; batches stay at 64 envs or fewer.
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from blimpjax.config import EnvConfig, full_config, make_config, paper_config
+from blimpjax.dynamics import rest_state
+from blimpjax.env import (
+    ACTION_NAMES,
+    OBS_SCALE,
+    OBS_SIZE,
+    BlimpEnv,
+    action_table,
+    command_limits,
+    observe,
+    reward_terms,
+)
+
+NOISE_OFF = dict(obs_noise_std=jnp.float32(0.0), action_noise_std=jnp.float32(0.0))
+TICKS = 5  # EnvConfig().ticks_per_step
+M0, M1, M2, SERVO, F0, F1, F2, F3 = range(8)
+
+
+def _compiled(config: EnvConfig) -> SimpleNamespace:
+    """An env with lazily-compiled jitted reset/step, unbatched and vmapped."""
+    env = BlimpEnv(config)
+    return SimpleNamespace(
+        env=env,
+        config=config,
+        reset=jax.jit(env.reset),
+        step=jax.jit(env.step),
+        vreset=jax.jit(jax.vmap(env.reset)),
+        vstep=jax.jit(jax.vmap(env.step)),
+    )
+
+
+@pytest.fixture(scope="module")
+def paper_noisy():
+    return _compiled(paper_config())
+
+
+@pytest.fixture(scope="module")
+def full_noisy():
+    return _compiled(full_config())
+
+
+@pytest.fixture(scope="module")
+def paper_quiet():
+    return _compiled(paper_config(**NOISE_OFF))
+
+
+@pytest.fixture(scope="module")
+def full_short():
+    """Full preset, noise off, 3-step episodes, auto-reset on."""
+    return _compiled(full_config(episode_steps=3, **NOISE_OFF))
+
+
+@pytest.fixture(scope="module")
+def full_short_no_reset():
+    """The same env as `full_short` but without auto-reset: the trajectory before any reset."""
+    return _compiled(full_config(episode_steps=3, auto_reset=False, **NOISE_OFF))
+
+
+@pytest.fixture(scope="module")
+def crash_env():
+    """Spawned 1 m above the ground with half the lift: it touches the ground within a few steps."""
+    return _compiled(paper_config(spawn_altitude_m=jnp.float32(1.0), buoyancy_range=jnp.array([0.5, 0.5]), **NOISE_OFF))
+
+
+@pytest.fixture(scope="module")
+def short_rollouts(full_short, full_short_no_reset):
+    """Three THRUST+ steps from the same key, with and without auto-reset."""
+    key = jax.random.PRNGKey(7)
+    action = jnp.int32(1)
+    auto, plain = [full_short.reset(key)], [full_short_no_reset.reset(key)]
+    for _ in range(3):
+        auto.append(full_short.step(auto[-1], action))
+        plain.append(full_short_no_reset.step(plain[-1], action))
+    return auto, plain
+
+
+def _leaves_close(a, b, atol=1e-5):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=atol, rtol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------
+# 1. Observation shape and range
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("preset", ["paper", "full"])
+def test_observation_has_ten_values_in_unit_box_at_reset_and_after_random_steps(preset, paper_noisy, full_noisy):
+    c = paper_noisy if preset == "paper" else full_noisy
+    assert c.env.observation_size == OBS_SIZE == 10
+    assert c.env.action_size == (7 if preset == "paper" else 9)
+    n = 64
+    key_reset, key_act = jax.random.split(jax.random.PRNGKey(0))
+    s = c.vreset(jax.random.split(key_reset, n))
+    assert s.obs.shape == (n, OBS_SIZE)
+    assert np.all(np.isfinite(s.obs)) and np.all(np.abs(s.obs) <= 1.0)
+    seen_max = np.abs(np.asarray(s.obs)).max(axis=0)
+    for k in jax.random.split(key_act, 25):
+        actions = jax.random.randint(k, (n,), 0, c.config.num_actions)
+        s = c.vstep(s, actions)
+        obs = np.asarray(s.obs)
+        assert obs.shape == (n, OBS_SIZE)
+        assert np.all(np.isfinite(obs))
+        assert np.all(obs >= -1.0) and np.all(obs <= 1.0)
+        assert np.all(np.isfinite(np.asarray(s.reward))) and np.all(np.abs(np.asarray(s.reward)) <= 1.0)
+        seen_max = np.maximum(seen_max, np.abs(obs).max(axis=0))
+    # The observation is informative: planar distance and bearing vary over the batch.
+    assert seen_max[5] > 0.1 and seen_max[6] > 0.1
+
+
+def test_reset_observation_is_at_rest_with_idle_actuators(paper_noisy):
+    s = paper_noisy.vreset(jax.random.split(jax.random.PRNGKey(3), 16))
+    obs = np.asarray(s.obs)
+    np.testing.assert_array_equal(obs[:, :5], 0.0)  # actuators idle
+    np.testing.assert_allclose(obs[:, 8:], 0.0, atol=1e-6)  # at rest
+    np.testing.assert_array_equal(np.asarray(s.info["command"]), 0.0)
+    np.testing.assert_allclose(np.asarray(s.pipeline_state.position_ned), np.tile([0.0, 0.0, -100.0], (16, 1)))
+
+
+# --------------------------------------------------------------------------------------------
+# 2. Discrete actions
+# --------------------------------------------------------------------------------------------
+
+# Expected per-tick change of each action, paper table (index -> increment).
+_THRUST, _FIN, _SERVO = 0.01, 0.025, 0.025
+EXPECTED_ROWS = {
+    "IDLE": {},
+    "THRUST+": {M0: _THRUST, M1: _THRUST},
+    "THRUST-": {M0: -_THRUST, M1: -_THRUST},
+    "NOSE_UP": {F0: _FIN, F1: _FIN},
+    "NOSE_DOWN": {F0: -_FIN, F1: -_FIN},
+    "NOSE_LEFT": {M2: _FIN, F2: _FIN, F3: _FIN},
+    "NOSE_RIGHT": {M2: -_FIN, F2: -_FIN, F3: -_FIN},
+    "SERVO+": {SERVO: _SERVO},
+    "SERVO-": {SERVO: -_SERVO},
+}
+
+
+@pytest.mark.parametrize("preset", ["paper", "full"])
+def test_action_table_matches_paper_table(preset):
+    config = make_config(preset)
+    table = np.asarray(action_table(config))
+    n = 7 if preset == "paper" else 9
+    assert table.shape == (n, 8) and config.num_actions == n
+    for a in range(n):
+        expected = np.zeros(8)
+        for index, value in EXPECTED_ROWS[ACTION_NAMES[a]].items():
+            expected[index] = value
+        np.testing.assert_allclose(table[a], expected, atol=1e-7, err_msg=ACTION_NAMES[a])
+
+
+def test_command_limits_follow_preset():
+    low, high = command_limits(paper_config())
+    np.testing.assert_allclose(low, [0.0, 0.0, -1, 0.0, -1, -1, -1, -1])
+    np.testing.assert_allclose(high, [0.5, 0.5, 1, 0.0, 1, 1, 1, 1])
+    low, high = command_limits(full_config())
+    np.testing.assert_allclose(low, -np.ones(8))
+    np.testing.assert_allclose(high, np.ones(8))
+
+
+@pytest.mark.parametrize("preset", ["paper", "full"])
+def test_one_step_of_each_action_changes_exactly_its_actuators(preset, paper_quiet, full_short):
+    c = paper_quiet if preset == "paper" else full_short
+    s0 = c.reset(jax.random.PRNGKey(11))
+    before = np.asarray(s0.info["command"])
+    np.testing.assert_array_equal(before, 0.0)
+    for a in range(c.config.num_actions):
+        name = ACTION_NAMES[a]
+        expected = np.zeros(8)
+        for index, per_tick in EXPECTED_ROWS[name].items():
+            expected[index] = TICKS * per_tick
+        if preset == "paper" and name == "THRUST-":
+            expected[:] = 0.0  # thrust range [0, 0.5]: clipped at 0
+        s1 = c.step(s0, jnp.int32(a))
+        change = np.asarray(s1.info["command"]) - before
+        np.testing.assert_allclose(change, expected, atol=1e-6, err_msg=name)
+        # Actuators not commanded stay exactly idle.
+        untouched = expected == 0.0
+        np.testing.assert_array_equal(np.asarray(s1.pipeline_state.actuators)[untouched], 0.0, err_msg=name)
+        # The actuator positions are fed back in the observation (m0, m2, servo, f0, f2).
+        actuators = np.asarray(s1.pipeline_state.actuators)
+        np.testing.assert_allclose(np.asarray(s1.obs)[:5], actuators[[M0, M2, SERVO, F0, F2]], atol=1e-6)
+
+
+def test_paper_thrust_saturates_at_half(paper_quiet):
+    s = paper_quiet.reset(jax.random.PRNGKey(12))
+    thrust_up = jnp.int32(ACTION_NAMES.index("THRUST+"))
+    for i in range(11):
+        s = paper_quiet.step(s, thrust_up)
+        expected = min(0.05 * (i + 1), 0.5)
+        np.testing.assert_allclose(np.asarray(s.info["command"])[[M0, M1]], [expected, expected], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(s.info["command"])[[M0, M1]], [0.5, 0.5], atol=1e-7)
+    # Servo stays fixed at 0 in the paper preset whatever the action.
+    assert float(s.info["command"][SERVO]) == 0.0
+
+
+# --------------------------------------------------------------------------------------------
+# 3. Reward
+# --------------------------------------------------------------------------------------------
+
+
+def _obs(planar=0.0, bearing=0.0, altitude=0.0):
+    return jnp.zeros(OBS_SIZE).at[5].set(planar).at[6].set(bearing).at[7].set(altitude)
+
+
+OBS_R = _obs(planar=-0.4, bearing=0.5, altitude=0.2)
+COMMAND_R = jnp.array([0.3, 0.4, 0.0, 0.9, 0.9, 0.9, 0.9, 0.9])  # ||(m0, m1, m2)|| = 0.5
+
+
+def test_reward_outside_radius_is_navigate_formula():
+    terms = reward_terms(EnvConfig(), OBS_R, jnp.float32(20.0), COMMAND_R)
+    navigate = -(0.1 * 0.2 + 0.7 * 0.4 + 0.2 * 0.5)  # -0.4
+    hover = -(0.3 * 0.2 + 0.7 * 0.4)  # -0.34
+    assert float(terms["reward_success"]) == 0.0
+    assert float(terms["reward_navigate"]) == pytest.approx(navigate, abs=1e-6)
+    assert float(terms["reward_hover"]) == pytest.approx(hover, abs=1e-6)
+    assert float(terms["reward_track"]) == pytest.approx(navigate, abs=1e-6)
+    assert float(terms["reward_act"]) == pytest.approx(-0.5, abs=1e-6)
+    assert float(terms["reward"]) == pytest.approx(0.95 * navigate + 0.05 * -0.5, abs=1e-6)  # -0.405
+
+
+@pytest.mark.parametrize("distance", [0.0, 5.0, 10.0])
+def test_reward_inside_radius_is_success_plus_hover(distance):
+    terms = reward_terms(EnvConfig(), OBS_R, jnp.float32(distance), COMMAND_R)
+    hover = -(0.3 * 0.2 + 0.7 * 0.4)
+    assert float(terms["reward_success"]) == 1.0
+    assert float(terms["reward_track"]) == pytest.approx(hover, abs=1e-6)
+    assert float(terms["reward"]) == pytest.approx(1.0 + 0.95 * hover - 0.05 * 0.5, abs=1e-6)  # 0.652
+
+
+def test_reward_success_radius_is_a_config_field():
+    config = EnvConfig(success_radius_m=jnp.float32(15.0))
+    assert float(reward_terms(config, OBS_R, jnp.float32(14.9), COMMAND_R)["reward_success"]) == 1.0
+    assert float(reward_terms(config, OBS_R, jnp.float32(15.1), COMMAND_R)["reward_success"]) == 0.0
+    assert float(reward_terms(EnvConfig(), OBS_R, jnp.float32(10.01), COMMAND_R)["reward_success"]) == 0.0
+
+
+def test_reward_act_is_minus_norm_of_motor_commands_only():
+    command = jnp.array([0.6, 0.0, -0.8, 1.0, 1.0, -1.0, 1.0, -1.0])
+    terms = reward_terms(EnvConfig(), _obs(), jnp.float32(50.0), command)
+    assert float(terms["reward_act"]) == pytest.approx(-1.0, abs=1e-6)
+    weighted = reward_terms(EnvConfig(action_weight=jnp.float32(2.0)), _obs(), jnp.float32(50.0), command)
+    assert float(weighted["reward_act"]) == pytest.approx(-2.0, abs=1e-6)
+    idle = reward_terms(EnvConfig(), _obs(), jnp.float32(50.0), jnp.zeros(8))
+    assert float(idle["reward_act"]) == pytest.approx(0.0, abs=1e-5)
+    assert float(idle["reward"]) == pytest.approx(0.0, abs=1e-5)
+
+
+def test_reward_total_is_clipped_to_unit_interval_unless_switched_off():
+    big_success = EnvConfig(w_success=jnp.float32(5.0))
+    unclipped_inside = 5.0 + 0.95 * -0.34 - 0.05 * 0.5  # 4.652
+    assert float(reward_terms(big_success, OBS_R, jnp.float32(1.0), COMMAND_R)["reward"]) == 1.0
+    no_clip = big_success.replace(reward_clip=False)
+    assert float(reward_terms(no_clip, OBS_R, jnp.float32(1.0), COMMAND_R)["reward"]) == pytest.approx(
+        unclipped_inside, abs=1e-5
+    )
+    big_track = EnvConfig(w_track=jnp.float32(10.0))
+    assert float(reward_terms(big_track, OBS_R, jnp.float32(50.0), COMMAND_R)["reward"]) == -1.0
+    assert float(
+        reward_terms(big_track.replace(reward_clip=False), OBS_R, jnp.float32(50.0), COMMAND_R)["reward"]
+    ) == pytest.approx(10.0 * -0.4 - 0.05 * 0.5, abs=1e-5)
+
+
+def test_reward_weights_can_be_swept_with_vmap():
+    weights = jnp.array([0.0, 0.5, 0.95])
+    configs = jax.vmap(lambda w: EnvConfig(w_track=w))(weights)
+    rewards = jax.vmap(lambda cfg: reward_terms(cfg, OBS_R, jnp.float32(20.0), COMMAND_R)["reward"])(configs)
+    np.testing.assert_allclose(rewards, weights * -0.4 - 0.025, atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# 4. Observation of hand-made states
+# --------------------------------------------------------------------------------------------
+
+
+def test_observe_target_due_east_with_yaw_north():
+    blimp = rest_state(jnp.array([0.0, 0.0, -50.0]), 0.0)
+    obs = np.asarray(observe(blimp, jnp.array([0.0, 30.0, -50.0])))
+    np.testing.assert_allclose(obs[:5], 0.0, atol=1e-7)
+    assert obs[5] == pytest.approx(30.0 / (100.0 * math.sqrt(2.0)), abs=1e-6)
+    assert obs[6] == pytest.approx(0.5, abs=1e-6)  # target to the right
+    assert obs[7] == pytest.approx(0.0, abs=1e-6)
+    np.testing.assert_allclose(obs[8:], 0.0, atol=1e-6)
+
+
+def test_observe_target_below_is_positive_altitude_difference():
+    blimp = rest_state(jnp.array([10.0, -20.0, -50.0]), 0.0)
+    obs = np.asarray(observe(blimp, jnp.array([50.0, -20.0, -20.0])))  # 40 m north, 30 m lower
+    assert obs[5] == pytest.approx(40.0 / (100.0 * math.sqrt(2.0)), abs=1e-6)
+    assert obs[6] == pytest.approx(0.0, abs=1e-6)
+    assert obs[7] == pytest.approx(0.3, abs=1e-6)
+    above = np.asarray(observe(blimp, jnp.array([50.0, -20.0, -90.0])))
+    assert above[7] == pytest.approx(-0.4, abs=1e-6)
+
+
+def test_observe_bearing_is_relative_to_the_nose():
+    facing_east = rest_state(jnp.array([0.0, 0.0, -50.0]), jnp.pi / 2)
+    north = np.asarray(observe(facing_east, jnp.array([60.0, 0.0, -50.0])))
+    assert north[6] == pytest.approx(-0.5, abs=1e-5)  # target to the left
+    ahead = np.asarray(observe(facing_east, jnp.array([0.0, 60.0, -50.0])))
+    assert ahead[6] == pytest.approx(0.0, abs=1e-5)
+    behind_left = np.asarray(observe(facing_east, jnp.array([1.0, -60.0, -50.0])))
+    assert behind_left[6] == pytest.approx(-1.0 + 1.0 / (60.0 * math.pi), abs=1e-3)
+
+
+def test_observe_clips_far_targets_and_scales_speeds_and_actuators():
+    actuators = jnp.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8])
+    blimp = rest_state(jnp.array([0.0, 0.0, -50.0]), jnp.pi / 2).replace(
+        velocity_body=jnp.array([4.0, 0.0, 1.0]), actuators=actuators
+    )
+    obs = np.asarray(observe(blimp, jnp.array([1000.0, 1000.0, -400.0])))
+    np.testing.assert_allclose(obs[:5], [0.1, 0.3, 0.4, 0.5, 0.7], atol=1e-7)  # m0, m2, servo, f0, f2
+    assert obs[5] == 1.0  # 1414 m planar, clipped
+    assert obs[7] == -1.0  # 350 m above, clipped
+    assert obs[8] == pytest.approx(math.sqrt(17.0) / 8.0, abs=1e-5)  # |V| / 8
+    assert obs[9] == pytest.approx(0.5, abs=1e-5)  # level, 1 m/s down (sinking) / 2
+    np.testing.assert_allclose(np.asarray(OBS_SCALE, np.float64)[5:8], [100 * math.sqrt(2), math.pi, 100], rtol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# 5. Resets re-sample conditions
+# --------------------------------------------------------------------------------------------
+
+
+def test_full_preset_reset_draws_new_conditions_per_key(full_noisy):
+    a = full_noisy.reset(jax.random.PRNGKey(1))
+    b = full_noisy.reset(jax.random.PRNGKey(2))
+    for name in ("buoyancy", "trim_mass", "temperature_offset", "turbulence", "motor_constant"):
+        assert float(getattr(a.info["params"], name)) != float(getattr(b.info["params"], name)), name
+    assert not np.allclose(a.info["params"].wind, b.info["params"].wind)
+    assert not np.allclose(a.info["target_ned"], b.info["target_ned"])
+    for s in (a, b):
+        p = s.info["params"]
+        assert 0.8 <= float(p.buoyancy) <= 1.05
+        assert float(jnp.linalg.norm(p.wind[:2])) <= 5.0 + 1e-5 and float(p.wind[2]) == 0.0
+        t = np.asarray(s.info["target_ned"])
+        assert np.all(np.abs(t[:2]) <= 100.0) and 5.0 <= -t[2] <= 200.0
+
+
+def test_paper_preset_randomises_target_but_not_conditions(paper_noisy):
+    s = paper_noisy.vreset(jax.random.split(jax.random.PRNGKey(4), 8))
+    np.testing.assert_array_equal(np.asarray(s.info["params"].buoyancy), 1.0)
+    np.testing.assert_array_equal(np.asarray(s.info["params"].wind), 0.0)
+    targets = np.asarray(s.info["target_ned"])
+    assert len({tuple(t) for t in targets.round(4)}) == 8  # eight distinct targets
+
+
+def test_auto_reset_draws_new_episode_and_keeps_final_observation(short_rollouts):
+    auto, plain = short_rollouts
+    # Before the episode ends the two envs agree.
+    for i in (1, 2):
+        assert float(auto[i].done) == 0.0
+        np.testing.assert_allclose(auto[i].obs, plain[i].obs, atol=1e-5)
+    before, after = auto[2], auto[3]
+    assert float(after.done) == 1.0
+    # New target and freshly drawn conditions.
+    assert not np.allclose(after.info["target_ned"], before.info["target_ned"])
+    assert float(after.info["params"].buoyancy) != float(before.info["params"].buoyancy)
+    assert not np.allclose(after.info["params"].wind, before.info["params"].wind)
+    # final_obs: the observation the episode ended on (= the no-reset env's last observation).
+    np.testing.assert_allclose(after.info["final_obs"], plain[3].obs, atol=1e-5)
+    # obs: the new episode's first observation, at rest at the spawn point, idle actuators.
+    np.testing.assert_allclose(after.pipeline_state.position_ned, [0.0, 0.0, -100.0], atol=1e-6)
+    np.testing.assert_allclose(after.obs, observe(after.pipeline_state, after.info["target_ned"]), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(after.obs)[:5], 0.0)
+    assert not np.allclose(after.obs, after.info["final_obs"])
+    # Episode bookkeeping restarts; the metrics describe the episode that ended.
+    assert int(after.info["steps"]) == 0
+    np.testing.assert_array_equal(np.asarray(after.info["command"]), 0.0)
+    assert float(after.info["episode_return"]) == 0.0
+    expected_return = sum(float(s.reward) for s in auto[1:])
+    assert float(after.metrics["episode_return"]) == pytest.approx(expected_return, abs=1e-5)
+    assert float(after.metrics["episode_steps"]) == 3.0
+    # The env without auto-reset ends the episode in place.
+    assert float(plain[3].done) == 1.0 and int(plain[3].info["steps"]) == 3
+    np.testing.assert_allclose(plain[3].info["target_ned"], before.info["target_ned"])
+
+
+# --------------------------------------------------------------------------------------------
+# 6. Truncation vs termination
+# --------------------------------------------------------------------------------------------
+
+
+def test_time_limit_truncates_without_crash(short_rollouts):
+    auto, plain = short_rollouts
+    for s in auto[1:3]:
+        assert float(s.done) == 0.0 and float(s.info["truncation"]) == 0.0
+        assert float(s.metrics["crashed"]) == 0.0
+    last = auto[3]
+    assert float(last.done) == 1.0
+    assert float(last.info["truncation"]) == 1.0
+    assert float(last.metrics["crashed"]) == 0.0
+    # The metrics describe the ending state: altitude above the target (+) and 3-D distance to it.
+    end_position, target = np.asarray(plain[3].pipeline_state.position_ned), np.asarray(plain[3].info["target_ned"])
+    assert end_position[2] < -90.0  # far from the ground
+    assert float(last.metrics["altitude_error_m"]) == pytest.approx(-end_position[2] + target[2], abs=1e-3)
+    assert float(last.metrics["distance_m"]) == pytest.approx(float(np.linalg.norm(target - end_position)), abs=1e-3)
+
+
+def test_touching_ground_terminates_without_truncation(crash_env):
+    s = crash_env.reset(jax.random.PRNGKey(5))
+    for _ in range(10):
+        s = crash_env.step(s, jnp.int32(0))
+        if float(s.done):
+            break
+    assert float(s.done) == 1.0
+    assert float(s.metrics["crashed"]) == 1.0
+    assert float(s.info["truncation"]) == 0.0
+    assert float(s.metrics["episode_steps"]) < 10.0
+    # Auto-reset put the blimp back at the 1 m spawn point.
+    np.testing.assert_allclose(s.pipeline_state.position_ned, [0.0, 0.0, -1.0], atol=1e-6)
+    assert int(s.info["steps"]) == 0
+
+
+def test_crash_on_the_last_step_is_a_termination(crash_env):
+    s = crash_env.reset(jax.random.PRNGKey(5))
+    s = crash_env.step(s, jnp.int32(0))
+    assert float(s.done) == 0.0 and float(s.pipeline_state.position_ned[2]) < 0.0
+    limit = crash_env.config.episode_steps
+    s = s.replace(info={**s.info, "steps": jnp.int32(limit - 1)})  # next step reaches the time limit
+    for _ in range(10):
+        s = crash_env.step(s, jnp.int32(0))
+        if float(s.done):
+            break
+        s = s.replace(info={**s.info, "steps": jnp.int32(limit - 1)})
+    assert float(s.done) == 1.0
+    assert float(s.metrics["crashed"]) == 1.0
+    assert float(s.info["truncation"]) == 0.0
+    assert float(s.metrics["episode_steps"]) == float(limit)
+
+
+# --------------------------------------------------------------------------------------------
+# 7. Config validation
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("build", "field"),
+    [
+        (lambda: EnvConfig(preset="nope"), "preset"),
+        (lambda: EnvConfig(w_track=-1.0), "w_track"),
+        (lambda: EnvConfig(obs_noise_std=jnp.float32(2.0)), "obs_noise_std"),
+        (lambda: EnvConfig(success_radius_m=jnp.float32(float("nan"))), "success_radius_m"),
+        (lambda: EnvConfig(episode_steps=0), "episode_steps"),
+        (lambda: EnvConfig(dt=0.0), "dt"),
+        (lambda: EnvConfig(spawn_altitude_m=jnp.float32(0.5)), "spawn_altitude_m"),
+        (lambda: EnvConfig(buoyancy_range=jnp.array([1.0, 0.5])), "buoyancy_range"),
+        (lambda: make_config("full", thrust_range=[0.5, -0.5]), "thrust_range"),
+        (lambda: make_config("bogus"), "preset"),
+        (lambda: EnvConfig().replace(w_act=jnp.float32(-0.1)), "w_act"),
+    ],
+)
+def test_invalid_config_raises_value_error_naming_the_field(build, field):
+    with pytest.raises(ValueError, match=field):
+        build()
+
+
+def test_valid_overrides_are_accepted():
+    config = make_config("full", w_track=0.5, buoyancy_range=[0.9, 0.9], episode_steps=10)
+    assert config.preset == "full" and config.episode_steps == 10
+    assert float(config.w_track) == 0.5
+    np.testing.assert_allclose(config.buoyancy_range, [0.9, 0.9])
+
+
+# --------------------------------------------------------------------------------------------
+# 8. jit and vmap
+# --------------------------------------------------------------------------------------------
+
+
+def test_vmapped_step_matches_unbatched_step(paper_noisy):
+    keys = jax.random.split(jax.random.PRNGKey(9), 4)
+    actions = jnp.array([[1, 3, 5, 6], [1, 4, 2, 0], [0, 1, 1, 5]], jnp.int32)
+    batched = paper_noisy.vreset(keys)
+    index = 2
+    single = paper_noisy.reset(keys[index])
+    _leaves_close(jax.tree.map(lambda x: x[index], batched), single)
+    for a in actions:
+        batched = paper_noisy.vstep(batched, a)
+        single = paper_noisy.step(single, a[index])
+    _leaves_close(jax.tree.map(lambda x: x[index], batched), single)
+    # Each env has its own random stream: the noisy observations differ across the batch.
+    obs = np.asarray(batched.obs)
+    assert not np.allclose(obs[0], obs[1])
+    assert len({tuple(k) for k in np.asarray(batched.info["key"]).tolist()}) == 4
