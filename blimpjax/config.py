@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from blimpjax.validation import check_range, is_concrete
+from blimpjax.validation import check_range, coerce_sequences, is_concrete
 
 PRESETS = ("paper", "full")
 
@@ -76,6 +76,7 @@ class EnvConfig:
     motor_constant_range: jax.Array = _pair(1.0, 1.0)
 
     def __post_init__(self) -> None:
+        coerce_sequences(self)
         _validate(self)
 
     @property
@@ -159,10 +160,4 @@ def make_config(preset: str = "paper", **overrides: Any) -> EnvConfig:
     builders = {"paper": paper_config, "full": full_config}
     if preset not in builders:
         raise ValueError(f"unknown preset {preset!r}: choose one of {PRESETS}")
-    return builders[preset](**{k: _as_array(v) for k, v in overrides.items()})
-
-
-def _as_array(value: Any) -> Any:
-    if isinstance(value, (list, tuple)):
-        return jnp.asarray(value, jnp.float32)
-    return value
+    return builders[preset](**overrides)

@@ -183,15 +183,17 @@ class BlimpEnv(Env):
         gust_noise = jax.random.normal(k_gust, (n, 3))
 
         def tick(carry, noise):
-            blimp, command = carry
+            blimp, command, touched = carry
             if cfg.increment_per_tick:
                 command = jnp.clip(command + delta, low, high)
             sent = jnp.clip(command + noise[0], low, high)
             blimp = dynamics.step(params, blimp, sent, cfg.dt, gust_noise=noise[1])
-            return (blimp, command), None
+            # Any tick on the ground is a crash, even if lift raises the blimp again by the last.
+            return (blimp, command, touched | (blimp.position_ned[2] >= 0.0)), None
 
         command = info["command"] if cfg.increment_per_tick else jnp.clip(info["command"] + delta, low, high)
-        (blimp, command), _ = jax.lax.scan(tick, (state.pipeline_state, command), (act_noise, gust_noise))
+        carry = (state.pipeline_state, command, jnp.bool_(False))
+        (blimp, command, crashed), _ = jax.lax.scan(tick, carry, (act_noise, gust_noise))
 
         target_ned = info["target_ned"]
         true_obs = observe(blimp, target_ned)
@@ -201,7 +203,6 @@ class BlimpEnv(Env):
         reward = terms["reward"]
 
         steps = info["steps"] + 1
-        crashed = blimp.position_ned[2] >= 0.0
         truncated = (steps >= cfg.episode_steps) & ~crashed
         done = crashed | truncated
         episode_return = info["episode_return"] + reward

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from blimpjax.validation import check_range, is_concrete
+from blimpjax.validation import check_range, coerce_sequences, is_concrete
 
 
 def _vec(*values: float) -> jax.Array:
@@ -121,6 +121,7 @@ class BlimpParams:
     gravity_mps2: jax.Array = _f(9.81)
 
     def __post_init__(self) -> None:
+        coerce_sequences(self)
         _validate(self)
 
 

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -24,3 +26,11 @@ def check_range(owner: str, name: str, value: Any, low: float, high: float) -> N
         raise ValueError(f"{owner}.{name} must be finite, got {array.tolist()}")
     if np.any(array < low) or np.any(array > high):
         raise ValueError(f"{owner}.{name} must be in [{low}, {high}], got {array.tolist()}")
+
+
+def coerce_sequences(obj: Any) -> None:
+    """Lists and tuples given for numeric fields become float32 arrays (and so get validated)."""
+    for field in dataclasses.fields(obj):
+        value = getattr(obj, field.name)
+        if field.metadata.get("pytree_node", True) and isinstance(value, (list, tuple)):
+            object.__setattr__(obj, field.name, jnp.asarray(value, jnp.float32))

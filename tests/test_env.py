@@ -32,62 +32,66 @@ TICKS = 5  # EnvConfig().ticks_per_step
 M0, M1, M2, SERVO, F0, F1, F2, F3 = range(8)
 
 
-def _compiled(config: EnvConfig) -> SimpleNamespace:
-    """An env with lazily-compiled jitted reset/step, unbatched and vmapped."""
+# Config-as-argument versions of reset/step: the noise levels, spawn altitude and ranges are
+# pytree leaves of `EnvConfig`, so every config of one preset and episode length shares a single
+# compilation (compiling a step costs several seconds on a small CPU).
+@jax.jit
+def _reset(config: EnvConfig, key: jax.Array):
+    return BlimpEnv(config).reset(key)
+
+
+@jax.jit
+def _step(config: EnvConfig, state, action: jax.Array):
+    return BlimpEnv(config).step(state, action)
+
+
+def _batched(config: EnvConfig) -> SimpleNamespace:
+    """An env with `jax.jit(jax.vmap(env.reset))` and `jax.jit(jax.vmap(env.step))`, as a trainer uses it."""
     env = BlimpEnv(config)
     return SimpleNamespace(
-        env=env,
-        config=config,
-        reset=jax.jit(env.reset),
-        step=jax.jit(env.step),
-        vreset=jax.jit(jax.vmap(env.reset)),
-        vstep=jax.jit(jax.vmap(env.step)),
+        env=env, config=config, vreset=jax.jit(jax.vmap(env.reset)), vstep=jax.jit(jax.vmap(env.step))
     )
+
+
+BATCH = 64
+PAPER_QUIET = paper_config(**NOISE_OFF)
+FULL_SHORT = full_config(episode_steps=3, **NOISE_OFF)  # 3-step episodes, auto-reset on
+# Spawned 1 m above the ground with half the lift: it touches the ground within a few steps.
+CRASH = paper_config(spawn_altitude_m=jnp.float32(1.0), buoyancy_range=jnp.array([0.5, 0.5]), **NOISE_OFF)
 
 
 @pytest.fixture(scope="module")
 def paper_noisy():
-    return _compiled(paper_config())
+    return _batched(paper_config())
 
 
 @pytest.fixture(scope="module")
 def full_noisy():
-    return _compiled(full_config())
+    return _batched(full_config())
 
 
 @pytest.fixture(scope="module")
-def paper_quiet():
-    return _compiled(paper_config(**NOISE_OFF))
+def paper_batch(paper_noisy):
+    """A reset batch of 64 paper envs (one compilation of the batched reset, shared)."""
+    return paper_noisy.vreset(jax.random.split(jax.random.PRNGKey(0), BATCH))
 
 
 @pytest.fixture(scope="module")
-def full_short():
-    """Full preset, noise off, 3-step episodes, auto-reset on."""
-    return _compiled(full_config(episode_steps=3, **NOISE_OFF))
+def full_batch(full_noisy):
+    return full_noisy.vreset(jax.random.split(jax.random.PRNGKey(1), BATCH))
 
 
 @pytest.fixture(scope="module")
-def full_short_no_reset():
-    """The same env as `full_short` but without auto-reset: the trajectory before any reset."""
-    return _compiled(full_config(episode_steps=3, auto_reset=False, **NOISE_OFF))
-
-
-@pytest.fixture(scope="module")
-def crash_env():
-    """Spawned 1 m above the ground with half the lift: it touches the ground within a few steps."""
-    return _compiled(paper_config(spawn_altitude_m=jnp.float32(1.0), buoyancy_range=jnp.array([0.5, 0.5]), **NOISE_OFF))
-
-
-@pytest.fixture(scope="module")
-def short_rollouts(full_short, full_short_no_reset):
-    """Three THRUST+ steps from the same key, with and without auto-reset."""
-    key = jax.random.PRNGKey(7)
-    action = jnp.int32(1)
-    auto, plain = [full_short.reset(key)], [full_short_no_reset.reset(key)]
+def short_rollouts():
+    """Three THRUST+ steps in 3-step episodes, and the third step again without reaching the limit."""
+    states = [_reset(FULL_SHORT, jax.random.PRNGKey(7))]
     for _ in range(3):
-        auto.append(full_short.step(auto[-1], action))
-        plain.append(full_short_no_reset.step(plain[-1], action))
-    return auto, plain
+        states.append(_step(FULL_SHORT, states[-1], jnp.int32(1)))
+    # The same third step (same key, same state) with the step counter rewound: no episode end,
+    # so no reset: this is the state the episode ended on.
+    rewound = states[2].replace(info={**states[2].info, "steps": jnp.int32(0)})
+    not_ended = _step(FULL_SHORT, rewound, jnp.int32(1))
+    return states, not_ended
 
 
 def _leaves_close(a, b, atol=1e-5):
@@ -101,13 +105,14 @@ def _leaves_close(a, b, atol=1e-5):
 
 
 @pytest.mark.parametrize("preset", ["paper", "full"])
-def test_observation_has_ten_values_in_unit_box_at_reset_and_after_random_steps(preset, paper_noisy, full_noisy):
-    c = paper_noisy if preset == "paper" else full_noisy
+def test_observation_has_ten_values_in_unit_box_at_reset_and_after_random_steps(
+    preset, paper_noisy, full_noisy, paper_batch, full_batch
+):
+    c, s = (paper_noisy, paper_batch) if preset == "paper" else (full_noisy, full_batch)
     assert c.env.observation_size == OBS_SIZE == 10
     assert c.env.action_size == (7 if preset == "paper" else 9)
-    n = 64
-    key_reset, key_act = jax.random.split(jax.random.PRNGKey(0))
-    s = c.vreset(jax.random.split(key_reset, n))
+    n = BATCH
+    key_act = jax.random.PRNGKey(2)
     assert s.obs.shape == (n, OBS_SIZE)
     assert np.all(np.isfinite(s.obs)) and np.all(np.abs(s.obs) <= 1.0)
     seen_max = np.abs(np.asarray(s.obs)).max(axis=0)
@@ -124,13 +129,13 @@ def test_observation_has_ten_values_in_unit_box_at_reset_and_after_random_steps(
     assert seen_max[5] > 0.1 and seen_max[6] > 0.1
 
 
-def test_reset_observation_is_at_rest_with_idle_actuators(paper_noisy):
-    s = paper_noisy.vreset(jax.random.split(jax.random.PRNGKey(3), 16))
+def test_reset_observation_is_at_rest_with_idle_actuators(paper_batch):
+    s = paper_batch
     obs = np.asarray(s.obs)
     np.testing.assert_array_equal(obs[:, :5], 0.0)  # actuators idle
     np.testing.assert_allclose(obs[:, 8:], 0.0, atol=1e-6)  # at rest
     np.testing.assert_array_equal(np.asarray(s.info["command"]), 0.0)
-    np.testing.assert_allclose(np.asarray(s.pipeline_state.position_ned), np.tile([0.0, 0.0, -100.0], (16, 1)))
+    np.testing.assert_allclose(np.asarray(s.pipeline_state.position_ned), np.tile([0.0, 0.0, -100.0], (BATCH, 1)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -175,19 +180,19 @@ def test_command_limits_follow_preset():
 
 
 @pytest.mark.parametrize("preset", ["paper", "full"])
-def test_one_step_of_each_action_changes_exactly_its_actuators(preset, paper_quiet, full_short):
-    c = paper_quiet if preset == "paper" else full_short
-    s0 = c.reset(jax.random.PRNGKey(11))
+def test_one_step_of_each_action_changes_exactly_its_actuators(preset):
+    config = PAPER_QUIET if preset == "paper" else FULL_SHORT
+    s0 = _reset(config, jax.random.PRNGKey(11))
     before = np.asarray(s0.info["command"])
     np.testing.assert_array_equal(before, 0.0)
-    for a in range(c.config.num_actions):
+    for a in range(config.num_actions):
         name = ACTION_NAMES[a]
         expected = np.zeros(8)
         for index, per_tick in EXPECTED_ROWS[name].items():
             expected[index] = TICKS * per_tick
         if preset == "paper" and name == "THRUST-":
             expected[:] = 0.0  # thrust range [0, 0.5]: clipped at 0
-        s1 = c.step(s0, jnp.int32(a))
+        s1 = _step(config, s0, jnp.int32(a))
         change = np.asarray(s1.info["command"]) - before
         np.testing.assert_allclose(change, expected, atol=1e-6, err_msg=name)
         # Actuators not commanded stay exactly idle.
@@ -198,11 +203,11 @@ def test_one_step_of_each_action_changes_exactly_its_actuators(preset, paper_qui
         np.testing.assert_allclose(np.asarray(s1.obs)[:5], actuators[[M0, M2, SERVO, F0, F2]], atol=1e-6)
 
 
-def test_paper_thrust_saturates_at_half(paper_quiet):
-    s = paper_quiet.reset(jax.random.PRNGKey(12))
+def test_paper_thrust_saturates_at_half():
+    s = _reset(PAPER_QUIET, jax.random.PRNGKey(12))
     thrust_up = jnp.int32(ACTION_NAMES.index("THRUST+"))
     for i in range(11):
-        s = paper_quiet.step(s, thrust_up)
+        s = _step(PAPER_QUIET, s, thrust_up)
         expected = min(0.05 * (i + 1), 0.5)
         np.testing.assert_allclose(np.asarray(s.info["command"])[[M0, M1]], [expected, expected], atol=1e-6)
     np.testing.assert_allclose(np.asarray(s.info["command"])[[M0, M1]], [0.5, 0.5], atol=1e-7)
@@ -338,9 +343,9 @@ def test_observe_clips_far_targets_and_scales_speeds_and_actuators():
 # --------------------------------------------------------------------------------------------
 
 
-def test_full_preset_reset_draws_new_conditions_per_key(full_noisy):
-    a = full_noisy.reset(jax.random.PRNGKey(1))
-    b = full_noisy.reset(jax.random.PRNGKey(2))
+def test_full_preset_reset_draws_new_conditions_per_key():
+    a = _reset(FULL_SHORT, jax.random.PRNGKey(1))
+    b = _reset(FULL_SHORT, jax.random.PRNGKey(2))
     for name in ("buoyancy", "trim_mass", "temperature_offset", "turbulence", "motor_constant"):
         assert float(getattr(a.info["params"], name)) != float(getattr(b.info["params"], name)), name
     assert not np.allclose(a.info["params"].wind, b.info["params"].wind)
@@ -353,28 +358,30 @@ def test_full_preset_reset_draws_new_conditions_per_key(full_noisy):
         assert np.all(np.abs(t[:2]) <= 100.0) and 5.0 <= -t[2] <= 200.0
 
 
-def test_paper_preset_randomises_target_but_not_conditions(paper_noisy):
-    s = paper_noisy.vreset(jax.random.split(jax.random.PRNGKey(4), 8))
+def test_paper_preset_randomises_target_but_not_conditions(paper_batch):
+    s = paper_batch
     np.testing.assert_array_equal(np.asarray(s.info["params"].buoyancy), 1.0)
     np.testing.assert_array_equal(np.asarray(s.info["params"].wind), 0.0)
     targets = np.asarray(s.info["target_ned"])
-    assert len({tuple(t) for t in targets.round(4)}) == 8  # eight distinct targets
+    assert len({tuple(t) for t in targets.round(4)}) == BATCH  # all distinct
 
 
 def test_auto_reset_draws_new_episode_and_keeps_final_observation(short_rollouts):
-    auto, plain = short_rollouts
-    # Before the episode ends the two envs agree.
+    auto, not_ended = short_rollouts
     for i in (1, 2):
         assert float(auto[i].done) == 0.0
-        np.testing.assert_allclose(auto[i].obs, plain[i].obs, atol=1e-5)
+    assert float(not_ended.done) == 0.0 and int(not_ended.info["steps"]) == 1
     before, after = auto[2], auto[3]
     assert float(after.done) == 1.0
     # New target and freshly drawn conditions.
     assert not np.allclose(after.info["target_ned"], before.info["target_ned"])
     assert float(after.info["params"].buoyancy) != float(before.info["params"].buoyancy)
     assert not np.allclose(after.info["params"].wind, before.info["params"].wind)
-    # final_obs: the observation the episode ended on (= the no-reset env's last observation).
-    np.testing.assert_allclose(after.info["final_obs"], plain[3].obs, atol=1e-5)
+    # final_obs: the observation the episode ended on (= the same step without the episode end).
+    np.testing.assert_allclose(after.info["final_obs"], not_ended.obs, atol=1e-6)
+    np.testing.assert_allclose(
+        after.info["final_obs"], observe(not_ended.pipeline_state, before.info["target_ned"]), atol=1e-6
+    )
     # obs: the new episode's first observation, at rest at the spawn point, idle actuators.
     np.testing.assert_allclose(after.pipeline_state.position_ned, [0.0, 0.0, -100.0], atol=1e-6)
     np.testing.assert_allclose(after.obs, observe(after.pipeline_state, after.info["target_ned"]), atol=1e-6)
@@ -387,9 +394,7 @@ def test_auto_reset_draws_new_episode_and_keeps_final_observation(short_rollouts
     expected_return = sum(float(s.reward) for s in auto[1:])
     assert float(after.metrics["episode_return"]) == pytest.approx(expected_return, abs=1e-5)
     assert float(after.metrics["episode_steps"]) == 3.0
-    # The env without auto-reset ends the episode in place.
-    assert float(plain[3].done) == 1.0 and int(plain[3].info["steps"]) == 3
-    np.testing.assert_allclose(plain[3].info["target_ned"], before.info["target_ned"])
+    np.testing.assert_allclose(not_ended.info["target_ned"], before.info["target_ned"])
 
 
 # --------------------------------------------------------------------------------------------
@@ -398,7 +403,7 @@ def test_auto_reset_draws_new_episode_and_keeps_final_observation(short_rollouts
 
 
 def test_time_limit_truncates_without_crash(short_rollouts):
-    auto, plain = short_rollouts
+    auto, not_ended = short_rollouts
     for s in auto[1:3]:
         assert float(s.done) == 0.0 and float(s.info["truncation"]) == 0.0
         assert float(s.metrics["crashed"]) == 0.0
@@ -407,16 +412,17 @@ def test_time_limit_truncates_without_crash(short_rollouts):
     assert float(last.info["truncation"]) == 1.0
     assert float(last.metrics["crashed"]) == 0.0
     # The metrics describe the ending state: altitude above the target (+) and 3-D distance to it.
-    end_position, target = np.asarray(plain[3].pipeline_state.position_ned), np.asarray(plain[3].info["target_ned"])
+    end_position = np.asarray(not_ended.pipeline_state.position_ned)
+    target = np.asarray(not_ended.info["target_ned"])
     assert end_position[2] < -90.0  # far from the ground
     assert float(last.metrics["altitude_error_m"]) == pytest.approx(-end_position[2] + target[2], abs=1e-3)
     assert float(last.metrics["distance_m"]) == pytest.approx(float(np.linalg.norm(target - end_position)), abs=1e-3)
 
 
-def test_touching_ground_terminates_without_truncation(crash_env):
-    s = crash_env.reset(jax.random.PRNGKey(5))
+def test_touching_ground_terminates_without_truncation():
+    s = _reset(CRASH, jax.random.PRNGKey(5))
     for _ in range(10):
-        s = crash_env.step(s, jnp.int32(0))
+        s = _step(CRASH, s, jnp.int32(0))
         if float(s.done):
             break
     assert float(s.done) == 1.0
@@ -428,14 +434,14 @@ def test_touching_ground_terminates_without_truncation(crash_env):
     assert int(s.info["steps"]) == 0
 
 
-def test_crash_on_the_last_step_is_a_termination(crash_env):
-    s = crash_env.reset(jax.random.PRNGKey(5))
-    s = crash_env.step(s, jnp.int32(0))
+def test_crash_on_the_last_step_is_a_termination():
+    s = _reset(CRASH, jax.random.PRNGKey(5))
+    s = _step(CRASH, s, jnp.int32(0))
     assert float(s.done) == 0.0 and float(s.pipeline_state.position_ned[2]) < 0.0
-    limit = crash_env.config.episode_steps
+    limit = CRASH.episode_steps
     s = s.replace(info={**s.info, "steps": jnp.int32(limit - 1)})  # next step reaches the time limit
     for _ in range(10):
-        s = crash_env.step(s, jnp.int32(0))
+        s = _step(CRASH, s, jnp.int32(0))
         if float(s.done):
             break
         s = s.replace(info={**s.info, "steps": jnp.int32(limit - 1)})
@@ -443,6 +449,16 @@ def test_crash_on_the_last_step_is_a_termination(crash_env):
     assert float(s.metrics["crashed"]) == 1.0
     assert float(s.info["truncation"]) == 0.0
     assert float(s.metrics["episode_steps"]) == float(limit)
+
+
+def test_ground_strike_during_a_step_terminates():
+    s = _reset(PAPER_QUIET, jax.random.PRNGKey(6))
+    # 0.2 m above the ground, sinking at 3 m/s: it reaches the ground in the first tick of the step.
+    blimp = s.pipeline_state.replace(position_ned=jnp.array([0.0, 0.0, -0.2]), velocity_body=jnp.array([0.0, 0.0, 3.0]))
+    s = _step(PAPER_QUIET, s.replace(pipeline_state=blimp), jnp.int32(0))
+    assert float(s.metrics["crashed"]) == 1.0
+    assert float(s.done) == 1.0
+    assert float(s.info["truncation"]) == 0.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -471,6 +487,11 @@ def test_invalid_config_raises_value_error_naming_the_field(build, field):
         build()
 
 
+def test_invalid_range_given_as_a_list_raises_value_error():
+    with pytest.raises(ValueError, match="buoyancy_range"):
+        EnvConfig(buoyancy_range=[5.0, 0.5])
+
+
 def test_valid_overrides_are_accepted():
     config = make_config("full", w_track=0.5, buoyancy_range=[0.9, 0.9], episode_steps=10)
     assert config.preset == "full" and config.episode_steps == 10
@@ -483,18 +504,18 @@ def test_valid_overrides_are_accepted():
 # --------------------------------------------------------------------------------------------
 
 
-def test_vmapped_step_matches_unbatched_step(paper_noisy):
-    keys = jax.random.split(jax.random.PRNGKey(9), 4)
-    actions = jnp.array([[1, 3, 5, 6], [1, 4, 2, 0], [0, 1, 1, 5]], jnp.int32)
-    batched = paper_noisy.vreset(keys)
+def test_vmapped_step_matches_unbatched_step(paper_noisy, paper_batch):
+    """jax.jit(jax.vmap(env.step)) on 64 envs gives, for one of them, what the unbatched step gives."""
+    actions = jax.random.randint(jax.random.PRNGKey(9), (3, BATCH), 0, 7)
+    batched = paper_batch
     index = 2
-    single = paper_noisy.reset(keys[index])
+    single = _reset(paper_noisy.config, jax.random.split(jax.random.PRNGKey(0), BATCH)[index])
     _leaves_close(jax.tree.map(lambda x: x[index], batched), single)
     for a in actions:
         batched = paper_noisy.vstep(batched, a)
-        single = paper_noisy.step(single, a[index])
+        single = _step(paper_noisy.config, single, a[index])
     _leaves_close(jax.tree.map(lambda x: x[index], batched), single)
     # Each env has its own random stream: the noisy observations differ across the batch.
     obs = np.asarray(batched.obs)
     assert not np.allclose(obs[0], obs[1])
-    assert len({tuple(k) for k in np.asarray(batched.info["key"]).tolist()}) == 4
+    assert len({tuple(k) for k in np.asarray(batched.info["key"]).tolist()}) == BATCH

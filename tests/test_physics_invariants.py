@@ -85,8 +85,9 @@ def test_jitted_vmapped_step_equals_unbatched_step_per_blimp():
     commands = jax.random.uniform(k[2], (n, 8), minval=-1.0, maxval=1.0)
     batched = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None)), static_argnums=3)(params, states, commands, 0.1)
     for i in range(n):
-        one = jit_step(jax.tree.map(lambda x: x[i], params), jax.tree.map(lambda x: x[i], states), commands[i], 0.1)
-        for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(jax.tree.map(lambda x: x[i], batched)), strict=True):
+        pick = lambda tree, i=i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
+        one = jit_step(pick(params), pick(states), commands[i], 0.1)
+        for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(pick(batched)), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 

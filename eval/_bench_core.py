@@ -1,0 +1,77 @@
+"""Timed kernels of `eval.bench` (kept apart so that the CLI can set XLA flags before jax loads)."""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from blimpjax import BlimpEnv, BlimpParams, EnvConfig, rest_state, step
+
+_COMMAND = jnp.array([0.5, 0.5, 0.2, 0.0, 0.1, 0.1, 0.2, 0.2])
+
+
+def _shard(tree, devices):
+    mesh = Mesh(np.array(devices), ("blimps",))
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec("blimps")))
+
+
+def _best_time(fn, arg, repeats: int):
+    out = fn(*arg)  # compile and warm up
+    jax.block_until_ready(out)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn(*arg))
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def _batch(n: int):
+    params = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), BlimpParams())
+    states = jax.vmap(lambda z: rest_state(jnp.stack([0.0, 0.0, z])))(jnp.full((n,), -50.0))
+    commands = jnp.broadcast_to(_COMMAND, (n, 8))
+    return params, states, commands
+
+
+def physics_ticks_per_second(n: int, ticks: int, repeats: int, devices) -> float:
+    """`blimpjax.step` vmapped over n blimps, `lax.scan` over ticks, batch sharded over devices."""
+    vstep = jax.vmap(step, in_axes=(0, 0, 0, None))
+
+    @jax.jit
+    def run(params, states, commands):
+        return jax.lax.scan(lambda s, _: (vstep(params, s, commands, 0.1), None), states, None, length=ticks)[0]
+
+    seconds = _best_time(run, _shard(_batch(n), devices), repeats)
+    return n * ticks / seconds
+
+
+def env_ticks_per_second(n: int, steps: int, repeats: int, devices, config: EnvConfig | None = None) -> float:
+    """`BlimpEnv.step` (paper preset, random actions) vmapped over n envs, in physics ticks per second."""
+    env = BlimpEnv(config or EnvConfig())
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
+
+    @jax.jit
+    def run(states, key):
+        def body(s, k):
+            action = jax.random.randint(k, (n,), 0, env.action_size)
+            return jax.vmap(env.step)(s, action), None
+
+        return jax.lax.scan(body, states, jax.random.split(key, steps))[0]
+
+    seconds = _best_time(run, (_shard(states, devices), jax.random.PRNGKey(1)), repeats)
+    return n * steps * env.config.ticks_per_step / seconds
+
+
+def flops_per_tick(n: int = 256) -> dict[str, float]:
+    """XLA's cost analysis of one vmapped tick, per blimp."""
+    compiled = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None)), static_argnums=3).lower(*_batch(n), 0.1).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return {
+        k: float(cost.get(v, 0.0)) / n
+        for k, v in (("flops", "flops"), ("transcendentals", "transcendentals"), ("bytes", "bytes accessed"))
+    }
