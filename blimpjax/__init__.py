@@ -21,6 +21,7 @@ _EXPORTS = {
     "make_config": "blimpjax.config",
     "ned_to_enu": "blimpjax.frames",
     "enu_to_ned": "blimpjax.frames",
+    "NumpyPolicy": "blimpjax.policy",
 }
 
 __all__ = sorted(_EXPORTS)

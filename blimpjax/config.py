@@ -129,9 +129,7 @@ def _validate(config: EnvConfig) -> None:
     for name in _PAIRS:
         value = getattr(config, name)
         if is_concrete(value) and jnp.shape(value)[-1:] == (2,) and bool(jnp.any(value[..., 0] > value[..., 1])):
-            raise ValueError(
-                f"EnvConfig.{name} must be [low, high] with low <= high, got {jnp.asarray(value).tolist()}"
-            )
+            raise ValueError(f"EnvConfig.{name} must be [low, high] with low <= high, got {jnp.asarray(value).tolist()}")
 
 
 def paper_config(**overrides: Any) -> EnvConfig:

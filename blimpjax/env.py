@@ -75,17 +75,8 @@ def continuous_basis(config: EnvConfig) -> jax.Array:
 def command_limits(config: EnvConfig) -> tuple[jax.Array, jax.Array]:
     """Lower and upper bound of each of the 8 actuator commands under the preset."""
     one = jnp.ones(8)
-    low = (
-        -one.at[M0]
-        .set(-config.thrust_range[0])
-        .at[M1]
-        .set(-config.thrust_range[0])
-        .at[SERVO]
-        .set(-config.servo_range[0])
-    )
-    high = (
-        one.at[M0].set(config.thrust_range[1]).at[M1].set(config.thrust_range[1]).at[SERVO].set(config.servo_range[1])
-    )
+    low = -one.at[M0].set(-config.thrust_range[0]).at[M1].set(-config.thrust_range[0]).at[SERVO].set(-config.servo_range[0])
+    high = one.at[M0].set(config.thrust_range[1]).at[M1].set(config.thrust_range[1]).at[SERVO].set(config.servo_range[1])
     return low, high
 
 
@@ -274,8 +265,7 @@ class BlimpEnv(Env):
         fresh = self.reset(key)
         keep = ("final_obs", "truncation", "key")  # the ending step's view survives the reset
         info = {
-            name: (state.info[name] if name in keep else _where(done, fresh.info[name], state.info[name]))
-            for name in state.info
+            name: (state.info[name] if name in keep else _where(done, fresh.info[name], state.info[name])) for name in state.info
         }
         info["key"] = state.info["key"]
         return state.replace(

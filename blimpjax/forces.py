@@ -68,9 +68,7 @@ def fin_force(params: BlimpParams, rho_air, axial, normal, deflection_rad):
     speed_sq = axial * axial + normal * normal + _EPS
     speed = jnp.sqrt(speed_sq)
     alpha = jnp.arctan2(normal, jnp.sqrt(axial * axial + _EPS))
-    alpha_eff = jnp.clip(
-        alpha - params.flap_effectiveness * deflection_rad, -params.fin_stall_rad, params.fin_stall_rad
-    )
+    alpha_eff = jnp.clip(alpha - params.flap_effectiveness * deflection_rad, -params.fin_stall_rad, params.fin_stall_rad)
     c_n = params.fin_lift_slope * alpha_eff
     c_d = params.fin_cd0 + params.fin_induced_k * c_n * c_n
     half_rho_s = 0.5 * rho_air * params.fin_area_m2
@@ -83,9 +81,7 @@ def fin_positions(params: BlimpParams) -> jax.Array:
     """Aerodynamic centres of the left, right, top and bottom fins, FRD (4, 3)."""
     x, d = params.fin_x_m, params.fin_offset_m
     zero = 0.0 * x
-    return jnp.stack(
-        [jnp.stack([x, -d, zero]), jnp.stack([x, d, zero]), jnp.stack([x, zero, -d]), jnp.stack([x, zero, d])]
-    )
+    return jnp.stack([jnp.stack([x, -d, zero]), jnp.stack([x, d, zero]), jnp.stack([x, zero, -d]), jnp.stack([x, zero, d])])
 
 
 def actuator_forces(params: BlimpParams, rho_air, actuators, v_r, w):
@@ -112,9 +108,5 @@ def actuator_forces(params: BlimpParams, rho_air, actuators, v_r, w):
     tail_f = jnp.stack([0.0 * tail, tail, 0.0 * tail])
 
     force = jnp.sum(fin_f, 0) + jnp.sum(motor_f, 0) + tail_f
-    moment = (
-        jnp.sum(cross(fin_r, fin_f), 0)
-        + jnp.sum(cross(motor_r, motor_f), 0)
-        + cross(params.tail_motor_position_m, tail_f)
-    )
+    moment = jnp.sum(cross(fin_r, fin_f), 0) + jnp.sum(cross(motor_r, motor_f), 0) + cross(params.tail_motor_position_m, tail_f)
     return force, moment

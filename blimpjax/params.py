@@ -189,9 +189,7 @@ def _validate(params: BlimpParams) -> None:
     for name in ("cg_body_m", "trim_position_m"):
         value = getattr(params, name)
         if is_concrete(value) and np.any(np.asarray(value)[..., 1] != 0.0):
-            raise ValueError(
-                f"BlimpParams.{name}[1] (y) must be 0: the model assumes a blimp symmetric about its x-z plane"
-            )
+            raise ValueError(f"BlimpParams.{name}[1] (y) must be 0: the model assumes a blimp symmetric about its x-z plane")
 
 
 def neutral_structure_mass(params: BlimpParams, altitude_m: float | jax.Array) -> jax.Array:

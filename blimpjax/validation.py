@@ -12,9 +12,7 @@ import numpy as np
 
 def is_concrete(value: Any) -> bool:
     """True for a number or array whose value is known now (not a tracer or a placeholder)."""
-    return not isinstance(value, jax.core.Tracer) and isinstance(
-        value, (bool, int, float, np.ndarray, np.generic, jax.Array)
-    )
+    return not isinstance(value, jax.core.Tracer) and isinstance(value, (bool, int, float, np.ndarray, np.generic, jax.Array))
 
 
 def check_range(owner: str, name: str, value: Any, low: float, high: float) -> None:

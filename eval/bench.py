@@ -56,9 +56,7 @@ def main(args: Args) -> dict:
 
     backend = jax.default_backend()
     used = jax.devices()[: (devices if backend == "cpu" else 1)]
-    print(
-        f"blimpjax simulator benchmark: {backend}, {len(used)} device(s), {platform.processor() or platform.machine()}"
-    )
+    print(f"blimpjax simulator benchmark: {backend}, {len(used)} device(s), {platform.processor() or platform.machine()}")
     flops = flops_per_tick()
     print(f"cost of one tick per blimp (XLA cost analysis): {flops['flops']:.0f} FLOPs,")
     print(f"  {flops['transcendentals']:.0f} transcendentals, {flops['bytes']:.0f} bytes of fusion inputs/outputs")

@@ -52,13 +52,9 @@ SCENARIOS = {
 @pytest.fixture(scope="module")
 def runs() -> dict[str, dict[str, np.ndarray]]:
     names = list(SCENARIOS)
-    params = [
-        BlimpParams().replace(**{k: jnp.asarray(v, jnp.float32) for k, v in SCENARIOS[n][0].items()}) for n in names
-    ]
+    params = [BlimpParams().replace(**{k: jnp.asarray(v, jnp.float32) for k, v in SCENARIOS[n][0].items()}) for n in names]
     params = jax.tree.map(lambda *x: jnp.stack(x), *params)
-    states = jax.tree.map(
-        lambda *x: jnp.stack(x), *[rest_state(jnp.array([0.0, 0.0, -SCENARIOS[n][1]])) for n in names]
-    )
+    states = jax.tree.map(lambda *x: jnp.stack(x), *[rest_state(jnp.array([0.0, 0.0, -SCENARIOS[n][1]])) for n in names])
     commands = jnp.stack([SCENARIOS[n][2] for n in names])
 
     def rollout(p, s, schedule):

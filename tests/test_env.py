@@ -48,9 +48,7 @@ def _step(config: EnvConfig, state, action: jax.Array):
 def _batched(config: EnvConfig) -> SimpleNamespace:
     """An env with `jax.jit(jax.vmap(env.reset))` and `jax.jit(jax.vmap(env.step))`, as a trainer uses it."""
     env = BlimpEnv(config)
-    return SimpleNamespace(
-        env=env, config=config, vreset=jax.jit(jax.vmap(env.reset)), vstep=jax.jit(jax.vmap(env.step))
-    )
+    return SimpleNamespace(env=env, config=config, vreset=jax.jit(jax.vmap(env.reset)), vstep=jax.jit(jax.vmap(env.step)))
 
 
 BATCH = 64
@@ -272,9 +270,7 @@ def test_reward_total_is_clipped_to_unit_interval_unless_switched_off():
     unclipped_inside = 5.0 + 0.95 * -0.34 - 0.05 * 0.5  # 4.652
     assert float(reward_terms(big_success, OBS_R, jnp.float32(1.0), COMMAND_R)["reward"]) == 1.0
     no_clip = big_success.replace(reward_clip=False)
-    assert float(reward_terms(no_clip, OBS_R, jnp.float32(1.0), COMMAND_R)["reward"]) == pytest.approx(
-        unclipped_inside, abs=1e-5
-    )
+    assert float(reward_terms(no_clip, OBS_R, jnp.float32(1.0), COMMAND_R)["reward"]) == pytest.approx(unclipped_inside, abs=1e-5)
     big_track = EnvConfig(w_track=jnp.float32(10.0))
     assert float(reward_terms(big_track, OBS_R, jnp.float32(50.0), COMMAND_R)["reward"]) == -1.0
     assert float(
@@ -379,9 +375,7 @@ def test_auto_reset_draws_new_episode_and_keeps_final_observation(short_rollouts
     assert not np.allclose(after.info["params"].wind, before.info["params"].wind)
     # final_obs: the observation the episode ended on (= the same step without the episode end).
     np.testing.assert_allclose(after.info["final_obs"], not_ended.obs, atol=1e-6)
-    np.testing.assert_allclose(
-        after.info["final_obs"], observe(not_ended.pipeline_state, before.info["target_ned"]), atol=1e-6
-    )
+    np.testing.assert_allclose(after.info["final_obs"], observe(not_ended.pipeline_state, before.info["target_ned"]), atol=1e-6)
     # obs: the new episode's first observation, at rest at the spawn point, idle actuators.
     np.testing.assert_allclose(after.pipeline_state.position_ned, [0.0, 0.0, -100.0], atol=1e-6)
     np.testing.assert_allclose(after.obs, observe(after.pipeline_state, after.info["target_ned"]), atol=1e-6)

@@ -1,0 +1,508 @@
+"""QR-DQN on thousands of vectorised blimps, the whole loop on device.
+
+    python -m train.qrdqn --num-envs 4096                      # the main job
+    python -m train.qrdqn --w-track 0.5 0.95 --num-seeds 2     # a sweep: every combination, in parallel
+    python -m train.qrdqn --resume checkpoints/runs/NAME       # continue an interrupted run
+
+Read top to bottom: configuration, `make_train(config) -> (init, update)`, the host loop that
+logs, checkpoints and exports. Every (reward configuration, seed) pair of a sweep is one member
+of a `vmap`, so a grid trains as one compiled program; each member has its own key stream.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+# ----------------------------------------------------------------------------------------------
+# Configuration: every field is a documented CLI flag.
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Args:
+    """Train QR-DQN agents for the blimp navigation task."""
+
+    # --- run ---
+    num_envs: int = 4096
+    """Blimps simulated in parallel per agent; one iteration steps each of them once (0.5 s)."""
+    total_steps: int = 20_000_000
+    """Environment steps per agent (all envs together). The paper used 1,209,600 (7 days)."""
+    seed: int = 0
+    """First seed; seeds seed .. seed + num_seeds - 1 train in parallel."""
+    num_seeds: int = 1
+    """Independent agents per reward configuration."""
+    name: str | None = None
+    """Run directory name under checkpoints/runs/ (default: generated from the time)."""
+    resume: Path | None = None
+    """Continue the run in this directory from its last checkpoint (its saved config is used)."""
+    log_every: int = 50
+    """Iterations per compiled chunk: one progress line and one CSV row per chunk."""
+    checkpoint_every: int = 10
+    """Chunks between orbax checkpoints of the whole training state."""
+    eval_episodes: int = 1000
+    """Fresh random-target episodes (noise on, greedy) to evaluate the final policy."""
+
+    # --- environment ---
+    preset: Literal["paper", "full"] = "paper"
+    """paper: 7 actions, thrust [0, 0.5]; full: servo and reverse thrust, randomised conditions."""
+    obs_noise: float = 0.05
+    """Observation noise std (scaled units)."""
+    action_noise: float = 0.05
+    """Actuator command noise std (normalised units)."""
+    buoyancy_range: tuple[float, float] | None = None
+    """Buoyancy fraction drawn per episode, [low high] (default: the preset's)."""
+    trim_mass_range: tuple[float, float] | None = None
+    """Trim mass in kg drawn per episode (default: the preset's)."""
+    wind_speed_range: tuple[float, float] | None = None
+    """Horizontal wind speed in m/s drawn per episode, any direction (default: the preset's)."""
+    temperature_offset_range: tuple[float, float] | None = None
+    """ISA temperature offset in K drawn per episode (default: the preset's)."""
+    turbulence_range: tuple[float, float] | None = None
+    """Gust standard deviation in m/s drawn per episode (default: the preset's)."""
+    motor_constant_range: tuple[float, float] | None = None
+    """Scale on the motors' thrust constants drawn per episode (default: the preset's)."""
+
+    # --- reward: several values for any of these train the whole grid ---
+    w_success: tuple[float, ...] = (1.0,)
+    """w0, weight of the success reward (paper 1)."""
+    w_track: tuple[float, ...] = (0.95,)
+    """w1, weight of the tracking reward (paper 0.95)."""
+    w_act: tuple[float, ...] = (0.05,)
+    """w2, weight of the action penalty (paper 0.05)."""
+    navigate_z: tuple[float, ...] = (0.1,)
+    """i0, altitude weight of the navigate reward (paper 0.1)."""
+    navigate_l: tuple[float, ...] = (0.7,)
+    """i1, planar-distance weight of the navigate reward (paper 0.7)."""
+    navigate_psi: tuple[float, ...] = (0.2,)
+    """i2, bearing weight of the navigate reward (paper 0.2)."""
+    hover_z: tuple[float, ...] = (0.3,)
+    """j0, altitude weight of the hover reward (paper 0.3)."""
+    hover_l: tuple[float, ...] = (0.7,)
+    """j1, planar-distance weight of the hover reward (paper 0.7)."""
+    action_weight: tuple[float, ...] = (1.0,)
+    """k0, weight on ||(m0, m1, m2)|| inside the action penalty (paper 1)."""
+    eps: tuple[float, ...] = (10.0,)
+    """Success radius in m (3-D distance)."""
+
+    # --- algorithm (massively parallel defaults; the paper's single-env values in brackets) ---
+    learning_rate: float = 1e-3
+    """Adam step size [1e-4]."""
+    adam_eps: float = 3.125e-4
+    """Adam epsilon [3.9e-5]."""
+    batch_size: int = 4096
+    """Transitions per gradient step [256]."""
+    gradient_steps: int = 1
+    """Gradient steps per iteration; replay ratio = gradient_steps * batch_size / num_envs [64]."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in transitions, per agent [1e6]."""
+    learning_starts: int = 200_000
+    """Env steps collected before learning starts [3e4]."""
+    gamma: float = 0.99
+    """Discount per 0.5 s step [0.999]."""
+    num_quantiles: int = 13
+    """Quantiles per action [13]."""
+    kappa: float = 1.0
+    """Huber threshold of the quantile loss [1]."""
+    target_update_interval: int = 100_000
+    """Env steps between target-network updates [500 env steps]."""
+    target_tau: float = 1.0
+    """Target update: target <- tau * online + (1 - tau) * target [0.95]."""
+    epsilon_start: float = 1.0
+    """Initial exploration rate [1.0]."""
+    epsilon_end: float = 0.02
+    """Final exploration rate [0.01]."""
+    epsilon_fraction: float = 0.2
+    """Share of total_steps over which epsilon decays linearly [0.1]."""
+    max_grad_norm: float = 10.0
+    """Gradient-norm clip [0.5]."""
+    hidden: int = 64
+    """Width of the two hidden layers [64]."""
+
+
+class UsageError(ValueError):
+    """A bad command-line value: printed as one line, exit status 2."""
+
+
+def check_args(args: Args) -> None:
+    positive = ["num_envs", "total_steps", "num_seeds", "log_every", "checkpoint_every", "batch_size"]
+    positive += ["gradient_steps", "buffer_size", "num_quantiles", "target_update_interval", "hidden"]
+    for name in positive:
+        if getattr(args, name) < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.total_steps < args.num_envs * args.log_every:
+        raise UsageError(
+            f"--total-steps {args.total_steps} is smaller than one chunk of training "
+            f"(--num-envs x --log-every = {args.num_envs * args.log_every} env steps)"
+        )
+    if args.buffer_size < args.num_envs:
+        raise UsageError(f"--buffer-size must hold one iteration (>= --num-envs {args.num_envs})")
+    for name in ("gamma", "target_tau", "epsilon_start", "epsilon_end", "epsilon_fraction"):
+        if not 0.0 <= getattr(args, name) <= 1.0:
+            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    for name in ("learning_rate", "adam_eps", "kappa", "max_grad_norm"):
+        if not getattr(args, name) > 0.0:
+            raise UsageError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    if args.eval_episodes < 0 or args.learning_starts < 0:
+        raise UsageError("--eval-episodes and --learning-starts must be >= 0")
+    for name in SWEEP_FIELDS:
+        if not getattr(args, name):
+            raise UsageError(f"--{name.replace('_', '-')} needs at least one value")
+    env_configs(args)  # EnvConfig validates every weight, radius and range
+
+
+# Reward flags -> EnvConfig fields (a sweep is the Cartesian product of their values).
+SWEEP_FIELDS = (
+    "w_success",
+    "w_track",
+    "w_act",
+    "navigate_z",
+    "navigate_l",
+    "navigate_psi",
+    "hover_z",
+    "hover_l",
+    "action_weight",
+    "eps",
+)
+
+
+def sweep_grid(args: Args) -> list[dict[str, float]]:
+    return [
+        dict(zip(SWEEP_FIELDS, values, strict=True)) for values in itertools.product(*(getattr(args, f) for f in SWEEP_FIELDS))
+    ]
+
+
+def env_configs(args: Args):
+    """One EnvConfig per grid point (a ValueError from EnvConfig becomes a UsageError)."""
+    import jax.numpy as jnp
+
+    from blimpjax.config import make_config
+
+    ranges = {
+        "buoyancy_range": args.buoyancy_range,
+        "trim_mass_range_kg": args.trim_mass_range,
+        "wind_speed_range_mps": args.wind_speed_range,
+        "temperature_offset_range_k": args.temperature_offset_range,
+        "turbulence_range_mps": args.turbulence_range,
+        "motor_constant_range": args.motor_constant_range,
+    }
+    base = {k: jnp.asarray(v, jnp.float32) for k, v in ranges.items() if v is not None}
+    base |= {"obs_noise_std": jnp.float32(args.obs_noise), "action_noise_std": jnp.float32(args.action_noise)}
+    configs = []
+    for point in sweep_grid(args):
+        fields = dict(
+            w_success=point["w_success"],
+            w_track=point["w_track"],
+            w_act=point["w_act"],
+            navigate_weights=[point["navigate_z"], point["navigate_l"], point["navigate_psi"]],
+            hover_weights=[point["hover_z"], point["hover_l"]],
+            action_weight=point["action_weight"],
+            success_radius_m=point["eps"],
+        )
+        try:
+            configs.append(make_config(args.preset, **base, **{k: jnp.asarray(v, jnp.float32) for k, v in fields.items()}))
+        except ValueError as error:
+            raise UsageError(str(error)) from error
+    return configs
+
+
+# ----------------------------------------------------------------------------------------------
+# The algorithm: make_train(config) -> (init, update). Pure functions of (env config, key).
+# ----------------------------------------------------------------------------------------------
+
+
+def make_train(args: Args):
+    import flax.struct as struct
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from blimpjax.env import OBS_SIZE, BlimpEnv
+    from train import replay
+    from train.losses import quantile_huber_loss
+    from train.networks import QuantileNetwork, greedy_action
+
+    num_actions = 7 if args.preset == "paper" else 9
+    network = QuantileNetwork(num_actions, args.num_quantiles, args.hidden)
+    optimiser = optax.chain(optax.clip_by_global_norm(args.max_grad_norm), optax.adam(args.learning_rate, eps=args.adam_eps))
+    n = args.num_envs
+    decay_steps = max(1.0, args.epsilon_fraction * args.total_steps)
+
+    @struct.dataclass
+    class RunnerState:
+        params: dict
+        target_params: dict
+        opt_state: tuple
+        buffer: replay.Buffer
+        env_state: object
+        key: jax.Array
+        env_steps: jax.Array  # int32 env steps so far (all envs)
+        loss: jax.Array
+
+    def epsilon(env_steps):
+        frac = jnp.clip(env_steps / decay_steps, 0.0, 1.0)
+        return args.epsilon_start + frac * (args.epsilon_end - args.epsilon_start)
+
+    def init(env_config, key) -> RunnerState:
+        env = BlimpEnv(env_config)
+        key, k_net, k_env = jax.random.split(key, 3)
+        params = network.init(k_net, jnp.zeros((1, OBS_SIZE)))
+        k_env, k_stagger = jax.random.split(k_env)
+        env_state = jax.vmap(env.reset)(jax.random.split(k_env, n))
+        # Stagger the episode clocks so that episodes do not all end (and reset) in lockstep.
+        steps = jax.random.randint(k_stagger, (n,), 0, env_config.episode_steps)
+        env_state = env_state.replace(info={**env_state.info, "steps": steps})
+        return RunnerState(
+            params=params,
+            target_params=params,
+            opt_state=optimiser.init(params),
+            buffer=replay.init(args.buffer_size, OBS_SIZE),
+            env_state=env_state,
+            key=key,
+            env_steps=jnp.int32(0),
+            loss=jnp.float32(0.0),
+        )
+
+    def loss_fn(params, target_params, batch: replay.Transition):
+        quantiles = network.apply(params, batch.obs)  # (B, A, N)
+        taken = jnp.take_along_axis(quantiles, batch.action[:, None, None], axis=1)[:, 0]
+        next_q = network.apply(target_params, batch.next_obs)
+        best = jnp.take_along_axis(next_q, greedy_action(next_q)[:, None, None], axis=1)[:, 0]
+        # Bootstrap through the time limit (truncation), not through a ground crash.
+        target = batch.reward[:, None] + args.gamma * (1.0 - batch.terminal[:, None]) * best
+        return quantile_huber_loss(taken, target, args.kappa)
+
+    def iteration(env_config, runner: RunnerState, _):
+        env = BlimpEnv(env_config)
+        key, k_explore, k_random, k_sample = jax.random.split(runner.key, 4)
+        state = runner.env_state
+        q = network.apply(runner.params, state.obs)
+        explore = jax.random.uniform(k_explore, (n,)) < epsilon(runner.env_steps)
+        action = jnp.where(explore, jax.random.randint(k_random, (n,), 0, num_actions), greedy_action(q))
+        next_state = jax.vmap(env.step)(state, action)
+        terminal = next_state.done * (1.0 - next_state.info["truncation"])
+        transition = replay.Transition(
+            obs=state.obs,
+            action=action.astype(jnp.int32),
+            reward=next_state.reward,
+            next_obs=next_state.info["final_obs"],  # the observation the step ended on, before any reset
+            terminal=terminal,
+        )
+        buffer = replay.add(runner.buffer, transition)
+        env_steps = runner.env_steps + n
+        learning = env_steps >= args.learning_starts
+
+        def gradient_step(carry, k):
+            params, opt_state, _ = carry
+            batch = replay.sample(buffer, k, args.batch_size)
+            loss, grads = jax.value_and_grad(loss_fn)(params, runner.target_params, batch)
+            updates, new_opt_state = optimiser.update(grads, opt_state, params)
+            new_params = optax.apply_updates(params, updates)
+            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(learning, a, b), new, old)  # noqa: E731
+            return (keep(new_params, params), keep(new_opt_state, opt_state), loss), None
+
+        (params, opt_state, loss), _ = jax.lax.scan(
+            gradient_step,
+            (runner.params, runner.opt_state, runner.loss),
+            jax.random.split(k_sample, args.gradient_steps),
+        )
+        # Scheduled in env steps (crossing a multiple), never `step % interval == 0`.
+        update_target = (env_steps // args.target_update_interval) > (runner.env_steps // args.target_update_interval)
+        target_params = jax.tree.map(
+            lambda t, p: jnp.where(update_target, args.target_tau * p + (1.0 - args.target_tau) * t, t),
+            runner.target_params,
+            params,
+        )
+        done = next_state.done
+        stats = {
+            "episodes": jnp.sum(done),
+            "return_sum": jnp.sum(done * next_state.metrics["episode_return"]),
+            "reached_sum": jnp.sum(done * next_state.metrics["episode_reached"]),
+            "crashes": jnp.sum(next_state.metrics["crashed"]),
+            "reward_mean": jnp.mean(next_state.reward),
+            "loss": loss,
+        }
+        runner = runner.replace(
+            params=params,
+            target_params=target_params,
+            opt_state=opt_state,
+            buffer=buffer,
+            env_state=next_state,
+            key=key,
+            env_steps=env_steps,
+            loss=loss,
+        )
+        return runner, stats
+
+    def update(env_config, runner: RunnerState):
+        """`log_every` iterations; returns the new state and the chunk's summed statistics."""
+        runner, stats = jax.lax.scan(lambda r, x: iteration(env_config, r, x), runner, None, length=args.log_every)
+        summary = {
+            k: jnp.sum(v) if k in ("episodes", "return_sum", "reached_sum", "crashes") else jnp.mean(v) for k, v in stats.items()
+        }
+        summary["epsilon"] = epsilon(runner.env_steps)
+        return runner, summary
+
+    return init, update, network
+
+
+def evaluate(args: Args, network, params, env_config, key, episodes: int):
+    """Greedy policy on `episodes` fresh random-target episodes (noise as configured): success rate etc."""
+    import jax
+    import jax.numpy as jnp
+
+    from blimpjax.env import BlimpEnv
+    from train.networks import greedy_action
+
+    env = BlimpEnv(env_config.replace(auto_reset=False))
+    state = jax.vmap(env.reset)(jax.random.split(key, episodes))
+
+    def body(carry, _):
+        state, alive = carry
+        action = greedy_action(network.apply(params, state.obs))
+        state = jax.vmap(env.step)(state, action)
+        alive = alive * (1.0 - state.done)
+        return (state, alive), (state.metrics["reward_success"] * alive, state.metrics["altitude_error_m"])
+
+    (state, _), (inside, _) = jax.lax.scan(body, (state, jnp.ones(episodes)), None, length=env_config.episode_steps)
+    reached = jnp.max(inside, axis=0)
+    return {"success_rate": jnp.mean(reached), "return_mean": jnp.mean(state.info["episode_return"])}
+
+
+# ----------------------------------------------------------------------------------------------
+# The host loop: progress, CSV log, checkpoints, export.
+# ----------------------------------------------------------------------------------------------
+
+
+def run(args: Args) -> Path:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import orbax.checkpoint as ocp
+
+    from train.export import export_policy
+
+    run_dir = (
+        args.resume if args.resume is not None else Path("checkpoints/runs") / (args.name or time.strftime("qrdqn-%Y%m%d-%H%M%S"))
+    )
+    run_dir = run_dir.resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2, default=str))
+
+    grid = sweep_grid(args)
+    configs = env_configs(args)
+    members = [(g, c, s) for (g, c) in zip(range(len(grid)), configs, strict=True) for s in range(args.num_seeds)]
+    stacked_config = jax.tree.map(lambda *x: jnp.stack(x), *[c for _, c, _ in members])
+    keys = jnp.stack([jax.random.PRNGKey(args.seed + s) for _, _, s in members])
+    # Configurations of a grid share a seed's key: the comparison between them is paired.
+
+    init, update, network = make_train(args)
+    v_init = jax.jit(jax.vmap(init))
+    v_update = jax.jit(jax.vmap(update), donate_argnums=1)
+    runner = v_init(stacked_config, keys)
+
+    manager = ocp.CheckpointManager(run_dir / "orbax", options=ocp.CheckpointManagerOptions(max_to_keep=2))
+    chunk_steps = args.num_envs * args.log_every
+    num_chunks = args.total_steps // chunk_steps
+    start_chunk = 0
+    if args.resume is not None and manager.latest_step() is not None:
+        start_chunk = manager.latest_step()
+        runner = manager.restore(start_chunk, args=ocp.args.StandardRestore(runner))
+        print(f"resumed {run_dir} at chunk {start_chunk} / {num_chunks}")
+    log_path = run_dir / "metrics.csv"
+    if start_chunk == 0 or not log_path.exists():
+        log_path.write_text(
+            "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,return_mean,crashes,loss,epsilon\n"
+        )
+
+    print(f"training {len(members)} agent(s) x {args.num_envs} envs for {args.total_steps:,} env steps each -> {run_dir}")
+    t0 = time.perf_counter()
+    for chunk in range(start_chunk, num_chunks):
+        tc = time.perf_counter()
+        runner, summary = v_update(stacked_config, runner)
+        summary = jax.tree.map(np.asarray, summary)
+        wall = time.perf_counter() - t0
+        rate = chunk_steps * len(members) / (time.perf_counter() - tc)
+        env_steps = (chunk + 1) * chunk_steps
+        episodes = np.maximum(summary["episodes"], 1)
+        success, ret = summary["reached_sum"] / episodes, summary["return_sum"] / episodes
+        with log_path.open("a") as log:
+            for i, (g, _, s) in enumerate(members):
+                log.write(
+                    f"{i},{g},{args.seed + s},{chunk + 1},{env_steps},{wall:.1f},{rate:.0f},{int(summary['episodes'][i])},"
+                    f"{success[i]:.4f},{ret[i]:.3f},{int(summary['crashes'][i])},{summary['loss'][i]:.5f},{summary['epsilon'][i]:.3f}\n"
+                )
+        print(
+            f"[{env_steps / args.total_steps:6.1%}] {env_steps:>12,} steps  {rate:>9,.0f} steps/s  "
+            f"success {success.mean():.2f}  return {ret.mean():8.2f}  eps {summary['epsilon'].mean():.2f}  "
+            f"loss {summary['loss'].mean():.4f}  {wall:6.0f} s",
+            flush=True,
+        )
+        if (chunk + 1) % args.checkpoint_every == 0 or chunk + 1 == num_chunks:
+            manager.save(chunk + 1, args=ocp.args.StandardSave(runner))
+    manager.wait_until_finished()
+
+    results = []
+    eval_key = jax.random.PRNGKey(10_000 + args.seed)
+    for i, (g, config, s) in enumerate(members):
+        params = jax.tree.map(lambda x, i=i: x[i], runner.params)
+        row = {"member": i, "config": grid[g], "seed": args.seed + s}
+        if args.eval_episodes:
+            metrics = jax.jit(lambda p, c, k: evaluate(args, network, p, c, k, args.eval_episodes))(params, config, eval_key)
+            row |= {k: float(v) for k, v in metrics.items()}
+        export_policy(run_dir / ("policy.npz" if len(members) == 1 else f"policy-{i}.npz"), params, args, grid[g])
+        results.append(row)
+    (run_dir / "results.json").write_text(json.dumps({"wall_s": time.perf_counter() - t0, "members": results}, indent=2))
+    print_table(results)
+    return run_dir
+
+
+def print_table(results: list[dict]) -> None:
+    varying = [f for f in SWEEP_FIELDS if len({r["config"][f] for r in results}) > 1]
+    head = "".join(f"{f:>13}" for f in varying) + f"{'seed':>6}{'success':>9}{'return':>10}"
+    print(head)
+    for r in results:
+        cells = "".join(f"{r['config'][f]:>13g}" for f in varying)
+        print(f"{cells}{r['seed']:>6}{r.get('success_rate', float('nan')):>9.3f}{r.get('return_mean', float('nan')):>10.2f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(Args, args=argv)
+    if args.resume is not None:
+        saved = args.resume / "config.json"
+        if not saved.exists():
+            print(f"error: --resume {args.resume}: no config.json there", file=sys.stderr)
+            return 2
+        args = _load_args(saved, resume=args.resume)
+    try:
+        check_args(args)
+    except UsageError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    run(args)
+    return 0
+
+
+def _load_args(path: Path, resume: Path) -> Args:
+    saved = json.loads(path.read_text())
+    fields = {f.name: f for f in dataclasses.fields(Args)}
+    values = {}
+    for name, value in saved.items():
+        if name not in fields:
+            continue
+        if isinstance(value, list):
+            value = tuple(value)
+        values[name] = value
+    values["resume"] = resume
+    return Args(**values)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
