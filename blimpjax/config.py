@@ -12,6 +12,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from blimpjax.validation import check_range, coerce_sequences, is_concrete
@@ -128,8 +129,9 @@ def _validate(config: EnvConfig) -> None:
         check_range("EnvConfig", name, getattr(config, name), low, high)
     for name in _PAIRS:
         value = getattr(config, name)
-        if is_concrete(value) and jnp.shape(value)[-1:] == (2,) and bool(jnp.any(value[..., 0] > value[..., 1])):
-            raise ValueError(f"EnvConfig.{name} must be [low, high] with low <= high, got {jnp.asarray(value).tolist()}")
+        pair = np.asarray(value) if is_concrete(value) else None  # numpy: no tracing even inside jit
+        if pair is not None and pair.shape[-1:] == (2,) and bool(np.any(pair[..., 0] > pair[..., 1])):
+            raise ValueError(f"EnvConfig.{name} must be [low, high] with low <= high, got {pair.tolist()}")
 
 
 def paper_config(**overrides: Any) -> EnvConfig:

@@ -1,0 +1,499 @@
+"""Tests of the QR-DQN trainer: the quantile loss, seeds and sweeps of the vmapped update, the CLI,
+an end-to-end run with export, and exact resume from a checkpoint.
+
+Compilation dominates the runtime (a compiled `update` costs 10-30 s on a small CPU), so:
+- every compiled program is built once per module (`scope="module"` fixtures) at tiny sizes;
+- the module turns on JAX's persistent compilation cache (in a fresh temporary directory, so no
+  state leaks between test sessions): `run()` builds new closures on every call, and the cache lets
+  runs whose programs are identical (the end-to-end run, both resume runs and the resumed one) share
+  one compilation;
+- the end-to-end run and the resume runs are configured so that their compiled programs are
+  identical: `total_steps` enters the program only through the epsilon decay length
+  `epsilon_fraction * total_steps`, which is 12.8 env steps in both (0.2 x 64 and 0.1 x 128).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import re
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+import tyro
+
+import blimpjax.env  # noqa: F401  (imported here so that import-time messages are not captured by the CLI tests)
+from blimpjax.policy import NumpyPolicy
+from train import export, qrdqn
+from train.losses import quantile_huber_loss, quantile_midpoints
+from train.qrdqn import Args, UsageError, check_args, env_configs, make_train, sweep_grid
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compilation_cache(tmp_path_factory):
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    previous = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax-cache")))
+    cc.reset_cache()
+    yield
+    jax.config.update("jax_compilation_cache_dir", previous)
+    cc.reset_cache()
+
+
+def _tree_equal(a, b) -> bool:
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return jax.tree.structure(a) == jax.tree.structure(b) and all(np.array_equal(x, y) for x, y in zip(la, lb, strict=True))
+
+
+def _member(tree, i):
+    return jax.tree.map(lambda x: np.asarray(x[i]), tree)
+
+
+def _npz(path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as data:
+        return {k: data[k] for k in data.files}
+
+
+def _assert_same_npz(a, b):
+    wa, wb = _npz(a), _npz(b)
+    assert sorted(wa) == sorted(wb)
+    for key in wa:
+        if key == "metadata":
+            assert json.loads(str(wa[key])) == json.loads(str(wb[key]))
+        else:
+            assert wa[key].dtype == wb[key].dtype == np.float32, key
+            np.testing.assert_array_equal(wa[key], wb[key], err_msg=key)
+
+
+# ----------------------------------------------------------------------------------------------
+# The quantile-regression loss
+# ----------------------------------------------------------------------------------------------
+
+
+def test_quantile_midpoints():
+    tau = quantile_midpoints(4)
+    assert tau.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(tau), np.float32([0.125, 0.375, 0.625, 0.875]))
+    np.testing.assert_allclose(np.asarray(quantile_midpoints(13)), (np.arange(13) + 0.5) / 13, rtol=1e-7)
+
+
+# predicted (0, 1) at tau = (0.25, 0.75); targets (0.5, 3); u_ij = target_j - predicted_i.
+HAND_PREDICTED = [[0.0, 1.0]]
+HAND_TARGET = [[0.5, 3.0]]
+
+
+def test_quantile_huber_loss_hand_computed_kappa_1():
+    # kappa = 1: Huber(u) = u^2 / 2 if |u| <= 1 else |u| - 1/2; weight |tau_i - 1{u < 0}|; divided by kappa = 1.
+    # i = 0 (predicted 0, tau 0.25): u = 0.5 -> 0.25 * 0.125 = 0.03125
+    #                                u = 3.0 -> 0.25 * (3 - 0.5) = 0.625        mean over j: 0.328125
+    # i = 1 (predicted 1, tau 0.75): u = -0.5 -> |0.75 - 1| * 0.125 = 0.03125
+    #                                u = 2.0 -> 0.75 * (2 - 0.5) = 1.125       mean over j: 0.578125
+    # sum over i: 0.90625; mean over the batch of one: 0.90625.
+    loss = quantile_huber_loss(jnp.float32(HAND_PREDICTED), jnp.float32(HAND_TARGET), kappa=1.0)
+    assert loss.shape == ()
+    assert float(loss) == pytest.approx(0.90625, rel=1e-6)
+
+
+def test_quantile_huber_loss_hand_computed_kappa_2():
+    # kappa = 2: Huber(u) = u^2 / 2 if |u| <= 2 else 2 * (|u| - 1); divided by kappa = 2.
+    # i = 0: u = 0.5 -> 0.25 * 0.125 / 2 = 0.015625;  u = 3 -> 0.25 * 4 / 2 = 0.5      mean: 0.2578125
+    # i = 1: u = -0.5 -> 0.25 * 0.125 / 2 = 0.015625; u = 2 -> 0.75 * 2 / 2 = 0.75     mean: 0.3828125
+    # sum: 0.640625
+    loss = quantile_huber_loss(jnp.float32(HAND_PREDICTED), jnp.float32(HAND_TARGET), kappa=2.0)
+    assert float(loss) == pytest.approx(0.640625, rel=1e-6)
+
+
+def test_quantile_huber_loss_is_a_mean_over_the_batch():
+    # Row 0 is the hand case (0.90625); row 1 predicts its targets exactly (0): the mean is 0.453125.
+    predicted = jnp.float32(HAND_PREDICTED + [[2.0, 2.0]])
+    target = jnp.float32(HAND_TARGET + [[2.0, 2.0]])
+    assert float(quantile_huber_loss(predicted, target)) == pytest.approx(0.453125, rel=1e-6)
+
+
+def test_quantile_huber_loss_with_more_targets_than_quantiles():
+    # N = 2 predicted (0, 1), N' = 3 targets (0, 0.5, 3): the mean over j now divides by 3.
+    # i = 0 (tau 0.25): u = 0, 0.5, 3 -> 0, 0.03125, 0.625             sum 0.65625 / 3
+    # i = 1 (tau 0.75): u = -1, -0.5, 2 -> 0.25 * 0.5 = 0.125, 0.03125, 1.125   sum 1.28125 / 3
+    # total (0.65625 + 1.28125) / 3 = 0.6458333...
+    loss = quantile_huber_loss(jnp.float32([[0.0, 1.0]]), jnp.float32([[0.0, 0.5, 3.0]]))
+    assert float(loss) == pytest.approx(1.9375 / 3, rel=1e-6)
+
+
+def test_quantile_huber_loss_is_zero_when_targets_equal_predictions():
+    predicted = jnp.full((3, 5), 1.7, jnp.float32)
+    assert float(quantile_huber_loss(predicted, jnp.full((3, 7), 1.7, jnp.float32))) == 0.0
+    assert float(quantile_huber_loss(predicted, predicted)) == 0.0
+
+
+def test_quantile_huber_loss_gradient_pushes_quantiles_toward_targets():
+    predicted = jnp.float32([[-1.0, 0.2, 0.8, 2.0]])
+    target = jnp.full((1, 6), 0.5, jnp.float32)
+    grad_p, grad_t = jax.grad(quantile_huber_loss, argnums=(0, 1))(predicted, target)
+    grad_p = np.asarray(grad_p)[0]
+    assert np.all(grad_p[:2] < 0.0)  # below the target: a descent step raises them
+    assert np.all(grad_p[2:] > 0.0)  # above the target: a descent step lowers them
+    assert np.all(np.asarray(grad_t) == 0.0)  # no gradient flows into the (bootstrapped) targets
+    stepped = predicted - 0.1 * grad_p
+    assert np.all(np.abs(np.asarray(stepped) - 0.5) < np.abs(np.asarray(predicted) - 0.5))
+
+
+def test_minimising_the_loss_recovers_the_target_quantiles():
+    # Targets spread uniformly over [0, 10]; with a small kappa the minimiser is the tau-quantiles.
+    target = jnp.linspace(0.0, 10.0, 1001, dtype=jnp.float32)[None]
+    grad = jax.grad(lambda p: quantile_huber_loss(p, target, kappa=0.01))
+
+    @jax.jit
+    def descend(p):
+        return jax.lax.fori_loop(0, 3000, lambda _, p: p - 0.5 * grad(p), p)
+
+    fitted = np.asarray(descend(jnp.zeros((1, 4), jnp.float32)))[0]
+    np.testing.assert_allclose(fitted, [1.25, 3.75, 6.25, 8.75], atol=0.05)
+
+
+# ----------------------------------------------------------------------------------------------
+# Seeds and sweeps of the vmapped update (one compiled program, four members)
+# ----------------------------------------------------------------------------------------------
+
+TINY = dict(num_envs=16, log_every=2, batch_size=32, buffer_size=256, learning_starts=0, total_steps=16 * 2 * 4, eval_episodes=0)
+
+
+def _stack(configs):
+    return jax.tree.map(lambda *x: jnp.stack(x), *configs)
+
+
+@pytest.fixture(scope="module")
+def program():
+    """make_train of a 2-point w_track sweep with 2 seeds, compiled once for 4 members."""
+    args = Args(**TINY, w_track=(0.5, 0.95), num_seeds=2)
+    check_args(args)
+    init, update, network = make_train(args)
+    return SimpleNamespace(args=args, init=jax.jit(jax.vmap(init)), update=jax.jit(jax.vmap(update)), network=network)
+
+
+# Member order as in run(): configs outer, seeds inner; a member's key is PRNGKey(seed + s).
+KEYS = [0, 1, 0, 1]
+
+
+def _keys(seeds):
+    return jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+
+
+@pytest.fixture(scope="module")
+def seeds_result(program):
+    """Four members on one config (w_track 0.95) with keys 0, 1, 0, 1."""
+    (config,) = env_configs(Args(**TINY))
+    assert float(config.w_track) == pytest.approx(0.95)
+    stacked = _stack([config] * 4)
+    runner0 = program.init(stacked, _keys(KEYS))
+    runner1, summary = program.update(stacked, runner0)
+    return SimpleNamespace(stacked=stacked, runner0=runner0, runner1=runner1, summary=summary)
+
+
+def test_update_runs_log_every_iterations_and_learns(seeds_result):
+    r0, r1, summary = seeds_result.runner0, seeds_result.runner1, seeds_result.summary
+    np.testing.assert_array_equal(np.asarray(r0.env_steps), [0, 0, 0, 0])
+    np.testing.assert_array_equal(np.asarray(r1.env_steps), [32, 32, 32, 32])  # 16 envs x 2 iterations
+    np.testing.assert_array_equal(np.asarray(r1.buffer.size), [32, 32, 32, 32])
+    np.testing.assert_array_equal(np.asarray(r1.buffer.position), [32, 32, 32, 32])
+    for k in ("loss", "epsilon", "episodes", "reward_mean"):
+        assert summary[k].shape == (4,), k
+    assert np.all(np.isfinite(np.asarray(summary["loss"]))) and np.all(np.asarray(summary["loss"]) > 0.0)
+    # epsilon decays over 0.2 x 128 = 25.6 env steps, so it has reached its end value after 32.
+    np.testing.assert_allclose(np.asarray(summary["epsilon"]), 0.02, atol=1e-6)
+    for i in range(4):  # learning_starts = 0: both iterations took a gradient step
+        before, after = _member(r0.params, i), _member(r1.params, i)
+        assert all(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after), strict=True))
+    # The target network has not been updated yet (target_update_interval 100,000 env steps).
+    assert _tree_equal(jax.tree.map(np.asarray, r1.target_params), jax.tree.map(np.asarray, r0.params))
+
+
+def test_different_seeds_give_different_params(seeds_result):
+    p = seeds_result.runner1.params
+    for a, b in zip(jax.tree.leaves(_member(p, 0)), jax.tree.leaves(_member(p, 1)), strict=True):
+        assert not np.array_equal(a, b)
+
+
+def test_same_seed_gives_bit_identical_state(program, seeds_result):
+    first = jax.tree.map(np.asarray, seeds_result.runner1)
+    runner1, _ = program.update(seeds_result.stacked, program.init(seeds_result.stacked, _keys(KEYS)))
+    second = jax.tree.map(np.asarray, runner1)
+    assert _tree_equal(first.params, second.params)
+    assert _tree_equal(first, second)  # the whole state: buffer, envs, optimiser, key
+    # Members 0 and 2 have the same key and config, within one call too.
+    assert _tree_equal(_member(first, 0), _member(first, 2))
+    assert _tree_equal(_member(first, 1), _member(first, 3))
+
+
+def test_sweep_grid_is_the_cartesian_product():
+    args = Args(**TINY, w_track=(0.5, 0.95), num_seeds=2)
+    defaults = {f: getattr(Args, f)[0] for f in qrdqn.SWEEP_FIELDS}
+    assert sweep_grid(args) == [defaults | {"w_track": 0.5}, defaults | {"w_track": 0.95}]
+    args = Args(**TINY, w_track=(0.5, 0.95), eps=(5.0, 10.0, 20.0))
+    grid = sweep_grid(args)
+    assert [(p["w_track"], p["eps"]) for p in grid] == [(w, e) for w in (0.5, 0.95) for e in (5.0, 10.0, 20.0)]
+    configs = env_configs(args)
+    np.testing.assert_allclose([float(c.w_track) for c in configs], [p["w_track"] for p in grid], rtol=1e-6)
+    np.testing.assert_allclose([float(c.success_radius_m) for c in configs], [p["eps"] for p in grid], rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def sweep_result(program):
+    configs = env_configs(program.args)
+    assert len(configs) == 2
+    stacked = _stack([c for c in configs for _ in range(program.args.num_seeds)])
+    np.testing.assert_allclose(np.asarray(stacked.w_track), [0.5, 0.5, 0.95, 0.95])
+    runner0 = program.init(stacked, _keys(KEYS))
+    runner1, summary = program.update(stacked, runner0)
+    return SimpleNamespace(runner0=jax.tree.map(np.asarray, runner0), runner1=jax.tree.map(np.asarray, runner1), summary=summary)
+
+
+def test_sweep_trains_four_members(sweep_result):
+    assert len(sweep_grid(Args(**TINY, w_track=(0.5, 0.95), num_seeds=2))) == 2
+    np.testing.assert_array_equal(sweep_result.runner1.env_steps, [32, 32, 32, 32])
+    assert np.all(np.isfinite(np.asarray(sweep_result.summary["loss"])))
+    # Rewards depend on w_track: the two configurations see different mean rewards.
+    reward = np.asarray(sweep_result.summary["reward_mean"])
+    assert reward[0] != reward[2] and reward[1] != reward[3]
+
+
+def test_sweep_configs_with_the_same_seed_start_paired_and_then_differ(sweep_result):
+    r0, r1 = sweep_result.runner0, sweep_result.runner1
+    for same_seed in ((0, 2), (1, 3)):
+        i, j = same_seed
+        assert _tree_equal(_member(r0.params, i), _member(r0.params, j))  # same seed: same initial network
+        for a, b in zip(jax.tree.leaves(_member(r1.params, i)), jax.tree.leaves(_member(r1.params, j)), strict=True):
+            assert not np.array_equal(a, b)  # different w_track: different training
+
+
+def test_sweep_member_does_not_depend_on_the_other_members(sweep_result, seeds_result):
+    # Member 2 of the sweep (w_track 0.95, seed 0) is member 0 of the single-config batch.
+    single = jax.tree.map(np.asarray, seeds_result.runner1)
+    assert _tree_equal(_member(sweep_result.runner1, 2), _member(single, 0))
+    assert _tree_equal(_member(sweep_result.runner1, 3), _member(single, 1))
+
+
+# ----------------------------------------------------------------------------------------------
+# The command line
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--num-envs", "0"], "--num-envs must be >= 1, got 0"),
+        (["--w-track", "-1"], "w_track must be in"),
+        (["--w-track", "0.5", "-1"], "w_track must be in"),
+        (["--total-steps", "10"], "--total-steps 10 is smaller than one chunk"),
+        (["--gamma", "2"], "--gamma must be in [0, 1], got 2.0"),
+        (["--learning-rate", "0"], "--learning-rate must be > 0"),
+        (["--num-envs", "64", "--buffer-size", "32", "--total-steps", "100000"], "--buffer-size must hold one iteration"),
+        (["--eval-episodes", "-1"], "--eval-episodes and --learning-starts must be >= 0"),
+        (["--buoyancy-range", "1.1", "0.9"], "buoyancy_range must be [low, high]"),
+        (["--resume", "no/such/run"], "--resume no/such/run: no config.json there"),
+    ],
+)
+def test_cli_usage_error_is_one_line_and_exit_2(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert qrdqn.main(argv) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert len(lines) == 1, captured.err
+    assert lines[0].startswith("error: ")
+    assert message in lines[0]
+    assert "Traceback" not in captured.err + captured.out
+    assert not (tmp_path / "checkpoints").exists()  # nothing was written
+
+
+def test_check_args_raises_usage_error():
+    with pytest.raises(UsageError, match="--gamma"):
+        check_args(Args(**TINY, gamma=1.5))
+    assert issubclass(UsageError, ValueError)
+    check_args(Args(**TINY))  # the tiny configuration itself is valid
+
+
+def test_cli_unknown_preset_exits_2(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        qrdqn.main(["--preset", "bogus"])
+    assert exit_info.value.code == 2
+    assert "bogus" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------------------------
+# An end-to-end run through main(), then export
+# ----------------------------------------------------------------------------------------------
+
+BASE_FLAGS = ["--num-envs", "16", "--log-every", "2", "--batch-size", "32", "--buffer-size", "256", "--learning-starts", "0"]
+BASE_FLAGS += ["--checkpoint-every", "1", "--target-update-interval", "48"]
+E2E_FLAGS = BASE_FLAGS + ["--total-steps", str(16 * 2 * 2), "--eval-episodes", "8", "--name", "t"]
+CSV_HEADER = "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,return_mean,crashes,loss,epsilon"
+
+
+def _main_quietly(argv) -> tuple[int, str]:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = qrdqn.main(argv)
+    return rc, out.getvalue()
+
+
+def _rows(path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("e2e")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(root)
+        rc, stdout = _main_quietly(E2E_FLAGS)
+    return SimpleNamespace(rc=rc, stdout=stdout, root=root, run_dir=root / "checkpoints" / "runs" / "t")
+
+
+def test_tiny_run_writes_the_run_directory(tiny_run):
+    assert tiny_run.rc == 0
+    for name in ("config.json", "metrics.csv", "policy.npz", "results.json", "orbax"):
+        assert (tiny_run.run_dir / name).exists(), name
+    # The saved config is the CLI's Args, and it loads back to the same Args.
+    config = json.loads((tiny_run.run_dir / "config.json").read_text())
+    assert config["total_steps"] == 64 and config["num_envs"] == 16 and config["name"] == "t" and config["resume"] is None
+    cli_args = tyro.cli(Args, args=E2E_FLAGS)
+    assert qrdqn._load_args(tiny_run.run_dir / "config.json", resume=None) == cli_args
+    # max_to_keep = 2: both chunk checkpoints are there.
+    assert ocp.CheckpointManager(tiny_run.run_dir / "orbax").all_steps() == [1, 2]
+    assert "[100.0%]" in tiny_run.stdout
+
+
+def test_tiny_run_metrics_csv(tiny_run):
+    path = tiny_run.run_dir / "metrics.csv"
+    assert path.read_text().splitlines()[0] == CSV_HEADER
+    rows = _rows(path)
+    assert len(rows) == 2
+    assert [(r["member"], r["config"], r["seed"], r["chunk"], r["env_steps"]) for r in rows] == [
+        ("0", "0", "0", "1", "32"),
+        ("0", "0", "0", "2", "64"),
+    ]
+    for r in rows:
+        assert math.isfinite(float(r["loss"])) and float(r["loss"]) > 0.0
+        assert float(r["epsilon"]) == pytest.approx(0.02)  # decayed over 12.8 env steps
+        assert 0.0 <= float(r["success_rate"]) <= 1.0
+        assert int(r["episodes"]) >= 0 and int(r["crashes"]) >= 0
+
+
+def test_tiny_run_results_and_policy(tiny_run):
+    results = json.loads((tiny_run.run_dir / "results.json").read_text())
+    (member,) = results["members"]
+    args = tyro.cli(Args, args=E2E_FLAGS)
+    assert member["member"] == 0 and member["seed"] == 0
+    assert member["config"] == sweep_grid(args)[0]
+    assert 0.0 <= member["success_rate"] <= 1.0
+    assert member["success_rate"] * 8 == pytest.approx(round(member["success_rate"] * 8))  # 8 evaluation episodes
+    assert math.isfinite(member["return_mean"])
+    assert results["wall_s"] > 0.0
+    policy = NumpyPolicy.load(tiny_run.run_dir / "policy.npz")
+    assert policy.metadata["reward_config"] == sweep_grid(args)[0]
+    assert policy.metadata["preset"] == "paper" and policy.num_actions == 7
+    assert 0 <= policy.act(np.zeros(10, np.float32)) < 7
+
+
+def test_export_writes_the_runs_final_policy(tiny_run, tmp_path, capsys):
+    out = tmp_path / "p.npz"
+    assert export.main([str(tiny_run.run_dir), "--out", str(out)]) == 0
+    assert "checkpoint 2" in capsys.readouterr().out
+    _assert_same_npz(out, tiny_run.run_dir / "policy.npz")
+
+
+def test_export_errors(tiny_run, tmp_path, capsys):
+    assert export.main([str(tiny_run.run_dir), "--out", str(tmp_path / "p.npz"), "--member", "1"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --member must be in [0, 0]"
+    assert export.main([str(tmp_path), "--out", str(tmp_path / "p.npz")]) == 2
+    assert "is not a training run" in capsys.readouterr().err
+    assert not (tmp_path / "p.npz").exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# Resume: an interrupted and resumed run ends bit-identical to an uninterrupted one
+# ----------------------------------------------------------------------------------------------
+
+# Four chunks; epsilon_fraction 0.1 keeps the compiled program that of the end-to-end run.
+RESUME_FLAGS = BASE_FLAGS + ["--total-steps", str(16 * 2 * 4), "--epsilon-fraction", "0.1", "--eval-episodes", "0"]
+
+
+@pytest.fixture(scope="module")
+def resume_runs(tmp_path_factory, tiny_run):  # after tiny_run: reuses its compilation through the cache
+    root = tmp_path_factory.mktemp("resume")
+    runs = root / "checkpoints" / "runs"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(root)
+        rc_a, _ = _main_quietly(RESUME_FLAGS + ["--name", "a"])
+        assert rc_a == 0
+
+        # Run B dies after chunk 3 is computed and logged, before its checkpoint is written (as a
+        # SIGKILL there would); checkpoint 2 is complete on disk.
+        real_save = ocp.CheckpointManager.save
+
+        def save_or_die(self, step, *args, **kwargs):
+            if step >= 3:
+                self.wait_until_finished()
+                raise KeyboardInterrupt
+            return real_save(self, step, *args, **kwargs)
+
+        with pytest.MonkeyPatch.context() as kill:
+            kill.setattr(ocp.CheckpointManager, "save", save_or_die)
+            with pytest.raises(KeyboardInterrupt):
+                _main_quietly(RESUME_FLAGS + ["--name", "b"])
+        interrupted = SimpleNamespace(
+            steps=ocp.CheckpointManager(runs / "b" / "orbax").all_steps(),
+            files=sorted(p.name for p in (runs / "b").iterdir()),
+            chunks=[r["chunk"] for r in _rows(runs / "b" / "metrics.csv")],
+        )
+        rc_b, stdout_b = _main_quietly(["--resume", "checkpoints/runs/b"])
+    return SimpleNamespace(a=runs / "a", b=(runs / "b").resolve(), rc_b=rc_b, stdout_b=stdout_b, interrupted=interrupted)
+
+
+def test_interrupted_run_left_checkpoint_2(resume_runs):
+    assert resume_runs.interrupted.steps == [1, 2]
+    assert resume_runs.interrupted.files == ["config.json", "metrics.csv", "orbax"]
+    assert resume_runs.interrupted.chunks == ["1", "2", "3"]
+
+
+def test_resume_continues_from_the_last_checkpoint(resume_runs):
+    assert resume_runs.rc_b == 0
+    assert f"resumed {resume_runs.b} at chunk 2 / 4" in resume_runs.stdout_b
+    progress = re.findall(r"^\[\s*([\d.]+)%\]", resume_runs.stdout_b, flags=re.M)
+    assert progress == ["75.0", "100.0"]  # only chunks 3 and 4 were trained again
+    assert ocp.CheckpointManager(resume_runs.b / "orbax").all_steps() == [3, 4]
+    config = json.loads((resume_runs.b / "config.json").read_text())
+    assert config["total_steps"] == 128 and config["name"] == "b"
+
+
+def test_resume_is_bit_exact(resume_runs):
+    _assert_same_npz(resume_runs.a / "policy.npz", resume_runs.b / "policy.npz")
+    # The whole training state of the last checkpoint too: buffer, envs, optimiser, key, target network.
+    state_a = ocp.CheckpointManager(resume_runs.a / "orbax").restore(4)
+    state_b = ocp.CheckpointManager(resume_runs.b / "orbax").restore(4)
+    assert _tree_equal(state_a, state_b)
+
+
+def test_resumed_log_rows_match_the_uninterrupted_run(resume_runs):
+    timing = ("wall_s", "steps_per_s")
+    rows_a = {r["chunk"]: {k: v for k, v in r.items() if k not in timing} for r in _rows(resume_runs.a / "metrics.csv")}
+    rows_b = {r["chunk"]: {k: v for k, v in r.items() if k not in timing} for r in _rows(resume_runs.b / "metrics.csv")}
+    assert list(rows_a) == ["1", "2", "3", "4"]
+    assert rows_b == rows_a  # the last row written for each chunk
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="train/qrdqn.py:420 and 436, run(): on resume metrics.csv is appended to as is, so rows logged after the "
+    "last checkpoint (here chunk 3) are written a second time by the resumed run",
+)
+def test_resumed_log_has_each_chunk_once(resume_runs):
+    assert [r["chunk"] for r in _rows(resume_runs.b / "metrics.csv")] == ["1", "2", "3", "4"]
