@@ -53,7 +53,7 @@ class NumpyPolicy:
     def act(self, obs: np.ndarray) -> int | np.ndarray:
         """Greedy action for one observation (returns an int) or a batch (returns an int array)."""
         obs = np.asarray(obs, np.float32)
-        if obs.shape[-1] != self.obs_size:
+        if obs.ndim == 0 or obs.shape[-1] != self.obs_size:
             raise ValueError(f"observation must have {self.obs_size} values in its last axis, got shape {obs.shape}")
         action = np.argmax(self.quantiles(obs).mean(-1), axis=-1)
         return int(action) if obs.ndim == 1 else action

@@ -182,11 +182,6 @@ def test_numpy_policy_works_without_jax(tmp_path, policy_path, policy, observati
     assert values[1:] == expected.tolist()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="blimpjax/policy.py:55 NumpyPolicy.act reads obs.shape[-1] before checking obs.ndim, so a 0-d "
-    "observation raises IndexError ('tuple index out of range') instead of the documented ValueError",
-)
 def test_scalar_observation_raises_value_error(policy):
     with pytest.raises(ValueError, match=f"{OBS_SIZE} values"):
         policy.act(np.float32(0.5))

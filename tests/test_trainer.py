@@ -477,8 +477,8 @@ def test_resume_continues_from_the_last_checkpoint(resume_runs):
 def test_resume_is_bit_exact(resume_runs):
     _assert_same_npz(resume_runs.a / "policy.npz", resume_runs.b / "policy.npz")
     # The whole training state of the last checkpoint too: buffer, envs, optimiser, key, target network.
-    state_a = ocp.CheckpointManager(resume_runs.a / "orbax").restore(4)
-    state_b = ocp.CheckpointManager(resume_runs.b / "orbax").restore(4)
+    state_a = ocp.CheckpointManager(resume_runs.a / "orbax").restore(4, args=ocp.args.StandardRestore())
+    state_b = ocp.CheckpointManager(resume_runs.b / "orbax").restore(4, args=ocp.args.StandardRestore())
     assert _tree_equal(state_a, state_b)
 
 
@@ -490,10 +490,5 @@ def test_resumed_log_rows_match_the_uninterrupted_run(resume_runs):
     assert rows_b == rows_a  # the last row written for each chunk
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="train/qrdqn.py:420 and 436, run(): on resume metrics.csv is appended to as is, so rows logged after the "
-    "last checkpoint (here chunk 3) are written a second time by the resumed run",
-)
 def test_resumed_log_has_each_chunk_once(resume_runs):
     assert [r["chunk"] for r in _rows(resume_runs.b / "metrics.csv")] == ["1", "2", "3", "4"]

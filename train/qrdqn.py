@@ -417,6 +417,9 @@ def run(args: Args) -> Path:
         runner = manager.restore(start_chunk, args=ocp.args.StandardRestore(runner))
         print(f"resumed {run_dir} at chunk {start_chunk} / {num_chunks}")
     log_path = run_dir / "metrics.csv"
+    if start_chunk > 0 and log_path.exists():  # drop rows logged after the checkpoint we resume from
+        header, *rows = log_path.read_text().splitlines(keepends=True)
+        log_path.write_text(header + "".join(r for r in rows if int(r.split(",")[3]) <= start_chunk))
     if start_chunk == 0 or not log_path.exists():
         log_path.write_text(
             "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,return_mean,crashes,loss,epsilon\n"
