@@ -5,8 +5,8 @@
 `step(params, state, command, dt)` advances one blimp by one tick; `jax.vmap` makes it
 thousands. Frames: world NED, body FRD, origin at the CV. Actuators are advanced exactly
 (first-order lag, rate limits) and held constant inside the RK4 step, as are the wind and the
-air density. Small matrix products are broadcasts and sums, never `@`, so that a batched tick stays in
-XLA's elementwise fusions (see the README's performance section).
+air density. The 3x3 inverses and cross products are written out; matrix-vector products stay
+`@`, which measured 3x faster on CPU than broadcasts and sums (README, "Performance").
 """
 
 from __future__ import annotations
@@ -146,15 +146,10 @@ def mass_matrix(params: BlimpParams, rho_air: jax.Array) -> jax.Array:
     return m.at[jnp.ix_(jnp.array([1, 3, 5]), jnp.array([1, 3, 5]))].set(lateral)
 
 
-def _matvec(m: jax.Array, v: jax.Array) -> jax.Array:
-    """m @ v for a 3x3 matrix, as a broadcast and a sum (stays in the elementwise fusion)."""
-    return m @ v
-
-
 def _solve(mp: MassProperties, force: jax.Array, moment: jax.Array):
     """nu_dot = M^-1 tau with the two blocks."""
-    long = _matvec(mp.inverse_longitudinal, jnp.stack([force[0], force[2], moment[1]]))
-    lat = _matvec(mp.inverse_lateral, jnp.stack([force[1], moment[0], moment[2]]))
+    long = mp.inverse_longitudinal @ jnp.stack([force[0], force[2], moment[1]])
+    lat = mp.inverse_lateral @ jnp.stack([force[1], moment[0], moment[2]])
     return jnp.stack([long[0], lat[0], long[1]]), jnp.stack([lat[1], long[2], lat[2]])
 
 
@@ -165,7 +160,7 @@ def _coriolis(mp: MassProperties, v, w, v_r, munk_factor):
     scaled by `munk_moment_factor` (see BlimpParams).
     """
     p_rb = mp.mass_kg * v + cross(w, mp.first_moment)
-    h_rb = _matvec(mp.inertia, w) + cross(mp.first_moment, v)
+    h_rb = mp.inertia @ w + cross(mp.first_moment, v)
     p_a = mp.added_mass[:3] * v_r
     h_a = mp.added_mass[3:] * w
     force = cross(w, p_rb + p_a)
@@ -188,7 +183,7 @@ def _rotation(q: jax.Array) -> jax.Array:
 def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x):
     _, q, v, w = x
     rot = _rotation(q)
-    v_r = v - _matvec(rot.T, wind_ned)
+    v_r = v - rot.T @ wind_ned
     down_body = rot[2]  # R^T e_z: the world "down" direction in body axes
 
     f_rest, m_rest = restoring_forces(params, rho_air, rho_helium, down_body)
@@ -201,7 +196,7 @@ def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x):
     q_dot = 0.5 * jnp.stack(  # q * [0, w]
         [-qx * p - qy * qq - qz * r, qw * p + qy * r - qz * qq, qw * qq - qx * r + qz * p, qw * r + qx * qq - qy * p]
     )
-    return _matvec(rot, v), q_dot, v_dot, w_dot
+    return rot @ v, q_dot, v_dot, w_dot
 
 
 def advance_actuators(params: BlimpParams, actuators: jax.Array, command: jax.Array, dt: float) -> jax.Array:
@@ -273,7 +268,7 @@ def _ground_contact(position_ned: jax.Array, quaternion: jax.Array, velocity_bod
     """The ground is z = 0 NED: an inelastic stop (no penetration, no sinking, no sliding)."""
     on_ground = position_ned[2] >= 0.0
     rot = _rotation(quaternion)
-    down_speed = jnp.minimum(_matvec(rot, velocity_body)[2], 0.0)
+    down_speed = jnp.minimum((rot @ velocity_body)[2], 0.0)
     stopped = rot[2] * down_speed  # R^T [0, 0, down_speed]
     velocity_body = jnp.where(on_ground, stopped, velocity_body)
     position_ned = position_ned.at[2].set(jnp.minimum(position_ned[2], 0.0))

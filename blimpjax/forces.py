@@ -2,8 +2,8 @@
 
 Each function returns `(force, moment)`, two (3,) arrays. Every aerodynamic term uses the
 air-relative velocity `v_r`; safe norms keep values and gradients finite at zero airspeed.
-Products of small matrices are written as broadcasts and sums (never `@`), so that a batched
-tick stays inside XLA's elementwise fusions on CPU.
+Cross products are written out (jnp.cross lowers to gathers), so that a batched tick stays
+inside XLA's elementwise fusions on CPU.
 """
 
 from __future__ import annotations

@@ -18,11 +18,12 @@ from blimpjax.policy import FORMAT_VERSION
 
 def export_policy(path: Path, params, args, reward_config: dict | None = None) -> Path:
     """Write the network weights of one agent (a Flax params dict) and its metadata."""
+    from blimpjax.config import EnvConfig
     from blimpjax.env import ACTION_NAMES, OBS_NAMES, OBS_SCALE, OBS_SIZE
 
     layers = params["params"]
     weights = {f"{layer}/{name}": np.asarray(value) for layer, leaves in layers.items() for name, value in leaves.items()}
-    num_actions = 7 if args.preset == "paper" else 9
+    num_actions = EnvConfig(preset=args.preset).num_actions
     metadata = {
         "format_version": FORMAT_VERSION,
         "algorithm": "qrdqn",

@@ -224,12 +224,13 @@ def make_train(args: Args):
     import jax.numpy as jnp
     import optax
 
+    from blimpjax.config import EnvConfig
     from blimpjax.env import OBS_SIZE, BlimpEnv
     from train import replay
     from train.losses import quantile_huber_loss
     from train.networks import QuantileNetwork, greedy_action
 
-    num_actions = 7 if args.preset == "paper" else 9
+    num_actions = EnvConfig(preset=args.preset).num_actions
     network = QuantileNetwork(num_actions, args.num_quantiles, args.hidden)
     optimiser = optax.chain(optax.clip_by_global_norm(args.max_grad_norm), optax.adam(args.learning_rate, eps=args.adam_eps))
     n = args.num_envs
