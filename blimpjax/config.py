@@ -50,6 +50,8 @@ class EnvConfig:
     navigate_weights: jax.Array = struct.field(default_factory=lambda: jnp.array([0.1, 0.7, 0.2]))  # i0..i2: z, l, psi
     hover_weights: jax.Array = struct.field(default_factory=lambda: jnp.array([0.3, 0.7]))  # j0, j1: z, l
     action_weight: jax.Array = _f(1.0)  # k0 on ||(m0, m1, m2)||
+    # Not in the paper: w_progress * (approach speed / 4 m/s), a shaping term (0 = the paper's reward).
+    w_progress: jax.Array = _f(0.0)
     success_radius_m: jax.Array = _f(10.0)  # eps, 3-D distance
 
     # --- noise: std in scaled units, on every observation and actuator command ---
@@ -96,6 +98,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "navigate_weights": (0.0, 100.0),
     "hover_weights": (0.0, 100.0),
     "action_weight": (0.0, 100.0),
+    "w_progress": (0.0, 100.0),
     "success_radius_m": (0.1, 1000.0),
     "obs_noise_std": (0.0, 1.0),
     "action_noise_std": (0.0, 1.0),

@@ -94,8 +94,21 @@ def observe(blimp: BlimpState, target_ned: jax.Array) -> jax.Array:
     return jnp.clip(raw / jnp.asarray(OBS_SCALE, jnp.float32), -1.0, 1.0)
 
 
-def reward_terms(config: EnvConfig, obs: jax.Array, distance_m: jax.Array, command: jax.Array) -> dict[str, jax.Array]:
-    """Paper eq. (5)-(9) from a (scaled) observation; returns every term and the total."""
+# Approach speed at which the progress term pays 1 per step: about the cruise speed at the paper's thrust cap.
+PROGRESS_SPEED_MPS = 4.0
+
+
+def reward_terms(
+    config: EnvConfig, obs: jax.Array, distance_m: jax.Array, command: jax.Array, approach_mps: jax.Array | float = 0.0
+) -> dict[str, jax.Array]:
+    """Paper eq. (5)-(9) from a (scaled) observation, plus our optional progress term; every term and the total.
+
+    `approach_mps` is the rate the 3-D distance to the target fell over the step. The progress
+    term `w_progress * approach_mps / PROGRESS_SPEED_MPS` is a difference of potentials
+    (distance), so it sums to about (first distance - last distance) / 2 m over an episode: it
+    tells the learner at once that flying toward the target pays, without changing where the
+    reward is highest. `w_progress = 0` (the default) is the paper's reward.
+    """
     z_r, l_r, psi_r = jnp.abs(obs[7]), jnp.abs(obs[5]), jnp.abs(obs[6])
     inside = distance_m <= config.success_radius_m
     i, j = config.navigate_weights, config.hover_weights
@@ -104,7 +117,8 @@ def reward_terms(config: EnvConfig, obs: jax.Array, distance_m: jax.Array, comma
     r_hover = -(j[0] * z_r + j[1] * l_r)
     r_track = jnp.where(inside, r_hover, r_navigate)
     r_act = -config.action_weight * jnp.sqrt(jnp.sum(command[:3] ** 2) + 1e-12)
-    total = config.w_success * r_success + config.w_track * r_track + config.w_act * r_act
+    r_progress = jnp.asarray(approach_mps, jnp.float32) / PROGRESS_SPEED_MPS
+    total = config.w_success * r_success + config.w_track * r_track + config.w_act * r_act + config.w_progress * r_progress
     if config.reward_clip:
         total = jnp.clip(total, -1.0, 1.0)
     return {
@@ -114,6 +128,7 @@ def reward_terms(config: EnvConfig, obs: jax.Array, distance_m: jax.Array, comma
         "reward_navigate": r_navigate,
         "reward_hover": r_hover,
         "reward_act": r_act,
+        "reward_progress": r_progress,
     }
 
 
@@ -190,7 +205,9 @@ class BlimpEnv(Env):
         true_obs = observe(blimp, target_ned)
         noisy_obs = jnp.clip(true_obs + cfg.obs_noise_std * jax.random.normal(k_obs, (OBS_SIZE,)), -1.0, 1.0)
         distance_m = jnp.sqrt(jnp.sum((target_ned - blimp.position_ned) ** 2))
-        terms = reward_terms(cfg, noisy_obs if cfg.reward_from_noisy_obs else true_obs, distance_m, command)
+        previous_m = jnp.sqrt(jnp.sum((target_ned - state.pipeline_state.position_ned) ** 2))
+        approach_mps = (previous_m - distance_m) / (n * cfg.dt)
+        terms = reward_terms(cfg, noisy_obs if cfg.reward_from_noisy_obs else true_obs, distance_m, command, approach_mps)
         reward = terms["reward"]
 
         steps = info["steps"] + 1
@@ -283,6 +300,7 @@ class BlimpEnv(Env):
             "reward_navigate",
             "reward_hover",
             "reward_act",
+            "reward_progress",
             "distance_m",
             "altitude_error_m",
             "crashed",

@@ -89,6 +89,8 @@ class Args:
     """j1, planar-distance weight of the hover reward (paper 0.7)."""
     action_weight: tuple[float, ...] = (1.0,)
     """k0, weight on ||(m0, m1, m2)|| inside the action penalty (paper 1)."""
+    w_progress: tuple[float, ...] = (0.0,)
+    """Weight of our progress term, approach speed / 4 m/s (not in the paper; 0 = the paper's reward)."""
     eps: tuple[float, ...] = (10.0,)
     """Success radius in m (3-D distance)."""
 
@@ -107,6 +109,8 @@ class Args:
     """Env steps collected before learning starts [3e4]."""
     gamma: float = 0.99
     """Discount per 0.5 s step [0.999]."""
+    n_step: int = 1
+    """Steps summed in each return before bootstrapping [1]; an episode end stops the sum."""
     num_quantiles: int = 13
     """Quantiles per action [13]."""
     kappa: float = 1.0
@@ -133,7 +137,7 @@ class UsageError(ValueError):
 
 def check_args(args: Args) -> None:
     positive = ["num_envs", "total_steps", "num_seeds", "log_every", "checkpoint_every", "batch_size"]
-    positive += ["gradient_steps", "buffer_size", "num_quantiles", "target_update_interval", "hidden"]
+    positive += ["gradient_steps", "buffer_size", "num_quantiles", "target_update_interval", "hidden", "n_step"]
     for name in positive:
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -169,6 +173,7 @@ SWEEP_FIELDS = (
     "hover_z",
     "hover_l",
     "action_weight",
+    "w_progress",
     "eps",
 )
 
@@ -204,6 +209,7 @@ def env_configs(args: Args):
             navigate_weights=[point["navigate_z"], point["navigate_l"], point["navigate_psi"]],
             hover_weights=[point["hover_z"], point["hover_l"]],
             action_weight=point["action_weight"],
+            w_progress=point["w_progress"],
             success_radius_m=point["eps"],
         )
         try:
@@ -244,6 +250,8 @@ def make_train(args: Args):
         buffer: replay.Buffer
         env_state: object
         key: jax.Array
+        window: replay.Transition  # the last n_step one-step transitions of every env, oldest first
+        window_done: jax.Array  # (n_step, num_envs) 1.0 where that step ended an episode
         env_steps: jax.Array  # int32 env steps so far (all envs)
         loss: jax.Array
 
@@ -260,12 +268,15 @@ def make_train(args: Args):
         # Stagger the episode clocks so that episodes do not all end (and reset) in lockstep.
         steps = jax.random.randint(k_stagger, (n,), 0, env_config.episode_steps)
         env_state = env_state.replace(info={**env_state.info, "steps": steps})
+        window = jax.tree.map(lambda x: jnp.zeros((args.n_step,) + x.shape, x.dtype), replay.init(n, OBS_SIZE).data)
         return RunnerState(
             params=params,
             target_params=params,
             opt_state=optimiser.init(params),
             buffer=replay.init(args.buffer_size, OBS_SIZE),
             env_state=env_state,
+            window=window,
+            window_done=jnp.zeros((args.n_step, n)),
             key=key,
             env_steps=jnp.int32(0),
             loss=jnp.float32(0.0),
@@ -276,8 +287,8 @@ def make_train(args: Args):
         taken = jnp.take_along_axis(quantiles, batch.action[:, None, None], axis=1)[:, 0]
         next_q = network.apply(target_params, batch.next_obs)
         best = jnp.take_along_axis(next_q, greedy_action(next_q)[:, None, None], axis=1)[:, 0]
-        # Bootstrap through the time limit (truncation), not through a ground crash.
-        target = batch.reward[:, None] + args.gamma * (1.0 - batch.terminal[:, None]) * best
+        # discount is gamma^k, or 0 after a ground crash: bootstrap through the time limit, not through a crash.
+        target = batch.reward[:, None] + batch.discount[:, None] * best
         return quantile_huber_loss(taken, target, args.kappa)
 
     def iteration(env_config, runner: RunnerState, _):
@@ -288,16 +299,20 @@ def make_train(args: Args):
         explore = jax.random.uniform(k_explore, (n,)) < epsilon(runner.env_steps)
         action = jnp.where(explore, jax.random.randint(k_random, (n,), 0, num_actions), greedy_action(q))
         next_state = jax.vmap(env.step)(state, action)
-        terminal = next_state.done * (1.0 - next_state.info["truncation"])
-        transition = replay.Transition(
+        crashed = next_state.done * (1.0 - next_state.info["truncation"])
+        one_step = replay.Transition(
             obs=state.obs,
             action=action.astype(jnp.int32),
             reward=next_state.reward,
             next_obs=next_state.info["final_obs"],  # the observation the step ended on, before any reset
-            terminal=terminal,
+            discount=args.gamma * (1.0 - crashed),
         )
-        buffer = replay.add(runner.buffer, transition)
+        shift = lambda old, new: jnp.concatenate([old[1:], new[None]])  # noqa: E731
+        window = jax.tree.map(shift, runner.window, one_step)
+        window_done = shift(runner.window_done, next_state.done)
         env_steps = runner.env_steps + n
+        # The window holds n_step real steps once n_step iterations have run.
+        buffer = replay.add(runner.buffer, replay.n_step(window, window_done, args.gamma), env_steps >= n * args.n_step)
         learning = env_steps >= args.learning_starts
 
         def gradient_step(carry, k):
@@ -336,6 +351,8 @@ def make_train(args: Args):
             opt_state=opt_state,
             buffer=buffer,
             env_state=next_state,
+            window=window,
+            window_done=window_done,
             key=key,
             env_steps=env_steps,
             loss=loss,
@@ -369,12 +386,20 @@ def evaluate(args: Args, network, params, env_config, key, episodes: int):
         state, alive = carry
         action = greedy_action(network.apply(params, state.obs))
         state = jax.vmap(env.step)(state, action)
-        alive = alive * (1.0 - state.done)
-        return (state, alive), (state.metrics["reward_success"] * alive, state.metrics["altitude_error_m"])
+        # An episode lasts until its first `done` (without auto-reset a crashed env keeps stepping on the ground).
+        crashed = alive * state.metrics["crashed"]
+        flown = alive - crashed
+        out = (state.metrics["reward_success"] * flown, state.reward * alive, jnp.abs(state.metrics["altitude_error_m"]) * flown)
+        return (state, alive * (1.0 - state.done)), (*out, flown, crashed)
 
-    (state, _), (inside, _) = jax.lax.scan(body, (state, jnp.ones(episodes)), None, length=env_config.episode_steps)
-    reached = jnp.max(inside, axis=0)
-    return {"success_rate": jnp.mean(reached), "return_mean": jnp.mean(state.info["episode_return"])}
+    carry = (state, jnp.ones(episodes))
+    _, (inside, reward, altitude_error, flown, crashed) = jax.lax.scan(body, carry, None, length=env_config.episode_steps)
+    return {
+        "success_rate": jnp.mean(jnp.max(inside, axis=0)),
+        "return_mean": jnp.mean(jnp.sum(reward, axis=0)),
+        "altitude_error_m": jnp.sum(altitude_error) / jnp.maximum(jnp.sum(flown), 1.0),  # mean |error| while flying
+        "crash_rate": jnp.mean(jnp.sum(crashed, axis=0)),
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -470,11 +495,15 @@ def run(args: Args) -> Path:
 
 def print_table(results: list[dict]) -> None:
     varying = [f for f in SWEEP_FIELDS if len({r["config"][f] for r in results}) > 1]
-    head = "".join(f"{f:>13}" for f in varying) + f"{'seed':>6}{'success':>9}{'return':>10}"
+    head = "".join(f"{f:>13}" for f in varying) + f"{'seed':>6}{'success':>9}{'return':>10}{'|alt err| m':>13}{'crashes':>9}"
     print(head)
+    nan = float("nan")
     for r in results:
         cells = "".join(f"{r['config'][f]:>13g}" for f in varying)
-        print(f"{cells}{r['seed']:>6}{r.get('success_rate', float('nan')):>9.3f}{r.get('return_mean', float('nan')):>10.2f}")
+        print(
+            f"{cells}{r['seed']:>6}{r.get('success_rate', nan):>9.3f}{r.get('return_mean', nan):>10.2f}"
+            f"{r.get('altitude_error_m', nan):>13.1f}{r.get('crash_rate', nan):>9.3f}"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
