@@ -1,11 +1,14 @@
 """Simulator benchmark: simulated ticks per second for batches of blimps.
 
     python -m eval.bench [--sizes 1 256 4096 16384] [--ticks 200] [--devices N] [--json OUT]
+    python -m eval.bench --train-sizes 256 1024 4096 16384     # also training throughput
 
 On CPU, XLA runs one fused loop per core and device, so the batch is sharded over one host
 device per core (`--devices`, default: all cores). Each size reports the physics alone
 (`blimpjax.step`, vmapped, `lax.scan` over ticks) and the RL environment (`BlimpEnv.step`:
 5 ticks, observation, reward, noise, auto-reset), both in simulated 0.1 s ticks per second.
+Training throughput is `train.qrdqn` with its defaults (env steps per second, gradient steps
+included, at the replay ratio printed), run in a subprocess that sees JAX as the main job does.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import dataclasses
 import json
 import os
 import platform
+import subprocess
 import sys
 from pathlib import Path
 
@@ -34,6 +38,10 @@ class Args:
     """Host devices to shard the batch over on CPU (0: one per core). Ignored on GPU."""
     env: bool = True
     """Also time BlimpEnv.step (the training workload)."""
+    train_sizes: tuple[int, ...] = (256, 1024, 4096, 16384)
+    """num_envs values for the training-throughput benchmark (give none to skip it)."""
+    train_iterations: int = 20
+    """Training iterations per timed chunk."""
     json: Path | None = None
     """Write the results here as JSON."""
 
@@ -43,6 +51,34 @@ def _check(args: Args) -> None:
         raise SystemExit(f"error: --sizes must be positive integers, got {args.sizes}")
     if args.ticks < 5 or args.repeats < 1 or args.devices < 0:
         raise SystemExit("error: --ticks must be >= 5, --repeats >= 1 and --devices >= 0")
+    if any(n < 1 for n in args.train_sizes) or args.train_iterations < 1:
+        raise SystemExit("error: --train-sizes and --train-iterations must be positive integers")
+
+
+def training_throughput(sizes: tuple[int, ...], iterations: int) -> list[dict]:
+    """`train.qrdqn` env steps/s per num_envs, each size in a fresh process without the bench's XLA flags."""
+    if not sizes:
+        return []
+    header = f"{'num_envs':>8} {'train steps/s':>14} {'grad steps/iter':>16} {'replay ratio':>13} {'first chunk s':>14}"
+    print("\ntraining throughput (train.qrdqn defaults, learning included)")
+    print(header)
+    print("-" * len(header))
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    rows = []
+    for n in sizes:
+        command = [sys.executable, "-m", "eval._bench_train", str(iterations), str(n)]
+        done = subprocess.run(command, env=env, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise SystemExit(f"error: training benchmark at num_envs {n} failed:\n{done.stderr[-2000:]}")
+        row = json.loads(done.stdout.strip().splitlines()[-1])
+        print(
+            f"{n:>8} {row['env_steps_per_s']:>14,.0f} {row['gradient_steps']:>16} {row['replay_ratio']:>13.2f} "
+            f"{row['first_chunk_s']:>14.1f}",
+            flush=True,
+        )
+        rows.append(row)
+    return rows
 
 
 def main(args: Args) -> dict:
@@ -84,6 +120,7 @@ def main(args: Args) -> dict:
         "jax_version": jax.__version__,
         "cost_per_tick": flops,
         "results": rows,
+        "training": training_throughput(args.train_sizes, args.train_iterations),
     }
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

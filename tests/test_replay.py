@@ -59,7 +59,11 @@ def test_one_step_window_is_the_one_step_transition():
 def test_add_wraps_and_invalid_rows_are_not_counted():
     buffer = replay.init(5, 2)
     batch = lambda v: replay.Transition(  # noqa: E731
-        obs=jnp.full((3, 2), v), action=jnp.zeros(3, jnp.int32), reward=jnp.full(3, v), next_obs=jnp.zeros((3, 2)), discount=jnp.ones(3)
+        obs=jnp.full((3, 2), v),
+        action=jnp.zeros(3, jnp.int32),
+        reward=jnp.full(3, v),
+        next_obs=jnp.zeros((3, 2)),
+        discount=jnp.ones(3),
     )
     buffer = replay.add(buffer, batch(1.0), valid=False)
     assert int(buffer.size) == 0 and int(buffer.position) == 0

@@ -163,6 +163,9 @@ def test_minimising_the_loss_recovers_the_target_quantiles():
 # ----------------------------------------------------------------------------------------------
 
 TINY = dict(num_envs=16, log_every=2, batch_size=32, buffer_size=256, learning_starts=0, total_steps=16 * 2 * 4, eval_episodes=0)
+# Pinned (not the defaults): one-step returns fill the buffer from the first iteration, and the
+# target network and epsilon follow the schedules the assertions below are written for.
+TINY |= dict(n_step=1, target_update_interval=100_000, epsilon_end=0.02, epsilon_fraction=0.2, gradient_steps=1)
 
 
 def _stack(configs):
@@ -331,8 +334,8 @@ def test_cli_unknown_preset_exits_2(capsys):
 # ----------------------------------------------------------------------------------------------
 
 BASE_FLAGS = ["--num-envs", "16", "--log-every", "2", "--batch-size", "32", "--buffer-size", "256", "--learning-starts", "0"]
-BASE_FLAGS += ["--checkpoint-every", "1", "--target-update-interval", "48"]
-E2E_FLAGS = BASE_FLAGS + ["--total-steps", str(16 * 2 * 2), "--eval-episodes", "8", "--name", "t"]
+BASE_FLAGS += ["--checkpoint-every", "1", "--target-update-interval", "48", "--n-step", "2", "--epsilon-end", "0.02"]
+E2E_FLAGS = BASE_FLAGS + ["--total-steps", str(16 * 2 * 2), "--epsilon-fraction", "0.2", "--eval-episodes", "8", "--name", "t"]
 CSV_HEADER = "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,return_mean,crashes,loss,epsilon"
 
 

@@ -33,7 +33,7 @@ class Args:
     # --- run ---
     num_envs: int = 4096
     """Blimps simulated in parallel per agent; one iteration steps each of them once (0.5 s)."""
-    total_steps: int = 20_000_000
+    total_steps: int = 24_000_000
     """Environment steps per agent (all envs together). The paper used 1,209,600 (7 days)."""
     seed: int = 0
     """First seed; seeds seed .. seed + num_seeds - 1 train in parallel."""
@@ -89,41 +89,43 @@ class Args:
     """j1, planar-distance weight of the hover reward (paper 0.7)."""
     action_weight: tuple[float, ...] = (1.0,)
     """k0, weight on ||(m0, m1, m2)|| inside the action penalty (paper 1)."""
-    w_progress: tuple[float, ...] = (0.0,)
-    """Weight of our progress term, approach speed / 4 m/s (not in the paper; 0 = the paper's reward)."""
+    w_progress: tuple[float, ...] = (0.5,)
+    """Weight of our progress term, approach speed / 4 m/s (not in the paper: 0 gives the paper's reward)."""
     eps: tuple[float, ...] = (10.0,)
     """Success radius in m (3-D distance)."""
 
     # --- algorithm (massively parallel defaults; the paper's single-env values in brackets) ---
-    learning_rate: float = 1e-3
+    learning_rate: float = 3e-4
     """Adam step size [1e-4]."""
     adam_eps: float = 3.125e-4
     """Adam epsilon [3.9e-5]."""
-    batch_size: int = 4096
+    batch_size: int = 256
     """Transitions per gradient step [256]."""
-    gradient_steps: int = 1
-    """Gradient steps per iteration; replay ratio = gradient_steps * batch_size / num_envs [64]."""
+    replay_ratio: float = 2.0
+    """Sampled transitions per env step: gradient_steps = replay_ratio * num_envs / batch_size, rounded [64]."""
+    gradient_steps: int | None = None
+    """Gradient steps per iteration, overriding --replay-ratio."""
     buffer_size: int = 1_000_000
     """Replay capacity in transitions, per agent [1e6]."""
-    learning_starts: int = 200_000
+    learning_starts: int = 100_000
     """Env steps collected before learning starts [3e4]."""
-    gamma: float = 0.99
+    gamma: float = 0.98
     """Discount per 0.5 s step [0.999]."""
-    n_step: int = 1
+    n_step: int = 5
     """Steps summed in each return before bootstrapping [1]; an episode end stops the sum."""
     num_quantiles: int = 13
     """Quantiles per action [13]."""
     kappa: float = 1.0
     """Huber threshold of the quantile loss [1]."""
-    target_update_interval: int = 100_000
+    target_update_interval: int = 4096
     """Env steps between target-network updates [500 env steps]."""
-    target_tau: float = 1.0
+    target_tau: float = 0.05
     """Target update: target <- tau * online + (1 - tau) * target [0.95]."""
     epsilon_start: float = 1.0
     """Initial exploration rate [1.0]."""
     epsilon_end: float = 0.02
     """Final exploration rate [0.01]."""
-    epsilon_fraction: float = 0.2
+    epsilon_fraction: float = 0.05
     """Share of total_steps over which epsilon decays linearly [0.1]."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip [0.5]."""
@@ -137,10 +139,14 @@ class UsageError(ValueError):
 
 def check_args(args: Args) -> None:
     positive = ["num_envs", "total_steps", "num_seeds", "log_every", "checkpoint_every", "batch_size"]
-    positive += ["gradient_steps", "buffer_size", "num_quantiles", "target_update_interval", "hidden", "n_step"]
+    positive += ["buffer_size", "num_quantiles", "target_update_interval", "hidden", "n_step"]
     for name in positive:
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.gradient_steps is not None and args.gradient_steps < 1:
+        raise UsageError(f"--gradient-steps must be >= 1, got {args.gradient_steps}")
+    if not args.replay_ratio > 0.0:
+        raise UsageError(f"--replay-ratio must be > 0, got {args.replay_ratio}")
     if args.total_steps < args.num_envs * args.log_every:
         raise UsageError(
             f"--total-steps {args.total_steps} is smaller than one chunk of training "
@@ -160,6 +166,13 @@ def check_args(args: Args) -> None:
         if not getattr(args, name):
             raise UsageError(f"--{name.replace('_', '-')} needs at least one value")
     env_configs(args)  # EnvConfig validates every weight, radius and range
+
+
+def gradient_steps(args: Args) -> int:
+    """Gradient steps per iteration: --gradient-steps, or --replay-ratio turned into steps (at least 1)."""
+    if args.gradient_steps is not None:
+        return args.gradient_steps
+    return max(1, round(args.replay_ratio * args.num_envs / args.batch_size))
 
 
 # Reward flags -> EnvConfig fields (a sweep is the Cartesian product of their values).
@@ -327,7 +340,7 @@ def make_train(args: Args):
         (params, opt_state, loss), _ = jax.lax.scan(
             gradient_step,
             (runner.params, runner.opt_state, runner.loss),
-            jax.random.split(k_sample, args.gradient_steps),
+            jax.random.split(k_sample, gradient_steps(args)),
         )
         # Scheduled in env steps (crossing a multiple), never `step % interval == 0`.
         update_target = (env_steps // args.target_update_interval) > (runner.env_steps // args.target_update_interval)
@@ -380,7 +393,7 @@ def evaluate(args: Args, network, params, env_config, key, episodes: int):
     from train.networks import greedy_action
 
     env = BlimpEnv(env_config.replace(auto_reset=False))
-    state = jax.vmap(env.reset)(jax.random.split(key, episodes))
+    state = state0 = jax.vmap(env.reset)(jax.random.split(key, episodes))
 
     def body(carry, _):
         state, alive = carry
@@ -394,11 +407,14 @@ def evaluate(args: Args, network, params, env_config, key, episodes: int):
 
     carry = (state, jnp.ones(episodes))
     _, (inside, reward, altitude_error, flown, crashed) = jax.lax.scan(body, carry, None, length=env_config.episode_steps)
+    reached = jnp.max(inside, axis=0)
     return {
-        "success_rate": jnp.mean(jnp.max(inside, axis=0)),
+        "success_rate": jnp.mean(reached),
         "return_mean": jnp.mean(jnp.sum(reward, axis=0)),
         "altitude_error_m": jnp.sum(altitude_error) / jnp.maximum(jnp.sum(flown), 1.0),  # mean |error| while flying
         "crash_rate": jnp.mean(jnp.sum(crashed, axis=0)),
+        "reached": reached,  # per episode, with the target's altitude: where the policy fails
+        "target_altitude_m": -state0.info["target_ned"][:, 2],
     }
 
 
@@ -414,6 +430,7 @@ def run(args: Args) -> Path:
     import orbax.checkpoint as ocp
 
     from train.export import export_policy
+    from train.plots import plot_learning_curve
 
     run_dir = (
         args.resume if args.resume is not None else Path("checkpoints/runs") / (args.name or time.strftime("qrdqn-%Y%m%d-%H%M%S"))
@@ -485,12 +502,27 @@ def run(args: Args) -> Path:
         row = {"member": i, "config": grid[g], "seed": args.seed + s}
         if args.eval_episodes:
             metrics = jax.jit(lambda p, c, k: evaluate(args, network, p, c, k, args.eval_episodes))(params, config, eval_key)
+            reached, altitude = np.asarray(metrics.pop("reached")), np.asarray(metrics.pop("target_altitude_m"))
             row |= {k: float(v) for k, v in metrics.items()}
+            row["success_by_target_altitude"] = success_by_altitude(reached, altitude)
         export_policy(run_dir / ("policy.npz" if len(members) == 1 else f"policy-{i}.npz"), params, args, grid[g])
         results.append(row)
     (run_dir / "results.json").write_text(json.dumps({"wall_s": time.perf_counter() - t0, "members": results}, indent=2))
     print_table(results)
+    print(f"learning curve: {plot_learning_curve(run_dir)}")
     return run_dir
+
+
+def success_by_altitude(reached, altitude_m, band_m: float = 25.0) -> dict[str, float]:
+    """Success rate per band of target altitude ("0-25": ...), the spawn being at 100 m."""
+    import numpy as np
+
+    bands = {}
+    for low in np.arange(0.0, float(np.max(altitude_m)) + band_m, band_m):
+        inside = (altitude_m >= low) & (altitude_m < low + band_m)
+        if inside.any():
+            bands[f"{low:.0f}-{low + band_m:.0f}"] = round(float(np.mean(reached[inside])), 4)
+    return bands
 
 
 def print_table(results: list[dict]) -> None:
@@ -504,6 +536,10 @@ def print_table(results: list[dict]) -> None:
             f"{cells}{r['seed']:>6}{r.get('success_rate', nan):>9.3f}{r.get('return_mean', nan):>10.2f}"
             f"{r.get('altitude_error_m', nan):>13.1f}{r.get('crash_rate', nan):>9.3f}"
         )
+    for r in results:
+        if "success_by_target_altitude" in r:
+            bands = "  ".join(f"{k} m {v:.0%}" for k, v in r["success_by_target_altitude"].items())
+            print(f"member {r['member']} success by target altitude (spawn 100 m): {bands}")
 
 
 def main(argv: list[str] | None = None) -> int:
