@@ -1,0 +1,119 @@
+"""How far the paper preset can climb and descend: the physics limit behind the trainer's success rate.
+
+    python -m eval.descent [--seconds 200] [--episodes 1000] [--json OUT]
+
+1. Constant commands from rest at 100 m (nominal blimp, calm air, no noise): the altitude after
+   `--seconds`, for thrust m0 = m1 in {0, 0.2, 0.5} and elevator f0 = f1 in {-1, 0, +1}.
+2. A hand-written heuristic on the paper's task (noise on, the paper's 7 incremental actions):
+   thrust to 50 %, rudder against the bearing, elevator against the altitude difference. Its
+   success rate per band of target altitude is a reference for what a simple controller reaches.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import tyro
+
+
+@dataclasses.dataclass
+class Args:
+    """Measure the climb and descent the paper preset allows."""
+
+    seconds: float = 200.0
+    """Flight time of the constant-command runs (the paper's episode is 200 s)."""
+    episodes: int = 1000
+    """Random-target episodes for the heuristic."""
+    json: Path | None = None
+    """Write the results here as JSON."""
+
+
+def constant_commands(seconds: float) -> list[dict]:
+    import jax
+    import jax.numpy as jnp
+
+    from blimpjax import BlimpParams, rest_state, step
+    from blimpjax.dynamics import F0, F1, M0, M1
+
+    params = BlimpParams()
+
+    def altitude_after(thrust, elevator):
+        command = jnp.zeros(8).at[M0].set(thrust).at[M1].set(thrust).at[F0].set(elevator).at[F1].set(elevator)
+        state = rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0)
+        state = jax.lax.fori_loop(0, round(seconds / 0.1), lambda _, s: step(params, s, command, 0.1), state)
+        return -state.position_ned[2]
+
+    thrusts, elevators = jnp.array([0.0, 0.2, 0.5]), jnp.array([-1.0, 0.0, 1.0])
+    grid = jax.jit(jax.vmap(jax.vmap(altitude_after, (None, 0)), (0, None)))(thrusts, elevators)
+    return [
+        {"thrust": round(float(t), 3), "elevator": round(float(e), 3), "altitude_m": float(grid[i, j])}
+        for i, t in enumerate(thrusts)
+        for j, e in enumerate(elevators)
+    ]
+
+
+def heuristic_action(obs):
+    """Paper actions: move the actuator that is furthest from where the heuristic wants it."""
+    import jax.numpy as jnp
+
+    thrust, elevator, rudder = obs[0], obs[3], obs[4]
+    bearing, altitude_difference = obs[6], obs[7]  # + = target to the right / below
+    want = jnp.array([0.5, jnp.clip(-5.0 * altitude_difference, -1, 1), jnp.clip(-4.0 * bearing, -1, 1)])
+    error = want - jnp.array([thrust, elevator, rudder])
+    scaled = jnp.abs(error) / jnp.array([0.05, 0.125, 0.125])  # in increments per 0.5 s step
+    channel = jnp.argmax(scaled)
+    up = error[channel] > 0
+    action = jnp.where(channel == 0, jnp.where(up, 1, 2), jnp.where(channel == 1, jnp.where(up, 3, 4), jnp.where(up, 5, 6)))
+    return jnp.where(scaled[channel] < 0.5, 0, action)
+
+
+def heuristic_success(episodes: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from blimpjax import BlimpEnv, EnvConfig
+    from train.qrdqn import success_by_altitude
+
+    env = BlimpEnv(EnvConfig().replace(auto_reset=False))
+
+    @jax.jit
+    def run(key):
+        state = jax.vmap(env.reset)(jax.random.split(key, episodes))
+        target_altitude = -state.info["target_ned"][:, 2]
+
+        def body(carry, _):
+            state, alive = carry
+            state = jax.vmap(env.step)(state, jax.vmap(heuristic_action)(state.obs))
+            inside = state.metrics["reward_success"] * alive * (1.0 - state.metrics["crashed"])
+            return (state, alive * (1.0 - state.done)), inside
+
+        _, inside = jax.lax.scan(body, (state, jnp.ones(episodes)), None, length=env.config.episode_steps)
+        return jnp.max(inside, axis=0), target_altitude
+
+    reached, altitude = map(np.asarray, run(jax.random.PRNGKey(10_000)))
+    return {"success_rate": float(reached.mean()), "success_by_target_altitude": success_by_altitude(reached, altitude)}
+
+
+def main(args: Args) -> dict:
+    if args.seconds <= 0 or args.episodes < 1:
+        raise SystemExit("error: --seconds must be > 0 and --episodes >= 1")
+    rows = constant_commands(args.seconds)
+    print(f"altitude (m) after {args.seconds:g} s of a constant command, from rest at 100 m (nominal, calm air):")
+    print(f"{'thrust':>8}" + "".join(f"{f'f0 = {e:+.0f}':>12}" for e in (-1.0, 0.0, 1.0)))
+    for t in (0.0, 0.2, 0.5):
+        print(f"{t:>8.1f}" + "".join(f"{r['altitude_m']:>12.1f}" for r in rows if r["thrust"] == t))
+    heuristic = heuristic_success(args.episodes)
+    print(f"\nheuristic on the paper task ({args.episodes} episodes, noise on): success {heuristic['success_rate']:.1%}")
+    print("  by target altitude: " + "  ".join(f"{k} m {v:.0%}" for k, v in heuristic["success_by_target_altitude"].items()))
+    result = {"seconds": args.seconds, "constant_commands": rows, "heuristic": heuristic}
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
