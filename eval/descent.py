@@ -4,7 +4,9 @@
 
 1. Constant commands from rest at 100 m (nominal blimp, calm air, no noise): the altitude after
    `--seconds`, for thrust m0 = m1 in {0, 0.2, 0.5} and elevator f0 = f1 in {-1, 0, +1}.
-2. A hand-written heuristic on the paper's task (noise on, the paper's 7 incremental actions):
+2. The vertical force balance (NED, + = down) after 200 s at thrust 0.5, full nose-down: gas lift
+   minus weight, the hull, and the fins with the motors, and the pitch moments.
+3. A hand-written heuristic on the paper's task (noise on, the paper's 7 incremental actions):
    thrust to 50 %, rudder against the bearing, elevator against the altitude difference. Its
    success rate per band of target altitude is a reference for what a simple controller reaches.
 """
@@ -52,6 +54,42 @@ def constant_commands(seconds: float) -> list[dict]:
         for i, t in enumerate(thrusts)
         for j, e in enumerate(elevators)
     ]
+
+
+def force_balance(seconds: float, thrust: float = 0.5, elevator: float = -1.0) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from blimpjax import BlimpParams, rest_state, step
+    from blimpjax.atmosphere import isa
+    from blimpjax.dynamics import F0, F1, M0, M1
+    from blimpjax.forces import actuator_forces, hull_forces, restoring_forces
+    from blimpjax.frames import euler_from_quat, rotation_matrix
+
+    params = BlimpParams()
+    command = jnp.zeros(8).at[M0].set(thrust).at[M1].set(thrust).at[F0].set(elevator).at[F1].set(elevator)
+    state = rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0)
+    state = jax.jit(lambda s: jax.lax.fori_loop(0, round(seconds / 0.1), lambda _, s: step(params, s, command, 0.1), s))(state)
+    rot = rotation_matrix(state.quaternion)
+    rho_air, rho_helium = isa(-state.position_ned[2], params.temperature_offset)
+    v, w = state.velocity_body, state.angular_velocity_body  # calm air: airspeed = ground speed
+    parts = {
+        "lift_minus_weight": restoring_forces(params, rho_air, rho_helium, rot[2]),
+        "hull": hull_forces(params, rho_air, v, w),
+        "fins_and_motors": actuator_forces(params, rho_air, state.actuators, v, w),
+    }
+    out = {
+        "thrust": thrust,
+        "elevator": elevator,
+        "pitch_deg": float(np.degrees(euler_from_quat(state.quaternion)[1])),
+        "sink_rate_mps": float((rot @ v)[2]),
+        "airspeed_mps": float(jnp.linalg.norm(v)),
+    }
+    for name, (force, moment) in parts.items():
+        out[f"{name}_down_n"] = float((rot @ force)[2])
+        out[f"{name}_pitch_moment_nm"] = float(moment[1])
+    return out
 
 
 def heuristic_action(obs):
@@ -105,10 +143,20 @@ def main(args: Args) -> dict:
     print(f"{'thrust':>8}" + "".join(f"{f'f0 = {e:+.0f}':>12}" for e in (-1.0, 0.0, 1.0)))
     for t in (0.0, 0.2, 0.5):
         print(f"{t:>8.1f}" + "".join(f"{r['altitude_m']:>12.1f}" for r in rows if r["thrust"] == t))
+    balance = force_balance(args.seconds)
+    print(
+        f"\nafter {args.seconds:g} s at thrust 0.5, f0 = -1: pitch {balance['pitch_deg']:.1f} deg, "
+        f"airspeed {balance['airspeed_mps']:.2f} m/s, sinking {balance['sink_rate_mps']:.2f} m/s"
+    )
+    for name in ("lift_minus_weight", "hull", "fins_and_motors"):
+        print(
+            f"  {name:18s} vertical force {balance[f'{name}_down_n']:+6.2f} N (+ = down), "
+            f"pitch moment {balance[f'{name}_pitch_moment_nm']:+6.2f} N m (+ = nose up)"
+        )
     heuristic = heuristic_success(args.episodes)
     print(f"\nheuristic on the paper task ({args.episodes} episodes, noise on): success {heuristic['success_rate']:.1%}")
     print("  by target altitude: " + "  ".join(f"{k} m {v:.0%}" for k, v in heuristic["success_by_target_altitude"].items()))
-    result = {"seconds": args.seconds, "constant_commands": rows, "heuristic": heuristic}
+    result = {"seconds": args.seconds, "constant_commands": rows, "force_balance": balance, "heuristic": heuristic}
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2))
