@@ -4,6 +4,8 @@
 
 1. Constant commands from rest at 100 m (nominal blimp, calm air, no noise): the altitude after
    `--seconds`, for thrust m0 = m1 in {0, 0.2, 0.5} and elevator f0 = f1 in {-1, 0, +1}.
+   The full preset's actuators for comparison: full thrust with full nose-down, and half thrust
+   vectored straight down (servo -1), after 60 s.
 2. The vertical force balance (NED, + = down) after 200 s at thrust 0.5, full nose-down: gas lift
    minus weight, the hull, and the fins with the motors, and the pitch moments.
 3. A hand-written heuristic on the paper's task (noise on, the paper's 7 incremental actions):
@@ -53,6 +55,32 @@ def constant_commands(seconds: float) -> list[dict]:
         {"thrust": round(float(t), 3), "elevator": round(float(e), 3), "altitude_m": float(grid[i, j])}
         for i, t in enumerate(thrusts)
         for j, e in enumerate(elevators)
+    ]
+
+
+def full_preset_descents(seconds: float = 60.0) -> list[dict]:
+    """Altitude after `seconds` from rest at 100 m with the full preset's thrust and servo."""
+    import jax
+    import jax.numpy as jnp
+
+    from blimpjax import BlimpParams, rest_state, step
+    from blimpjax.dynamics import F0, F1, M0, M1, SERVO
+
+    params = BlimpParams()
+    cases = [(1.0, 0.0, -1.0), (0.5, -1.0, 0.0)]  # (thrust, servo, elevator)
+
+    @jax.jit
+    def altitude_after(thrust, servo, elevator):
+        command = (
+            jnp.zeros(8).at[M0].set(thrust).at[M1].set(thrust).at[SERVO].set(servo).at[F0].set(elevator).at[F1].set(elevator)
+        )
+        state = rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0)
+        state = jax.lax.fori_loop(0, round(seconds / 0.1), lambda _, s: step(params, s, command, 0.1), state)
+        return -state.position_ned[2]
+
+    return [
+        {"thrust": t, "servo": sv, "elevator": e, "seconds": seconds, "altitude_m": float(altitude_after(t, sv, e))}
+        for t, sv, e in cases
     ]
 
 
@@ -143,6 +171,12 @@ def main(args: Args) -> dict:
     print(f"{'thrust':>8}" + "".join(f"{f'f0 = {e:+.0f}':>12}" for e in (-1.0, 0.0, 1.0)))
     for t in (0.0, 0.2, 0.5):
         print(f"{t:>8.1f}" + "".join(f"{r['altitude_m']:>12.1f}" for r in rows if r["thrust"] == t))
+    full = full_preset_descents()
+    for r in full:
+        print(
+            f"full preset: thrust {r['thrust']:.1f}, servo {r['servo']:+.0f}, f0 {r['elevator']:+.0f}: "
+            f"{r['altitude_m']:.1f} m after {r['seconds']:g} s"
+        )
     balance = force_balance(args.seconds)
     print(
         f"\nafter {args.seconds:g} s at thrust 0.5, f0 = -1: pitch {balance['pitch_deg']:.1f} deg, "
@@ -156,7 +190,13 @@ def main(args: Args) -> dict:
     heuristic = heuristic_success(args.episodes)
     print(f"\nheuristic on the paper task ({args.episodes} episodes, noise on): success {heuristic['success_rate']:.1%}")
     print("  by target altitude: " + "  ".join(f"{k} m {v:.0%}" for k, v in heuristic["success_by_target_altitude"].items()))
-    result = {"seconds": args.seconds, "constant_commands": rows, "force_balance": balance, "heuristic": heuristic}
+    result = {
+        "seconds": args.seconds,
+        "constant_commands": rows,
+        "full_preset": full,
+        "force_balance": balance,
+        "heuristic": heuristic,
+    }
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2))
