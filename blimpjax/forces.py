@@ -17,9 +17,11 @@ from blimpjax.params import BlimpParams
 _EPS = 1e-6
 # 16-point Gauss-Legendre nodes and weights on [-1, 1] for strip theory along the hull.
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(16)
-_NODES = jnp.asarray(_GL_NODES, jnp.float32)
-_RADIUS_WEIGHTS = jnp.asarray(_GL_WEIGHTS * np.sqrt(1.0 - _GL_NODES**2), jnp.float32)  # w_k R(x_k) / b
-_MIRROR_Y = jnp.array([1.0, -1.0, 1.0], jnp.float32)
+# Module constants are numpy, not jax, arrays: a jnp call at import time would be staged into
+# (and leak out of) whatever trace is active when the module is first imported inside a jit.
+_NODES = _GL_NODES.astype(np.float32)
+_RADIUS_WEIGHTS = (_GL_WEIGHTS * np.sqrt(1.0 - _GL_NODES**2)).astype(np.float32)  # w_k R(x_k) / b
+_MIRROR_Y = np.array([1.0, -1.0, 1.0], np.float32)
 
 
 def cross(a: jax.Array, b: jax.Array) -> jax.Array:

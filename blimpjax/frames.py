@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def quat_from_euler(roll: jax.Array | float, pitch: jax.Array | float, yaw: jax.Array | float) -> jax.Array:
@@ -65,17 +66,17 @@ def quat_multiply(a: jax.Array, b: jax.Array) -> jax.Array:
 
 
 # World ENU (x east, y north, z up) is only for tasks and plots; NED lives inside.
-_NED_ENU = jnp.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], dtype=jnp.float32)
+_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], dtype=np.float32)  # numpy: safe to import under jit
 
 
 def ned_to_enu(v_ned: jax.Array) -> jax.Array:
     """Position or velocity NED -> ENU (the map is its own inverse)."""
-    return v_ned @ _NED_ENU.T
+    return jnp.asarray(v_ned) @ _NED_ENU.T
 
 
 def enu_to_ned(v_enu: jax.Array) -> jax.Array:
     """Position or velocity ENU -> NED."""
-    return v_enu @ _NED_ENU.T
+    return jnp.asarray(v_enu) @ _NED_ENU.T
 
 
 def wrap_angle(angle: jax.Array) -> jax.Array:
