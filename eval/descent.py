@@ -34,21 +34,25 @@ class Args:
     """Write the results here as JSON."""
 
 
-def constant_commands(seconds: float) -> list[dict]:
+def fly(thrust, elevator, servo=0.0, seconds: float = 200.0):
+    """The nominal blimp after `seconds` of one constant command from rest at 100 m, calm air."""
     import jax
     import jax.numpy as jnp
 
     from blimpjax import BlimpParams, rest_state, step
-    from blimpjax.dynamics import F0, F1, M0, M1
+    from blimpjax.dynamics import F0, F1, M0, M1, SERVO
 
     params = BlimpParams()
+    command = jnp.zeros(8).at[jnp.array([M0, M1])].set(thrust).at[SERVO].set(servo).at[jnp.array([F0, F1])].set(elevator)
+    state = rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0)
+    return jax.lax.fori_loop(0, round(seconds / 0.1), lambda _, s: step(params, s, command, 0.1), state)
 
-    def altitude_after(thrust, elevator):
-        command = jnp.zeros(8).at[M0].set(thrust).at[M1].set(thrust).at[F0].set(elevator).at[F1].set(elevator)
-        state = rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0)
-        state = jax.lax.fori_loop(0, round(seconds / 0.1), lambda _, s: step(params, s, command, 0.1), state)
-        return -state.position_ned[2]
 
+def constant_commands(seconds: float) -> list[dict]:
+    import jax
+    import jax.numpy as jnp
+
+    altitude_after = lambda thrust, elevator: -fly(thrust, elevator, seconds=seconds).position_ned[2]  # noqa: E731
     thrusts, elevators = jnp.array([0.0, 0.2, 0.5]), jnp.array([-1.0, 0.0, 1.0])
     grid = jax.jit(jax.vmap(jax.vmap(altitude_after, (None, 0)), (0, None)))(thrusts, elevators)
     return [
@@ -61,23 +65,9 @@ def constant_commands(seconds: float) -> list[dict]:
 def full_preset_descents(seconds: float = 60.0) -> list[dict]:
     """Altitude after `seconds` from rest at 100 m with the full preset's thrust and servo."""
     import jax
-    import jax.numpy as jnp
 
-    from blimpjax import BlimpParams, rest_state, step
-    from blimpjax.dynamics import F0, F1, M0, M1, SERVO
-
-    params = BlimpParams()
     cases = [(1.0, 0.0, -1.0), (0.5, -1.0, 0.0)]  # (thrust, servo, elevator)
-
-    @jax.jit
-    def altitude_after(thrust, servo, elevator):
-        command = (
-            jnp.zeros(8).at[M0].set(thrust).at[M1].set(thrust).at[SERVO].set(servo).at[F0].set(elevator).at[F1].set(elevator)
-        )
-        state = rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0)
-        state = jax.lax.fori_loop(0, round(seconds / 0.1), lambda _, s: step(params, s, command, 0.1), state)
-        return -state.position_ned[2]
-
+    altitude_after = jax.jit(lambda t, sv, e: -fly(t, e, servo=sv, seconds=seconds).position_ned[2])
     return [
         {"thrust": t, "servo": sv, "elevator": e, "seconds": seconds, "altitude_m": float(altitude_after(t, sv, e))}
         for t, sv, e in cases
@@ -89,16 +79,13 @@ def force_balance(seconds: float, thrust: float = 0.5, elevator: float = -1.0) -
     import jax.numpy as jnp
     import numpy as np
 
-    from blimpjax import BlimpParams, rest_state, step
+    from blimpjax import BlimpParams
     from blimpjax.atmosphere import isa
-    from blimpjax.dynamics import F0, F1, M0, M1
     from blimpjax.forces import actuator_forces, hull_forces, restoring_forces
     from blimpjax.frames import euler_from_quat, rotation_matrix
 
     params = BlimpParams()
-    command = jnp.zeros(8).at[M0].set(thrust).at[M1].set(thrust).at[F0].set(elevator).at[F1].set(elevator)
-    state = rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0)
-    state = jax.jit(lambda s: jax.lax.fori_loop(0, round(seconds / 0.1), lambda _, s: step(params, s, command, 0.1), s))(state)
+    state = jax.jit(lambda: fly(thrust, elevator, seconds=seconds))()
     rot = rotation_matrix(state.quaternion)
     rho_air, rho_helium = isa(-state.position_ned[2], params.temperature_offset)
     v, w = state.velocity_body, state.angular_velocity_body  # calm air: airspeed = ground speed
@@ -137,29 +124,14 @@ def heuristic_action(obs):
 
 def heuristic_success(episodes: int) -> dict:
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
-    from blimpjax import BlimpEnv, EnvConfig
-    from train.qrdqn import success_by_altitude
+    from blimpjax import EnvConfig
+    from train.qrdqn import evaluate_policy, success_by_altitude
 
-    env = BlimpEnv(EnvConfig().replace(auto_reset=False))
-
-    @jax.jit
-    def run(key):
-        state = jax.vmap(env.reset)(jax.random.split(key, episodes))
-        target_altitude = -state.info["target_ned"][:, 2]
-
-        def body(carry, _):
-            state, alive = carry
-            state = jax.vmap(env.step)(state, jax.vmap(heuristic_action)(state.obs))
-            inside = state.metrics["reward_success"] * alive * (1.0 - state.metrics["crashed"])
-            return (state, alive * (1.0 - state.done)), inside
-
-        _, inside = jax.lax.scan(body, (state, jnp.ones(episodes)), None, length=env.config.episode_steps)
-        return jnp.max(inside, axis=0), target_altitude
-
-    reached, altitude = map(np.asarray, run(jax.random.PRNGKey(10_000)))
+    run = jax.jit(lambda key: evaluate_policy(jax.vmap(heuristic_action), EnvConfig(), key, episodes))
+    out = run(jax.random.PRNGKey(10_000))
+    reached, altitude = np.asarray(out["reached"]), np.asarray(out["target_altitude_m"])
     return {"success_rate": float(reached.mean()), "success_by_target_altitude": success_by_altitude(reached, altitude)}
 
 

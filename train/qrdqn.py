@@ -386,19 +386,28 @@ def make_train(args: Args):
 
 def evaluate(args: Args, network, params, env_config, key, episodes: int):
     """Greedy policy on `episodes` fresh random-target episodes (noise as configured): success rate etc."""
+    from train.networks import greedy_action
+
+    return evaluate_policy(lambda obs: greedy_action(network.apply(params, obs)), env_config, key, episodes)
+
+
+def evaluate_policy(act, env_config, key, episodes: int):
+    """Any policy `act(obs (episodes, 10)) -> actions (episodes,)` on fresh random-target episodes.
+
+    Returns the success rate, mean return, mean |altitude error| while flying, crash rate, and
+    per episode whether it reached the target and the target's altitude.
+    """
     import jax
     import jax.numpy as jnp
 
     from blimpjax.env import BlimpEnv
-    from train.networks import greedy_action
 
     env = BlimpEnv(env_config.replace(auto_reset=False))
     state = state0 = jax.vmap(env.reset)(jax.random.split(key, episodes))
 
     def body(carry, _):
         state, alive = carry
-        action = greedy_action(network.apply(params, state.obs))
-        state = jax.vmap(env.step)(state, action)
+        state = jax.vmap(env.step)(state, act(state.obs))
         # An episode lasts until its first `done` (without auto-reset a crashed env keeps stepping on the ground).
         crashed = alive * state.metrics["crashed"]
         flown = alive - crashed
@@ -497,11 +506,13 @@ def run(args: Args) -> Path:
 
     results = []
     eval_key = jax.random.PRNGKey(10_000 + args.seed)
+    # One compilation for every member: their configs differ only in array leaves.
+    evaluate_member = jax.jit(lambda p, c, k: evaluate(args, network, p, c, k, args.eval_episodes))
     for i, (g, config, s) in enumerate(members):
         params = jax.tree.map(lambda x, i=i: x[i], runner.params)
         row = {"member": i, "config": grid[g], "seed": args.seed + s}
         if args.eval_episodes:
-            metrics = jax.jit(lambda p, c, k: evaluate(args, network, p, c, k, args.eval_episodes))(params, config, eval_key)
+            metrics = evaluate_member(params, config, eval_key)
             reached, altitude = np.asarray(metrics.pop("reached")), np.asarray(metrics.pop("target_altitude_m"))
             row |= {k: float(v) for k, v in metrics.items()}
             row["success_by_target_altitude"] = success_by_altitude(reached, altitude)
