@@ -39,16 +39,7 @@ class NumpyPolicy:
 
     def quantiles(self, obs: np.ndarray) -> np.ndarray:
         """obs (..., 10) -> quantiles (..., num_actions, num_quantiles), float32 like the JAX network."""
-        w = self.weights
-        x = np.asarray(obs, np.float32)
-        x = np.maximum(x @ w["dense_0/kernel"] + w["dense_0/bias"], 0.0)
-        x = x @ w["dense_1/kernel"] + w["dense_1/bias"]
-        mean = x.mean(-1, keepdims=True)
-        var = ((x - mean) ** 2).mean(-1, keepdims=True)
-        x = (x - mean) / np.sqrt(var + np.float32(self.metadata["layer_norm_epsilon"]))
-        x = np.maximum(x * w["layer_norm/scale"] + w["layer_norm/bias"], 0.0)
-        x = x @ w["dense_2/kernel"] + w["dense_2/bias"]
-        return x.reshape(*x.shape[:-1], self.num_actions, self.num_quantiles)
+        return quantile_forward(self.weights, np.asarray(obs, np.float32), self.metadata, np)
 
     def act(self, obs: np.ndarray) -> int | np.ndarray:
         """Greedy action for one observation (returns an int) or a batch (returns an int array)."""
@@ -57,3 +48,20 @@ class NumpyPolicy:
             raise ValueError(f"observation must have {self.obs_size} values in its last axis, got shape {obs.shape}")
         action = np.argmax(self.quantiles(obs).mean(-1), axis=-1)
         return int(action) if obs.ndim == 1 else action
+
+
+def quantile_forward(weights: dict, x, metadata: dict, xp):
+    """The quantile network on observations `x` (..., 10), written once for any array module.
+
+    `xp` is `numpy` here, on the onboard computer, and `jax.numpy` in
+    `blimpjax.controllers.PolicyController`, which flies the same weights vectorised under `jit`.
+    """
+    w = weights
+    x = xp.maximum(x @ w["dense_0/kernel"] + w["dense_0/bias"], 0.0)
+    x = x @ w["dense_1/kernel"] + w["dense_1/bias"]
+    mean = x.mean(-1, keepdims=True)
+    var = ((x - mean) ** 2).mean(-1, keepdims=True)
+    x = (x - mean) / xp.sqrt(var + xp.float32(metadata["layer_norm_epsilon"]))
+    x = xp.maximum(x * w["layer_norm/scale"] + w["layer_norm/bias"], 0.0)
+    x = x @ w["dense_2/kernel"] + w["dense_2/bias"]
+    return x.reshape(*x.shape[:-1], int(metadata["num_actions"]), int(metadata["num_quantiles"]))

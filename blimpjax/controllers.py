@@ -1,0 +1,255 @@
+"""Controllers that fly the blimp in the evaluation tasks: a cascaded PID and trained policies.
+
+Every controller has the same two pure functions, so a task runs any of them under `jit` and
+`vmap` (tasks-and-training.md, "PID baseline"):
+
+    carry = controller.init(blimp)
+    carry = controller.decide(carry, blimp, target_ned, key)   # once per policy step (0.5 s)
+    carry, command = controller.tick(carry, blimp, target_ned) # every physics tick (0.1 s)
+
+`command` is the (8,) actuator command `[m0, m1, m2, s, f0, f1, f2, f3]`, already inside the
+preset's limits; the task adds the actuator noise and clips again, exactly as `BlimpEnv.step`
+does. The policy controller reproduces the env's mechanics: it observes (with noise) and picks
+an action once per policy step, and that action's increment moves the command on each tick.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from blimpjax.config import EnvConfig, make_config
+from blimpjax.dynamics import F0, F1, F2, F3, M0, M1, M2, NUM_ACTUATORS, SERVO, BlimpState
+from blimpjax.env import OBS_SIZE, action_table, command_limits, observe
+from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
+from blimpjax.policy import NumpyPolicy, quantile_forward
+
+
+# ---------------------------------------------------------------------------------------------
+# Cascaded PID (the paper's baseline, Price et al. 2021): three loops at the physics tick.
+# ---------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class PIDGains:
+    """Gains of the cascaded PID, in SI units (rad, m, s) and normalised actuator commands.
+
+    Chosen by hand on the nominal square and hover (README, "Evaluation"): each loop is about
+    five times slower than the one inside it, and every outer loop saturates its reference so
+    the inner one stays in its linear range.
+    """
+
+    # heading error (rad) -> yaw-rate reference (rad/s) -> rudders f2 = f3 and tail motor m2
+    heading_p: float = 0.3
+    yaw_rate_max_rps: float = 0.07
+    descent_turn_margin_m: float = 3.0
+    descent_turn_span_m: float = 6.0
+    descent_turn_share: float = 0.55
+    yaw_rate_p: float = 6.0
+    yaw_rate_i: float = 1.0
+    # altitude error (m) -> climb-rate reference (m/s) -> pitch reference (rad) -> elevators f0 = f1
+    altitude_p: float = 0.15
+    climb_rate_max_mps: float = 1.0
+    climb_rate_p: float = 0.6
+    climb_rate_i: float = 0.04
+    pitch_max_rad: float = 0.35  # 20 deg
+    pitch_p: float = 10.0
+    pitch_rate_d: float = 4.0
+    # ground speed along the heading (m/s) -> thrust m0 = m1
+    speed_mps: float = 2.0  # the paper's PID reference for navigation
+    # Above the target the reference rises by this much per metre, to speed_max_mps: in this model the
+    # elevators only hold the nose down at speed, and the 0.1 kg light blimp climbs otherwise (README).
+    descent_speed_gain: float = 0.5
+    speed_max_mps: float = 5.0
+    slow_down_radius_m: float = 10.0  # the reference falls linearly to 0 inside this planar distance
+    thrust_feedforward: float = 0.2  # roughly what holds 2 m/s in calm air
+    speed_p: float = 0.15
+    speed_i: float = 0.03
+    integral_limit: float = 2.0  # anti-windup clamp on every integrator (in units of its output / gain)
+    # thrust vectoring (when the preset's servo range allows it): climb-rate error -> vertical share of
+    # the thrust, in units of full thrust (18.6 N); 0.05 is the 1 N that the nominal blimp is light at 50 m
+    lift_p: float = 0.3
+    lift_i: float = 0.3
+    lift_integral_limit: float = 3.0
+
+
+@struct.dataclass
+class PIDState:
+    yaw_rate_integral: jax.Array
+    climb_rate_integral: jax.Array
+    speed_integral: jax.Array
+    lift_integral: jax.Array
+
+
+class PIDController:
+    """Heading, altitude (through pitch) and speed loops driving the same actuators as the agent.
+
+    Reads the true state (attitude, rates, GPS velocity), as the reference autopilot reads its
+    estimator. Where the preset allows the thrust-vectoring servo ("full"), the climb-rate error
+    also tilts the thrust vector up or down; on the "paper" preset the servo stays forward and
+    altitude comes from pitch alone, which in this model only bites at speed (README, "Evaluation").
+    """
+
+    name = "pid"
+
+    def __init__(self, config: EnvConfig | None = None, gains: PIDGains | None = None):
+        self.config = config if config is not None else make_config("paper")
+        self.gains = gains if gains is not None else PIDGains()
+        servo = np.asarray(self.config.servo_range)
+        self.vectoring = bool(servo[0] < 0.0 or servo[1] > 0.0)
+
+    def init(self, blimp: BlimpState) -> PIDState:
+        zero = jnp.zeros((), jnp.float32)
+        return PIDState(zero, zero, zero, zero)
+
+    def decide(self, carry: PIDState, blimp: BlimpState, target_ned: jax.Array, key: jax.Array) -> PIDState:
+        return carry
+
+    def tick(self, carry: PIDState, blimp: BlimpState, target_ned: jax.Array) -> tuple[PIDState, jax.Array]:
+        g, dt = self.gains, self.config.dt
+        _, pitch, yaw = euler_from_quat(blimp.quaternion)
+        velocity_ned = rotation_matrix(blimp.quaternion) @ blimp.velocity_body
+        q_rps, r_rps = blimp.angular_velocity_body[1], blimp.angular_velocity_body[2]
+        delta_ned = target_ned - blimp.position_ned
+        planar_m = jnp.sqrt(delta_ned[0] ** 2 + delta_ned[1] ** 2 + 1e-12)
+
+        def pi(error, integral, p, i):
+            integral = jnp.clip(integral + error * dt, -g.integral_limit, g.integral_limit)
+            return p * error + i * integral, integral
+
+        # Heading: positive rudder yaws the nose left (negative r), hence the minus sign.
+        # Turning raises the nose (the rudders' drag slows the blimp and the elevators lose authority),
+        # so above the target the turn-rate limit shrinks, down to `descent_turn_share`, to let it descend.
+        above_m = delta_ned[2] - g.descent_turn_margin_m  # how far above the target, beyond the margin
+        yaw_rate_max = g.yaw_rate_max_rps * jnp.clip(1.0 - above_m / g.descent_turn_span_m, g.descent_turn_share, 1.0)
+        if self.vectoring:  # the servo descends without help from the turn rate or the speed
+            yaw_rate_max = g.yaw_rate_max_rps
+        heading_error = wrap_angle(jnp.arctan2(delta_ned[1], delta_ned[0]) - yaw)
+        yaw_rate_ref = jnp.clip(g.heading_p * heading_error, -yaw_rate_max, yaw_rate_max)
+        yaw_out, yaw_i = pi(yaw_rate_ref - r_rps, carry.yaw_rate_integral, g.yaw_rate_p, g.yaw_rate_i)
+        rudder = -yaw_out
+
+        # Altitude: climb-rate reference, then pitch reference, then elevators (positive = nose up).
+        altitude_error = -delta_ned[2]  # m, + = the target is above (NED z is down)
+        climb_ref = jnp.clip(g.altitude_p * altitude_error, -g.climb_rate_max_mps, g.climb_rate_max_mps)
+        climb_out, climb_i = pi(climb_ref - (-velocity_ned[2]), carry.climb_rate_integral, g.climb_rate_p, g.climb_rate_i)
+        pitch_ref = jnp.clip(climb_out, -g.pitch_max_rad, g.pitch_max_rad)
+        elevator = g.pitch_p * (pitch_ref - pitch) - g.pitch_rate_d * q_rps
+
+        # Speed: ground speed along the heading, reference slowing near the target.
+        cruise_mps = jnp.clip(g.speed_mps + g.descent_speed_gain * -altitude_error, g.speed_mps, g.speed_max_mps)
+        if self.vectoring:
+            cruise_mps = g.speed_mps
+        speed_ref = cruise_mps * jnp.clip(planar_m / g.slow_down_radius_m, 0.0, 1.0)
+        forward_mps = velocity_ned[0] * jnp.cos(yaw) + velocity_ned[1] * jnp.sin(yaw)
+        speed_out, speed_i = pi(speed_ref - forward_mps, carry.speed_integral, g.speed_p, g.speed_i)
+        thrust = g.thrust_feedforward * speed_ref / g.speed_mps + speed_out
+
+        lift_i = carry.lift_integral
+        command = jnp.zeros(NUM_ACTUATORS, jnp.float32)
+        if self.vectoring:
+            # Forward and vertical demands in units of full thrust (thrust goes with command^2).
+            lift_i = jnp.clip(lift_i + (climb_ref + velocity_ned[2]) * dt, -g.lift_integral_limit, g.lift_integral_limit)
+            vertical = g.lift_p * (climb_ref + velocity_ned[2]) + g.lift_i * lift_i
+            forward = jnp.maximum(thrust, 0.0) ** 2
+            thrust = jnp.sqrt(jnp.sqrt(forward**2 + vertical**2 + 1e-12))
+            command = command.at[SERVO].set(jnp.arctan2(vertical, forward + 1e-6) / (0.5 * jnp.pi))
+        command = command.at[jnp.array([M0, M1])].set(thrust)
+        command = command.at[jnp.array([F0, F1])].set(elevator)
+        command = command.at[jnp.array([M2, F2, F3])].set(rudder)
+        low, high = command_limits(self.config)
+        return PIDState(yaw_i, climb_i, speed_i, lift_i), jnp.clip(command, low, high)
+
+
+# ---------------------------------------------------------------------------------------------
+# A trained policy (policy.npz), flown in JAX or through the numpy `NumpyPolicy` itself.
+# ---------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class PolicyState:
+    command: jax.Array  # (8,) the actuator command the increments accumulate into
+    delta: jax.Array  # (8,) the current action's command change per tick
+
+
+class PolicyController:
+    """Runs `policy.npz` with the env's incremental actions and observation noise.
+
+    `backend="jax"` evaluates the network in `jax.numpy` (vectorised, inside the compiled task);
+    `backend="numpy"` calls `NumpyPolicy.act` on the host through `jax.pure_callback`, so a
+    task flies exactly the code an onboard computer runs. Both give the same actions.
+    """
+
+    def __init__(
+        self,
+        policy: NumpyPolicy | str | Path,
+        config: EnvConfig | None = None,
+        backend: Literal["jax", "numpy"] = "jax",
+        name: str | None = None,
+    ):
+        if not isinstance(policy, NumpyPolicy):
+            path = Path(policy)
+            name = name or (path.parent.name if path.parent.name else path.stem)
+            policy = NumpyPolicy.load(path)
+        if backend not in ("jax", "numpy"):
+            raise ValueError(f"backend must be 'jax' or 'numpy', got {backend!r}")
+        preset = policy.metadata.get("preset", "paper")
+        self.config = config if config is not None else make_config(preset)
+        if self.config.preset != preset:
+            raise ValueError(f"the policy was trained on the {preset!r} preset; the task config is {self.config.preset!r}")
+        if self.config.continuous:
+            raise ValueError("PolicyController flies discrete-action QR-DQN policies; the config is continuous")
+        self.policy = policy
+        self.backend = backend
+        self.name = name or "policy"
+        self._weights = {k: jnp.asarray(v) for k, v in policy.weights.items()}
+
+    def act(self, obs: jax.Array) -> jax.Array:
+        """Greedy action for obs (..., 10), as int32."""
+        if self.backend == "numpy":
+            out = jax.ShapeDtypeStruct(obs.shape[:-1], jnp.int32)
+            host = lambda o: np.asarray(self.policy.act(np.asarray(o)), np.int32)  # noqa: E731
+            return jax.pure_callback(host, out, obs, vmap_method="expand_dims")
+        quantiles = quantile_forward(self._weights, obs, self.policy.metadata, jnp)
+        return jnp.argmax(quantiles.mean(-1), axis=-1).astype(jnp.int32)
+
+    def init(self, blimp: BlimpState) -> PolicyState:
+        zeros = jnp.zeros(NUM_ACTUATORS, jnp.float32)
+        return PolicyState(command=zeros, delta=zeros)
+
+    def decide(self, carry: PolicyState, blimp: BlimpState, target_ned: jax.Array, key: jax.Array) -> PolicyState:
+        cfg = self.config
+        obs = observe(blimp, target_ned)
+        obs = jnp.clip(obs + cfg.obs_noise_std * jax.random.normal(key, (OBS_SIZE,)), -1.0, 1.0)
+        delta = action_table(cfg)[self.act(obs)]
+        if cfg.increment_per_tick:
+            return carry.replace(delta=delta)
+        low, high = command_limits(cfg)  # the paper's text: one increment per policy step
+        return PolicyState(command=jnp.clip(carry.command + delta, low, high), delta=jnp.zeros_like(delta))
+
+    def tick(self, carry: PolicyState, blimp: BlimpState, target_ned: jax.Array) -> tuple[PolicyState, jax.Array]:
+        low, high = command_limits(self.config)
+        command = jnp.clip(carry.command + carry.delta, low, high)
+        return carry.replace(command=command), command
+
+
+Controller = Any  # PIDController | PolicyController | anything with init / decide / tick and `config`
+
+
+def load_controller(
+    spec: str, config: EnvConfig | None = None, backend: Literal["jax", "numpy"] = "jax"
+) -> PIDController | PolicyController:
+    """`"pid"` or a path to a `policy.npz`; a clear ValueError for anything else."""
+    if spec == "pid":
+        return PIDController(config)
+    path = Path(spec)
+    if path.suffix != ".npz":
+        raise ValueError(f"controller must be 'pid' or a path to a policy .npz file, got {spec!r}")
+    if not path.is_file():
+        raise ValueError(f"controller file {spec} does not exist")
+    return PolicyController(path, config, backend=backend)

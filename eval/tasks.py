@@ -1,0 +1,315 @@
+"""The paper's evaluation tasks for any controller: square navigation, hover and far start.
+
+    python -m eval.tasks --controller pid --task square
+    python -m eval.tasks --controller pid checkpoints/main-qrdqn/policy.npz --task hover --plot hover.png
+    python -m eval.tasks --controller pid --task square --buoyancy 0.9 --wind 2 0 0 --json out.json
+
+Task definitions live here, once (tasks-and-training.md, "Evaluation tasks"), in world ENU like
+the paper's figures; the simulation converts to NED at the edge. `rollout` flies one controller
+through a task under a batch of conditions in one compiled, vectorised program; every run is
+deterministic for a given seed, and every condition of a batch sees the same noise stream.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import tyro
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """One evaluation task. `laps = 0` means a fixed target (the first waypoint) for the whole run."""
+
+    name: str
+    waypoints_enu: tuple[tuple[float, float, float], ...]
+    spawn_enu: tuple[float, float, float]
+    duration_s: float
+    laps: int = 0
+    switch_radius_m: float = 15.0  # paper: the next waypoint is triggered within 15 m (3-D here)
+    reach_radius_m: float = 10.0  # far start: "reached" within 10 m
+    spawn_heading_deg: float = 0.0  # compass heading at spawn: 0 = north, 90 = east
+
+    @property
+    def total_registrations(self) -> int:
+        return self.laps * len(self.waypoints_enu)
+
+
+# Paper, section "Task Suite": a 100 m square at 50 m, counter-clockwise, 3 laps; hover at the
+# spawn point; the far start of its reward analysis (Fig. "attack").
+SQUARE = Task(
+    "square",
+    ((50.0, 50.0, 50.0), (-50.0, 50.0, 50.0), (-50.0, -50.0, 50.0), (50.0, -50.0, 50.0)),
+    spawn_enu=(0.0, 0.0, 50.0),
+    duration_s=2400.0,  # the time limit for 3 laps: 800 s per square, above the paper agent's 545 s at 95 %
+    laps=3,
+)
+HOVER = Task("hover", ((0.0, 0.0, 50.0),), spawn_enu=(0.0, 0.0, 50.0), duration_s=600.0)
+FAR = Task("far", ((50.0, 50.0, 70.0),), spawn_enu=(0.0, 0.0, 100.0), duration_s=400.0)
+TASKS = {task.name: task for task in (SQUARE, HOVER, FAR)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Condition:
+    """The flight conditions one run changes from the nominal blimp in calm air."""
+
+    buoyancy: float = 1.0
+    trim_mass_kg: float = 0.0
+    wind_enu_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    turbulence_mps: float = 0.0
+    temperature_offset_k: float = 0.0
+
+
+def stack_params(conditions: list[Condition]):
+    """A `BlimpParams` batch, one row per condition (validated like any user value)."""
+    import jax
+    import jax.numpy as jnp
+
+    from blimpjax import BlimpParams
+
+    rows = [
+        BlimpParams(
+            buoyancy=c.buoyancy,
+            trim_mass=c.trim_mass_kg,
+            wind=np.array([c.wind_enu_mps[1], c.wind_enu_mps[0], -c.wind_enu_mps[2]], np.float32),  # ENU -> NED
+            turbulence=c.turbulence_mps,
+            temperature_offset=c.temperature_offset_k,
+        )
+        for c in conditions
+    ]
+    return jax.tree.map(lambda *x: jnp.stack(x), *rows)
+
+
+def rollout(controller, task: Task, conditions: list[Condition], seed: int = 0, duration_s: float | None = None) -> list[dict]:
+    """Fly `controller` through `task` once per condition, all conditions in one vmapped scan.
+
+    Returns one dict of numpy arrays per condition, sampled every policy step (0.5 s):
+    `time_s` (T,), `position_enu` (T, 3), `euler_rad` (T, 3: roll, pitch, compass heading),
+    `actuators` (T, 8), `command` (T, 8), `target_enu` (T, 3), `waypoint_index` (T,),
+    `crashed` (T,) and the paper's reward terms `reward`, `reward_success`, `reward_track`,
+    `reward_act` (T,), computed from the noise-free observation. After touching the ground a
+    blimp stays where it crashed.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from blimpjax import dynamics
+    from blimpjax.env import command_limits, observe, reward_terms
+    from blimpjax.frames import enu_to_ned, euler_from_quat, ned_to_enu
+    from eval.metrics import advance_waypoint, target_index
+
+    cfg = controller.config
+    duration_s = task.duration_s if duration_s is None else duration_s
+    n, dt = cfg.ticks_per_step, cfg.dt
+    steps = max(1, round(duration_s / (n * dt)))
+    waypoints_ned = jnp.stack([enu_to_ned(jnp.asarray(w, jnp.float32)) for w in task.waypoints_enu])
+    spawn_ned = enu_to_ned(jnp.asarray(task.spawn_enu, jnp.float32))
+    total, k = task.total_registrations, len(task.waypoints_enu)
+    low, high = command_limits(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(seed), steps)
+
+    def one(params):
+        blimp = dynamics.rest_state(spawn_ned, jnp.deg2rad(task.spawn_heading_deg))
+
+        def policy_step(carry, key):
+            blimp, ctrl, index, crashed = carry
+            k_decide, k_act, k_gust = jax.random.split(key, 3)
+            ctrl = controller.decide(ctrl, blimp, waypoints_ned[target_index(index, k, total)], k_decide)
+            act_noise = cfg.action_noise_std * jax.random.normal(k_act, (n, dynamics.NUM_ACTUATORS))
+            gust_noise = jax.random.normal(k_gust, (n, 3))
+
+            def tick(carry, noise):
+                blimp, ctrl, index, crashed = carry
+                ctrl, command = controller.tick(ctrl, blimp, waypoints_ned[target_index(index, k, total)])
+                sent = jnp.clip(command + noise[0], low, high)
+                moved = dynamics.step(params, blimp, sent, dt, gust_noise=noise[1])
+                blimp = jax.tree.map(lambda old, new: jnp.where(crashed, old, new), blimp, moved)
+                crashed = crashed | (moved.position_ned[2] >= 0.0)
+                index = advance_waypoint(index, blimp.position_ned, waypoints_ned, task.switch_radius_m, total)
+                return (blimp, ctrl, index, crashed), command
+
+            (blimp, ctrl, index, crashed), commands = jax.lax.scan(tick, (blimp, ctrl, index, crashed), (act_noise, gust_noise))
+            target = waypoints_ned[target_index(index, k, total)]
+            distance = jnp.sqrt(jnp.sum((target - blimp.position_ned) ** 2))
+            terms = reward_terms(cfg, observe(blimp, target), distance, commands[-1])
+            roll, pitch, yaw = euler_from_quat(blimp.quaternion)
+            sample = {
+                "position_enu": ned_to_enu(blimp.position_ned),
+                "euler_rad": jnp.stack([roll, pitch, yaw]),
+                "actuators": blimp.actuators,
+                "command": commands[-1],
+                "target_enu": ned_to_enu(target),
+                "waypoint_index": index,
+                "crashed": crashed,
+                **{name: terms[name] for name in ("reward", "reward_success", "reward_track", "reward_act")},
+            }
+            return (blimp, ctrl, index, crashed), sample
+
+        carry = (blimp, controller.init(blimp), jnp.int32(0), jnp.bool_(False))
+        _, samples = jax.lax.scan(policy_step, carry, keys)
+        return samples
+
+    out = jax.jit(jax.vmap(one))(stack_params(conditions))
+    out = jax.tree.map(np.asarray, out)
+    time_s = (np.arange(steps) + 1) * n * dt
+    return [{"time_s": time_s, **{name: value[i] for name, value in out.items()}} for i in range(len(conditions))]
+
+
+def task_metrics(task: Task, run: dict) -> dict:
+    """The task's metrics for one run (eval.metrics)."""
+    from eval import metrics
+
+    waypoints = np.asarray(task.waypoints_enu, np.float64)
+    if task.name == "square" or task.laps:
+        return metrics.square_metrics(run, waypoints, task.laps)
+    if task.name == "far":
+        return metrics.far_start_metrics(run, waypoints[0], task.reach_radius_m)
+    return metrics.hover_metrics(run, waypoints[0])
+
+
+# ----------------------------------------------------------------------------------------------
+# Controllers from the command line
+# ----------------------------------------------------------------------------------------------
+
+
+class UsageError(ValueError):
+    """A bad command-line value: printed as one line, exit status 2."""
+
+
+def make_controllers(specs: tuple[str, ...], noise: bool, pid_preset: str = "full", backend: str = "jax") -> list:
+    """`pid` or PATH.npz each; the config carries the noise setting. UsageError for bad input."""
+    from blimpjax.config import make_config
+    from blimpjax.controllers import load_controller
+    from blimpjax.policy import NumpyPolicy
+
+    if not specs:
+        raise UsageError("give at least one --controller (pid or a path to a policy .npz)")
+    controllers = []
+    for spec in specs:
+        if spec != "pid" and not Path(spec).is_file():
+            raise UsageError(f"--controller {spec}: not 'pid' and no such file")
+        try:
+            preset = pid_preset if spec == "pid" else NumpyPolicy.load(spec).metadata.get("preset", "paper")
+        except (OSError, ValueError, KeyError) as error:
+            raise UsageError(f"--controller {spec}: not a policy file written by train.qrdqn ({error})") from error
+        config = make_config(preset)
+        # The preset's randomisation ranges do not apply: a task sets its conditions explicitly.
+        config = config.replace(obs_noise_std=config.obs_noise_std * noise, action_noise_std=config.action_noise_std * noise)
+        try:
+            controllers.append(load_controller(spec, config, backend=backend))
+        except ValueError as error:
+            raise UsageError(f"--controller {spec}: {error}") from error
+    names = [c.name for c in controllers]
+    for i, name in enumerate(names):  # two policies from directories of the same name stay apart
+        if names.count(name) > 1:
+            controllers[i].name = f"{name}-{i}"
+    return controllers
+
+
+def check_condition(condition: Condition) -> None:
+    """Range errors in the user's terms, before anything is compiled."""
+    try:
+        stack_params([condition])
+    except ValueError as error:
+        raise UsageError(str(error).replace("BlimpParams.", "condition ")) from error
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Args:
+    """Fly controllers through one of the paper's tasks and report its metrics."""
+
+    controller: tuple[str, ...] = ("pid",)
+    """pid, or a path to a policy.npz from train.qrdqn; several fly the same task side by side."""
+    task: Literal["square", "hover", "far"] = "square"
+    """square: 3 laps of the 100 m square at 50 m; hover at (0, 0, 50) for 600 s; far: (0, 0, 100) to (50, 50, 70)."""
+    buoyancy: float = 1.0
+    """Fraction of the nominal gas lift (0.8 = 80 %)."""
+    trim_mass: float = 0.0
+    """Trim mass in kg at the front of the gondola, + = nose heavy."""
+    wind: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Mean wind in m/s, world ENU (east, north, up): the direction the air moves."""
+    turbulence: float = 0.0
+    """Dryden gust standard deviation per axis, m/s."""
+    temperature_offset: float = 0.0
+    """K added to the ISA temperature."""
+    seed: int = 0
+    """Seed of the observation, actuator and gust noise."""
+    noise: bool = True
+    """Observation and actuator noise as in training (5 %); --no-noise for a noise-free run."""
+    duration: float | None = None
+    """Simulated seconds (default: the task's, 2400 s for the square = its time limit)."""
+    pid_preset: Literal["paper", "full"] = "full"
+    """Actuator set the PID flies with: full (thrust vectoring, thrust up to 100 %, as the reference autopilot) or paper (thrust [0, 0.5], servo forward). A policy uses its own preset."""
+    backend: Literal["jax", "numpy"] = "jax"
+    """Run policies in JAX, or through blimpjax.NumpyPolicy (the exported, numpy-only code)."""
+    json: Path | None = None
+    """Write the metrics here (one controller: an object; several: a list of objects)."""
+    plot: Path | None = None
+    """Write the task's figure here (PNG)."""
+
+
+def run(args: Args) -> list[dict]:
+    task = TASKS[args.task]
+    if args.duration is not None and not 1.0 <= args.duration <= 36000.0:
+        raise UsageError(f"--duration must be in [1, 36000] s, got {args.duration}")
+    condition = Condition(args.buoyancy, args.trim_mass, tuple(args.wind), args.turbulence, args.temperature_offset)
+    check_condition(condition)
+    controllers = make_controllers(args.controller, args.noise, args.pid_preset, args.backend)
+    results, runs = [], {}
+    for controller in controllers:
+        print(f"flying {controller.name} through {task.name} ...", flush=True)
+        run_ = rollout(controller, task, [condition], seed=args.seed, duration_s=args.duration)[0]
+        runs[controller.name] = run_
+        results.append({"controller": controller.name, "task": task.name, **task_metrics(task, run_)})
+    print_metrics(results)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results[0] if len(results) == 1 else results, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    if args.plot is not None:
+        from eval import figures
+
+        figures.task_figure(task, runs, results, args.plot)
+        print(f"wrote {args.plot}")
+    return results
+
+
+def print_metrics(results: list[dict]) -> None:
+    keys = [k for k in results[0] if k not in ("controller", "task")]
+    width = max(len(k) for k in keys)
+    print(f"{'':{width}}  " + "  ".join(f"{r['controller']:>14}" for r in results))
+    for key in keys:
+        cells = []
+        for r in results:
+            value = r.get(key)
+            if isinstance(value, list):
+                cells.append(" ".join(f"{v:.0f}" for v in value) or "-")
+            elif isinstance(value, float):
+                cells.append(f"{value:.2f}")
+            else:
+                cells.append("-" if value is None else str(value))
+        print(f"{key:{width}}  " + "  ".join(f"{c:>14}" for c in cells))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(Args, args=argv)
+    try:
+        run(args)
+    except UsageError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
