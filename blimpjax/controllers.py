@@ -68,14 +68,12 @@ class PIDGains:
     speed_max_mps: float = 5.0
     slow_down_radius_m: float = 10.0  # the reference falls linearly to 0 inside this planar distance
     thrust_feedforward: float = 0.2  # roughly what holds 2 m/s in calm air
-    speed_p: float = 0.15
-    speed_i: float = 0.03
-    integral_limit: float = 2.0  # anti-windup clamp on every integrator (in units of its output / gain)
+    speed_p: float = 0.3
+    speed_i: float = 0.1
     # thrust vectoring (when the preset's servo range allows it): climb-rate error -> vertical share of
     # the thrust, in units of full thrust (18.6 N); 0.05 is the 1 N that the nominal blimp is light at 50 m
     lift_p: float = 0.3
     lift_i: float = 0.3
-    lift_integral_limit: float = 3.0
 
 
 @struct.dataclass
@@ -118,8 +116,9 @@ class PIDController:
         delta_ned = target_ned - blimp.position_ned
         planar_m = jnp.sqrt(delta_ned[0] ** 2 + delta_ned[1] ** 2 + 1e-12)
 
-        def pi(error, integral, p, i):
-            integral = jnp.clip(integral + error * dt, -g.integral_limit, g.integral_limit)
+        def pi(error, integral, p, i, limit):
+            # Anti-windup: the integral term alone never exceeds `limit` (in output units).
+            integral = jnp.clip(integral + error * dt, -limit / i, limit / i)
             return p * error + i * integral, integral
 
         # Heading: positive rudder yaws the nose left (negative r), hence the minus sign.
@@ -131,13 +130,13 @@ class PIDController:
             yaw_rate_max = g.yaw_rate_max_rps
         heading_error = wrap_angle(jnp.arctan2(delta_ned[1], delta_ned[0]) - yaw)
         yaw_rate_ref = jnp.clip(g.heading_p * heading_error, -yaw_rate_max, yaw_rate_max)
-        yaw_out, yaw_i = pi(yaw_rate_ref - r_rps, carry.yaw_rate_integral, g.yaw_rate_p, g.yaw_rate_i)
+        yaw_out, yaw_i = pi(yaw_rate_ref - r_rps, carry.yaw_rate_integral, g.yaw_rate_p, g.yaw_rate_i, 0.5)
         rudder = -yaw_out
 
         # Altitude: climb-rate reference, then pitch reference, then elevators (positive = nose up).
         altitude_error = -delta_ned[2]  # m, + = the target is above (NED z is down)
         climb_ref = jnp.clip(g.altitude_p * altitude_error, -g.climb_rate_max_mps, g.climb_rate_max_mps)
-        climb_out, climb_i = pi(climb_ref - (-velocity_ned[2]), carry.climb_rate_integral, g.climb_rate_p, g.climb_rate_i)
+        climb_out, climb_i = pi(climb_ref + velocity_ned[2], carry.climb_rate_integral, g.climb_rate_p, g.climb_rate_i, g.pitch_max_rad)
         pitch_ref = jnp.clip(climb_out, -g.pitch_max_rad, g.pitch_max_rad)
         elevator = g.pitch_p * (pitch_ref - pitch) - g.pitch_rate_d * q_rps
 
@@ -147,15 +146,14 @@ class PIDController:
             cruise_mps = g.speed_mps
         speed_ref = cruise_mps * jnp.clip(planar_m / g.slow_down_radius_m, 0.0, 1.0)
         forward_mps = velocity_ned[0] * jnp.cos(yaw) + velocity_ned[1] * jnp.sin(yaw)
-        speed_out, speed_i = pi(speed_ref - forward_mps, carry.speed_integral, g.speed_p, g.speed_i)
+        speed_out, speed_i = pi(speed_ref - forward_mps, carry.speed_integral, g.speed_p, g.speed_i, 0.6)
         thrust = g.thrust_feedforward * speed_ref / g.speed_mps + speed_out
 
         lift_i = carry.lift_integral
         command = jnp.zeros(NUM_ACTUATORS, jnp.float32)
         if self.vectoring:
             # Forward and vertical demands in units of full thrust (thrust goes with command^2).
-            lift_i = jnp.clip(lift_i + (climb_ref + velocity_ned[2]) * dt, -g.lift_integral_limit, g.lift_integral_limit)
-            vertical = g.lift_p * (climb_ref + velocity_ned[2]) + g.lift_i * lift_i
+            vertical, lift_i = pi(climb_ref + velocity_ned[2], lift_i, g.lift_p, g.lift_i, 1.0)
             forward = jnp.maximum(thrust, 0.0) ** 2
             thrust = jnp.sqrt(jnp.sqrt(forward**2 + vertical**2 + 1e-12))
             command = command.at[SERVO].set(jnp.arctan2(vertical, forward + 1e-6) / (0.5 * jnp.pi))
