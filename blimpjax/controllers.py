@@ -29,7 +29,6 @@ from blimpjax.env import OBS_SIZE, action_table, command_limits, observe
 from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
 from blimpjax.policy import NumpyPolicy, quantile_forward
 
-
 # ---------------------------------------------------------------------------------------------
 # Cascaded PID (the paper's baseline, Price et al. 2021): three loops at the physics tick.
 # ---------------------------------------------------------------------------------------------
@@ -66,7 +65,7 @@ class PIDGains:
     # elevators only hold the nose down at speed, and the 0.1 kg light blimp climbs otherwise (README).
     descent_speed_gain: float = 0.5
     speed_max_mps: float = 5.0
-    slow_down_radius_m: float = 10.0  # the reference falls linearly to 0 inside this planar distance
+    slow_down_radius_m: float = 20.0  # the reference falls linearly to 0 inside this planar distance
     thrust_feedforward: float = 0.2  # roughly what holds 2 m/s in calm air
     speed_p: float = 0.3
     speed_i: float = 0.1
@@ -93,13 +92,12 @@ class PIDController:
     altitude comes from pitch alone, which in this model only bites at speed (README, "Evaluation").
     """
 
-    name = "pid"
-
     def __init__(self, config: EnvConfig | None = None, gains: PIDGains | None = None):
         self.config = config if config is not None else make_config("paper")
         self.gains = gains if gains is not None else PIDGains()
         servo = np.asarray(self.config.servo_range)
         self.vectoring = bool(servo[0] < 0.0 or servo[1] > 0.0)
+        self.name = "pid" if self.vectoring else f"pid-{self.config.preset}"
 
     def init(self, blimp: BlimpState) -> PIDState:
         zero = jnp.zeros((), jnp.float32)
@@ -136,7 +134,8 @@ class PIDController:
         # Altitude: climb-rate reference, then pitch reference, then elevators (positive = nose up).
         altitude_error = -delta_ned[2]  # m, + = the target is above (NED z is down)
         climb_ref = jnp.clip(g.altitude_p * altitude_error, -g.climb_rate_max_mps, g.climb_rate_max_mps)
-        climb_out, climb_i = pi(climb_ref + velocity_ned[2], carry.climb_rate_integral, g.climb_rate_p, g.climb_rate_i, g.pitch_max_rad)
+        climb_error = climb_ref + velocity_ned[2]  # reference minus the climb rate (NED: climb = -w)
+        climb_out, climb_i = pi(climb_error, carry.climb_rate_integral, g.climb_rate_p, g.climb_rate_i, g.pitch_max_rad)
         pitch_ref = jnp.clip(climb_out, -g.pitch_max_rad, g.pitch_max_rad)
         elevator = g.pitch_p * (pitch_ref - pitch) - g.pitch_rate_d * q_rps
 
@@ -153,7 +152,7 @@ class PIDController:
         command = jnp.zeros(NUM_ACTUATORS, jnp.float32)
         if self.vectoring:
             # Forward and vertical demands in units of full thrust (thrust goes with command^2).
-            vertical, lift_i = pi(climb_ref + velocity_ned[2], lift_i, g.lift_p, g.lift_i, 1.0)
+            vertical, lift_i = pi(climb_error, lift_i, g.lift_p, g.lift_i, 1.0)
             forward = jnp.maximum(thrust, 0.0) ** 2
             thrust = jnp.sqrt(jnp.sqrt(forward**2 + vertical**2 + 1e-12))
             command = command.at[SERVO].set(jnp.arctan2(vertical, forward + 1e-6) / (0.5 * jnp.pi))

@@ -125,9 +125,10 @@ def robustness_chart(rows: list[dict], path: Path, time_limit_s: float) -> None:
     groups = list(dict.fromkeys(r["condition"] for r in rows))
     controllers = ["paper's agent", *dict.fromkeys(r["controller"] for r in rows)]
     palette = {"paper's agent": "tab:grey", **colours(controllers[1:])}
+    lookup = {(r["controller"], r["condition"], r["value"], r.get("wind_from_deg")): r for r in rows}
     cap = time_limit_s / 3.0  # the height of an NA bar: the time limit per square
     fig, axes = plt.subplots(1, len(groups), figsize=(5 * len(groups), 4.5), squeeze=False)
-    for ax, group in zip(axes[0], groups):
+    for ax, group in zip(axes[0], groups, strict=True):
         keys = list(dict.fromkeys((r["value"], r.get("wind_from_deg")) for r in rows if r["condition"] == group))
         width = 0.8 / len(controllers)
         for j, name in enumerate(controllers):
@@ -138,7 +139,7 @@ def robustness_chart(rows: list[dict], path: Path, time_limit_s: float) -> None:
                         continue  # not in the paper, or done without a time
                     completed, seconds = paper is not None, paper
                 else:
-                    row = next(r for r in rows if r["controller"] == name and r["condition"] == group and r["value"] == value and r.get("wind_from_deg") == direction)
+                    row = lookup[(name, group, value, direction)]
                     completed, seconds = row["completed"], row["time_per_square_s"]
                 x = i + (j - (len(controllers) - 1) / 2) * width
                 if completed:

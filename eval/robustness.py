@@ -130,7 +130,8 @@ def markdown(rows: list[dict], time_limit_s: float) -> str:
     ]
     for condition, value, direction in keys:
         label = f"{UNITS[condition]} {value:g}" + (f" from {direction:g} deg" if direction is not None and value else "")
-        cells = [format_cell(lookup[(c, condition, value, direction)]["completed"], lookup[(c, condition, value, direction)]["time_per_square_s"]) for c in controllers]
+        found = [lookup[(c, condition, value, direction)] for c in controllers]
+        cells = [format_cell(r["completed"], r["time_per_square_s"]) for r in found]
         lines.append(f"| {label} | {_paper_cell(condition, value, direction)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -204,7 +205,12 @@ def run(args: Args) -> list[dict]:
         figures.robustness_chart(rows, args.out / "robustness.png", args.time_limit)
         written.append("robustness.png")
         for name, (cells_, flights) in runs.items():
-            winds = [(c.value, f) for c, f in zip(cells_, flights) if c.condition in ("nominal", "wind_mps") and c.wind_from_deg in (None, args.wind_from[0])]
+            first_direction = (None, args.wind_from[0])
+            winds = [
+                (c.value, f)
+                for c, f in zip(cells_, flights, strict=True)
+                if c.condition in ("nominal", "wind_mps") and c.wind_from_deg in first_direction
+            ]
             figures.wind_figure(name, winds, args.out / f"wind-{name}.png", args.wind_from[0])
             written.append(f"wind-{name}.png")
     print(f"wrote {', '.join(str(args.out / w) for w in written)}")

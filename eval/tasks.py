@@ -249,7 +249,8 @@ class Args:
     duration: float | None = None
     """Simulated seconds (default: the task's, 2400 s for the square = its time limit)."""
     pid_preset: Literal["paper", "full"] = "full"
-    """Actuator set the PID flies with: full (thrust vectoring, thrust up to 100 %, as the reference autopilot) or paper (thrust [0, 0.5], servo forward). A policy uses its own preset."""
+    """Actuators the PID flies with: full (thrust vectoring, up to 100 % thrust) or paper (thrust [0, 0.5],
+    servo forward). A policy flies with its own preset."""
     backend: Literal["jax", "numpy"] = "jax"
     """Run policies in JAX, or through blimpjax.NumpyPolicy (the exported, numpy-only code)."""
     json: Path | None = None
