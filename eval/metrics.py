@@ -57,7 +57,7 @@ def lap_times(time_s: np.ndarray, index: np.ndarray, waypoints_per_lap: int, lap
     lap starts at t = 0 (so it includes the leg from the spawn point to the first waypoint)."""
     times = registration_times(time_s, index, waypoints_per_lap * laps)
     ends = [times[k * waypoints_per_lap - 1] for k in range(1, laps + 1) if k * waypoints_per_lap <= len(times)]
-    return [float(b - a) for a, b in zip([0.0, *ends[:-1]], ends, strict=True)]
+    return [float(d) for d in np.diff([0.0, *ends])]
 
 
 def distance_to_polygon(point_xy: np.ndarray, vertices_xy: np.ndarray) -> np.ndarray:
