@@ -123,9 +123,10 @@ def far_start_metrics(run: dict, target_enu: np.ndarray, reach_radius_m: float =
     hit = np.flatnonzero(distance <= reach_radius_m)
     undershoot = float(max(0.0, np.max(target_enu[2] - position[:, 2])))
     crashed = bool(run["crashed"][-1])
+    completed = bool(hit.size) and not crashed
     return {
-        "completed": bool(hit.size) and not crashed,
-        "time_s": float(run["time_s"][hit[0]]) if hit.size else None,
+        "completed": completed,
+        "time_s": float(run["time_s"][hit[0]]) if completed else None,
         "time_to_reach_s": float(run["time_s"][hit[0]]) if hit.size else None,
         "max_altitude_undershoot_m": undershoot,
         "mean_altitude_error_m": float(np.mean(position[:, 2] - target_enu[2])),

@@ -76,6 +76,8 @@ def grid(
             cells.append(Cell("trim_mass_g", m, Condition(trim_mass_kg=m / 1000.0)))
     for direction in wind_from_deg:
         for w in wind_mps:
+            if w == 0.0 and direction != wind_from_deg[0]:
+                continue  # calm air has no direction: one row
             rows.append(("wind_mps", w, 0 if w == 0.0 else len(cells), direction))
             if w != 0.0:
                 cells.append(Cell("wind_mps", w, Condition(wind_enu_mps=wind_enu(w, direction)), direction))

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
+import zipfile
 from pathlib import Path
 from typing import Literal
 
@@ -195,7 +196,7 @@ def make_controllers(specs: tuple[str, ...], noise: bool, pid_preset: str = "ful
             raise UsageError(f"--controller {spec}: not 'pid' and no such file")
         try:
             preset = pid_preset if spec == "pid" else NumpyPolicy.load(spec).metadata.get("preset", "paper")
-        except (OSError, ValueError, KeyError) as error:
+        except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as error:
             raise UsageError(f"--controller {spec}: not a policy file written by train.qrdqn ({error})") from error
         config = make_config(preset)
         # The preset's randomisation ranges do not apply: a task sets its conditions explicitly.
