@@ -373,8 +373,7 @@ def test_grid_flies_the_nominal_once_and_maps_the_nominal_rows_to_it():
         ("trim_mass_g", 0.0, 0, None),
         ("trim_mass_g", 100.0, 2, None),
         ("wind_mps", 0.0, 0, 90.0),
-        ("wind_mps", 2.0, 3, 90.0),
-        ("wind_mps", 0.0, 0, 0.0),
+        ("wind_mps", 2.0, 3, 90.0),  # calm air is one row, not one per direction
         ("wind_mps", 2.0, 4, 0.0),
     ]
     assert cells[1].flight == Condition(buoyancy=0.9)
