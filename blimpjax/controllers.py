@@ -38,9 +38,8 @@ from blimpjax.policy import NumpyPolicy, quantile_forward
 class PIDGains:
     """Gains of the cascaded PID, in SI units (rad, m, s) and normalised actuator commands.
 
-    Chosen by hand on the nominal square and hover (README, "Evaluation"): each loop is about
-    five times slower than the one inside it, and every outer loop saturates its reference so
-    the inner one stays in its linear range.
+    Chosen by hand on the nominal square, hover and 4 m/s wind (README, "Evaluation"); every outer
+    loop saturates the reference it hands the inner one.
     """
 
     # heading error (rad) -> yaw-rate reference (rad/s) -> rudders f2 = f3 and tail motor m2
