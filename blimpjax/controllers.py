@@ -15,8 +15,9 @@ an action once per policy step, and that action's increment moves the command on
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -121,10 +122,11 @@ class PIDController:
         # Heading: positive rudder yaws the nose left (negative r), hence the minus sign.
         # Turning raises the nose (the rudders' drag slows the blimp and the elevators lose authority),
         # so above the target the turn-rate limit shrinks, down to `descent_turn_share`, to let it descend.
-        above_m = delta_ned[2] - g.descent_turn_margin_m  # how far above the target, beyond the margin
-        yaw_rate_max = g.yaw_rate_max_rps * jnp.clip(1.0 - above_m / g.descent_turn_span_m, g.descent_turn_share, 1.0)
         if self.vectoring:  # the servo descends without help from the turn rate or the speed
             yaw_rate_max = g.yaw_rate_max_rps
+        else:
+            above_m = delta_ned[2] - g.descent_turn_margin_m  # how far above the target, beyond the margin
+            yaw_rate_max = g.yaw_rate_max_rps * jnp.clip(1.0 - above_m / g.descent_turn_span_m, g.descent_turn_share, 1.0)
         heading_error = wrap_angle(jnp.arctan2(delta_ned[1], delta_ned[0]) - yaw)
         yaw_rate_ref = jnp.clip(g.heading_p * heading_error, -yaw_rate_max, yaw_rate_max)
         yaw_out, yaw_i = pi(yaw_rate_ref - r_rps, carry.yaw_rate_integral, g.yaw_rate_p, g.yaw_rate_i, 0.5)
@@ -139,9 +141,10 @@ class PIDController:
         elevator = g.pitch_p * (pitch_ref - pitch) - g.pitch_rate_d * q_rps
 
         # Speed: ground speed along the heading, reference slowing near the target.
-        cruise_mps = jnp.clip(g.speed_mps + g.descent_speed_gain * -altitude_error, g.speed_mps, g.speed_max_mps)
         if self.vectoring:
             cruise_mps = g.speed_mps
+        else:
+            cruise_mps = jnp.clip(g.speed_mps + g.descent_speed_gain * -altitude_error, g.speed_mps, g.speed_max_mps)
         speed_ref = cruise_mps * jnp.clip(planar_m / g.slow_down_radius_m, 0.0, 1.0)
         forward_mps = velocity_ned[0] * jnp.cos(yaw) + velocity_ned[1] * jnp.sin(yaw)
         speed_out, speed_i = pi(speed_ref - forward_mps, carry.speed_integral, g.speed_p, g.speed_i, 0.6)
@@ -190,7 +193,7 @@ class PolicyController:
     ):
         if not isinstance(policy, NumpyPolicy):
             path = Path(policy)
-            name = name or (path.parent.name if path.parent.name else path.stem)
+            name = name or policy_name(path)
             policy = NumpyPolicy.load(path)
         if backend not in ("jax", "numpy"):
             raise ValueError(f"backend must be 'jax' or 'numpy', got {backend!r}")
@@ -234,18 +237,34 @@ class PolicyController:
         return carry.replace(command=command), command
 
 
-Controller = Any  # PIDController | PolicyController | anything with init / decide / tick and `config`
+def policy_name(path: str | Path) -> str:
+    """A policy's display name: the directory holding its policy.npz (the run's name)."""
+    path = Path(path)
+    return path.parent.name if path.parent.name else path.stem
+
+
+def with_noise(config: EnvConfig, noise: bool) -> EnvConfig:
+    """The preset's observation and actuator noise (as in training), or none."""
+    return config.replace(obs_noise_std=config.obs_noise_std * noise, action_noise_std=config.action_noise_std * noise)
 
 
 def load_controller(
-    spec: str, config: EnvConfig | None = None, backend: Literal["jax", "numpy"] = "jax"
+    spec: str, backend: Literal["jax", "numpy"] = "jax", noise: bool = True, pid_preset: str = "full"
 ) -> PIDController | PolicyController:
-    """`"pid"` or a path to a `policy.npz`; a clear ValueError for anything else."""
+    """`"pid"` (on `pid_preset`) or a path to a `policy.npz` (on the preset it was trained on).
+
+    Anything else, or a file that is not a readable policy, is one clear ValueError.
+    """
     if spec == "pid":
-        return PIDController(config)
+        return PIDController(with_noise(make_config(pid_preset), noise))
     path = Path(spec)
     if path.suffix != ".npz":
         raise ValueError(f"controller must be 'pid' or a path to a policy .npz file, got {spec!r}")
     if not path.is_file():
         raise ValueError(f"controller file {spec} does not exist")
-    return PolicyController(path, config, backend=backend)
+    try:
+        policy = NumpyPolicy.load(path)
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as error:
+        raise ValueError(f"{spec} is not a policy file written by train.qrdqn ({error})") from error
+    config = with_noise(make_config(policy.metadata.get("preset", "paper")), noise)
+    return PolicyController(policy, config, backend=backend, name=policy_name(path))

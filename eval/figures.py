@@ -32,12 +32,14 @@ def colours(names: list[str]) -> dict[str, str]:
 
 def _flown(run: dict, result: dict | None) -> slice:
     """Samples up to the square's completion, so a finished run does not trail its hover after the last lap."""
-    if result and result.get("completed") and result.get("lap_times_s") and result.get("time_s"):
-        return slice(0, int(np.searchsorted(run["time_s"], result["time_s"] - 1e-6)) + 1)
+    from eval.metrics import end_sample
+
+    if result and result.get("completed") and result.get("lap_times_s"):
+        return slice(0, end_sample(run, result["time_s"]))
     return slice(None)
 
 
-def _reference(ax_xy, ax_alt, task, time_s: np.ndarray) -> None:
+def _reference(ax_xy, ax_alt, task) -> None:
     waypoints = np.asarray(task.waypoints_enu)
     if task.laps:
         loop = np.vstack([waypoints, waypoints[:1]])
@@ -52,8 +54,7 @@ def task_figure(task, runs: dict[str, dict], results: list[dict], path: Path) ->
     far = task.name == "far"
     fig, axes = plt.subplots(1, 3 if far else 2, figsize=(16 if far else 12, 5))
     ax_xy, ax_alt = axes[0], axes[1]
-    first = next(iter(runs.values()))
-    _reference(ax_xy, ax_alt, task, first["time_s"])
+    _reference(ax_xy, ax_alt, task)
     palette = colours(list(runs))
     for name, run in runs.items():
         s = _flown(run, by_name.get(name))

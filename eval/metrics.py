@@ -83,7 +83,7 @@ def square_metrics(run: dict, waypoints_enu: np.ndarray, laps: int) -> dict:
     k = len(waypoints_enu)
     laps_done = lap_times(run["time_s"], run["waypoint_index"], k, laps)
     completed = len(laps_done) == laps and not bool(run["crashed"][-1])
-    end = _end_sample(run, sum(laps_done) if completed else None)
+    end = end_sample(run, sum(laps_done) if completed else None)
     position = run["position_enu"][:end]
     altitude_error = position[:, 2] - waypoints_enu[0][2]
     return {
@@ -136,7 +136,7 @@ def far_start_metrics(run: dict, target_enu: np.ndarray, reach_radius_m: float =
     }
 
 
-def _end_sample(run: dict, completion_time_s: float | None) -> int:
+def end_sample(run: dict, completion_time_s: float | None) -> int:
     """Samples up to and including completion (all of them when the task was not completed)."""
     if completion_time_s is None:
         return len(run["time_s"])

@@ -20,9 +20,7 @@ import sys
 from pathlib import Path
 from typing import Literal
 
-import tyro
-
-from eval.tasks import SQUARE, Condition, UsageError, check_condition, make_controllers, rollout, task_metrics
+from eval.tasks import SQUARE, Condition, UsageError, check_condition, cli_main, make_controllers, rollout, task_metrics
 
 # Paper, Table I (a, b) and the wind study: average time per square in s; None = NA; True = completed,
 # no time given (the 2 m/s run was one lap only).
@@ -41,6 +39,7 @@ PAPER_AGENT = {
     ("wind_mps", 2.0): True,
     ("wind_mps", 4.0): None,
 }
+DEFAULT_WIND_FROM_DEG = 90.0  # from the east: the square's second leg (to the west) flies into it
 UNITS = {"buoyancy": "buoyancy", "trim_mass_g": "trim mass (g)", "wind_mps": "wind (m/s)"}
 
 
@@ -147,9 +146,6 @@ def write_csv(rows: list[dict], path: Path) -> None:
             writer.writerow({k: ("NA" if k == "time_per_square_s" and row[k] is None else row.get(k, "")) for k in fields})
 
 
-DEFAULT_WIND_FROM_DEG = 90.0  # from the east: the square's second leg (to the west) flies into it
-
-
 @dataclasses.dataclass
 class Args:
     """Fly the paper's robustness grid (square task, one condition changed at a time) for each controller."""
@@ -220,13 +216,7 @@ def run(args: Args) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = tyro.cli(Args, args=argv)
-    try:
-        run(args)
-    except UsageError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    return 0
+    return cli_main(Args, run, argv)
 
 
 if __name__ == "__main__":

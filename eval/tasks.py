@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
-import zipfile
 from pathlib import Path
 from typing import Literal
 
@@ -184,9 +183,7 @@ class UsageError(ValueError):
 
 def make_controllers(specs: tuple[str, ...], noise: bool, pid_preset: str = "full", backend: str = "jax") -> list:
     """`pid` or PATH.npz each; the config carries the noise setting. UsageError for bad input."""
-    from blimpjax.config import make_config
     from blimpjax.controllers import load_controller
-    from blimpjax.policy import NumpyPolicy
 
     if not specs:
         raise UsageError("give at least one --controller (pid or a path to a policy .npz)")
@@ -194,15 +191,9 @@ def make_controllers(specs: tuple[str, ...], noise: bool, pid_preset: str = "ful
     for spec in specs:
         if spec != "pid" and not Path(spec).is_file():
             raise UsageError(f"--controller {spec}: not 'pid' and no such file")
-        try:
-            preset = pid_preset if spec == "pid" else NumpyPolicy.load(spec).metadata.get("preset", "paper")
-        except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as error:
-            raise UsageError(f"--controller {spec}: not a policy file written by train.qrdqn ({error})") from error
-        config = make_config(preset)
         # The preset's randomisation ranges do not apply: a task sets its conditions explicitly.
-        config = config.replace(obs_noise_std=config.obs_noise_std * noise, action_noise_std=config.action_noise_std * noise)
         try:
-            controllers.append(load_controller(spec, config, backend=backend))
+            controllers.append(load_controller(spec, backend=backend, noise=noise, pid_preset=pid_preset))
         except ValueError as error:
             raise UsageError(f"--controller {spec}: {error}") from error
     names = [c.name for c in controllers]
@@ -303,14 +294,19 @@ def print_metrics(results: list[dict]) -> None:
         print(f"{key:{width}}  " + "  ".join(f"{c:>14}" for c in cells))
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = tyro.cli(Args, args=argv)
+def cli_main(args_type: type, run_fn, argv: list[str] | None) -> int:
+    """Parse the flags, run, and turn a UsageError into one `error:` line and exit status 2."""
+    args = tyro.cli(args_type, args=argv)
     try:
-        run(args)
+        run_fn(args)
     except UsageError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return cli_main(Args, run, argv)
 
 
 if __name__ == "__main__":

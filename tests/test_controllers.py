@@ -29,18 +29,8 @@ from train.networks import QuantileNetwork
 SHORT_S = 60.0  # simulated seconds of the short flights: 120 policy steps, 600 physics ticks
 
 
-@pytest.fixture(scope="module", autouse=True)
-def compilation_cache(tmp_path_factory):
-    """Every `rollout` call traces a new program; the persistent cache (a fresh directory) lets the
-    repeated same-seed flight reuse the first one's compilation."""
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    previous = jax.config.jax_compilation_cache_dir
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax-cache")))
-    cc.reset_cache()
-    yield
-    jax.config.update("jax_compilation_cache_dir", previous)
-    cc.reset_cache()
+# A program this module compiles twice is compiled once (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("compilation_cache")
 
 
 def _same(a: dict, b: dict) -> bool:

@@ -35,17 +35,8 @@ from train import export, qrdqn
 from train.losses import quantile_huber_loss, quantile_midpoints
 from train.qrdqn import Args, UsageError, check_args, env_configs, make_train, sweep_grid
 
-
-@pytest.fixture(scope="module", autouse=True)
-def compilation_cache(tmp_path_factory):
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    previous = jax.config.jax_compilation_cache_dir
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax-cache")))
-    cc.reset_cache()
-    yield
-    jax.config.update("jax_compilation_cache_dir", previous)
-    cc.reset_cache()
+# A program this module compiles twice is compiled once (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("compilation_cache")
 
 
 def _tree_equal(a, b) -> bool:
