@@ -11,8 +11,11 @@ import numpy as np
 
 
 def is_concrete(value: Any) -> bool:
-    """True for a number or array whose value is known now (not a tracer or a placeholder)."""
-    return not isinstance(value, jax.core.Tracer) and isinstance(value, (bool, int, float, np.ndarray, np.generic, jax.Array))
+    """True for a number or array whose value is known here and now (not a tracer or a placeholder,
+    nor an array of a multi-host run that spans other processes' devices)."""
+    if isinstance(value, jax.Array) and not isinstance(value, jax.core.Tracer):
+        return value.is_fully_addressable
+    return not isinstance(value, jax.core.Tracer) and isinstance(value, (bool, int, float, np.ndarray, np.generic))
 
 
 def check_range(owner: str, name: str, value: Any, low: float, high: float) -> None:

@@ -67,7 +67,7 @@ def training_throughput(sizes: tuple[int, ...], iterations: int) -> list[dict]:
     env.pop("XLA_FLAGS", None)
     rows = []
     for n in sizes:
-        command = [sys.executable, "-m", "eval._bench_train", str(iterations), str(n)]
+        command = [sys.executable, "-m", "eval._bench_train", str(iterations), "0", str(n)]
         done = subprocess.run(command, env=env, capture_output=True, text=True)
         if done.returncode != 0:
             raise SystemExit(f"error: training benchmark at num_envs {n} failed:\n{done.stderr[-2000:]}")

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import pytest
 
 from blimpjax.config import make_config
-from train.qrdqn import Args, evaluate, make_train
+from train.qrdqn import Args, compile_train, evaluate
 
 EASY = dict(
     target_xy_range_m=jnp.array([-60.0, 60.0]),
@@ -60,22 +60,21 @@ def greedy_eval(params, network, config, key, episodes=500) -> tuple[float, floa
 @pytest.fixture(scope="module")
 def trained():
     config = easy_config()
-    init, update, network = make_train(ARGS)
-    runner0 = jax.jit(init)(config, jax.random.PRNGKey(0))
-    untrained = jax.tree.map(jnp.copy, runner0.params)
-    step = jax.jit(update, donate_argnums=1)
-    runner = runner0
+    init, update, network = compile_train(ARGS, jax.devices()[:1])
+    stacked = jax.tree.map(lambda x: x[None], config)  # one agent
+    runner = init(stacked, jax.random.PRNGKey(0)[None])
+    untrained = jax.tree.map(lambda x: jnp.copy(x[0]), runner.params)
     for _ in range(ARGS.total_steps // (ARGS.num_envs * ARGS.log_every)):
-        runner, _ = step(config, runner)
-    return runner, untrained, network, config
+        runner, _ = update(stacked, runner)
+    return jax.tree.map(lambda x: x[0], runner.params), untrained, network, config
 
 
 def test_learned_policy_beats_idle_and_the_untrained_network(trained):
-    runner, untrained, network, config = trained
+    params, untrained, network, config = trained
     key = jax.random.PRNGKey(123)
-    success, ret = greedy_eval(runner.params, network, config, key)
+    success, ret = greedy_eval(params, network, config, key)
     # IDLE everywhere: a network whose last layer favours action 0 for every input.
-    idle = jax.tree.map(jnp.zeros_like, runner.params)
+    idle = jax.tree.map(jnp.zeros_like, params)
     bias = idle["params"]["dense_2"]["bias"].reshape(-1, ARGS.num_quantiles)
     idle["params"]["dense_2"]["bias"] = bias.at[0].set(1.0).reshape(-1)
     idle_success, idle_ret = greedy_eval(idle, network, config, key)

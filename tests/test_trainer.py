@@ -33,7 +33,7 @@ import blimpjax.env  # noqa: F401  (imported here so that import-time messages a
 from blimpjax.policy import NumpyPolicy
 from train import export, qrdqn
 from train.losses import quantile_huber_loss, quantile_midpoints
-from train.qrdqn import Args, UsageError, check_args, env_configs, make_train, sweep_grid
+from train.qrdqn import Args, UsageError, check_args, compile_train, env_configs, sweep_grid
 
 # A program this module compiles twice is compiled once (tests/conftest.py).
 pytestmark = pytest.mark.usefixtures("compilation_cache")
@@ -165,11 +165,11 @@ def _stack(configs):
 
 @pytest.fixture(scope="module")
 def program():
-    """make_train of a 2-point w_track sweep with 2 seeds, compiled once for 4 members."""
+    """The training program of a 2-point w_track sweep with 2 seeds, compiled once for 4 members."""
     args = Args(**TINY, w_track=(0.5, 0.95), num_seeds=2)
     check_args(args)
-    init, update, network = make_train(args)
-    return SimpleNamespace(args=args, init=jax.jit(jax.vmap(init)), update=jax.jit(jax.vmap(update)), network=network)
+    init, update, network = compile_train(args, jax.devices()[:1], donate=False)
+    return SimpleNamespace(args=args, init=init, update=update, network=network)
 
 
 # Member order as in run(): configs outer, seeds inner; a member's key is PRNGKey(seed + s).
@@ -195,8 +195,8 @@ def test_update_runs_log_every_iterations_and_learns(seeds_result):
     r0, r1, summary = seeds_result.runner0, seeds_result.runner1, seeds_result.summary
     np.testing.assert_array_equal(np.asarray(r0.env_steps), [0, 0, 0, 0])
     np.testing.assert_array_equal(np.asarray(r1.env_steps), [32, 32, 32, 32])  # 16 envs x 2 iterations
-    np.testing.assert_array_equal(np.asarray(r1.buffer.size), [32, 32, 32, 32])
-    np.testing.assert_array_equal(np.asarray(r1.buffer.position), [32, 32, 32, 32])
+    np.testing.assert_array_equal(np.asarray(r1.buffer.size), [2, 2, 2, 2])  # slots of 16 transitions
+    np.testing.assert_array_equal(np.asarray(r1.buffer.position), [2, 2, 2, 2])
     for k in ("loss", "epsilon", "episodes", "reward_mean"):
         assert summary[k].shape == (4,), k
     assert np.all(np.isfinite(np.asarray(summary["loss"]))) and np.all(np.asarray(summary["loss"]) > 0.0)

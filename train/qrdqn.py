@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -49,6 +50,18 @@ class Args:
     """Chunks between orbax checkpoints of the whole training state."""
     eval_episodes: int = 1000
     """Fresh random-target episodes (noise on, greedy) to evaluate the final policy."""
+
+    # --- devices and hosts (not saved with the run: a resumed run may use other devices) ---
+    devices: int = 0
+    """Devices per process to shard envs, replay buffer and batch over (0: all; on CPU, one per core)."""
+    coordinator_address: str | None = None
+    """Multi-host: HOST:PORT of process 0 (default: $JAX_COORDINATOR_ADDRESS); starts jax.distributed."""
+    num_processes: int | None = None
+    """Multi-host: number of processes (default: $JAX_NUM_PROCESSES, or detected on SLURM / Open MPI)."""
+    process_id: int | None = None
+    """Multi-host: this process's index (default: $JAX_PROCESS_ID, or detected on SLURM / Open MPI)."""
+    distributed: bool = False
+    """Start jax.distributed even without the flags above (cluster auto-detection: SLURM, Open MPI, TPU)."""
 
     # --- environment ---
     preset: Literal["paper", "full"] = "paper"
@@ -160,6 +173,8 @@ def check_args(args: Args) -> None:
     for name in ("learning_rate", "adam_eps", "kappa", "max_grad_norm"):
         if not getattr(args, name) > 0.0:
             raise UsageError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    if args.devices < 0:
+        raise UsageError(f"--devices must be >= 0 (0: all), got {args.devices}")
     if args.eval_episodes < 0 or args.learning_starts < 0:
         raise UsageError("--eval-episodes and --learning-starts must be >= 0")
     for name in SWEEP_FIELDS:
@@ -237,7 +252,21 @@ def env_configs(args: Args):
 # ----------------------------------------------------------------------------------------------
 
 
-def make_train(args: Args):
+# The mesh axis the envs, the replay buffer and the batch are sharded over.
+AXIS = "envs"
+
+
+def make_train(args: Args, num_devices: int = 1):
+    """`init(env_config, key)` builds the whole (global) training state of one agent;
+    `update(env_config, runner)` runs `log_every` iterations on one device's shard of it.
+
+    `update` is written for `shard_map` over the mesh axis `AXIS` of `num_devices` devices (one
+    device is a mesh of one): each device steps its `num_envs / num_devices` envs, writes their
+    transitions into its own part of the replay buffer, and learns on its share of every batch;
+    gradients are averaged across devices, so the parameters stay identical on all of them.
+    Random draws that span envs are drawn for all envs from the shared key and sliced, so a run
+    does not depend on the number of devices except through the order of float reductions.
+    """
     import flax.struct as struct
     import jax
     import jax.numpy as jnp
@@ -253,6 +282,8 @@ def make_train(args: Args):
     network = QuantileNetwork(num_actions, args.num_quantiles, args.hidden)
     optimiser = optax.chain(optax.clip_by_global_norm(args.max_grad_norm), optax.adam(args.learning_rate, eps=args.adam_eps))
     n = args.num_envs
+    n_local = n // num_devices
+    slots = args.buffer_size // n
     decay_steps = max(1.0, args.epsilon_fraction * args.total_steps)
 
     @struct.dataclass
@@ -281,12 +312,12 @@ def make_train(args: Args):
         # Stagger the episode clocks so that episodes do not all end (and reset) in lockstep.
         steps = jax.random.randint(k_stagger, (n,), 0, env_config.episode_steps)
         env_state = env_state.replace(info={**env_state.info, "steps": steps})
-        window = jax.tree.map(lambda x: jnp.zeros((args.n_step,) + x.shape, x.dtype), replay.init(n, OBS_SIZE).data)
+        window = jax.tree.map(lambda x: jnp.zeros((args.n_step,) + x.shape[1:], x.dtype), replay.init(1, n, OBS_SIZE).data)
         return RunnerState(
             params=params,
             target_params=params,
             opt_state=optimiser.init(params),
-            buffer=replay.init(args.buffer_size, OBS_SIZE),
+            buffer=replay.init(slots, n, OBS_SIZE),
             env_state=env_state,
             window=window,
             window_done=jnp.zeros((args.n_step, n)),
@@ -307,10 +338,12 @@ def make_train(args: Args):
     def iteration(env_config, runner: RunnerState, _):
         env = BlimpEnv(env_config)
         key, k_explore, k_random, k_sample = jax.random.split(runner.key, 4)
+        offset = jax.lax.axis_index(AXIS) * n_local  # this device's first env
+        mine = lambda x: jax.lax.dynamic_slice_in_dim(x, offset, n_local)  # noqa: E731
         state = runner.env_state
         q = network.apply(runner.params, state.obs)
-        explore = jax.random.uniform(k_explore, (n,)) < epsilon(runner.env_steps)
-        action = jnp.where(explore, jax.random.randint(k_random, (n,), 0, num_actions), greedy_action(q))
+        explore = mine(jax.random.uniform(k_explore, (n,))) < epsilon(runner.env_steps)
+        action = jnp.where(explore, mine(jax.random.randint(k_random, (n,), 0, num_actions)), greedy_action(q))
         next_state = jax.vmap(env.step)(state, action)
         crashed = next_state.done * (1.0 - next_state.info["truncation"])
         one_step = replay.Transition(
@@ -328,20 +361,23 @@ def make_train(args: Args):
         buffer = replay.add(runner.buffer, replay.n_step(window, window_done, args.gamma), env_steps >= n * args.n_step)
         learning = env_steps >= args.learning_starts
 
-        def gradient_step(carry, k):
+        # Every gradient step's batch at once (the buffer does not change while they run): every
+        # device draws the same rows and fills those of its own envs; the sum, scattered, gives
+        # each device its share of each batch, in one collective per iteration.
+        draw = lambda k: replay.sample(buffer, k, args.batch_size, num_envs=n, env_offset=offset)  # noqa: E731
+        batches = jax.vmap(draw)(jax.random.split(k_sample, gradient_steps(args)))
+        batches = jax.tree.map(lambda x: jax.lax.psum_scatter(x, AXIS, scatter_dimension=1, tiled=True), batches)
+
+        def gradient_step(carry, batch):
             params, opt_state, _ = carry
-            batch = replay.sample(buffer, k, args.batch_size)
             loss, grads = jax.value_and_grad(loss_fn)(params, runner.target_params, batch)
+            loss, grads = jax.lax.pmean((loss, grads), AXIS)  # the mean over devices' shares: the batch's
             updates, new_opt_state = optimiser.update(grads, opt_state, params)
             new_params = optax.apply_updates(params, updates)
             keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(learning, a, b), new, old)  # noqa: E731
             return (keep(new_params, params), keep(new_opt_state, opt_state), loss), None
 
-        (params, opt_state, loss), _ = jax.lax.scan(
-            gradient_step,
-            (runner.params, runner.opt_state, runner.loss),
-            jax.random.split(k_sample, gradient_steps(args)),
-        )
+        (params, opt_state, loss), _ = jax.lax.scan(gradient_step, (runner.params, runner.opt_state, runner.loss), batches)
         # Scheduled in env steps (crossing a multiple), never `step % interval == 0`.
         update_target = (env_steps // args.target_update_interval) > (runner.env_steps // args.target_update_interval)
         target_params = jax.tree.map(
@@ -350,14 +386,13 @@ def make_train(args: Args):
             params,
         )
         done = next_state.done
-        stats = {
+        sums = {
             "episodes": jnp.sum(done),
             "return_sum": jnp.sum(done * next_state.metrics["episode_return"]),
             "reached_sum": jnp.sum(done * next_state.metrics["episode_reached"]),
             "crashes": jnp.sum(next_state.metrics["crashed"]),
-            "reward_mean": jnp.mean(next_state.reward),
-            "loss": loss,
         }
+        stats = jax.lax.psum(sums, AXIS) | {"reward_mean": jax.lax.pmean(jnp.mean(next_state.reward), AXIS), "loss": loss}
         runner = runner.replace(
             params=params,
             target_params=target_params,
@@ -382,6 +417,88 @@ def make_train(args: Args):
         return runner, summary
 
     return init, update, network
+
+
+def compile_train(args: Args, devices, donate: bool = True):
+    """`make_train` for a stack of agents, jitted, with the training state sharded over `devices`.
+
+    Returns `(init, update, network)`: `init(configs, keys)` builds one agent per member of the
+    stacked `configs` and `keys`; `update(configs, runner)` is one chunk of training for every
+    member. Envs, replay buffer and batch are sharded over a mesh of `devices` (parameters,
+    optimiser and keys replicated); `update` donates the runner unless `donate` is false.
+    """
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    init, update, network = make_train(args, len(devices))
+    mesh = Mesh(np.array(devices), (AXIS,))
+    # The state's tree structure (the same for every config of the preset) says where each leaf goes.
+    abstract = jax.eval_shape(init, env_configs(args)[0], jax.ShapeDtypeStruct((2,), jnp.uint32))
+
+    def on_env_axis(tree, axis: int):  # the member axis, then the env axis at `axis` of one agent's leaf
+        return jax.tree.map(lambda _: P(*([None] * (axis + 1)), AXIS), tree)
+
+    def replicated(tree):
+        return jax.tree.map(lambda _: P(), tree)
+
+    specs = abstract.replace(
+        params=replicated(abstract.params),
+        target_params=replicated(abstract.target_params),
+        opt_state=replicated(abstract.opt_state),
+        buffer=abstract.buffer.replace(data=on_env_axis(abstract.buffer.data, 1), position=P(), size=P()),
+        env_state=on_env_axis(abstract.env_state, 0),
+        key=P(),
+        window=on_env_axis(abstract.window, 1),
+        window_done=P(None, None, AXIS),
+        env_steps=P(),
+        loss=P(),
+    )
+    shardings = jax.tree.map(lambda spec: NamedSharding(mesh, spec), specs)
+    whole = NamedSharding(mesh, P())
+    v_init = jax.jit(jax.vmap(init), in_shardings=whole, out_shardings=shardings)
+    sharded = jax.shard_map(jax.vmap(update), mesh=mesh, in_specs=(P(), specs), out_specs=(specs, P()), check_vma=False)
+    donated = 1 if donate else ()
+    v_update = jax.jit(sharded, in_shardings=(whole, shardings), out_shardings=(shardings, whole), donate_argnums=donated)
+
+    def host(tree):  # inputs that every process holds alike, placed by jit on every device
+        return jax.tree.map(np.asarray, tree)
+
+    def start(configs, keys):
+        return v_init(host(configs), host(keys))
+
+    def train_chunk(configs, runner):
+        return v_update(host(configs), runner)
+
+    return start, train_chunk, network
+
+
+def to_host(tree):
+    """Replicated (or single-device) arrays as numpy, on any process of a multi-host run."""
+    import jax
+    import numpy as np
+
+    return jax.tree.map(lambda x: np.asarray(x.addressable_data(0)) if isinstance(x, jax.Array) else np.asarray(x), tree)
+
+
+def select_devices(args: Args) -> list:
+    """The devices to train on: `--devices` of each process's own (all of them for 0)."""
+    import jax
+
+    devices = []
+    for process in range(jax.process_count()):
+        local = jax.local_devices(process_index=process)
+        if args.devices > len(local):
+            hint = "on CPU, `python -m train.qrdqn` makes one per core, or --devices of them when jax starts there"
+            have = f"{len(local)} {local[0].platform} device(s)"
+            raise UsageError(f"--devices {args.devices}: process {process} has only {have} ({hint})")
+        devices += local[: args.devices or None]
+    for name, value in (("num-envs", args.num_envs), ("batch-size", args.batch_size)):
+        if value % len(devices):
+            raise UsageError(f"--{name} {value} must divide by the number of devices, {len(devices)}")
+    return devices
 
 
 def evaluate(args: Args, network, params, env_config, key, episodes: int):
@@ -432,7 +549,9 @@ def evaluate_policy(act, env_config, key, episodes: int):
 # ----------------------------------------------------------------------------------------------
 
 
-def run(args: Args) -> Path:
+def run(args: Args, devices: list | None = None) -> Path:
+    """Train, checkpoint, evaluate and export; every process of a multi-host run calls it, and
+    process 0 alone writes the logs, results and policies (orbax saves from all of them)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -445,8 +564,11 @@ def run(args: Args) -> Path:
         args.resume if args.resume is not None else Path("checkpoints/runs") / (args.name or time.strftime("qrdqn-%Y%m%d-%H%M%S"))
     )
     run_dir = run_dir.resolve()
+    lead = jax.process_index() == 0
+    say = print if lead else (lambda *a, **k: None)
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2, default=str))
+    if lead:
+        (run_dir / "config.json").write_text(json.dumps(saved_args(args), indent=2, default=str))
 
     grid = sweep_grid(args)
     configs = env_configs(args)
@@ -455,9 +577,8 @@ def run(args: Args) -> Path:
     keys = jnp.stack([jax.random.PRNGKey(args.seed + s) for _, _, s in members])
     # Configurations of a grid share a seed's key: the comparison between them is paired.
 
-    init, update, network = make_train(args)
-    v_init = jax.jit(jax.vmap(init))
-    v_update = jax.jit(jax.vmap(update), donate_argnums=1)
+    devices = select_devices(args) if devices is None else devices
+    v_init, v_update, network = compile_train(args, devices)
     runner = v_init(stacked_config, keys)
 
     manager = ocp.CheckpointManager(run_dir / "orbax", options=ocp.CheckpointManagerOptions(max_to_keep=2))
@@ -467,22 +588,26 @@ def run(args: Args) -> Path:
     if args.resume is not None and manager.latest_step() is not None:
         start_chunk = manager.latest_step()
         runner = manager.restore(start_chunk, args=ocp.args.StandardRestore(runner))
-        print(f"resumed {run_dir} at chunk {start_chunk} / {num_chunks}")
+        say(f"resumed {run_dir} at chunk {start_chunk} / {num_chunks}")
     log_path = run_dir / "metrics.csv"
-    if start_chunk > 0 and log_path.exists():  # drop rows logged after the checkpoint we resume from
+    if not lead:
+        log_path = Path(os.devnull)
+    elif start_chunk > 0 and log_path.exists():  # drop rows logged after the checkpoint we resume from
         header, *rows = log_path.read_text().splitlines(keepends=True)
         log_path.write_text(header + "".join(r for r in rows if int(r.split(",")[3]) <= start_chunk))
-    if start_chunk == 0 or not log_path.exists():
+    if lead and (start_chunk == 0 or not log_path.exists()):
         log_path.write_text(
             "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,return_mean,crashes,loss,epsilon\n"
         )
 
-    print(f"training {len(members)} agent(s) x {args.num_envs} envs for {args.total_steps:,} env steps each -> {run_dir}")
+    where = f"{len(devices)} {devices[0].platform} device(s)"
+    where += f" on {jax.process_count()} processes" if jax.process_count() > 1 else ""
+    say(f"training {len(members)} agent(s) x {args.num_envs} envs on {where}, {args.total_steps:,} env steps each -> {run_dir}")
     t0 = time.perf_counter()
     for chunk in range(start_chunk, num_chunks):
         tc = time.perf_counter()
         runner, summary = v_update(stacked_config, runner)
-        summary = jax.tree.map(np.asarray, summary)
+        summary = to_host(summary)
         wall = time.perf_counter() - t0
         rate = chunk_steps * len(members) / (time.perf_counter() - tc)
         env_steps = (chunk + 1) * chunk_steps
@@ -494,7 +619,7 @@ def run(args: Args) -> Path:
                     f"{i},{g},{args.seed + s},{chunk + 1},{env_steps},{wall:.1f},{rate:.0f},{int(summary['episodes'][i])},"
                     f"{success[i]:.4f},{ret[i]:.3f},{int(summary['crashes'][i])},{summary['loss'][i]:.5f},{summary['epsilon'][i]:.3f}\n"
                 )
-        print(
+        say(
             f"[{env_steps / args.total_steps:6.1%}] {env_steps:>12,} steps  {rate:>9,.0f} steps/s  "
             f"success {success.mean():.2f}  return {ret.mean():8.2f}  eps {summary['epsilon'].mean():.2f}  "
             f"loss {summary['loss'].mean():.4f}  {wall:6.0f} s",
@@ -503,13 +628,15 @@ def run(args: Args) -> Path:
         if (chunk + 1) % args.checkpoint_every == 0 or chunk + 1 == num_chunks:
             manager.save(chunk + 1, args=ocp.args.StandardSave(runner))
     manager.wait_until_finished()
+    if not lead:
+        return run_dir
 
     results = []
     eval_key = jax.random.PRNGKey(10_000 + args.seed)
     # One compilation for every member: their configs differ only in array leaves.
     evaluate_member = jax.jit(lambda p, c, k: evaluate(args, network, p, c, k, args.eval_episodes))
     for i, (g, config, s) in enumerate(members):
-        params = jax.tree.map(lambda x, i=i: x[i], runner.params)
+        params = jax.tree.map(lambda x, i=i: x[i], to_host(runner.params))
         row = {"member": i, "config": grid[g], "seed": args.seed + s}
         if args.eval_episodes:
             metrics = evaluate_member(params, config, eval_key)
@@ -553,6 +680,46 @@ def print_table(results: list[dict]) -> None:
             print(f"member {r['member']} success by target altitude (spawn 100 m): {bands}")
 
 
+# Flags about where a run executes, not what it computes: taken from the command line on --resume.
+PLACEMENT_FIELDS = ("devices", "coordinator_address", "num_processes", "process_id", "distributed")
+
+
+def saved_args(args: Args) -> dict:
+    """The run's configuration as config.json stores it (without the placement flags)."""
+    return {k: v for k, v in dataclasses.asdict(args).items() if k not in PLACEMENT_FIELDS}
+
+
+def start_jax(args: Args) -> None:
+    """Before jax starts: one host device per core on CPU (or --devices), and jax.distributed if asked."""
+    if "jax" not in sys.modules:  # XLA reads its flags once, when jax starts
+        count = args.devices or os.cpu_count() or 1
+        if count > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+            os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={count}".strip()
+    import jax
+
+    coordinator = args.coordinator_address or os.environ.get("JAX_COORDINATOR_ADDRESS")
+    if coordinator is None and not args.distributed:
+        return
+    num_processes = args.num_processes if args.num_processes is not None else _int_env("JAX_NUM_PROCESSES")
+    process_id = args.process_id if args.process_id is not None else _int_env("JAX_PROCESS_ID")
+    try:
+        jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id)
+    except (ValueError, RuntimeError) as error:
+        raise UsageError(f"jax.distributed.initialize failed: {str(error).splitlines()[0]}") from error
+    if jax.process_count() > 1 and args.name is None and args.resume is None:
+        raise UsageError("--name is required with several processes (they must write one run directory)")
+
+
+def _int_env(name: str) -> int | None:
+    value = os.environ.get(name)
+    if value is None:
+        return None
+    try:
+        return int(value)
+    except ValueError as error:
+        raise UsageError(f"${name} must be an integer, got {value!r}") from error
+
+
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(Args, args=argv)
     if args.resume is not None:
@@ -560,13 +727,16 @@ def main(argv: list[str] | None = None) -> int:
         if not saved.exists():
             print(f"error: --resume {args.resume}: no config.json there", file=sys.stderr)
             return 2
-        args = _load_args(saved, resume=args.resume)
+        placement = {name: getattr(args, name) for name in PLACEMENT_FIELDS}
+        args = dataclasses.replace(_load_args(saved, resume=args.resume), **placement)
     try:
+        start_jax(args)  # before anything touches a device
         check_args(args)
+        devices = select_devices(args)
     except UsageError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    run(args)
+    run(args, devices)
     return 0
 
 

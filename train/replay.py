@@ -18,41 +18,62 @@ class Transition:
 
 @struct.dataclass
 class Buffer:
-    data: Transition  # leaves with a leading axis of `capacity`
-    position: jax.Array  # next row to write
-    size: jax.Array  # rows filled
+    """Transitions stored as (slot, env): each iteration writes one slot for every env.
+
+    The env axis is the one a multi-device trainer shards, so every device holds the rows of
+    its own envs and writing never crosses devices.
+    """
+
+    data: Transition  # leaves with leading axes (slots, num_envs)
+    position: jax.Array  # next slot to write
+    size: jax.Array  # slots filled
 
 
-def init(capacity: int, obs_size: int) -> Buffer:
+def init(slots: int, num_envs: int, obs_size: int) -> Buffer:
+    """An empty buffer of `slots * num_envs` transitions."""
     zeros = jnp.zeros
     data = Transition(
-        obs=zeros((capacity, obs_size)),
-        action=zeros((capacity,), jnp.int32),
-        reward=zeros((capacity,)),
-        next_obs=zeros((capacity, obs_size)),
-        discount=zeros((capacity,)),
+        obs=zeros((slots, num_envs, obs_size)),
+        action=zeros((slots, num_envs), jnp.int32),
+        reward=zeros((slots, num_envs)),
+        next_obs=zeros((slots, num_envs, obs_size)),
+        discount=zeros((slots, num_envs)),
     )
     return Buffer(data=data, position=jnp.int32(0), size=jnp.int32(0))
 
 
 def add(buffer: Buffer, batch: Transition, valid: jax.Array | bool = True) -> Buffer:
-    """Write a batch of transitions (leading axis n <= capacity) at the ring position.
+    """Write one transition per env (leading axis num_envs) into the slot at the ring position.
 
-    With `valid` false the rows are written but neither counted nor advanced past, so the next
-    add overwrites them and `sample` never sees them (used while an n-step window fills).
+    With `valid` false the slot is written but neither counted nor advanced past, so the next
+    add overwrites it and `sample` never sees it (used while an n-step window fills).
     """
-    capacity = buffer.data.reward.shape[0]
-    n = batch.reward.shape[0]
-    rows = (buffer.position + jnp.arange(n)) % capacity
-    data = jax.tree.map(lambda store, x: store.at[rows].set(x), buffer.data, batch)
-    step = jnp.where(valid, n, 0)
-    return Buffer(data=data, position=(buffer.position + step) % capacity, size=jnp.minimum(buffer.size + step, capacity))
+    slots = buffer.data.reward.shape[0]
+    data = jax.tree.map(lambda store, x: jax.lax.dynamic_update_index_in_dim(store, x, buffer.position, 0), buffer.data, batch)
+    step = jnp.where(valid, 1, 0)
+    return Buffer(data=data, position=(buffer.position + step) % slots, size=jnp.minimum(buffer.size + step, slots))
 
 
-def sample(buffer: Buffer, key: jax.Array, batch_size: int) -> Transition:
-    """Uniform sample of filled rows (with replacement)."""
-    rows = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))
-    return jax.tree.map(lambda store: store[rows], buffer.data)
+def sample(buffer: Buffer, key: jax.Array, batch_size: int, num_envs: int | None = None, env_offset=0) -> Transition:
+    """Uniform sample of filled rows (with replacement).
+
+    Rows are drawn over all `num_envs` envs (default: the buffer's). When the env axis is
+    sharded, each device holds envs `env_offset ..` of them, draws the same rows from the same
+    key and fills only those of its own envs (the others are zeros): the sum over devices of
+    their samples is the sample one device holding every env would draw.
+    """
+    local_envs = buffer.data.reward.shape[1]
+    num_envs = local_envs if num_envs is None else num_envs
+    rows = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size * num_envs, 1))
+    slot, env = rows // num_envs, rows % num_envs - env_offset
+    mine = (env >= 0) & (env < local_envs)
+    env = jnp.clip(env, 0, local_envs - 1)
+
+    def gather(store):
+        picked = store[slot, env]
+        return jnp.where(mine.reshape(mine.shape + (1,) * (picked.ndim - 1)), picked, jnp.zeros_like(picked))
+
+    return jax.tree.map(gather, buffer.data)
 
 
 def n_step(window: Transition, done: jax.Array, gamma: float) -> Transition:
