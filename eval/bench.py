@@ -1,18 +1,25 @@
-"""Simulator benchmark: simulated ticks per second for batches of blimps.
+"""Benchmarks, side by side with the single-env tools the paper used.
 
     python -m eval.bench [--sizes 1 256 4096 16384] [--ticks 200] [--devices N] [--json OUT]
-    python -m eval.bench --train-sizes 256 1024 4096 16384     # also training throughput
+    python -m eval.bench --train-sizes 4096 --train-devices 1 0 --peers-budget 600
 
-On CPU, XLA runs one fused loop per core and device, so the batch is sharded over one host
-device per core (`--devices`, default: all cores). Each size reports the physics alone
-(`blimpjax.step`, vmapped, `lax.scan` over ticks) and the RL environment (`BlimpEnv.step`:
-5 ticks, observation, reward, noise, auto-reset), both in simulated 0.1 s ticks per second.
-Training throughput is `train.qrdqn` with its defaults (env steps per second, gradient steps
-included, at the replay ratio printed), run in a subprocess that sees JAX as the main job does.
+1. Simulator: ticks per second of the physics alone (`blimpjax.step`, vmapped, `lax.scan` over
+   ticks) and of the RL environment (`BlimpEnv.step`: 5 ticks, observation, reward, noise,
+   auto-reset), in simulated 0.1 s ticks per second. On CPU, XLA runs one fused loop per core
+   and device, so the batch is sharded over one host device per core (`--devices`).
+2. The gymnasium env (`blimpjax.gym.BlimpGymEnv`) stepped one at a time from Python, as a
+   single-env trainer drives it, against the vectorised `BlimpEnv`.
+3. Training: `train.qrdqn` env steps per second with its defaults (learning included) per
+   num_envs and device count, each in a subprocess that sees JAX as the main job does.
+4. Side by side (needs the `peers` extra): sb3-contrib's QR-DQN with the paper's
+   hyperparameters on the gymnasium env for `--peers-budget` seconds, and `train.qrdqn` for
+   `--ours-steps` env steps: env steps per second, their ratio, and the wall time each took to
+   reach the success rate SB3 ended at.
 """
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import os
@@ -42,6 +49,16 @@ class Args:
     """num_envs values for the training-throughput benchmark (give none to skip it)."""
     train_iterations: int = 20
     """Training iterations per timed chunk."""
+    train_devices: tuple[int, ...] = (0,)
+    """Device counts for the training benchmark (0: all; on CPU, one host device per core)."""
+    gym_steps: int = 2000
+    """Policy steps of the one-at-a-time gymnasium env benchmark (0 skips it)."""
+    peers_budget: float = 600.0
+    """Wall-time budget in s for sb3-contrib QR-DQN in the side-by-side comparison (0 skips it)."""
+    peers_eval_episodes: int = 1000
+    """Fresh episodes for the greedy success rate of both agents in the side-by-side comparison."""
+    ours_steps: int = 8_192_000
+    """Env steps of the `train.qrdqn` run (main-job defaults, 4096 envs) beside SB3's."""
     json: Path | None = None
     """Write the results here as JSON."""
 
@@ -53,32 +70,126 @@ def _check(args: Args) -> None:
         raise SystemExit("error: --ticks must be >= 5, --repeats >= 1 and --devices >= 0")
     if any(n < 1 for n in args.train_sizes) or args.train_iterations < 1:
         raise SystemExit("error: --train-sizes and --train-iterations must be positive integers")
+    if any(d < 0 for d in args.train_devices) or not args.train_devices:
+        raise SystemExit("error: --train-devices must be integers >= 0 (0: all)")
+    if args.gym_steps < 0 or args.peers_budget < 0 or args.peers_eval_episodes < 1:
+        raise SystemExit("error: --gym-steps and --peers-budget must be >= 0, --peers-eval-episodes >= 1")
+    if args.peers_budget and args.ours_steps < 4096 * 50:
+        raise SystemExit("error: --ours-steps must be at least one chunk of the main job (4096 envs x 50 = 204800)")
 
 
-def training_throughput(sizes: tuple[int, ...], iterations: int) -> list[dict]:
-    """`train.qrdqn` env steps/s per num_envs, each size in a fresh process without the bench's XLA flags."""
+def _python(command: list[str], what: str, cwd: Path | None = None) -> str:
+    """`python COMMAND` in a fresh process that sees JAX as the main job does (no simulator XLA flags)."""
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).resolve().parents[1]), env.get("PYTHONPATH", "")])
+    done = subprocess.run([sys.executable, *command], env=env, capture_output=True, text=True, cwd=cwd)
+    if done.returncode != 0:
+        raise SystemExit(f"error: {what} failed:\n{done.stderr[-2000:]}")
+    return done.stdout
+
+
+def _python_json(command: list[str], what: str) -> dict:
+    return json.loads(_python(command, what).strip().splitlines()[-1])
+
+
+def training_throughput(sizes: tuple[int, ...], iterations: int, devices: tuple[int, ...] = (0,)) -> list[dict]:
+    """`train.qrdqn` env steps/s per (devices, num_envs), each in a fresh process."""
     if not sizes:
         return []
-    header = f"{'num_envs':>8} {'train steps/s':>14} {'grad steps/iter':>16} {'replay ratio':>13} {'first chunk s':>14}"
+    header = f"{'devices':>7} {'num_envs':>8} {'train steps/s':>14} {'grad steps/iter':>16} {'replay ratio':>13}"
+    header += f" {'first chunk s':>14}"
     print("\ntraining throughput (train.qrdqn defaults, learning included)")
     print(header)
     print("-" * len(header))
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
     rows = []
-    for n in sizes:
-        command = [sys.executable, "-m", "eval._bench_train", str(iterations), "0", str(n)]
-        done = subprocess.run(command, env=env, capture_output=True, text=True)
-        if done.returncode != 0:
-            raise SystemExit(f"error: training benchmark at num_envs {n} failed:\n{done.stderr[-2000:]}")
-        row = json.loads(done.stdout.strip().splitlines()[-1])
-        print(
-            f"{n:>8} {row['env_steps_per_s']:>14,.0f} {row['gradient_steps']:>16} {row['replay_ratio']:>13.2f} "
-            f"{row['first_chunk_s']:>14.1f}",
-            flush=True,
-        )
-        rows.append(row)
+    for d in devices:
+        for n in sizes:
+            command = ["-m", "eval._bench_train", str(iterations), str(d), str(n)]
+            row = _python_json(command, f"the training benchmark at num_envs {n}")
+            print(
+                f"{row['devices']:>7} {n:>8} {row['env_steps_per_s']:>14,.0f} {row['gradient_steps']:>16} "
+                f"{row['replay_ratio']:>13.2f} {row['first_chunk_s']:>14.1f}",
+                flush=True,
+            )
+            rows.append(row)
     return rows
+
+
+def gym_comparison(steps: int, vectorised: list[dict]) -> dict | None:
+    """The gymnasium env one step at a time vs the vectorised BlimpEnv (best size of section 1)."""
+    if not steps:
+        return None
+    from eval._bench_sb3 import gym_env_ticks_per_second
+
+    one_at_a_time = gym_env_ticks_per_second("paper", steps)
+    best = max(vectorised, key=lambda r: r.get("env_ticks_per_s", 0.0))
+    vectorised_ticks = best.get("env_ticks_per_s", float("nan"))
+    ratio = vectorised_ticks / one_at_a_time
+    print(f"\ngymnasium env, one step at a time from Python: {one_at_a_time:,.0f} ticks/s ({one_at_a_time / 5:,.0f} env steps/s)")
+    print(f"  vectorised BlimpEnv at {best['num_blimps']} blimps: {vectorised_ticks:,.0f} ticks/s, {ratio:,.0f}x")
+    out = {"gym_ticks_per_s": one_at_a_time, "vectorised_ticks_per_s": vectorised_ticks, "vectorised_blimps": best["num_blimps"]}
+    return out | {"ratio": ratio}
+
+
+def _first_time_reaching(metrics_csv: Path, success: float) -> float | None:
+    """Wall time of the first chunk whose training episodes' success rate reached `success`."""
+    with metrics_csv.open() as f:
+        for row in csv.DictReader(f):
+            if float(row["success_rate"]) >= success:
+                return float(row["wall_s"])
+    return None
+
+
+def side_by_side(budget_s: float, eval_episodes: int, ours_steps: int) -> dict | None:
+    """sb3-contrib QR-DQN (the paper's recipe, one env) vs train.qrdqn (4096 envs), same machine."""
+    if not budget_s:
+        return None
+    import importlib.util
+    import tempfile
+
+    if importlib.util.find_spec("sb3_contrib") is None:
+        print('\nside by side with SB3: skipped, sb3-contrib is not installed (pip install -e ".[peers]" "torch==2.13.0")')
+        return None
+    print(f"\nside by side: sb3-contrib QR-DQN, the paper's hyperparameters, 1 env, {budget_s:.0f} s budget ...", flush=True)
+    sb3 = _python_json(["-m", "eval._bench_sb3", str(budget_s), str(eval_episodes)], "the SB3 benchmark")
+    print(f"  and train.qrdqn, main-job defaults, 4096 envs, {ours_steps:,} env steps ...", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        flags = ["--num-envs", "4096", "--total-steps", str(ours_steps), "--eval-episodes", str(eval_episodes), "--name", "bench"]
+        _python(["-m", "train.qrdqn", *flags], "the train.qrdqn run", cwd=Path(tmp))
+        run_dir = Path(tmp) / "checkpoints" / "runs" / "bench"
+        results = json.loads((run_dir / "results.json").read_text())
+        reach_s = _first_time_reaching(run_dir / "metrics.csv", sb3["success_rate"])
+        with (run_dir / "metrics.csv").open() as f:
+            rows = list(csv.DictReader(f))
+    train_s = float(rows[-1]["wall_s"])  # training alone (compilation included), before the final evaluation
+    rates = sorted(float(r["steps_per_s"]) for r in rows[1:])  # the first chunk's includes compilation
+    ours = {
+        "env_steps": ours_steps,
+        "train_wall_s": train_s,
+        "env_steps_per_s": rates[len(rates) // 2] if rates else ours_steps / train_s,  # median over chunks
+        "success_rate": results["members"][0].get("success_rate"),
+        "seconds_to_reach_sb3_success": reach_s,
+    }
+    ratio = ours["env_steps_per_s"] / sb3["env_steps_per_s"]
+    head = f"{'':<34} {'env steps':>11} {'wall s':>8} {'env steps/s':>12} {'greedy success':>15}"
+    print(head)
+    print("-" * len(head))
+    print(
+        f"{'sb3-contrib QR-DQN (1 env)':<34} {sb3['env_steps']:>11,} {sb3['train_wall_s']:>8.0f} "
+        f"{sb3['env_steps_per_s']:>12,.0f} {sb3['success_rate']:>15.1%}"
+    )
+    print(
+        f"{'train.qrdqn (4096 envs)':<34} {ours_steps:>11,} {train_s:>8.0f} "
+        f"{ours['env_steps_per_s']:>12,.0f} {ours['success_rate']:>15.1%}"
+    )
+    print(f"  training env steps/s, ours / SB3: {ratio:,.0f}x")
+    print(
+        f"  SB3 did {sb3['env_steps'] / 1_209_600:.0%} of the paper's 1,209,600 steps in its budget and ended at "
+        f"{sb3['success_rate']:.1%}; train.qrdqn's training episodes first reached that rate after "
+        + (f"{reach_s:.0f} s" if reach_s is not None else "never")
+    )
+    return {"sb3": sb3, "ours": ours, "train_steps_per_s_ratio": ratio}
 
 
 def main(args: Args) -> dict:
@@ -120,7 +231,9 @@ def main(args: Args) -> dict:
         "jax_version": jax.__version__,
         "cost_per_tick": flops,
         "results": rows,
-        "training": training_throughput(args.train_sizes, args.train_iterations),
+        "gym": gym_comparison(args.gym_steps, rows),
+        "training": training_throughput(args.train_sizes, args.train_iterations, args.train_devices),
+        "side_by_side": side_by_side(args.peers_budget, args.peers_eval_episodes, args.ours_steps),
     }
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
