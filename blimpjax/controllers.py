@@ -10,7 +10,9 @@ Every controller has the same two pure functions, so a task runs any of them und
 `command` is the (8,) actuator command `[m0, m1, m2, s, f0, f1, f2, f3]`, already inside the
 preset's limits; the task adds the actuator noise and clips again, exactly as `BlimpEnv.step`
 does. The policy controller reproduces the env's mechanics: it observes (with noise) and picks
-an action once per policy step, and that action's increment moves the command on each tick.
+an action once per policy step, and that action's increment moves the command on each tick:
+a row of the action table for a discrete QR-DQN policy, or, for a continuous PPO policy, its
+rates in [-1, 1]^k times `continuous_basis` (the env's `continuous=True` actions).
 """
 
 from __future__ import annotations
@@ -26,9 +28,9 @@ from flax import struct
 
 from blimpjax.config import EnvConfig, make_config
 from blimpjax.dynamics import F0, F1, F2, F3, M0, M1, M2, NUM_ACTUATORS, SERVO, BlimpState
-from blimpjax.env import OBS_SIZE, action_table, command_limits, observe
+from blimpjax.env import OBS_SIZE, action_table, command_limits, continuous_basis, observe
 from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
-from blimpjax.policy import NumpyPolicy, quantile_forward
+from blimpjax.policy import NumpyPolicy, ppo_forward, quantile_forward
 
 # ---------------------------------------------------------------------------------------------
 # Cascaded PID (the paper's baseline, Price et al. 2021): three loops at the physics tick.
@@ -179,6 +181,8 @@ class PolicyState:
 class PolicyController:
     """Runs `policy.npz` with the env's incremental actions and observation noise.
 
+    A QR-DQN policy picks one of the discrete actions; a PPO policy (`policy.continuous`) gives
+    rates in [-1, 1]^k and flies the preset's `continuous=True` config, as it was trained.
     `backend="jax"` evaluates the network in `jax.numpy` (vectorised, inside the compiled task);
     `backend="numpy"` calls `NumpyPolicy.act` on the host through `jax.pure_callback`, so a
     task flies exactly the code an onboard computer runs. Both give the same actions.
@@ -198,24 +202,39 @@ class PolicyController:
         if backend not in ("jax", "numpy"):
             raise ValueError(f"backend must be 'jax' or 'numpy', got {backend!r}")
         preset = policy.metadata.get("preset", "paper")
-        self.config = config if config is not None else make_config(preset)
+        self.config = config if config is not None else make_config(preset, continuous=policy.continuous)
         if self.config.preset != preset:
             raise ValueError(f"the policy was trained on the {preset!r} preset; the task config is {self.config.preset!r}")
-        if self.config.continuous:
-            raise ValueError("PolicyController flies discrete-action QR-DQN policies; the config is continuous")
+        if self.config.continuous != policy.continuous:
+            kind = "continuous-action (PPO)" if policy.continuous else "discrete-action (QR-DQN)"
+            raise ValueError(f"the policy is {kind}; the task config has continuous={self.config.continuous}")
+        if policy.num_actions != self.config.num_actions:
+            raise ValueError(f"the policy has {policy.num_actions} actions; the {preset!r} config has {self.config.num_actions}")
         self.policy = policy
         self.backend = backend
         self.name = name or "policy"
         self._weights = {k: jnp.asarray(v) for k, v in policy.weights.items()}
 
     def act(self, obs: jax.Array) -> jax.Array:
-        """Greedy action for obs (..., 10), as int32."""
+        """The policy's action for obs (..., 10): int32 (...) greedy, or float32 (..., k) rates if continuous."""
+        if self.policy.continuous:
+            shape, dtype = obs.shape[:-1] + (self.policy.num_actions,), jnp.float32
+        else:
+            shape, dtype = obs.shape[:-1], jnp.int32
         if self.backend == "numpy":
-            out = jax.ShapeDtypeStruct(obs.shape[:-1], jnp.int32)
-            host = lambda o: np.asarray(self.policy.act(np.asarray(o)), np.int32)  # noqa: E731
+            out = jax.ShapeDtypeStruct(shape, dtype)
+            host = lambda o: np.asarray(self.policy.act(np.asarray(o)), dtype)  # noqa: E731
             return jax.pure_callback(host, out, obs, vmap_method="expand_dims")
+        if self.policy.continuous:
+            return ppo_forward(self._weights, obs, self.policy.metadata, jnp).astype(dtype)
         quantiles = quantile_forward(self._weights, obs, self.policy.metadata, jnp)
-        return jnp.argmax(quantiles.mean(-1), axis=-1).astype(jnp.int32)
+        return jnp.argmax(quantiles.mean(-1), axis=-1).astype(dtype)
+
+    def command_delta(self, action: jax.Array) -> jax.Array:
+        """(8,) command change per tick for an action, as `BlimpEnv.step` computes it."""
+        if self.policy.continuous:
+            return jnp.clip(action, -1.0, 1.0) @ continuous_basis(self.config)
+        return action_table(self.config)[action]
 
     def init(self, blimp: BlimpState) -> PolicyState:
         zeros = jnp.zeros(NUM_ACTUATORS, jnp.float32)
@@ -225,7 +244,7 @@ class PolicyController:
         cfg = self.config
         obs = observe(blimp, target_ned)
         obs = jnp.clip(obs + cfg.obs_noise_std * jax.random.normal(key, (OBS_SIZE,)), -1.0, 1.0)
-        delta = action_table(cfg)[self.act(obs)]
+        delta = self.command_delta(self.act(obs))
         if cfg.increment_per_tick:
             return carry.replace(delta=delta)
         low, high = command_limits(cfg)  # the paper's text: one increment per policy step
@@ -251,7 +270,8 @@ def with_noise(config: EnvConfig, noise: bool) -> EnvConfig:
 def load_controller(
     spec: str, backend: Literal["jax", "numpy"] = "jax", noise: bool = True, pid_preset: str = "full"
 ) -> PIDController | PolicyController:
-    """`"pid"` (on `pid_preset`) or a path to a `policy.npz` (on the preset it was trained on).
+    """`"pid"` (on `pid_preset`) or a path to a `policy.npz` (on the preset it was trained on, with
+    continuous actions for a PPO policy).
 
     Anything else, or a file that is not a readable policy, is one clear ValueError.
     """
@@ -265,6 +285,6 @@ def load_controller(
     try:
         policy = NumpyPolicy.load(path)
     except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as error:
-        raise ValueError(f"{spec} is not a policy file written by train.qrdqn ({error})") from error
-    config = with_noise(make_config(policy.metadata.get("preset", "paper")), noise)
+        raise ValueError(f"{spec} is not a policy file written by train.qrdqn or train.ppo ({error})") from error
+    config = with_noise(make_config(policy.metadata.get("preset", "paper"), continuous=policy.continuous), noise)
     return PolicyController(policy, config, backend=backend, name=policy_name(path))

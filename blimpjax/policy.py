@@ -1,11 +1,22 @@
 """Run an exported policy with numpy alone (no JAX, no Flax): for a blimp's onboard computer.
 
     from blimpjax.policy import NumpyPolicy
-    policy = NumpyPolicy.load("checkpoints/paper-qrdqn/policy.npz")
-    action = policy.act(observation)        # one observation (10,) -> int; a batch (n, 10) -> (n,)
+    policy = NumpyPolicy.load("checkpoints/main-qrdqn/policy.npz")
+    action = policy.act(observation)        # QR-DQN: one observation (10,) -> int; a batch (n, 10) -> (n,)
+    # PPO (train.ppo): (10,) -> float32 (k,) rates in [-1, 1]; a batch (n, 10) -> (n, k)
 
-`policy.npz` holds the quantile network's weights and the metadata needed to run it: the
-observation layout and scales, the action names and the preset.
+`policy.npz` holds the network's weights and the metadata needed to run it: the observation
+layout and scales, the action names, the preset and the algorithm. Two formats, one per
+algorithm, so that a reader that knows only QR-DQN refuses a PPO file instead of misreading it:
+
+- format 1, QR-DQN (`train.qrdqn`): the quantile network `dense_0`, `dense_1`, `layer_norm`,
+  `dense_2`; the greedy action is the argmax over actions of the mean quantile. Files written
+  before PPO existed (no "algorithm" key, e.g. `checkpoints/main-qrdqn/`) are this format.
+- format 2, PPO (`train.ppo`, "algorithm": "ppo"): brax's observation normaliser `obs_mean`,
+  `obs_std` (when the run normalised observations) and the policy MLP `policy/hidden_i/kernel`,
+  `policy/hidden_i/bias`. The MLP gives the mean and the (pre-softplus) scale of a Gaussian per
+  action channel, squashed by tanh (brax's `NormalTanhDistribution`); the deterministic action
+  is tanh of the mean, as brax's `make_inference_fn(deterministic=True)` gives.
 """
 
 from __future__ import annotations
@@ -15,37 +26,62 @@ from pathlib import Path
 
 import numpy as np
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 1  # QR-DQN; unchanged since the first export, so old files and old readers keep working
+PPO_FORMAT_VERSION = 2
+FORMATS = {FORMAT_VERSION: "qrdqn", PPO_FORMAT_VERSION: "ppo"}  # format version -> the algorithm it holds
 
 
 class NumpyPolicy:
-    """Greedy QR-DQN policy: argmax over actions of the mean of the predicted quantiles."""
+    """An exported policy: greedy QR-DQN (discrete actions) or deterministic PPO (continuous rates).
+
+    `algorithm` is "qrdqn" or "ppo"; `continuous` says whether `act` answers an int action index
+    or a float32 vector of `num_actions` rates in [-1, 1] (the env's `continuous=True` actions).
+    """
 
     def __init__(self, weights: dict[str, np.ndarray], metadata: dict):
         self.weights = {k: np.asarray(v, np.float32) for k, v in weights.items()}
         self.metadata = metadata
-        self.num_actions = int(metadata["num_actions"])
-        self.num_quantiles = int(metadata["num_quantiles"])
+        self.algorithm = metadata.get("algorithm", "qrdqn")
+        if self.algorithm not in FORMATS.values():
+            raise ValueError(f"unknown policy algorithm {self.algorithm!r}: this reader knows {sorted(FORMATS.values())}")
+        self.continuous = self.algorithm == "ppo"
         self.obs_size = int(metadata["obs_size"])
+        if self.continuous:
+            self.num_actions = int(metadata["action_size"])  # continuous channels
+            self.num_quantiles = 0
+        else:
+            self.num_actions = int(metadata["num_actions"])
+            self.num_quantiles = int(metadata["num_quantiles"])
 
     @classmethod
     def load(cls, path: str | Path) -> NumpyPolicy:
         with np.load(path, allow_pickle=False) as data:
             metadata = json.loads(str(data["metadata"]))
             weights = {k: data[k] for k in data.files if k != "metadata"}
-        if metadata.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"{path}: policy format {metadata.get('format_version')} is not {FORMAT_VERSION}")
+        version = metadata.get("format_version")
+        if version not in FORMATS:
+            raise ValueError(f"{path}: policy format {version} is not one this reader knows ({sorted(FORMATS)})")
+        algorithm = metadata.get("algorithm", "qrdqn")
+        if algorithm != FORMATS[version]:
+            raise ValueError(f"{path}: policy format {version} holds {FORMATS[version]!r} policies, not {algorithm!r}")
         return cls(weights, metadata)
 
     def quantiles(self, obs: np.ndarray) -> np.ndarray:
-        """obs (..., 10) -> quantiles (..., num_actions, num_quantiles), float32 like the JAX network."""
+        """QR-DQN: obs (..., 10) -> quantiles (..., num_actions, num_quantiles), float32 like the JAX network."""
+        if self.continuous:
+            raise ValueError("a PPO policy has no quantiles; use act()")
         return quantile_forward(self.weights, np.asarray(obs, np.float32), self.metadata, np)
 
     def act(self, obs: np.ndarray) -> int | np.ndarray:
-        """Greedy action for one observation (returns an int) or a batch (returns an int array)."""
+        """QR-DQN: greedy action, an int (one observation) or int array (a batch).
+
+        PPO: the deterministic action tanh(mean), float32 (k,) for one observation, (..., k) for a batch.
+        """
         obs = np.asarray(obs, np.float32)
         if obs.ndim == 0 or obs.shape[-1] != self.obs_size:
             raise ValueError(f"observation must have {self.obs_size} values in its last axis, got shape {obs.shape}")
+        if self.continuous:
+            return ppo_forward(self.weights, obs, self.metadata, np).astype(np.float32)
         action = np.argmax(self.quantiles(obs).mean(-1), axis=-1)
         return int(action) if obs.ndim == 1 else action
 
@@ -65,3 +101,33 @@ def quantile_forward(weights: dict, x, metadata: dict, xp):
     x = xp.maximum(x * w["layer_norm/scale"] + w["layer_norm/bias"], 0.0)
     x = x @ w["dense_2/kernel"] + w["dense_2/bias"]
     return x.reshape(*x.shape[:-1], int(metadata["num_actions"]), int(metadata["num_quantiles"]))
+
+
+def _activation(name: str, x, xp):
+    if name in ("swish", "silu"):  # x * sigmoid(x), with sigmoid written through tanh: no overflow for large |x|
+        return x * (0.5 + 0.5 * xp.tanh(0.5 * x))
+    if name == "relu":
+        return xp.maximum(x, 0.0)
+    if name == "tanh":
+        return xp.tanh(x)
+    raise ValueError(f"unknown activation {name!r} in the policy file")
+
+
+def ppo_forward(weights: dict, x, metadata: dict, xp):
+    """The PPO policy's deterministic action tanh(mean) on observations `x` (..., 10), for any array module.
+
+    brax's policy network: `(x - obs_mean) / obs_std` when the run normalised observations, then
+    Dense layers `policy/hidden_0 .. hidden_{L-1}` with the activation between them (not after
+    the last), whose output is `[mean (k), scale (k)]`; the mode of the tanh-squashed Gaussian is
+    tanh(mean). `xp` is `numpy` (NumpyPolicy) or `jax.numpy` (PolicyController).
+    """
+    w = weights
+    if metadata.get("normalize_observations", False):
+        x = (x - w["obs_mean"]) / w["obs_std"]
+    layers = int(metadata["policy_layers"])
+    for i in range(layers):
+        x = x @ w[f"policy/hidden_{i}/kernel"] + w[f"policy/hidden_{i}/bias"]
+        if i < layers - 1:
+            x = _activation(metadata["activation"], x, xp)
+    k = int(metadata["action_size"])
+    return xp.tanh(x[..., :k])

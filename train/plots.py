@@ -2,9 +2,10 @@
 
     python -m train.plots checkpoints/runs/NAME            # writes NAME/learning_curve.png
 
-Reads the run's `metrics.csv` (one row per member and chunk; the success rate there is over the
-training episodes that ended in the chunk, exploration included) and, where the run has
-finished, marks each member's greedy evaluation from `results.json`.
+Reads the run's `metrics.csv` (train.qrdqn: one row per member and chunk, the success rate over
+the training episodes that ended in the chunk, exploration included; train.ppo: one row per brax
+evaluation, the deterministic policy on fresh episodes) and, where the run has finished, marks
+each member's final evaluation from `results.json`.
 """
 
 from __future__ import annotations
@@ -26,6 +27,11 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
     if not rows:
         raise ValueError(f"{run_dir / 'metrics.csv'} has no rows yet")
     members = sorted({int(r["member"]) for r in rows})
+    algorithm = "qrdqn"
+    if (run_dir / "config.json").exists():
+        algorithm = json.loads((run_dir / "config.json").read_text()).get("algorithm", "qrdqn")
+    labels = {"ppo": ("PPO", "deterministic policy, fresh episodes", "final evaluation")}
+    title, curve, final_label = labels.get(algorithm, ("QR-DQN", "training episodes", "greedy evaluation"))
     results = {}
     if (run_dir / "results.json").exists():
         results = {m["member"]: m for m in json.loads((run_dir / "results.json").read_text())["members"]}
@@ -36,12 +42,12 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
         steps = [int(r["env_steps"]) / 1e6 for r in mine]
         wall = [float(r["wall_s"]) / 60 for r in mine]
         success = [100 * float(r["success_rate"]) for r in mine]
-        label = f"member {m} (seed {mine[0]['seed']})" if len(members) > 1 else "training episodes"
+        label = f"member {m} (seed {mine[0]['seed']})" if len(members) > 1 else curve
         (line,) = axes[0].plot(steps, success, lw=1.2, label=label)
         axes[1].plot(wall, success, lw=1.2, color=line.get_color())
         if m in results and "success_rate" in results[m]:
             final = 100 * results[m]["success_rate"]
-            axes[0].plot(steps[-1], final, "o", color=line.get_color(), label="greedy evaluation" if m == members[0] else None)
+            axes[0].plot(steps[-1], final, "o", color=line.get_color(), label=final_label if m == members[0] else None)
             axes[1].plot(wall[-1], final, "o", color=line.get_color())
     axes[0].set_xlabel("env steps (millions, per agent)")
     axes[1].set_xlabel("wall time (min)")
@@ -50,7 +56,7 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
         ax.grid(alpha=0.3)
         ax.set_ylim(0, 100)
     axes[0].legend(loc="upper left", fontsize=8)
-    fig.suptitle(f"QR-DQN learning curve: {run_dir.name}")
+    fig.suptitle(f"{title} learning curve: {run_dir.name}")
     fig.tight_layout()
     out = Path(out) if out is not None else run_dir / "learning_curve.png"
     fig.savefig(out, dpi=120)
