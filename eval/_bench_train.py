@@ -47,7 +47,7 @@ def training_steps_per_second(num_envs: int, iterations: int, devices: int = 0) 
 
 
 if __name__ == "__main__":
-    # python -m eval._bench_train ITERATIONS DEVICES NUM_ENVS...  (DEVICES 0: one per core)
+    # python -m eval._bench_train ITERATIONS DEVICES NUM_ENVS...  (DEVICES 0: all JAX sees, 1 on CPU)
     iterations, devices = int(sys.argv[1]), int(sys.argv[2])
     from train.qrdqn import Args, start_jax
 

@@ -50,7 +50,7 @@ class Args:
     train_iterations: int = 20
     """Training iterations per timed chunk."""
     train_devices: tuple[int, ...] = (0,)
-    """Device counts for the training benchmark (0: all; on CPU, one host device per core)."""
+    """Device counts for the training benchmark (0: all JAX sees, which on CPU is one; N > 1: N host devices)."""
     gym_steps: int = 2000
     """Policy steps of the one-at-a-time gymnasium env benchmark (0 skips it)."""
     peers_budget: float = 600.0

@@ -53,7 +53,7 @@ class Args:
 
     # --- devices and hosts (not saved with the run: a resumed run may use other devices) ---
     devices: int = 0
-    """Devices per process to shard envs, replay buffer and batch over (0: all; on CPU, one per core)."""
+    """Devices per process to shard envs, replay buffer and batch over (0: all JAX sees; on CPU >1 makes host devices)."""
     coordinator_address: str | None = None
     """Multi-host: HOST:PORT of process 0 (default: $JAX_COORDINATOR_ADDRESS); starts jax.distributed."""
     num_processes: int | None = None
@@ -491,7 +491,7 @@ def select_devices(args: Args) -> list:
     for process in range(jax.process_count()):
         local = jax.local_devices(process_index=process)
         if args.devices > len(local):
-            hint = "on CPU, `python -m train.qrdqn` makes one per core, or --devices of them when jax starts there"
+            hint = "on CPU, `python -m train.qrdqn --devices N` makes N host devices when jax starts there"
             have = f"{len(local)} {local[0].platform} device(s)"
             raise UsageError(f"--devices {args.devices}: process {process} has only {have} ({hint})")
         devices += local[: args.devices or None]
@@ -690,9 +690,13 @@ def saved_args(args: Args) -> dict:
 
 
 def start_jax(args: Args) -> None:
-    """Before jax starts: one host device per core on CPU (or --devices), and jax.distributed if asked."""
+    """Before jax starts: --devices N > 1 host devices on CPU, and jax.distributed if asked.
+
+    On CPU the default is one device: XLA then runs the small matrix products of the gradient
+    steps on every core, which at the default replay ratio beats sharding (see the README).
+    """
     if "jax" not in sys.modules:  # XLA reads its flags once, when jax starts
-        count = args.devices or os.cpu_count() or 1
+        count = args.devices
         if count > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
             os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={count}".strip()
     import jax
