@@ -7,6 +7,7 @@
   budget, then the greedy policy on fresh episodes.
 
     python -m eval._bench_sb3 BUDGET_S [EVAL_EPISODES] [SEED] [TORCH_THREADS]   # one JSON line
+    python -m eval._bench_sb3 gym STEPS                                          # the env alone
 
 Differences from the paper's run: SB3 2.x / sb3-contrib 2.x instead of SB3 1.1, and SB3's
 QR-DQN MLP has no LayerNorm (the paper's network had one after the second Linear). The budget
@@ -187,8 +188,12 @@ def sb3_qrdqn_throughput(budget_s: float, eval_episodes: int = 100, seed: int = 
 
 
 if __name__ == "__main__":
+    usage = "usage: python -m eval._bench_sb3 BUDGET_S [EVAL_EPISODES] [SEED] [TORCH_THREADS] | gym STEPS"
+    if len(sys.argv) == 3 and sys.argv[1] == "gym":  # the gymnasium env alone, in a process of its own
+        print(json.dumps({"gym_ticks_per_s": gym_env_ticks_per_second("paper", int(sys.argv[2]))}), flush=True)
+        sys.exit(0)
     if not 2 <= len(sys.argv) <= 5:
-        raise SystemExit("usage: python -m eval._bench_sb3 BUDGET_S [EVAL_EPISODES] [SEED] [TORCH_THREADS]")
+        raise SystemExit(usage)
     budget = float(sys.argv[1])
     episodes = int(sys.argv[2]) if len(sys.argv) > 2 else 100
     seed = int(sys.argv[3]) if len(sys.argv) > 3 else 0

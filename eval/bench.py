@@ -120,9 +120,8 @@ def gym_comparison(steps: int, vectorised: list[dict]) -> dict | None:
     """The gymnasium env one step at a time vs the vectorised BlimpEnv (best size of section 1)."""
     if not steps:
         return None
-    from eval._bench_sb3 import gym_env_ticks_per_second
-
-    one_at_a_time = gym_env_ticks_per_second("paper", steps)
+    # In a fresh process, as a single-env trainer runs it: not beside this one's host devices.
+    one_at_a_time = _python_json(["-m", "eval._bench_sb3", "gym", str(steps)], "the gymnasium env benchmark")["gym_ticks_per_s"]
     best = max(vectorised, key=lambda r: r.get("env_ticks_per_s", 0.0))
     vectorised_ticks = best.get("env_ticks_per_s", float("nan"))
     ratio = vectorised_ticks / one_at_a_time
@@ -184,11 +183,12 @@ def side_by_side(budget_s: float, eval_episodes: int, ours_steps: int) -> dict |
         f"{ours['env_steps_per_s']:>12,.0f} {ours['success_rate']:>15.1%}"
     )
     print(f"  training env steps/s, ours / SB3: {ratio:,.0f}x")
-    print(
-        f"  SB3 did {sb3['env_steps'] / 1_209_600:.0%} of the paper's 1,209,600 steps in its budget and ended at "
-        f"{sb3['success_rate']:.1%}; train.qrdqn's training episodes first reached that rate after "
-        + (f"{reach_s:.0f} s" if reach_s is not None else "never")
-    )
+    print(f"  SB3 did {sb3['env_steps'] / 1_209_600:.0%} of the paper's 1,209,600 steps in its budget", end="")
+    if sb3["success_rate"] > 0.0:
+        reached = f"after {reach_s:.0f} s" if reach_s is not None else "never"
+        print(f" and ended at {sb3['success_rate']:.1%}; train.qrdqn's training episodes first reached that rate {reached}")
+    else:
+        print(f" and reached no target; train.qrdqn reached {ours['success_rate']:.1%} after {train_s:.0f} s of training")
     return {"sb3": sb3, "ours": ours, "train_steps_per_s_ratio": ratio}
 
 
