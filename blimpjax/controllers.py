@@ -28,7 +28,7 @@ from flax import struct
 
 from blimpjax.config import EnvConfig, make_config
 from blimpjax.dynamics import F0, F1, F2, F3, M0, M1, M2, NUM_ACTUATORS, SERVO, BlimpState
-from blimpjax.env import OBS_SIZE, action_table, command_limits, continuous_basis, observe
+from blimpjax.env import OBS_SIZE, command_delta, command_limits, observe
 from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
 from blimpjax.policy import NumpyPolicy, ppo_forward, quantile_forward
 
@@ -230,12 +230,6 @@ class PolicyController:
         quantiles = quantile_forward(self._weights, obs, self.policy.metadata, jnp)
         return jnp.argmax(quantiles.mean(-1), axis=-1).astype(dtype)
 
-    def command_delta(self, action: jax.Array) -> jax.Array:
-        """(8,) command change per tick for an action, as `BlimpEnv.step` computes it."""
-        if self.policy.continuous:
-            return jnp.clip(action, -1.0, 1.0) @ continuous_basis(self.config)
-        return action_table(self.config)[action]
-
     def init(self, blimp: BlimpState) -> PolicyState:
         zeros = jnp.zeros(NUM_ACTUATORS, jnp.float32)
         return PolicyState(command=zeros, delta=zeros)
@@ -244,7 +238,7 @@ class PolicyController:
         cfg = self.config
         obs = observe(blimp, target_ned)
         obs = jnp.clip(obs + cfg.obs_noise_std * jax.random.normal(key, (OBS_SIZE,)), -1.0, 1.0)
-        delta = self.command_delta(self.act(obs))
+        delta = command_delta(cfg, self.act(obs))  # as BlimpEnv.step computes it
         if cfg.increment_per_tick:
             return carry.replace(delta=delta)
         low, high = command_limits(cfg)  # the paper's text: one increment per policy step

@@ -72,6 +72,13 @@ def continuous_basis(config: EnvConfig) -> jax.Array:
     return jnp.stack(channels)
 
 
+def command_delta(config: EnvConfig, action: jax.Array) -> jax.Array:
+    """(8,) command change per tick for an action: a row of the action table, or continuous rates times the basis."""
+    if config.continuous:
+        return jnp.clip(action, -1.0, 1.0) @ continuous_basis(config)
+    return action_table(config)[action]
+
+
 def command_limits(config: EnvConfig) -> tuple[jax.Array, jax.Array]:
     """Lower and upper bound of each of the 8 actuator commands under the preset."""
     one = jnp.ones(8)
@@ -182,7 +189,7 @@ class BlimpEnv(Env):
         info = state.info
         key, k_obs, k_act, k_gust, k_reset = jax.random.split(info["key"], 5)
         params: BlimpParams = info["params"]
-        delta = self._command_delta(action)
+        delta = command_delta(cfg, action)
         low, high = command_limits(cfg)
         n = cfg.ticks_per_step
         act_noise = cfg.action_noise_std * jax.random.normal(k_act, (n, dynamics.NUM_ACTUATORS))
@@ -272,11 +279,6 @@ class BlimpEnv(Env):
         yaw = jax.random.uniform(k[9], (), minval=-jnp.pi, maxval=jnp.pi)
         blimp = dynamics.rest_state(jnp.stack([0.0, 0.0, -cfg.spawn_altitude_m]), yaw)
         return blimp, params, target_ned
-
-    def _command_delta(self, action: jax.Array) -> jax.Array:
-        if self.config.continuous:
-            return jnp.clip(action, -1.0, 1.0) @ continuous_basis(self.config)
-        return action_table(self.config)[action]
 
     def _reset_where_done(self, state: State, done: jax.Array, key: jax.Array) -> State:
         fresh = self.reset(key)
