@@ -131,13 +131,9 @@ def gym_comparison(steps: int, vectorised: list[dict]) -> dict | None:
     return out | {"ratio": ratio}
 
 
-def _first_time_reaching(metrics_csv: Path, success: float) -> float | None:
-    """Wall time of the first chunk whose training episodes' success rate reached `success`."""
-    with metrics_csv.open() as f:
-        for row in csv.DictReader(f):
-            if float(row["success_rate"]) >= success:
-                return float(row["wall_s"])
-    return None
+def _first_time_reaching(rows: list[dict], success: float) -> float | None:
+    """Wall time of the first metrics.csv row (chunk) whose training episodes' success rate reached `success`."""
+    return next((float(row["wall_s"]) for row in rows if float(row["success_rate"]) >= success), None)
 
 
 def side_by_side(budget_s: float, eval_episodes: int, ours_steps: int) -> dict | None:
@@ -158,9 +154,9 @@ def side_by_side(budget_s: float, eval_episodes: int, ours_steps: int) -> dict |
         _python(["-m", "train.qrdqn", *flags], "the train.qrdqn run", cwd=Path(tmp))
         run_dir = Path(tmp) / "checkpoints" / "runs" / "bench"
         results = json.loads((run_dir / "results.json").read_text())
-        reach_s = _first_time_reaching(run_dir / "metrics.csv", sb3["success_rate"])
         with (run_dir / "metrics.csv").open() as f:
             rows = list(csv.DictReader(f))
+    reach_s = _first_time_reaching(rows, sb3["success_rate"])
     train_s = float(rows[-1]["wall_s"])  # training alone (compilation included), before the final evaluation
     rates = sorted(float(r["steps_per_s"]) for r in rows[1:])  # the first chunk's includes compilation
     ours = {

@@ -70,7 +70,7 @@ from typing import Literal
 
 import tyro
 
-from train.qrdqn import UsageError
+from train.qrdqn import UsageError, check_flags, force_host_devices
 
 
 @dataclasses.dataclass
@@ -153,9 +153,7 @@ class Args:
 def check_args(args: Args) -> None:
     positive = ["num_envs", "total_steps", "num_evals", "curve_episodes", "unroll_length", "batch_size"]
     positive += ["num_minibatches", "num_updates_per_batch"]
-    for name in positive:
-        if getattr(args, name) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    check_flags(args, positive, lambda v: v >= 1, ">= 1")
     if args.devices < 0:
         raise UsageError(f"--devices must be >= 0, got {args.devices}")
     if args.eval_episodes < 0:
@@ -165,12 +163,8 @@ def check_args(args: Args) -> None:
             f"--batch-size x --num-minibatches ({args.batch_size} x {args.num_minibatches} = "
             f"{args.batch_size * args.num_minibatches} segments) must be a multiple of --num-envs {args.num_envs}"
         )
-    for name in ("discounting", "gae_lambda"):
-        if not 0.0 <= getattr(args, name) <= 1.0:
-            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    for name in ("learning_rate", "clipping_epsilon", "reward_scaling", "max_grad_norm"):
-        if not getattr(args, name) > 0.0:
-            raise UsageError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    check_flags(args, ("discounting", "gae_lambda"), lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
+    check_flags(args, ("learning_rate", "clipping_epsilon", "reward_scaling", "max_grad_norm"), lambda v: v > 0.0, "> 0")
     if args.entropy_cost < 0.0:
         raise UsageError(f"--entropy-cost must be >= 0, got {args.entropy_cost}")
     for name in ("policy_hidden", "value_hidden"):
@@ -522,16 +516,9 @@ def print_results(row: dict) -> None:
     print(f"success by target altitude (spawn 100 m): {bands}")
 
 
-def _set_host_devices(devices: int) -> None:
-    """One XLA host device per core (or `devices`), which only works before JAX is first imported."""
-    count = devices or os.cpu_count() or 1
-    if "jax" not in sys.modules and count > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={count}".strip()
-
-
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(Args, args=argv)
-    _set_host_devices(args.devices)
+    force_host_devices(args.devices or os.cpu_count() or 1)  # one XLA host device per core by default
     try:
         check_args(args)
         run(args)

@@ -150,12 +150,17 @@ class UsageError(ValueError):
     """A bad command-line value: printed as one line, exit status 2."""
 
 
+def check_flags(args, names, ok, requirement: str) -> None:
+    """A UsageError "--flag-name must be <requirement>, got <value>" for the first flag `ok` rejects."""
+    for name in names:
+        if not ok(getattr(args, name)):
+            raise UsageError(f"--{name.replace('_', '-')} must be {requirement}, got {getattr(args, name)}")
+
+
 def check_args(args: Args) -> None:
     positive = ["num_envs", "total_steps", "num_seeds", "log_every", "checkpoint_every", "batch_size"]
     positive += ["buffer_size", "num_quantiles", "target_update_interval", "hidden", "n_step"]
-    for name in positive:
-        if getattr(args, name) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    check_flags(args, positive, lambda v: v >= 1, ">= 1")
     if args.gradient_steps is not None and args.gradient_steps < 1:
         raise UsageError(f"--gradient-steps must be >= 1, got {args.gradient_steps}")
     if not args.replay_ratio > 0.0:
@@ -167,12 +172,9 @@ def check_args(args: Args) -> None:
         )
     if args.buffer_size < args.num_envs:
         raise UsageError(f"--buffer-size must hold one iteration (>= --num-envs {args.num_envs})")
-    for name in ("gamma", "target_tau", "epsilon_start", "epsilon_end", "epsilon_fraction"):
-        if not 0.0 <= getattr(args, name) <= 1.0:
-            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    for name in ("learning_rate", "adam_eps", "kappa", "max_grad_norm"):
-        if not getattr(args, name) > 0.0:
-            raise UsageError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    unit = ("gamma", "target_tau", "epsilon_start", "epsilon_end", "epsilon_fraction")
+    check_flags(args, unit, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
+    check_flags(args, ("learning_rate", "adam_eps", "kappa", "max_grad_norm"), lambda v: v > 0.0, "> 0")
     if args.devices < 0:
         raise UsageError(f"--devices must be >= 0 (0: all), got {args.devices}")
     if args.eval_episodes < 0 or args.learning_starts < 0:
@@ -695,10 +697,7 @@ def start_jax(args: Args) -> None:
     On CPU the default is one device: XLA then runs the small matrix products of the gradient
     steps on every core, which at the default replay ratio beats sharding (see the README).
     """
-    if "jax" not in sys.modules:  # XLA reads its flags once, when jax starts
-        count = args.devices
-        if count > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-            os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={count}".strip()
+    force_host_devices(args.devices)
     import jax
 
     coordinator = args.coordinator_address or os.environ.get("JAX_COORDINATOR_ADDRESS")
@@ -712,6 +711,14 @@ def start_jax(args: Args) -> None:
         raise UsageError(f"jax.distributed.initialize failed: {str(error).splitlines()[0]}") from error
     if jax.process_count() > 1 and args.name is None and args.resume is None:
         raise UsageError("--name is required with several processes (they must write one run directory)")
+
+
+def force_host_devices(count: int) -> None:
+    """Ask XLA for `count` (> 1) host CPU devices; only before jax is first imported, and not over a
+    count the caller's XLA_FLAGS already set."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "jax" not in sys.modules and count > 1 and "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
 
 
 def _int_env(name: str) -> int | None:
