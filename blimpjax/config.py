@@ -65,8 +65,8 @@ class EnvConfig:
     thrust_range: jax.Array = _pair(0.0, 0.5)  # paper: no reverse thrust, 50 % cap
     servo_range: jax.Array = _pair(0.0, 0.0)  # paper: servo fixed forward
 
-    # --- episodes: spawn at rest at (0, 0, spawn altitude), random heading ---
-    spawn_altitude_m: jax.Array = _f(100.0)
+    # --- episodes: spawn at rest at (0, 0, spawn altitude), random heading; all drawn per episode ---
+    spawn_altitude_range_m: jax.Array = _pair(100.0, 100.0)  # paper: always 100 m
     target_xy_range_m: jax.Array = _pair(-100.0, 100.0)
     target_altitude_range_m: jax.Array = _pair(5.0, 200.0)
 
@@ -107,7 +107,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "servo_increment": (0.0, 1.0),
     "thrust_range": (-1.0, 1.0),
     "servo_range": (-1.0, 1.0),
-    "spawn_altitude_m": (1.0, 5000.0),
+    "spawn_altitude_range_m": (1.0, 5000.0),
     "target_xy_range_m": (-10000.0, 10000.0),
     "target_altitude_range_m": (1.0, 5000.0),
     "buoyancy_range": (0.0, 2.0),
@@ -143,7 +143,7 @@ def paper_config(**overrides: Any) -> EnvConfig:
 
 
 def full_config(**overrides: Any) -> EnvConfig:
-    """Our extension: servo actions and reverse thrust, with the robust randomisation ranges."""
+    """Our extension: servo actions and reverse thrust, with the robust randomisation and spawn ranges."""
     defaults: dict[str, Any] = dict(
         thrust_range=jnp.array([-1.0, 1.0]),
         servo_range=jnp.array([-1.0, 1.0]),
@@ -153,6 +153,10 @@ def full_config(**overrides: Any) -> EnvConfig:
         wind_speed_range_mps=jnp.array([0.0, 5.0]),
         turbulence_range_mps=jnp.array([0.0, 0.5]),
         motor_constant_range=jnp.array([0.9, 1.1]),
+        # Spawn anywhere between 30 and 130 m, targets 20-150 m: the eval tasks start at 50 and
+        # 100 m, where the blimp is lighter or heavier than at any single training altitude.
+        spawn_altitude_range_m=jnp.array([30.0, 130.0]),
+        target_altitude_range_m=jnp.array([20.0, 150.0]),
     )
     defaults.update(overrides)
     return EnvConfig(preset="full", **defaults)

@@ -277,7 +277,9 @@ class BlimpEnv(Env):
         target_alt = uniform(k[8], cfg.target_altitude_range_m)
         target_ned = jnp.concatenate([target_xy, -target_alt[None]])
         yaw = jax.random.uniform(k[9], (), minval=-jnp.pi, maxval=jnp.pi)
-        blimp = dynamics.rest_state(jnp.stack([0.0, 0.0, -cfg.spawn_altitude_m]), yaw)
+        # Its own key folded from the heading's, so a fixed spawn altitude leaves every other draw as it was.
+        spawn_alt = uniform(jax.random.fold_in(k[9], 1), cfg.spawn_altitude_range_m)
+        blimp = dynamics.rest_state(jnp.stack([0.0, 0.0, -spawn_alt]), yaw)
         return blimp, params, target_ned
 
     def _reset_where_done(self, state: State, done: jax.Array, key: jax.Array) -> State:

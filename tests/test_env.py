@@ -55,7 +55,7 @@ BATCH = 64
 PAPER_QUIET = paper_config(**NOISE_OFF)
 FULL_SHORT = full_config(episode_steps=3, **NOISE_OFF)  # 3-step episodes, auto-reset on
 # Spawned 1 m above the ground with half the lift: it touches the ground within a few steps.
-CRASH = paper_config(spawn_altitude_m=jnp.float32(1.0), buoyancy_range=jnp.array([0.5, 0.5]), **NOISE_OFF)
+CRASH = paper_config(spawn_altitude_range_m=jnp.array([1.0, 1.0]), buoyancy_range=jnp.array([0.5, 0.5]), **NOISE_OFF)
 
 
 @pytest.fixture(scope="module")
@@ -362,6 +362,15 @@ def test_paper_preset_randomises_target_but_not_conditions(paper_batch):
     assert len({tuple(t) for t in targets.round(4)}) == BATCH  # all distinct
 
 
+def test_spawn_altitude_is_fixed_on_the_paper_preset_and_drawn_on_the_full_one(paper_batch, full_batch):
+    np.testing.assert_array_equal(np.asarray(paper_batch.pipeline_state.position_ned[:, 2]), -100.0)
+    full = full_batch
+    altitude = -np.asarray(full.pipeline_state.position_ned[:, 2])
+    assert altitude.min() >= 30.0 and altitude.max() <= 130.0 and altitude.std() > 15.0
+    target_altitude = -np.asarray(full.info["target_ned"][:, 2])
+    assert target_altitude.min() >= 20.0 and target_altitude.max() <= 150.0
+
+
 def test_auto_reset_draws_new_episode_and_keeps_final_observation(short_rollouts):
     auto, not_ended = short_rollouts
     for i in (1, 2):
@@ -376,8 +385,12 @@ def test_auto_reset_draws_new_episode_and_keeps_final_observation(short_rollouts
     # final_obs: the observation the episode ended on (= the same step without the episode end).
     np.testing.assert_allclose(after.info["final_obs"], not_ended.obs, atol=1e-6)
     np.testing.assert_allclose(after.info["final_obs"], observe(not_ended.pipeline_state, before.info["target_ned"]), atol=1e-6)
-    # obs: the new episode's first observation, at rest at the spawn point, idle actuators.
-    np.testing.assert_allclose(after.pipeline_state.position_ned, [0.0, 0.0, -100.0], atol=1e-6)
+    # obs: the new episode's first observation, at rest at a fresh spawn point, idle actuators.
+    # The full preset draws the spawn altitude in [30, 130] m per episode.
+    np.testing.assert_allclose(after.pipeline_state.position_ned[:2], 0.0, atol=1e-6)
+    assert 30.0 <= -float(after.pipeline_state.position_ned[2]) <= 130.0
+    assert float(after.pipeline_state.position_ned[2]) != float(auto[0].pipeline_state.position_ned[2])
+    np.testing.assert_array_equal(np.asarray(after.pipeline_state.velocity_body), 0.0)
     np.testing.assert_allclose(after.obs, observe(after.pipeline_state, after.info["target_ned"]), atol=1e-6)
     np.testing.assert_array_equal(np.asarray(after.obs)[:5], 0.0)
     assert not np.allclose(after.obs, after.info["final_obs"])
@@ -408,7 +421,7 @@ def test_time_limit_truncates_without_crash(short_rollouts):
     # The metrics describe the ending state: altitude above the target (+) and 3-D distance to it.
     end_position = np.asarray(not_ended.pipeline_state.position_ned)
     target = np.asarray(not_ended.info["target_ned"])
-    assert end_position[2] < -90.0  # far from the ground
+    assert end_position[2] < -25.0  # far from the ground (the full preset spawns at 30-130 m)
     assert float(last.metrics["altitude_error_m"]) == pytest.approx(-end_position[2] + target[2], abs=1e-3)
     assert float(last.metrics["distance_m"]) == pytest.approx(float(np.linalg.norm(target - end_position)), abs=1e-3)
 
@@ -469,7 +482,7 @@ def test_ground_strike_during_a_step_terminates():
         (lambda: EnvConfig(success_radius_m=jnp.float32(float("nan"))), "success_radius_m"),
         (lambda: EnvConfig(episode_steps=0), "episode_steps"),
         (lambda: EnvConfig(dt=0.0), "dt"),
-        (lambda: EnvConfig(spawn_altitude_m=jnp.float32(0.5)), "spawn_altitude_m"),
+        (lambda: EnvConfig(spawn_altitude_range_m=jnp.array([0.5, 100.0])), "spawn_altitude_range_m"),
         (lambda: EnvConfig(buoyancy_range=jnp.array([1.0, 0.5])), "buoyancy_range"),
         (lambda: make_config("full", thrust_range=[0.5, -0.5]), "thrust_range"),
         (lambda: make_config("bogus"), "preset"),

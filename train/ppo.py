@@ -513,7 +513,7 @@ def print_results(row: dict) -> None:
         f"|alt err| {row['altitude_error_m']:.1f} m  crashes {row['crash_rate']:.3f}"
     )
     bands = "  ".join(f"{k} m {v:.0%}" for k, v in row["success_by_target_altitude"].items())
-    print(f"success by target altitude (spawn 100 m): {bands}")
+    print(f"success by target altitude: {bands}")
 
 
 def main(argv: list[str] | None = None) -> int:

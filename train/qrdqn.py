@@ -82,6 +82,10 @@ class Args:
     """Gust standard deviation in m/s drawn per episode (default: the preset's)."""
     motor_constant_range: tuple[float, float] | None = None
     """Scale on the motors' thrust constants drawn per episode (default: the preset's)."""
+    spawn_altitude_range: tuple[float, float] | None = None
+    """Spawn altitude in m drawn per episode (default: the preset's; paper 100 100, full 30 130)."""
+    target_altitude_range: tuple[float, float] | None = None
+    """Target altitude in m drawn per episode (default: the preset's; paper 5 200, full 20 150)."""
 
     # --- reward: several values for any of these train the whole grid ---
     w_success: tuple[float, ...] = (1.0,)
@@ -227,6 +231,8 @@ def env_configs(args: Args):
         "temperature_offset_range_k": args.temperature_offset_range,
         "turbulence_range_mps": args.turbulence_range,
         "motor_constant_range": args.motor_constant_range,
+        "spawn_altitude_range_m": args.spawn_altitude_range,
+        "target_altitude_range_m": args.target_altitude_range,
     }
     base = {k: jnp.asarray(v, jnp.float32) for k, v in ranges.items() if v is not None}
     base |= {"obs_noise_std": jnp.float32(args.obs_noise), "action_noise_std": jnp.float32(args.action_noise)}
@@ -654,7 +660,7 @@ def run(args: Args, devices: list | None = None) -> Path:
 
 
 def success_by_altitude(reached, altitude_m, band_m: float = 25.0) -> dict[str, float]:
-    """Success rate per band of target altitude ("0-25": ...), the spawn being at 100 m."""
+    """Success rate per band of target altitude ("0-25": ...)."""
     import numpy as np
 
     bands = {}
@@ -679,7 +685,7 @@ def print_table(results: list[dict]) -> None:
     for r in results:
         if "success_by_target_altitude" in r:
             bands = "  ".join(f"{k} m {v:.0%}" for k, v in r["success_by_target_altitude"].items())
-            print(f"member {r['member']} success by target altitude (spawn 100 m): {bands}")
+            print(f"member {r['member']} success by target altitude: {bands}")
 
 
 # Flags about where a run executes, not what it computes: taken from the command line on --resume.
