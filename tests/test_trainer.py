@@ -291,6 +291,8 @@ def test_sweep_member_does_not_depend_on_the_other_members(sweep_result, seeds_r
         (["--num-envs", "64", "--buffer-size", "32", "--total-steps", "100000"], "--buffer-size must hold one iteration"),
         (["--eval-episodes", "-1"], "--eval-episodes and --learning-starts must be >= 0"),
         (["--buoyancy-range", "1.1", "0.9"], "buoyancy_range must be [low, high]"),
+        (["--spawn-altitude-range", "120", "40"], "spawn_altitude_range_m must be [low, high]"),
+        (["--target-altitude-range", "0", "50"], "target_altitude_range_m must be in"),
         (["--resume", "no/such/run"], "--resume no/such/run: no config.json there"),
     ],
 )
@@ -304,6 +306,15 @@ def test_cli_usage_error_is_one_line_and_exit_2(argv, message, capsys, tmp_path,
     assert message in lines[0]
     assert "Traceback" not in captured.err + captured.out
     assert not (tmp_path / "checkpoints").exists()  # nothing was written
+
+
+def test_spawn_and_target_altitude_flags_reach_the_env_config():
+    (config,) = env_configs(Args(**TINY, preset="full", spawn_altitude_range=(40.0, 60.0)))
+    np.testing.assert_array_equal(np.asarray(config.spawn_altitude_range_m), [40.0, 60.0])
+    np.testing.assert_array_equal(np.asarray(config.target_altitude_range_m), [20.0, 150.0])  # the full preset's
+    (paper,) = env_configs(Args(**TINY, target_altitude_range=(50.0, 50.0)))
+    np.testing.assert_array_equal(np.asarray(paper.spawn_altitude_range_m), [100.0, 100.0])
+    np.testing.assert_array_equal(np.asarray(paper.target_altitude_range_m), [50.0, 50.0])
 
 
 def test_check_args_raises_usage_error():
