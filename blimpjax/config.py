@@ -53,6 +53,8 @@ class EnvConfig:
     # Not in the paper: w_progress * (approach speed / 4 m/s), a shaping term (0 = the paper's reward).
     w_progress: jax.Array = _f(0.0)
     success_radius_m: jax.Array = _f(10.0)  # eps, 3-D distance
+    # Not in the paper: paid once, outside the clip, on touching the ground (0 = the paper's reward).
+    crash_penalty: jax.Array = _f(0.0)
 
     # --- noise: std in scaled units, on every observation and actuator command ---
     obs_noise_std: jax.Array = _f(0.05)
@@ -100,6 +102,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "action_weight": (0.0, 100.0),
     "w_progress": (0.0, 100.0),
     "success_radius_m": (0.1, 1000.0),
+    "crash_penalty": (0.0, 10000.0),
     "obs_noise_std": (0.0, 1.0),
     "action_noise_std": (0.0, 1.0),
     "thrust_increment": (0.0, 1.0),

@@ -106,15 +106,27 @@ PROGRESS_SPEED_MPS = 4.0
 
 
 def reward_terms(
-    config: EnvConfig, obs: jax.Array, distance_m: jax.Array, command: jax.Array, approach_mps: jax.Array | float = 0.0
+    config: EnvConfig,
+    obs: jax.Array,
+    distance_m: jax.Array,
+    command: jax.Array,
+    approach_mps: jax.Array | float = 0.0,
+    crashed: jax.Array | bool = False,
 ) -> dict[str, jax.Array]:
-    """Paper eq. (5)-(9) from a (scaled) observation, plus our optional progress term; every term and the total.
+    """Paper eq. (5)-(9) from a (scaled) observation, plus our optional progress and crash terms; every term and the total.
 
     `approach_mps` is the rate the 3-D distance to the target fell over the step. The progress
     term `w_progress * approach_mps / PROGRESS_SPEED_MPS` is a difference of potentials
     (distance), so it sums to about (first distance - last distance) / 2 m over an episode: it
     tells the learner at once that flying toward the target pays, without changing where the
     reward is highest. `w_progress = 0` (the default) is the paper's reward.
+
+    `crash_penalty` is paid once on the step that touches the ground, after the clip. Without it
+    a crash is the best way out of an episode of negative rewards: it ends the episode (no
+    bootstrap), so the returns of the steps that would have followed are never paid. With the
+    full preset's reverse thrust and vectoring an agent finds that dive within minutes. A
+    penalty of about 1 / (1 - gamma) (50 at gamma 0.98) costs a crash as much as the worst clipped
+    reward for ever after. `crash_penalty = 0` (the default) is the paper's reward.
     """
     z_r, l_r, psi_r = jnp.abs(obs[7]), jnp.abs(obs[5]), jnp.abs(obs[6])
     inside = distance_m <= config.success_radius_m
@@ -128,6 +140,8 @@ def reward_terms(
     total = config.w_success * r_success + config.w_track * r_track + config.w_act * r_act + config.w_progress * r_progress
     if config.reward_clip:
         total = jnp.clip(total, -1.0, 1.0)
+    r_crash = -jnp.asarray(crashed, jnp.float32)
+    total = total + config.crash_penalty * r_crash
     return {
         "reward": total,
         "reward_success": r_success,
@@ -136,6 +150,7 @@ def reward_terms(
         "reward_hover": r_hover,
         "reward_act": r_act,
         "reward_progress": r_progress,
+        "reward_crash": r_crash,
     }
 
 
@@ -214,7 +229,8 @@ class BlimpEnv(Env):
         distance_m = jnp.sqrt(jnp.sum((target_ned - blimp.position_ned) ** 2))
         previous_m = jnp.sqrt(jnp.sum((target_ned - state.pipeline_state.position_ned) ** 2))
         approach_mps = (previous_m - distance_m) / (n * cfg.dt)
-        terms = reward_terms(cfg, noisy_obs if cfg.reward_from_noisy_obs else true_obs, distance_m, command, approach_mps)
+        obs_for_reward = noisy_obs if cfg.reward_from_noisy_obs else true_obs
+        terms = reward_terms(cfg, obs_for_reward, distance_m, command, approach_mps, crashed)
         reward = terms["reward"]
 
         steps = info["steps"] + 1
@@ -305,6 +321,7 @@ class BlimpEnv(Env):
             "reward_hover",
             "reward_act",
             "reward_progress",
+            "reward_crash",
             "distance_m",
             "altitude_error_m",
             "crashed",

@@ -278,6 +278,16 @@ def test_reward_total_is_clipped_to_unit_interval_unless_switched_off():
     ) == pytest.approx(10.0 * -0.4 - 0.05 * 0.5, abs=1e-5)
 
 
+def test_crash_penalty_is_paid_once_after_the_clip():
+    config = EnvConfig(w_track=jnp.float32(10.0), crash_penalty=jnp.float32(50.0))
+    flying = reward_terms(config, OBS_R, jnp.float32(50.0), COMMAND_R)
+    crashed = reward_terms(config, OBS_R, jnp.float32(50.0), COMMAND_R, crashed=jnp.bool_(True))
+    assert float(flying["reward"]) == -1.0 and float(flying["reward_crash"]) == 0.0
+    assert float(crashed["reward"]) == pytest.approx(-51.0) and float(crashed["reward_crash"]) == -1.0
+    paper = reward_terms(EnvConfig(), OBS_R, jnp.float32(50.0), COMMAND_R, crashed=jnp.bool_(True))
+    assert float(paper["reward"]) == float(reward_terms(EnvConfig(), OBS_R, jnp.float32(50.0), COMMAND_R)["reward"])
+
+
 def test_reward_weights_can_be_swept_with_vmap():
     weights = jnp.array([0.0, 0.5, 0.95])
     configs = jax.vmap(lambda w: EnvConfig(w_track=w))(weights)
@@ -439,6 +449,18 @@ def test_touching_ground_terminates_without_truncation():
     # Auto-reset put the blimp back at the 1 m spawn point.
     np.testing.assert_allclose(s.pipeline_state.position_ned, [0.0, 0.0, -1.0], atol=1e-6)
     assert int(s.info["steps"]) == 0
+
+
+def test_the_crash_step_pays_the_crash_penalty():
+    penalised = CRASH.replace(crash_penalty=jnp.float32(50.0))
+    plain, s = _reset(CRASH, jax.random.PRNGKey(5)), _reset(penalised, jax.random.PRNGKey(5))
+    for _ in range(10):
+        plain, s = _step(CRASH, plain, jnp.int32(0)), _step(penalised, s, jnp.int32(0))
+        if float(s.done):
+            break
+    assert float(s.metrics["crashed"]) == 1.0 and float(s.metrics["reward_crash"]) == -1.0
+    assert float(s.reward) == pytest.approx(float(plain.reward) - 50.0, abs=1e-4)
+    assert -1.0 <= float(plain.reward) <= 1.0
 
 
 def test_crash_on_the_last_step_is_a_termination():

@@ -293,6 +293,7 @@ def test_sweep_member_does_not_depend_on_the_other_members(sweep_result, seeds_r
         (["--buoyancy-range", "1.1", "0.9"], "buoyancy_range must be [low, high]"),
         (["--spawn-altitude-range", "120", "40"], "spawn_altitude_range_m must be [low, high]"),
         (["--target-altitude-range", "0", "50"], "target_altitude_range_m must be in"),
+        (["--crash-penalty", "-5"], "crash_penalty must be in"),
         (["--resume", "no/such/run"], "--resume no/such/run: no config.json there"),
     ],
 )
@@ -313,6 +314,7 @@ def test_spawn_and_target_altitude_flags_reach_the_env_config():
     np.testing.assert_array_equal(np.asarray(config.spawn_altitude_range_m), [40.0, 60.0])
     np.testing.assert_array_equal(np.asarray(config.target_altitude_range_m), [20.0, 150.0])  # the full preset's
     (paper,) = env_configs(Args(**TINY, target_altitude_range=(50.0, 50.0)))
+    assert float(paper.crash_penalty) == 0.0  # the paper's reward unless asked
     np.testing.assert_array_equal(np.asarray(paper.spawn_altitude_range_m), [100.0, 100.0])
     np.testing.assert_array_equal(np.asarray(paper.target_altitude_range_m), [50.0, 50.0])
 

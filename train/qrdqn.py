@@ -110,6 +110,8 @@ class Args:
     """Weight of our progress term, approach speed / 4 m/s (not in the paper: 0 gives the paper's reward)."""
     eps: tuple[float, ...] = (10.0,)
     """Success radius in m (3-D distance)."""
+    crash_penalty: tuple[float, ...] = (0.0,)
+    """Paid once on touching the ground, outside the reward clip (not in the paper: 0 gives the paper's reward)."""
 
     # --- algorithm (massively parallel defaults; the paper's single-env values in brackets) ---
     learning_rate: float = 3e-4
@@ -209,6 +211,7 @@ SWEEP_FIELDS = (
     "action_weight",
     "w_progress",
     "eps",
+    "crash_penalty",
 )
 
 
@@ -247,6 +250,7 @@ def env_configs(args: Args):
             action_weight=point["action_weight"],
             w_progress=point["w_progress"],
             success_radius_m=point["eps"],
+            crash_penalty=point["crash_penalty"],
         )
         try:
             configs.append(make_config(args.preset, **base, **{k: jnp.asarray(v, jnp.float32) for k, v in fields.items()}))
