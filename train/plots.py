@@ -11,6 +11,7 @@ each member's final evaluation from `results.json`.
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -27,9 +28,11 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
     if not rows:
         raise ValueError(f"{run_dir / 'metrics.csv'} has no rows yet")
     members = sorted({int(r["member"]) for r in rows})
-    algorithm = "qrdqn"
+    algorithm, config = "qrdqn", {}
     if (run_dir / "config.json").exists():
-        algorithm = json.loads((run_dir / "config.json").read_text()).get("algorithm", "qrdqn")
+        config = json.loads((run_dir / "config.json").read_text())
+        algorithm = config.get("algorithm", "qrdqn")
+    sweep = sweep_labels(config)
     labels = {"ppo": ("PPO", "deterministic policy, fresh episodes", "final evaluation")}
     title, curve, final_label = labels.get(algorithm, ("QR-DQN", "training episodes", "greedy evaluation"))
     results = {}
@@ -42,7 +45,8 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
         steps = [int(r["env_steps"]) / 1e6 for r in mine]
         wall = [float(r["wall_s"]) / 60 for r in mine]
         success = [100 * float(r["success_rate"]) for r in mine]
-        label = f"member {m} (seed {mine[0]['seed']})" if len(members) > 1 else curve
+        point = sweep[int(mine[0]["config"])] if int(mine[0]["config"]) < len(sweep) else ""
+        label = f"member {m}: {point}seed {mine[0]['seed']}" if len(members) > 1 else curve
         (line,) = axes[0].plot(steps, success, lw=1.2, label=label)
         axes[1].plot(wall, success, lw=1.2, color=line.get_color())
         if m in results and "success_rate" in results[m]:
@@ -62,6 +66,17 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
+
+
+def sweep_labels(config: dict) -> list[str]:
+    """Per grid point of a train.qrdqn sweep, the values of the flags that vary ("navigate_z 1, hover_z 3, ")."""
+    from train.qrdqn import SWEEP_FIELDS
+
+    values = [config.get(f) for f in SWEEP_FIELDS]
+    if not all(isinstance(v, list) and v for v in values):
+        return []
+    varying = [i for i, v in enumerate(values) if len(v) > 1]
+    return ["".join(f"{SWEEP_FIELDS[i]} {point[i]:g}, " for i in varying) for point in itertools.product(*values)]
 
 
 def main(argv: list[str] | None = None) -> int:
