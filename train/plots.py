@@ -45,7 +45,8 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
         steps = [int(r["env_steps"]) / 1e6 for r in mine]
         wall = [float(r["wall_s"]) / 60 for r in mine]
         success = [100 * float(r["success_rate"]) for r in mine]
-        point = sweep[int(mine[0]["config"])] if int(mine[0]["config"]) < len(sweep) else ""
+        grid_point = int(mine[0].get("config", -1))  # PPO logs have no sweep grid
+        point = sweep[grid_point] if 0 <= grid_point < len(sweep) else ""
         label = f"member {m}: {point}seed {mine[0]['seed']}" if len(members) > 1 else curve
         (line,) = axes[0].plot(steps, success, lw=1.2, label=label)
         axes[1].plot(wall, success, lw=1.2, color=line.get_color())
