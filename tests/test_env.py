@@ -374,10 +374,9 @@ def test_paper_preset_randomises_target_but_not_conditions(paper_batch):
 
 def test_spawn_altitude_is_fixed_on_the_paper_preset_and_drawn_on_the_full_one(paper_batch, full_batch):
     np.testing.assert_array_equal(np.asarray(paper_batch.pipeline_state.position_ned[:, 2]), -100.0)
-    full = full_batch
-    altitude = -np.asarray(full.pipeline_state.position_ned[:, 2])
+    altitude = -np.asarray(full_batch.pipeline_state.position_ned[:, 2])
     assert altitude.min() >= 30.0 and altitude.max() <= 130.0 and altitude.std() > 15.0
-    target_altitude = -np.asarray(full.info["target_ned"][:, 2])
+    target_altitude = -np.asarray(full_batch.info["target_ned"][:, 2])
     assert target_altitude.min() >= 20.0 and target_altitude.max() <= 150.0
 
 

@@ -11,7 +11,6 @@ each member's final evaluation from `results.json`.
 from __future__ import annotations
 
 import csv
-import itertools
 import json
 import sys
 from pathlib import Path
@@ -71,13 +70,15 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
 
 def sweep_labels(config: dict) -> list[str]:
     """Per grid point of a train.qrdqn sweep, the values of the flags that vary ("navigate_z 1, hover_z 3, ")."""
-    from train.qrdqn import SWEEP_FIELDS
+    from types import SimpleNamespace
 
-    values = [config.get(f) for f in SWEEP_FIELDS]
-    if not all(isinstance(v, list) and v for v in values):
+    from train.qrdqn import SWEEP_FIELDS, sweep_grid
+
+    if not all(isinstance(config.get(f), list) and config[f] for f in SWEEP_FIELDS):
         return []
-    varying = [i for i, v in enumerate(values) if len(v) > 1]
-    return ["".join(f"{SWEEP_FIELDS[i]} {point[i]:g}, " for i in varying) for point in itertools.product(*values)]
+    grid = sweep_grid(SimpleNamespace(**config))  # the trainer's own grid order
+    varying = [f for f in SWEEP_FIELDS if len(config[f]) > 1]
+    return ["".join(f"{f} {point[f]:g}, " for f in varying) for point in grid]
 
 
 def main(argv: list[str] | None = None) -> int:
