@@ -18,6 +18,11 @@ from flax import struct
 from blimpjax.validation import check_range, coerce_sequences, is_concrete
 
 PRESETS = ("paper", "full")
+# The paper's env pins the servo at one end of its range (AutonomousBlimpDRL v1.0 action.py:
+# cur_act[5] = -1, PWM 1000); the reference's mapping (airship_simulation gcs_blimp.py:
+# stick_angle = 100 deg * -pwm_channel) turns the stick 100 deg from straight up, i.e. the thrust
+# points 10 deg below the body x axis. Our servo is mu = s * 90 deg, + = up.
+PAPER_SERVO = -10.0 / 90.0
 
 
 def _f(value: float) -> Any:
@@ -65,7 +70,7 @@ class EnvConfig:
     fin_increment: jax.Array = _f(0.025)
     servo_increment: jax.Array = _f(0.025)
     thrust_range: jax.Array = _pair(0.0, 0.5)  # paper: no reverse thrust, 50 % cap
-    servo_range: jax.Array = _pair(0.0, 0.0)  # paper: servo fixed forward
+    servo_range: jax.Array = _pair(PAPER_SERVO, PAPER_SERVO)  # paper: fixed, thrust 10 deg below the x axis
 
     # --- episodes: spawn at rest at (0, 0, spawn altitude), random heading; all drawn per episode ---
     spawn_altitude_range_m: jax.Array = _pair(100.0, 100.0)  # paper: always 100 m
@@ -141,7 +146,7 @@ def _validate(config: EnvConfig) -> None:
 
 
 def paper_config(**overrides: Any) -> EnvConfig:
-    """The paper's setting: 7 actions, thrust in [0, 0.5], servo forward, noise on, no randomisation."""
+    """The paper's setting: 7 actions, thrust in [0, 0.5], servo fixed 10 deg down, noise on, no randomisation."""
     return EnvConfig(preset="paper", **overrides)
 
 

@@ -98,7 +98,7 @@ class PIDController:
         self.config = config if config is not None else make_config("paper")
         self.gains = gains if gains is not None else PIDGains()
         servo = np.asarray(self.config.servo_range)
-        self.vectoring = bool(servo[0] < 0.0 or servo[1] > 0.0)
+        self.vectoring = bool(servo[0] < servo[1])  # a fixed servo (the paper's) does not vector
         self.name = "pid" if self.vectoring else f"pid-{self.config.preset}"
 
     def init(self, blimp: BlimpState) -> PIDState:

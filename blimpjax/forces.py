@@ -40,11 +40,63 @@ def restoring_forces(params: BlimpParams, rho_air, rho_helium, down_body):
     return (weight_n - lift_n) * down_body, cross(weighed_moment, down_body)
 
 
+def lift_coefficient(alpha: jax.Array, slope: jax.Array, stall_rad: jax.Array) -> jax.Array:
+    """c_L of a lift segment (ref sim LiftDrag): `slope * alpha` up to the stall, then falling
+    linearly to 0 at 90 deg (not clipped: a surface past stall keeps part of its force), 0 beyond."""
+    a = jnp.abs(alpha)
+    peak = slope * stall_rad
+    post_stall = jnp.maximum(peak * (0.5 * np.pi - a) / (0.5 * np.pi - stall_rad), 0.0)
+    return jnp.sign(alpha) * jnp.where(a <= stall_rad, slope * a, post_stall)
+
+
+def drag_coefficient(alpha: jax.Array, cd0: jax.Array, cd_stall: jax.Array, cd90: jax.Array, stall_rad: jax.Array) -> jax.Array:
+    """c_D of a lift segment (ref sim cw0, cw1, cw2): linear in |alpha| from cd0 at 0 to cd_stall at
+    the stall, then to cd90 at 90 deg (and held there)."""
+    a = jnp.minimum(jnp.abs(alpha), 0.5 * np.pi)
+    before = cd0 + (cd_stall - cd0) * a / stall_rad
+    after = cd_stall + (cd90 - cd_stall) * (a - stall_rad) / (0.5 * np.pi - stall_rad)
+    return jnp.where(a <= stall_rad, before, after)
+
+
+def surface_force(rho_air, axial, normal, deflection_rad, area_m2, slope, stall_rad, cd0, cd_stall, cd90):
+    """Axial and normal force of a flat lift segment from its in-plane air-relative velocity.
+
+    The angle of attack is `atan2(normal, |axial|)` (reverse flow folds back into +-90 deg, as
+    in the reference); a deflection `delta` makes it `alpha - delta`, so a positive deflection
+    pushes along +normal. Lift acts perpendicular to the local velocity, drag against it; both
+    scale with the dynamic pressure, so they vanish at zero airspeed.
+    """
+    speed = jnp.sqrt(axial * axial + normal * normal + _EPS)
+    abs_axial = jnp.sqrt(axial * axial + _EPS)
+    alpha = jnp.arctan2(normal, abs_axial) - deflection_rad
+    c_l = lift_coefficient(alpha, slope, stall_rad)
+    c_d = drag_coefficient(alpha, cd0, cd_stall, cd90, stall_rad)
+    half_rho_s_v = 0.5 * rho_air * area_m2 * speed
+    # Unit lift direction (axial, normal) = (sign(axial) normal, -|axial|) / speed.
+    axial_force = half_rho_s_v * (c_l * normal * axial / abs_axial - c_d * axial)
+    normal_force = -half_rho_s_v * (c_l * abs_axial + c_d * normal)
+    return axial_force, normal_force
+
+
 def hull_forces(params: BlimpParams, rho_air, v_r, w):
-    """Axial drag, strip-theory cross-flow drag (heave/sway force, pitch/yaw damping), linear damping."""
+    """Axial drag, hull lift segments, strip-theory cross-flow drag and linear rotational damping."""
     u_r = v_r[0]
-    axial_area = params.hull_axial_cd * params.hull_volume_m3 ** (2.0 / 3.0) + params.parasitic_area_m2
+    frontal_m2 = 0.25 * np.pi * params.hull_diameter_m**2
+    axial_area = params.hull_axial_cd * frontal_m2 + params.parasitic_area_m2
     x_force = -0.5 * rho_air * axial_area * jnp.sqrt(u_r * u_r + _EPS) * u_r
+
+    # Lift segments, radially symmetric, in slender-body form: a force normal to the hull axis,
+    # against the local cross-flow (v_r + r x, w_r - q x), of c(alpha) q S with the reference's
+    # lift curve; no axial part (the axial drag and the cross-flow drag are their own terms).
+    x_lift = params.hull_lift_x_m
+    ly = v_r[1] + w[2] * x_lift
+    lz = v_r[2] - w[1] * x_lift
+    cross_sq = ly * ly + lz * lz + _EPS
+    alpha = jnp.arctan2(jnp.sqrt(cross_sq), jnp.sqrt(u_r * u_r + _EPS))
+    c_n = lift_coefficient(alpha, params.hull_lift_slope, params.hull_lift_stall_rad)
+    # -1/2 rho S c_n |V|^2 along -(ly, lz) / |cross|, with |V|^2 / |cross| = sqrt(u^2 + cross^2) / sin(alpha).
+    per_velocity = -0.5 * rho_air * params.hull_lift_area_m2 * c_n * (u_r * u_r + cross_sq) / jnp.sqrt(cross_sq)
+    lift_y, lift_z = per_velocity * ly, per_velocity * lz
 
     a = 0.5 * params.hull_length_m
     b = 0.5 * params.hull_diameter_m
@@ -55,48 +107,51 @@ def hull_forces(params: BlimpParams, rho_air, v_r, w):
     vz = v_r[2] - w[1] * x
     c = coeff * jnp.sqrt(vy * vy + vz * vz + _EPS)
     fy, fz = c * vy, c * vz
-    force = jnp.stack([x_force, jnp.sum(fy), jnp.sum(fz)])
+    force = jnp.stack([x_force, jnp.sum(fy) + jnp.sum(lift_y), jnp.sum(fz) + jnp.sum(lift_z)])
     damping = jnp.stack([params.roll_damping, params.pitch_yaw_damping, params.pitch_yaw_damping])
-    moment = jnp.stack([0.0 * x_force, -jnp.sum(x * fz), jnp.sum(x * fy)]) - damping * w
+    pitch = -jnp.sum(x * fz) - jnp.sum(x_lift * lift_z)
+    yaw = jnp.sum(x * fy) + jnp.sum(x_lift * lift_y)
+    moment = jnp.stack([0.0 * x_force, pitch, yaw]) - damping * w
     return force, moment
 
 
-def fin_force(params: BlimpParams, rho_air, axial, normal, deflection_rad):
-    """Axial and normal force of a fin from its in-plane velocity (axial, normal).
-
-    Positive deflection makes a force along +normal; the effective angle is clipped at stall;
-    forces scale with the local dynamic pressure, so they vanish at zero airspeed.
-    """
-    speed_sq = axial * axial + normal * normal + _EPS
-    speed = jnp.sqrt(speed_sq)
-    alpha = jnp.arctan2(normal, jnp.sqrt(axial * axial + _EPS))
-    alpha_eff = jnp.clip(alpha - params.flap_effectiveness * deflection_rad, -params.fin_stall_rad, params.fin_stall_rad)
-    c_n = params.fin_lift_slope * alpha_eff
-    c_d = params.fin_cd0 + params.fin_induced_k * c_n * c_n
-    half_rho_s = 0.5 * rho_air * params.fin_area_m2
-    normal_force = -half_rho_s * (speed_sq * c_n + c_d * speed * normal)
-    axial_force = -half_rho_s * c_d * speed * axial
-    return axial_force, normal_force
-
-
 def fin_positions(params: BlimpParams) -> jax.Array:
-    """Aerodynamic centres of the left, right, top and bottom fins, FRD (4, 3)."""
-    x, d = params.fin_x_m, params.fin_offset_m
-    zero = 0.0 * x
-    return jnp.stack([jnp.stack([x, -d, zero]), jnp.stack([x, d, zero]), jnp.stack([x, zero, -d]), jnp.stack([x, zero, d])])
+    """Lift-segment points of the fins, FRD (8, 3): fixed parts (left, right, top, bottom), then flaps."""
+    d = params.fin_offset_m
+    rows = []
+    for x in (params.fin_fixed_x_m, params.fin_flap_x_m):
+        zero = 0.0 * x
+        rows += [jnp.stack([x, -d, zero]), jnp.stack([x, d, zero]), jnp.stack([x, zero, -d]), jnp.stack([x, zero, d])]
+    return jnp.stack(rows)
 
 
 def actuator_forces(params: BlimpParams, rho_air, actuators, v_r, w):
     """Fins (+f0/f1 nose up, +f2/f3 nose left), main motors (+s vectors up), tail motor (+m2 nose left)."""
-    fin_r = fin_positions(params)
-    local = v_r + cross(w, fin_r)  # (4, 3)
-    deflection = actuators[4:] * params.fin_max_deflection_rad
+    fin_r = fin_positions(params)  # (8, 3)
+    local = v_r + cross(w, fin_r)
     # Left/right fins are horizontal (normal z), top/bottom vertical (normal y): positive
-    # deflection pushes the tail down (nose up) or to the right (nose left). One call, 4 fins.
-    normal_velocity = jnp.concatenate([local[:2, 2], local[2:, 1]])
-    fx, fn = fin_force(params, rho_air, local[:, 0], normal_velocity, deflection)
-    zero2 = jnp.zeros(2)
-    fin_f = jnp.stack([fx, jnp.concatenate([zero2, fn[2:]]), jnp.concatenate([fn[:2], zero2])], axis=-1)
+    # deflection pushes the tail down (nose up) or to the right (nose left). One call, 8 segments.
+    normal_velocity = jnp.stack([local[0, 2], local[1, 2], local[2, 1], local[3, 1], local[4, 2], local[5, 2], local[6, 1], local[7, 1]])
+    flap = actuators[4:] * params.fin_max_deflection_rad * params.flap_effectiveness
+    deflection = jnp.concatenate([0.0 * flap, flap])
+
+    def per_part(fixed_value, flap_value):  # one value for the 4 fixed parts, one for the 4 flaps
+        return jnp.repeat(jnp.stack([fixed_value, flap_value]), 4)
+
+    fx, fn = surface_force(
+        rho_air,
+        local[:, 0],
+        normal_velocity,
+        deflection,
+        per_part(params.fin_fixed_area_m2, params.fin_flap_area_m2),
+        per_part(params.fin_fixed_lift_slope, params.fin_flap_lift_slope),
+        params.fin_stall_rad,
+        per_part(params.fin_fixed_cd0, params.fin_flap_cd0),
+        per_part(params.fin_fixed_cd_stall, params.fin_flap_cd_stall),
+        params.fin_cd90,
+    )
+    horizontal = jnp.array([1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0], np.float32)
+    fin_f = jnp.stack([fx, fn * (1.0 - horizontal), fn * horizontal], axis=-1)
 
     speed = actuators[:2] * params.motor_max_speed_rad_s
     thrust = params.motor_constant * params.motor_thrust_coeff * speed * jnp.abs(speed)  # m0 left, m1 right

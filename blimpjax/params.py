@@ -73,36 +73,60 @@ class BlimpParams:
     added_mass_axial_k1: jax.Array = _f(0.156)
     added_mass_lateral_k2: jax.Array = _f(0.762)
     added_inertia_kprime: jax.Array = _f(0.365)
-    # Share of the potential-flow Munk moment that acts. 1.0 is inviscid theory; on real hulls
-    # the flow separates aft of the maximum-gradient station and the moment is a fraction of it
-    # (Jones & DeLaurier 1983). At 1.0, with these fins, the blimp is so unstable that it loops
-    # at full throttle (behaviour target 3 fails); 0.3 leaves it near neutral, like real airships.
-    munk_moment_factor: jax.Array = _f(0.3)
+    # Share of the Kirchhoff (potential-flow) Munk moment (k2 - k1) rho V u w that acts. The hull
+    # lift segments below carry the reference simulator's whole hull moment (its forward segment
+    # is how the reference models the Munk moment), so a Kirchhoff Munk moment on top would count
+    # it twice: 0 here. 1.0 is inviscid theory (docs/physics.md has the derivatives of both).
+    munk_moment_factor: jax.Array = _f(0.0)
 
     # --- hull aerodynamics ---
-    hull_axial_cd: jax.Array = _f(0.04)  # on V^(2/3)
-    parasitic_area_m2: jax.Array = _f(0.1)  # gondola, lines
+    # Zero-incidence axial drag: c_D on the frontal area pi D^2 / 4 (ref sim: cw0 = 0.04 on
+    # area_body_front 3.14 m^2, i.e. 0.126 m^2); with the fins' fixed parts (4 x 0.075 x 0.16)
+    # the whole blimp's drag area is 0.174 m^2.
+    hull_axial_cd: jax.Array = _f(0.04)
+    parasitic_area_m2: jax.Array = _f(0.0)  # gondola and lines: none in the reference
+    # Hull lift (normal force), as the reference models it: radially symmetric lift segments at
+    # these stations (ref sim: forward_lift / aft_lift joints at x = +2.0 and -0.3 m), each of
+    # area 1.57 m^2 (area_body_lift / 2) with c = 1.2 at the 22 deg stall (3.125 /rad), falling
+    # linearly to 0 at 90 deg. Viscous flow over the aft body gives real hulls such a linear
+    # normal force (Jones & DeLaurier 1983). As in slender-body theory it acts normal to the hull
+    # axis (the reference turns it perpendicular to the airflow and adds a drag that grows
+    # linearly with incidence; docs/physics.md says why and what that changes).
+    hull_lift_x_m: jax.Array = _v(2.0, -0.3)
+    hull_lift_area_m2: jax.Array = _f(1.57)
+    hull_lift_slope: jax.Array = _f(1.2 / math.radians(22.0))
+    hull_lift_stall_rad: jax.Array = _f(math.radians(22.0))
     hull_crossflow_cd: jax.Array = _f(1.0)
     hull_crossflow_efficiency: jax.Array = _f(0.6)
     # Linear rotational damping (N m s/rad) for what strip theory leaves out: skin friction,
-    # the gondola and its lines, the envelope's flexing. Cross-flow drag is quadratic, so near
-    # rest it damps nothing and the pendulum (m g z_G ~ 35 N m/rad) would swing for minutes;
-    # these values give it a damping ratio of about 0.3, as real blimps show.
+    # the gondola and its lines, the envelope's flexing. Cross-flow drag is quadratic and the
+    # lift terms scale with airspeed, so near rest they damp nothing and the pendulum
+    # (m g z_G ~ 35 N m/rad) would swing for minutes; these give it a damping ratio of about 0.3.
     roll_damping: jax.Array = _f(12.0)
     pitch_yaw_damping: jax.Array = _f(20.0)
 
-    # --- fins: left, right (horizontal), top, bottom (vertical) ---
-    fin_x_m: jax.Array = _f(-1.75)
-    fin_offset_m: jax.Array = _f(0.83)  # distance of each fin's aerodynamic centre off the axis
-    fin_area_m2: jax.Array = _f(0.32)  # fixed 0.16 + flap 0.16 (ref sim)
-    # Per rad. A lone fin of aspect ratio ~0.8 gives ~1.6; each pair acts with the hull between
-    # its halves (carry-over), aspect ratio ~2: 2 pi AR / (2 + sqrt(4 + AR^2)) = 2.6.
-    fin_lift_slope: jax.Array = _f(2.5)
-    flap_effectiveness: jax.Array = _f(0.6)
-    fin_stall_rad: jax.Array = _f(math.radians(22.0))  # (ref sim)
-    fin_cd0: jax.Array = _f(0.05)
-    fin_induced_k: jax.Array = _f(0.3)
-    fin_max_deflection_rad: jax.Array = _f(math.radians(45.0))  # (ref sim)
+    # --- fins: left, right (horizontal), top, bottom (vertical), each a fixed part and a flap ---
+    # (ref sim: description_property.xacro, description_plugin.xacro). Both parts sit 0.83 m off
+    # the hull axis; the fixed part's lift segment at x = -1.5 m, the flap's at its hinge, -1.78 m.
+    fin_offset_m: jax.Array = _f(0.83)
+    fin_fixed_x_m: jax.Array = _f(-1.5)
+    fin_flap_x_m: jax.Array = _f(-1.78)
+    fin_fixed_area_m2: jax.Array = _f(0.16)
+    fin_flap_area_m2: jax.Array = _f(0.16)
+    # c_L at the 22 deg stall: 0.6 for the fixed part, 2.0 for the flap (ref sim), per rad:
+    fin_fixed_lift_slope: jax.Array = _f(0.6 / math.radians(22.0))
+    fin_flap_lift_slope: jax.Array = _f(2.0 / math.radians(22.0))
+    # Flap deflection adds to the flap's angle of attack 1:1 (it is the flap's own geometry).
+    flap_effectiveness: jax.Array = _f(1.0)
+    fin_stall_rad: jax.Array = _f(math.radians(22.0))  # (ref sim); c_L then falls linearly to 0 at 90 deg
+    # Drag coefficients at 0 deg, at the stall and at 90 deg, linear in between (ref sim cw0, cw1,
+    # cw2): fixed part 1.2 x area_fin_front / area_fin = 0.075, (0.075 + 1.2) / 2, 1.2; flap 0, 0.6, 1.2.
+    fin_fixed_cd0: jax.Array = _f(0.075)
+    fin_fixed_cd_stall: jax.Array = _f(0.6375)
+    fin_flap_cd0: jax.Array = _f(0.0)
+    fin_flap_cd_stall: jax.Array = _f(0.6)
+    fin_cd90: jax.Array = _f(1.2)
+    fin_max_deflection_rad: jax.Array = _f(math.radians(45.0))  # (ref sim gcs_blimp.py FIN_LIMIT)
     fin_rate_rad_s: jax.Array = _f(2.0)  # (ref sim)
 
     # --- main motors on the thrust-vectoring stick ---
@@ -151,18 +175,28 @@ FIELD_RANGES: dict[str, tuple[float, float]] = {
     "munk_moment_factor": (0.0, 1.0),
     "hull_axial_cd": (0.0, 2.0),
     "parasitic_area_m2": (0.0, 100.0),
+    "hull_lift_x_m": (-50.0, 50.0),
+    "hull_lift_area_m2": (0.0, 1e4),
+    "hull_lift_slope": (0.0, 20.0),
+    "hull_lift_stall_rad": (0.01, 1.5),
     "hull_crossflow_cd": (0.0, 5.0),
     "hull_crossflow_efficiency": (0.0, 1.0),
     "roll_damping": (0.0, 1e5),
     "pitch_yaw_damping": (0.0, 1e5),
-    "fin_x_m": (-50.0, 50.0),
     "fin_offset_m": (0.0, 50.0),
-    "fin_area_m2": (0.0, 100.0),
-    "fin_lift_slope": (0.0, 10.0),
-    "flap_effectiveness": (0.0, 1.0),
-    "fin_stall_rad": (0.0, 1.5),
-    "fin_cd0": (0.0, 2.0),
-    "fin_induced_k": (0.0, 5.0),
+    "fin_fixed_x_m": (-50.0, 50.0),
+    "fin_flap_x_m": (-50.0, 50.0),
+    "fin_fixed_area_m2": (0.0, 100.0),
+    "fin_flap_area_m2": (0.0, 100.0),
+    "fin_fixed_lift_slope": (0.0, 20.0),
+    "fin_flap_lift_slope": (0.0, 20.0),
+    "flap_effectiveness": (0.0, 2.0),
+    "fin_stall_rad": (0.01, 1.5),
+    "fin_fixed_cd0": (0.0, 2.0),
+    "fin_fixed_cd_stall": (0.0, 2.0),
+    "fin_flap_cd0": (0.0, 2.0),
+    "fin_flap_cd_stall": (0.0, 2.0),
+    "fin_cd90": (0.0, 3.0),
     "fin_max_deflection_rad": (0.0, 1.5),
     "fin_rate_rad_s": (1e-3, 100.0),
     "motor_position_m": (-50.0, 50.0),
