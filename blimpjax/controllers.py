@@ -47,7 +47,7 @@ class PIDGains:
 
     # heading error (rad) -> yaw-rate reference (rad/s) -> rudders f2 = f3 and tail motor m2
     heading_p: float = 0.3
-    yaw_rate_max_rps: float = 0.07
+    yaw_rate_max_rps: float = 0.12
     descent_turn_margin_m: float = 3.0
     descent_turn_span_m: float = 6.0
     descent_turn_share: float = 0.55
@@ -61,8 +61,12 @@ class PIDGains:
     pitch_max_rad: float = 0.35  # 20 deg
     pitch_p: float = 10.0
     pitch_rate_d: float = 4.0
+    # The flaps stall at 22 deg of 45 (f = 0.49) and give less force beyond (blimp-model.md, "Fins").
+    elevator_max: float = 0.49
     # ground speed along the heading (m/s) -> thrust m0 = m1
-    speed_mps: float = 2.0  # the paper's PID reference for navigation
+    # The paper's PID flew at 2 m/s; at 3 m/s the elevators hold the 0.1 kg light blimp down on the
+    # paper preset (hover +0.7 m against +2.4 m) and both presets fly the square faster.
+    speed_mps: float = 3.0
     # Above the target the reference rises by this much per metre, to speed_max_mps: in this model the
     # elevators only hold the nose down at speed, and the 0.1 kg light blimp climbs otherwise (README).
     descent_speed_gain: float = 0.5
@@ -140,7 +144,7 @@ class PIDController:
         climb_error = climb_ref + velocity_ned[2]  # reference minus the climb rate (NED: climb = -w)
         climb_out, climb_i = pi(climb_error, carry.climb_rate_integral, g.climb_rate_p, g.climb_rate_i, g.pitch_max_rad)
         pitch_ref = jnp.clip(climb_out, -g.pitch_max_rad, g.pitch_max_rad)
-        elevator = g.pitch_p * (pitch_ref - pitch) - g.pitch_rate_d * q_rps
+        elevator = jnp.clip(g.pitch_p * (pitch_ref - pitch) - g.pitch_rate_d * q_rps, -g.elevator_max, g.elevator_max)
 
         # Speed: ground speed along the heading, reference slowing near the target.
         if self.vectoring:

@@ -130,27 +130,37 @@ def actuator_forces(params: BlimpParams, rho_air, actuators, v_r, w):
     fin_r = fin_positions(params)  # (8, 3)
     local = v_r + cross(w, fin_r)
     # Left/right fins are horizontal (normal z), top/bottom vertical (normal y): positive
-    # deflection pushes the tail down (nose up) or to the right (nose left). One call, 8 segments.
-    normal_velocity = jnp.stack([local[0, 2], local[1, 2], local[2, 1], local[3, 1], local[4, 2], local[5, 2], local[6, 1], local[7, 1]])
+    # deflection pushes the tail down (nose up) or to the right (nose left).
+    fin_normal = jnp.concatenate([local[0:2, 2], local[2:4, 1], local[4:6, 2], local[6:8, 1]])
     flap = actuators[4:] * params.fin_max_deflection_rad * params.flap_effectiveness
-    deflection = jnp.concatenate([0.0 * flap, flap])
-
-    def per_part(fixed_value, flap_value):  # one value for the 4 fixed parts, one for the 4 flaps
-        return jnp.repeat(jnp.stack([fixed_value, flap_value]), 4)
-
-    fx, fn = surface_force(
+    # Two calls (fixed parts, flaps) of four segments each, so each part's scalars broadcast.
+    p = params
+    fixed_x, fixed_n = surface_force(
         rho_air,
-        local[:, 0],
-        normal_velocity,
-        deflection,
-        per_part(params.fin_fixed_area_m2, params.fin_flap_area_m2),
-        per_part(params.fin_fixed_lift_slope, params.fin_flap_lift_slope),
-        params.fin_stall_rad,
-        per_part(params.fin_fixed_cd0, params.fin_flap_cd0),
-        per_part(params.fin_fixed_cd_stall, params.fin_flap_cd_stall),
-        params.fin_cd90,
+        local[:4, 0],
+        fin_normal[:4],
+        0.0,
+        p.fin_fixed_area_m2,
+        p.fin_fixed_lift_slope,
+        p.fin_stall_rad,
+        p.fin_fixed_cd0,
+        p.fin_fixed_cd_stall,
+        p.fin_cd90,
     )
-    horizontal = jnp.array([1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0], np.float32)
+    flap_x, flap_n = surface_force(
+        rho_air,
+        local[4:, 0],
+        fin_normal[4:],
+        flap,
+        p.fin_flap_area_m2,
+        p.fin_flap_lift_slope,
+        p.fin_stall_rad,
+        p.fin_flap_cd0,
+        p.fin_flap_cd_stall,
+        p.fin_cd90,
+    )
+    fx, fn = jnp.concatenate([fixed_x, flap_x]), jnp.concatenate([fixed_n, flap_n])
+    horizontal = np.array([1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0], np.float32)
     fin_f = jnp.stack([fx, fn * (1.0 - horizontal), fn * horizontal], axis=-1)
 
     speed = actuators[:2] * params.motor_max_speed_rad_s

@@ -98,12 +98,12 @@ class BlimpParams:
     hull_lift_stall_rad: jax.Array = _f(math.radians(22.0))
     hull_crossflow_cd: jax.Array = _f(1.0)
     hull_crossflow_efficiency: jax.Array = _f(0.6)
-    # Linear rotational damping (N m s/rad) for what strip theory leaves out: skin friction,
-    # the gondola and its lines, the envelope's flexing. Cross-flow drag is quadratic and the
-    # lift terms scale with airspeed, so near rest they damp nothing and the pendulum
-    # (m g z_G ~ 35 N m/rad) would swing for minutes; these give it a damping ratio of about 0.3.
-    roll_damping: jax.Array = _f(12.0)
-    pitch_yaw_damping: jax.Array = _f(20.0)
+    # Linear rotational damping (N m s/rad) for what the terms above leave out (skin friction,
+    # the gondola, the envelope flexing). The reference has none, and neither do we by default:
+    # with the lift segments the released blimp's swing settles without it (target 1 peaks at
+    # 1.7 deg; docs/physics.md). Kept as fields for studies.
+    roll_damping: jax.Array = _f(0.0)
+    pitch_yaw_damping: jax.Array = _f(0.0)
 
     # --- fins: left, right (horizontal), top, bottom (vertical), each a fixed part and a flap ---
     # (ref sim: description_property.xacro, description_plugin.xacro). Both parts sit 0.83 m off

@@ -27,6 +27,8 @@ CRUISE = np.array([0.5, 0.5, 0, PAPER_SERVO, 0, 0, 0, 0], np.float32)  # the pap
 FULL_THROTTLE = np.array([1.0, 1.0, 0, 0, 0, 0, 0, 0], np.float32)  # full preset, servo forward
 NOSE_DOWN = np.array([0, 0, 0, 0, -1, -1, 0, 0], np.float32)
 NOSE_UP = -NOSE_DOWN
+# The flaps stall at 22 of their 45 deg: the command that gives them the most lift.
+FLAP_STALL = 22.0 / 45.0
 NOSE_LEFT = np.array([0, 0, 1, 0, 0, 0, 1, 1], np.float32)
 ELEVATOR = np.array([0, 0, 0, 0, 1, 1, 0, 0], np.float32)
 # Level-trim search at cruise: every elevator setting on this grid is flown.
@@ -55,6 +57,7 @@ def scenarios() -> dict[str, Scenario]:
         "trim_+250g": Scenario({"trim_mass": 0.25}, 100.0, IDLE),
         "trim_-250g": Scenario({"trim_mass": -0.25}, 100.0, IDLE),
         "dive": Scenario({}, 100.0, CRUISE + NOSE_DOWN),
+        "dive_flap_stall": Scenario({}, 100.0, CRUISE + FLAP_STALL * NOSE_DOWN),
         "climb": Scenario({}, 50.0, CRUISE + NOSE_UP),
         "b0.9_hold": Scenario({"buoyancy": 0.9}, 100.0, LOW_BUOYANCY_HOLD),
         "b0.9_paper_cap": Scenario({"buoyancy": 0.9}, 100.0, CRUISE),
@@ -170,6 +173,11 @@ def measure(runs: dict) -> dict:
     out["9_dive_sink_20_80s_mps"] = -mean_climb_mps(dive, 20, 80)
     out["9_dive_pitch_mean_deg"] = float(pitch.mean())
     out["9_dive_pitch_span_30_80s_deg"] = float(pitch.max() - pitch.min())
+    stall = runs["dive_flap_stall"]
+    pitch = np.degrees(stall["euler"][at(30) : at(80) + 1, 1])
+    out["9_stall_dive_sink_20_80s_mps"] = -mean_climb_mps(stall, 20, 80)
+    out["9_stall_dive_pitch_mean_deg"] = float(pitch.mean())
+    out["9_stall_dive_pitch_span_30_80s_deg"] = float(pitch.max() - pitch.min())
     out["9_climb_20_80s_mps"] = mean_climb_mps(runs["climb"], 20, 80)
     out["cruise_pitch_deg"] = float(np.degrees(runs["cruise"]["euler"][at(120), 1]))
     out["cruise_climb_20_80s_mps"] = mean_climb_mps(runs["cruise"], 20, 80)
@@ -186,14 +194,20 @@ def plot(runs: dict, results: dict, path: Path) -> None:
     trim = results["9_level_trim_elevator"]
     fig, axes = plt.subplots(2, 3, figsize=(15, 8))
     ax = axes[0, 0]
-    for name, label in (("dive", "full nose-down, from 100 m"), ("climb", "full nose-up, from 50 m"), ("cruise", "neutral elevator")):
+    named = (
+        ("dive", "full nose-down, from 100 m"),
+        ("dive_flap_stall", "nose-down at the flap stall (f = -0.49)"),
+        ("climb", "full nose-up, from 50 m"),
+        ("cruise", "neutral elevator"),
+    )
+    for name, label in named:
         ax.plot(t, altitude(runs[name]), label=label)
     ax.plot(t, altitude(runs[f"level_{trim:+.3f}"]), label=f"level trim (elevator {trim:+.3f})")
     ax.set(title="Paper preset at cruise (50 % thrust, servo 10 deg down)", xlabel="time (s)", ylabel="altitude (m)")
     ax.legend(fontsize=8)
     ax = axes[1, 0]
-    for name in ("dive", "climb", "cruise"):
-        ax.plot(t, np.degrees(runs[name]["euler"][:, 1]), label=name)
+    for name, label in named:
+        ax.plot(t, np.degrees(runs[name]["euler"][:, 1]), label=label.split(",")[0])
     ax.plot(t, np.degrees(runs[f"level_{trim:+.3f}"]["euler"][:, 1]), label="level trim")
     ax.set(title="Pitch at cruise", xlabel="time (s)", ylabel="pitch (deg)")
     ax.legend(fontsize=8)

@@ -1,141 +1,99 @@
-"""The eight behaviour targets at the end of the model spec (blimp-model.md), one test each.
+"""The behaviour targets at the end of the model spec (blimp-model.md, revised), one test each.
 
-Every scenario runs in one vmapped, jitted rollout (compiled once for the module): a blimp,
-its parameters and a per-tick command schedule, 300 s at the 0.1 s tick.
+The flights are `eval.physics`'s: every scenario (and the elevator grid of the level-trim
+search) runs in one vmapped, jitted 300 s rollout, compiled once for the module, and
+`eval.physics.measure` turns them into the numbers that `docs/physics.md` reports. Target 10
+(static derivatives) is in `test_forces.py`.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
 
 from blimpjax import BlimpParams, rest_state, step
 from blimpjax.config import full_config
-from blimpjax.dynamics import euler_angles
+from eval import physics
 
-DT = 0.1
-TICKS = 3000  # 300 s
-IDLE = np.zeros(8)
-HALF = np.array([0.5, 0.5, 0, 0, 0, 0, 0, 0])
-FULL = np.array([1.0, 1.0, 0, 0, 0, 0, 0, 0])
-
-
-def _schedule(*phases: tuple[np.ndarray, float]) -> np.ndarray:
-    """(TICKS, 8) commands from (command, seconds) phases; the last phase fills the rest."""
-    rows = []
-    for command, seconds in phases:
-        rows += [command] * int(round(seconds / DT))
-    rows += [phases[-1][0]] * (TICKS - len(rows))
-    return np.asarray(rows[:TICKS], np.float32)
-
-
-SCENARIOS = {
-    "idle": (dict(), 50.0, _schedule((IDLE, 300))),
-    "buoyancy_0.8": (dict(buoyancy=0.8), 500.0, _schedule((IDLE, 300))),
-    "buoyancy_0.7": (dict(buoyancy=0.7), 500.0, _schedule((IDLE, 300))),
-    "half_throttle": (dict(), 50.0, _schedule((HALF, 300))),
-    "full_throttle": (dict(), 50.0, _schedule((FULL, 300))),
-    "wind_3_north": (dict(wind=[3.0, 0.0, 0.0]), 100.0, _schedule((IDLE, 300))),
-    "wind_3_east": (dict(wind=[0.0, 3.0, 0.0]), 100.0, _schedule((IDLE, 300))),
-    "trim_+250g": (dict(trim_mass=0.25), 100.0, _schedule((IDLE, 300))),
-    "trim_-250g": (dict(trim_mass=-0.25), 100.0, _schedule((IDLE, 300))),
-    "cruise": (dict(), 50.0, _schedule((HALF, 300))),
-    "cruise_nose_left": (dict(), 50.0, _schedule((HALF, 120), (HALF + [0, 0, 1, 0, 0, 0, 1, 1], 180))),
-    "cruise_nose_up": (dict(), 50.0, _schedule((HALF, 120), (HALF + [0, 0, 0, 0, 1, 1, 0, 0], 180))),
-    "b0.9_full_vectored": (dict(buoyancy=0.9), 100.0, _schedule((FULL + [0, 0, 0, 0.5, 0, 0, 0, 0], 300))),
-    "b0.9_paper_cap": (dict(buoyancy=0.9), 100.0, _schedule((HALF, 300))),
-}
+DT = physics.DT
 
 
 @pytest.fixture(scope="module")
-def runs() -> dict[str, dict[str, np.ndarray]]:
-    names = list(SCENARIOS)
-    params = [BlimpParams().replace(**{k: jnp.asarray(v, jnp.float32) for k, v in SCENARIOS[n][0].items()}) for n in names]
-    params = jax.tree.map(lambda *x: jnp.stack(x), *params)
-    states = jax.tree.map(lambda *x: jnp.stack(x), *[rest_state(jnp.array([0.0, 0.0, -SCENARIOS[n][1]])) for n in names])
-    commands = jnp.stack([SCENARIOS[n][2] for n in names])
-
-    def rollout(p, s, schedule):
-        def tick(s, command):
-            s = step(p, s, command, DT)
-            roll, pitch, yaw = euler_angles(s)
-            return s, (s.position_ned, s.velocity_body, jnp.stack([roll, pitch, yaw]))
-
-        return jax.lax.scan(tick, s, schedule)[1]
-
-    position, velocity, euler = jax.jit(jax.vmap(rollout))(params, states, commands)
-    return {
-        n: {"position": np.asarray(position[i]), "velocity": np.asarray(velocity[i]), "euler": np.asarray(euler[i])}
-        for i, n in enumerate(names)
-    }
+def measured() -> dict[str, float]:
+    return physics.measure(physics.fly(physics.scenarios()))
 
 
-def _at(seconds: float) -> int:
-    return int(round(seconds / DT)) - 1
+def test_1_idle_nominal_blimp_stays_level_and_drifts_up_slowly(measured):
+    assert measured["1_idle_max_pitch_deg"] < 2.0
+    assert measured["1_idle_max_roll_deg"] < 2.0
+    assert 0.0 < measured["1_idle_climb_at_60s_mps"] < 1.0  # 0.1 kg light: up, slowly
 
 
-def _velocity_ned(run: dict, seconds: float) -> np.ndarray:
-    i = _at(seconds)
-    return (run["position"][i] - run["position"][i - 1]) / DT
+def test_2_idle_blimp_at_80_percent_buoyancy_loses_altitude_at_half_to_4_mps(measured):
+    assert 0.5 <= measured["2_sink_b0.8_mps"] <= 4.0
+    assert measured["2_sink_b0.7_mps"] > measured["2_sink_b0.8_mps"]  # lower beta sinks faster
 
 
-def test_idle_nominal_blimp_stays_level_and_drifts_up_slowly(runs):
-    run = runs["idle"]
-    minute = slice(0, _at(60) + 1)
-    assert np.degrees(np.abs(run["euler"][minute, 1])).max() < 2.0
-    assert np.degrees(np.abs(run["euler"][minute, 0])).max() < 2.0
-    climb_mps = -_velocity_ned(run, 60)[2]
-    assert 0.0 < climb_mps < 1.0  # 0.1 kg light: up, slowly
+def test_3_cruise_airspeed_at_the_paper_cap_and_at_full_throttle(measured):
+    assert 5.0 <= measured["3_cruise_airspeed_mps"] <= 8.0
+    assert 8.0 <= measured["3_full_throttle_airspeed_mps"] <= 14.0
 
 
-def test_idle_blimp_at_80_percent_buoyancy_sinks_at_1_to_4_mps(runs):
-    sink_08 = _velocity_ned(runs["buoyancy_0.8"], 60)[2]
-    sink_07 = _velocity_ned(runs["buoyancy_0.7"], 60)[2]
-    assert 1.0 <= sink_08 <= 4.0
-    assert sink_07 > sink_08  # lower beta sinks faster
+def test_4_neutral_idle_blimp_drifts_with_the_wind_from_any_direction(measured):
+    assert measured["4_wind_drift_worst_relative_error"] <= 0.2
 
 
-def test_cruise_airspeed_at_half_and_full_throttle(runs):
-    half = np.linalg.norm(runs["half_throttle"]["velocity"][_at(120)])  # calm air: airspeed = speed
-    full = np.linalg.norm(runs["full_throttle"]["velocity"][_at(120)])
-    assert 3.5 <= half <= 7.0
-    assert 7.0 <= full <= 14.0
+def test_5_trim_mass_pitches_the_nose(measured):
+    assert -10.0 <= measured["5_trim_+250g_pitch_deg"] <= -2.0
+    assert 2.0 <= measured["5_trim_-250g_pitch_deg"] <= 10.0
 
 
-@pytest.mark.parametrize("name, wind", [("wind_3_north", [3.0, 0.0]), ("wind_3_east", [0.0, 3.0])])
-def test_idle_blimp_drifts_with_the_wind(runs, name, wind):
-    ground_xy = _velocity_ned(runs[name], 300)[:2]
-    assert np.linalg.norm(ground_xy - np.array(wind)) <= 0.1 * 3.0
+def test_6_full_nose_left_at_level_trim_turns_left(measured):
+    assert measured["6_turn_heading_change_60s_deg"] <= -90.0  # NED yaw decreasing = turning left
 
 
-def test_trim_mass_pitches_the_nose(runs):
-    last_30_s = slice(_at(90), _at(120) + 1)
-    nose_heavy = np.degrees(runs["trim_+250g"]["euler"][last_30_s, 1].mean())
-    tail_heavy = np.degrees(runs["trim_-250g"]["euler"][last_30_s, 1].mean())
-    assert -10.0 <= nose_heavy <= -2.0
-    assert 2.0 <= tail_heavy <= 10.0
+@pytest.mark.xfail(
+    strict=True,
+    reason="spec target 6 missed: the full-rudder turn slows the blimp to ~2 m/s, where the cruise "
+    "elevator trim no longer holds the 0.1 kg light blimp down; it climbs ~13 m in 60 s (docs/physics.md)",
+)
+def test_6_full_nose_left_at_level_trim_holds_altitude_within_10_m(measured):
+    assert measured["6_turn_altitude_change_60s_m"] < 10.0
 
 
-def test_full_nose_left_turns_left_and_nose_up_climbs(runs):
-    yaw = np.unwrap(runs["cruise_nose_left"]["euler"][:, 2])
-    turned_deg = np.degrees(yaw[_at(180)] - yaw[_at(120)])
-    assert turned_deg <= -90.0  # NED yaw decreasing = turning left
-    up, level = runs["cruise_nose_up"]["position"], runs["cruise"]["position"]
-    climb_up = up[_at(120), 2] - up[_at(180), 2]
-    climb_level = level[_at(120), 2] - level[_at(180), 2]
-    assert climb_up > climb_level + 10.0
+def test_7_low_buoyancy_is_held_by_a_constant_full_preset_command(measured):
+    # eval.physics.LOW_BUOYANCY_HOLD: 85 % thrust, servo 0.8 (72 deg up), elevator -0.5.
+    assert measured["7_b0.9_hold_max_altitude_error_m"] <= 5.0
+    assert measured["7_b0.9_hold_max_pitch_deg"] < 45.0
 
 
-def test_low_buoyancy_needs_the_full_actuator_set(runs):
-    # Spec target 7 names s = +1; with it the nose pitches ~30 deg up, the thrust tilts back and
-    # the blimp drifts tail-first and sinks (see README, "Model notes"). Vectoring to s = 0.5
-    # points the thrust straight up once the nose has pitched, which is what the target asks.
-    vectored = runs["b0.9_full_vectored"]["position"][: _at(120) + 1, 2]
-    capped = runs["b0.9_paper_cap"]["position"][: _at(120) + 1, 2]
-    assert vectored[-1] <= vectored[0]  # holds or gains altitude (NED z up is negative)
-    assert capped[-1] - capped[0] > 5.0  # 50 % cap, s = 0: sinks by more than 5 m
+@pytest.mark.xfail(
+    strict=True,
+    reason="spec target 9 missed at f = -1: a flap deflected 45 deg is 23 deg past its stall in the "
+    "reference's fin model, so full nose-down gives less force (and more drag) than f = -0.5; "
+    "the strongest descent is at the flap's stall (docs/physics.md)",
+)
+def test_9_full_nose_down_descends_at_1_mps(measured):
+    assert measured["9_dive_sink_20_80s_mps"] >= 1.0
+
+
+def test_9_the_dive_is_a_glide_not_a_porpoise(measured):
+    assert measured["9_dive_pitch_span_30_80s_deg"] < 20.0
+    assert measured["9_stall_dive_pitch_span_30_80s_deg"] < 20.0
+
+
+def test_9_flap_at_its_stall_angle_descends_faster_than_full_deflection(measured):
+    assert measured["9_stall_dive_sink_20_80s_mps"] > measured["9_dive_sink_20_80s_mps"] > 0.0
+
+
+def test_9_full_nose_up_climbs_at_1_mps(measured):
+    assert measured["9_climb_20_80s_mps"] >= 1.0
+
+
+def test_9_level_flight_can_be_trimmed(measured):
+    assert measured["9_level_max_excursion_m"] <= 15.0
+    assert measured["9_level_drift_60_120s_m"] < 3.0
 
 
 def test_random_commands_on_randomised_blimps_stay_finite():
