@@ -28,8 +28,9 @@ from flax import struct
 
 from blimpjax.config import EnvConfig, make_config
 from blimpjax.dynamics import F0, F1, F2, F3, M0, M1, M2, NUM_ACTUATORS, SERVO, BlimpState
-from blimpjax.env import OBS_SIZE, command_delta, command_limits, observe
+from blimpjax.env import OBS_SIZE, command_delta, command_limits, idle_command, observe
 from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
+from blimpjax.params import FLAP_STALL_COMMAND
 from blimpjax.policy import NumpyPolicy, ppo_forward, quantile_forward
 
 # ---------------------------------------------------------------------------------------------
@@ -61,8 +62,8 @@ class PIDGains:
     pitch_max_rad: float = 0.35  # 20 deg
     pitch_p: float = 10.0
     pitch_rate_d: float = 4.0
-    # The flaps stall at 22 deg of 45 (f = 0.49) and give less force beyond (blimp-model.md, "Fins").
-    elevator_max: float = 0.49
+    # Past the flaps' stall (f = 0.49) the elevators give less force and more drag.
+    elevator_max: float = FLAP_STALL_COMMAND
     # ground speed along the heading (m/s) -> thrust m0 = m1
     # The paper's PID flew at 2 m/s; at 3 m/s the elevators hold the 0.1 kg light blimp down on the
     # paper preset (hover +0.7 m against +2.4 m) and both presets fly the square faster.
@@ -235,8 +236,7 @@ class PolicyController:
         return jnp.argmax(quantiles.mean(-1), axis=-1).astype(dtype)
 
     def init(self, blimp: BlimpState) -> PolicyState:
-        zeros = jnp.zeros(NUM_ACTUATORS, jnp.float32)
-        return PolicyState(command=zeros, delta=zeros)
+        return PolicyState(command=idle_command(self.config), delta=jnp.zeros(NUM_ACTUATORS, jnp.float32))
 
     def decide(self, carry: PolicyState, blimp: BlimpState, target_ned: jax.Array, key: jax.Array) -> PolicyState:
         cfg = self.config

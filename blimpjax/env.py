@@ -87,6 +87,12 @@ def command_limits(config: EnvConfig) -> tuple[jax.Array, jax.Array]:
     return low, high
 
 
+def idle_command(config: EnvConfig) -> jax.Array:
+    """The command an episode starts from: zero, clipped to the preset (the paper's servo at its fixed angle)."""
+    low, high = command_limits(config)
+    return jnp.clip(jnp.zeros(dynamics.NUM_ACTUATORS, jnp.float32), low, high)
+
+
 def observe(blimp: BlimpState, target_ned: jax.Array) -> jax.Array:
     """The paper's 10-value observation, scaled to [-1, 1] and clipped (noise-free)."""
     act = blimp.actuators[jnp.array([M0, M2, SERVO, F0, F2])]
@@ -182,7 +188,7 @@ class BlimpEnv(Env):
     def reset(self, rng: jax.Array) -> State:
         key, episode_key = jax.random.split(rng)
         blimp, params, target_ned = self.sample_episode(episode_key)
-        command = jnp.zeros(dynamics.NUM_ACTUATORS, jnp.float32)
+        command = idle_command(self.config)
         obs = observe(blimp, target_ned)
         zero = jnp.float32(0.0)
         info: dict[str, Any] = {
@@ -295,7 +301,7 @@ class BlimpEnv(Env):
         yaw = jax.random.uniform(k[9], (), minval=-jnp.pi, maxval=jnp.pi)
         # Its own key folded from the heading's, so a fixed spawn altitude leaves every other draw as it was.
         spawn_alt = uniform(jax.random.fold_in(k[9], 1), cfg.spawn_altitude_range_m)
-        blimp = dynamics.rest_state(jnp.stack([0.0, 0.0, -spawn_alt]), yaw)
+        blimp = dynamics.rest_state(jnp.stack([0.0, 0.0, -spawn_alt]), yaw).replace(actuators=idle_command(cfg))
         return blimp, params, target_ned
 
     def _reset_where_done(self, state: State, done: jax.Array, key: jax.Array) -> State:

@@ -21,6 +21,10 @@ from flax import struct
 
 from blimpjax.validation import check_range, coerce_sequences, is_concrete
 
+# The fin command at which the flaps reach their stall (22 of their 45 deg): the strongest
+# elevator or rudder; a larger command gives less lift and more drag (docs/physics.md).
+FLAP_STALL_COMMAND = 22.0 / 45.0
+
 
 def _vec(*values: float) -> jax.Array:
     return jnp.asarray(values, dtype=jnp.float32)

@@ -3,7 +3,8 @@
     python -m eval.descent [--seconds 200] [--episodes 1000] [--json OUT]
 
 1. Constant commands from rest at 100 m (nominal blimp, calm air, no noise): the altitude after
-   `--seconds`, for thrust m0 = m1 in {0, 0.2, 0.5} and elevator f0 = f1 in {-1, 0, +1}.
+   `--seconds`, for thrust m0 = m1 in {0, 0.2, 0.5} and elevator f0 = f1 in {-1, -0.49, 0, +1}
+   (-0.49: the flaps at their 22 deg stall, the strongest nose-down).
    The full preset's actuators for comparison: full thrust with full nose-down, and half thrust
    vectored straight down (servo -1), after 60 s.
 2. The vertical force balance (NED, + = down) after 200 s at thrust 0.5, full nose-down: gas lift
@@ -21,6 +22,10 @@ from pathlib import Path
 
 import tyro
 
+from blimpjax.params import FLAP_STALL_COMMAND as FLAP_STALL
+
+ELEVATORS = (-1.0, -FLAP_STALL, 0.0, 1.0)
+
 
 @dataclasses.dataclass
 class Args:
@@ -34,13 +39,18 @@ class Args:
     """Write the results here as JSON."""
 
 
-def fly(thrust, elevator, servo=0.0, seconds: float = 200.0):
-    """The nominal blimp after `seconds` of one constant command from rest at 100 m, calm air."""
+def fly(thrust, elevator, servo=None, seconds: float = 200.0):
+    """The nominal blimp after `seconds` of one constant command from rest at 100 m, calm air.
+
+    `servo` defaults to the paper preset's fixed angle (thrust 10 deg below the x axis)."""
     import jax
     import jax.numpy as jnp
 
     from blimpjax import BlimpParams, rest_state, step
+    from blimpjax.config import PAPER_SERVO
     from blimpjax.dynamics import F0, F1, M0, M1, SERVO
+
+    servo = PAPER_SERVO if servo is None else servo
 
     params = BlimpParams()
     command = jnp.zeros(8).at[jnp.array([M0, M1])].set(thrust).at[SERVO].set(servo).at[jnp.array([F0, F1])].set(elevator)
@@ -53,7 +63,7 @@ def constant_commands(seconds: float) -> list[dict]:
     import jax.numpy as jnp
 
     altitude_after = lambda thrust, elevator: -fly(thrust, elevator, seconds=seconds).position_ned[2]  # noqa: E731
-    thrusts, elevators = jnp.array([0.0, 0.2, 0.5]), jnp.array([-1.0, 0.0, 1.0])
+    thrusts, elevators = jnp.array([0.0, 0.2, 0.5]), jnp.array(ELEVATORS)
     grid = jax.jit(jax.vmap(jax.vmap(altitude_after, (None, 0)), (0, None)))(thrusts, elevators)
     return [
         {"thrust": round(float(t), 3), "elevator": round(float(e), 3), "altitude_m": float(grid[i, j])}
@@ -113,7 +123,8 @@ def heuristic_action(obs):
 
     thrust, elevator, rudder = obs[0], obs[3], obs[4]
     bearing, altitude_difference = obs[6], obs[7]  # + = target to the right / below
-    want = jnp.array([0.5, jnp.clip(-5.0 * altitude_difference, -1, 1), jnp.clip(-4.0 * bearing, -1, 1)])
+    elevator = jnp.clip(-5.0 * altitude_difference, -FLAP_STALL, FLAP_STALL)  # past it the flaps lose lift
+    want = jnp.array([0.5, elevator, jnp.clip(-4.0 * bearing, -1, 1)])
     error = want - jnp.array([thrust, elevator, rudder])
     scaled = jnp.abs(error) / jnp.array([0.05, 0.125, 0.125])  # in increments per 0.5 s step
     channel = jnp.argmax(scaled)
@@ -140,7 +151,7 @@ def main(args: Args) -> dict:
         raise SystemExit("error: --seconds must be > 0 and --episodes >= 1")
     rows = constant_commands(args.seconds)
     print(f"altitude (m) after {args.seconds:g} s of a constant command, from rest at 100 m (nominal, calm air):")
-    print(f"{'thrust':>8}" + "".join(f"{f'f0 = {e:+.0f}':>12}" for e in (-1.0, 0.0, 1.0)))
+    print(f"{'thrust':>8}" + "".join(f"{f'f0 = {e:+.2f}':>12}" for e in ELEVATORS))
     for t in (0.0, 0.2, 0.5):
         print(f"{t:>8.1f}" + "".join(f"{r['altitude_m']:>12.1f}" for r in rows if r["thrust"] == t))
     full = full_preset_descents()

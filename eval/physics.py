@@ -1,6 +1,7 @@
 """The model's behaviour targets (the physics spec's list), flown and measured in one compiled batch.
 
     python -m eval.physics [--json docs/physics/behaviour.json] [--plot docs/physics/behaviour.png]
+    python -m eval.physics --set munk_moment_factor=1.0 cg_body_m=-0.01,0,0.33   # an ablation
 
 Every scenario is one blimp released at rest with a per-tick command schedule, 300 s at the
 0.1 s tick; all of them (and the grids the trim searches fly) run in one `vmap`ped `scan`.
@@ -18,6 +19,7 @@ import numpy as np
 import tyro
 
 from blimpjax.config import PAPER_SERVO
+from blimpjax.params import FLAP_STALL_COMMAND as FLAP_STALL
 
 DT = 0.1
 TICKS = 3000  # 300 s
@@ -27,8 +29,6 @@ CRUISE = np.array([0.5, 0.5, 0, PAPER_SERVO, 0, 0, 0, 0], np.float32)  # the pap
 FULL_THROTTLE = np.array([1.0, 1.0, 0, 0, 0, 0, 0, 0], np.float32)  # full preset, servo forward
 NOSE_DOWN = np.array([0, 0, 0, 0, -1, -1, 0, 0], np.float32)
 NOSE_UP = -NOSE_DOWN
-# The flaps stall at 22 of their 45 deg: the command that gives them the most lift.
-FLAP_STALL = 22.0 / 45.0
 NOSE_LEFT = np.array([0, 0, 1, 0, 0, 0, 1, 1], np.float32)
 ELEVATOR = np.array([0, 0, 0, 0, 1, 1, 0, 0], np.float32)
 # Level-trim search at cruise: every elevator setting on this grid is flown.
@@ -47,7 +47,8 @@ class Scenario:
     neutral: bool = False  # structure mass set so that net lift is 0 at the start altitude
 
 
-def scenarios() -> dict[str, Scenario]:
+def scenarios(overrides: dict | None = None) -> dict[str, Scenario]:
+    """Every flight the targets need; `overrides` (BlimpParams fields) apply to all of them."""
     out = {
         "idle": Scenario({}, 50.0, IDLE),
         "buoyancy_0.8": Scenario({"buoyancy": 0.8}, 150.0, IDLE),
@@ -69,6 +70,29 @@ def scenarios() -> dict[str, Scenario]:
     for e in TRIM_GRID:
         out[f"level_{e:+.3f}"] = Scenario({}, 50.0, CRUISE + e * ELEVATOR)
         out[f"turn_{e:+.3f}"] = Scenario({}, 50.0, CRUISE + e * ELEVATOR + NOSE_LEFT)
+    if overrides:
+        out = {name: dataclasses.replace(s, params={**overrides, **s.params}) for name, s in out.items()}
+    return out
+
+
+def parse_overrides(items: tuple[str, ...]) -> dict:
+    """`field=value` or `field=x,y,z` into BlimpParams overrides, checked against its ranges."""
+    from blimpjax import BlimpParams
+
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not hasattr(BlimpParams(), name):
+            raise SystemExit(f"error: --set {item}: expected FIELD=VALUE with a BlimpParams field")
+        try:
+            numbers = [float(v) for v in value.split(",")]
+        except ValueError:
+            raise SystemExit(f"error: --set {item}: {value!r} is not a number or a comma list of numbers") from None
+        out[name] = numbers[0] if len(numbers) == 1 else numbers
+    try:
+        BlimpParams(**{k: np.asarray(v, np.float32) for k, v in out.items()})
+    except ValueError as error:
+        raise SystemExit(f"error: --set: {error}") from None
     return out
 
 
@@ -236,7 +260,6 @@ def plot(runs: dict, results: dict, path: Path) -> None:
     ax.set(title="Pitch, idle, with trim mass", xlabel="time (s)", ylabel="pitch (deg)")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
@@ -249,24 +272,38 @@ class Args:
     """Write the measurements and the static derivatives here as JSON."""
     plot: Path | None = None
     """Draw the behaviour-target flights here (PNG)."""
+    set: tuple[str, ...] = ()
+    """BlimpParams overrides for every flight, FIELD=VALUE or FIELD=X,Y,Z (an ablation)."""
 
 
 def main(args: Args) -> dict:
+    from blimpjax import BlimpParams
     from blimpjax.derivatives import static_derivatives
 
-    for path in (args.json, args.plot):
-        if path is not None and path.exists() and path.is_dir():
+    for path in (args.json, args.plot):  # fail before the flight, not after it
+        if path is None:
+            continue
+        if path.is_dir():
             raise SystemExit(f"error: {path} is a folder; give a file name")
-    runs = fly(scenarios())
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise SystemExit(f"error: cannot write {path}: {error.strerror}") from None
+    overrides = parse_overrides(args.set)
+    runs = fly(scenarios(overrides))
     results = measure(runs)
-    results["10_static_derivatives_6mps"] = static_derivatives(airspeed_mps=6.0)
+    params = BlimpParams(**{k: np.asarray(v, np.float32) for k, v in overrides.items()})
+    results["10_static_derivatives_6mps"] = static_derivatives(params, airspeed_mps=6.0)
+    if overrides:
+        results["overrides"] = overrides
     for name, value in results.items():
-        if isinstance(value, dict):
+        if name == "overrides":
+            print(f"{name}: {value}")
+        elif isinstance(value, dict):
             print(name + ": " + ", ".join(f"{k} {v:.3f}" for k, v in value.items()))
         else:
             print(f"{name:45s} {value:+.3f}")
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2))
     if args.plot is not None:
         plot(runs, results, args.plot)

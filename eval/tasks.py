@@ -99,7 +99,7 @@ def rollout(controller, task: Task, conditions: list[Condition], seed: int = 0, 
     import jax.numpy as jnp
 
     from blimpjax import dynamics
-    from blimpjax.env import command_limits, observe, reward_terms
+    from blimpjax.env import command_limits, idle_command, observe, reward_terms
     from blimpjax.frames import enu_to_ned, euler_from_quat, ned_to_enu
     from eval.metrics import advance_waypoint, target_index
 
@@ -114,7 +114,7 @@ def rollout(controller, task: Task, conditions: list[Condition], seed: int = 0, 
     keys = jax.random.split(jax.random.PRNGKey(seed), steps)
 
     def one(params):
-        blimp = dynamics.rest_state(spawn_ned, jnp.deg2rad(task.spawn_heading_deg))
+        blimp = dynamics.rest_state(spawn_ned, jnp.deg2rad(task.spawn_heading_deg)).replace(actuators=idle_command(cfg))
 
         def policy_step(carry, key):
             blimp, ctrl, index, crashed = carry

@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 
 from blimpjax import dynamics
-from blimpjax.config import make_config
+from blimpjax.config import PAPER_SERVO, make_config
 from blimpjax.controllers import PIDController, PolicyController, PolicyState, load_controller
 from blimpjax.env import ACTION_NAMES, OBS_SIZE, action_table
 from blimpjax.frames import enu_to_ned
 from blimpjax.policy import FORMAT_VERSION, NumpyPolicy
 from eval import robustness, tasks
-from eval.tasks import HOVER, SQUARE, Condition, make_controllers, rollout, stack_params, task_metrics
+from eval.tasks import FAR, HOVER, SQUARE, Condition, make_controllers, rollout, stack_params, task_metrics
 from train.export import export_policy
 from train.networks import QuantileNetwork
 
@@ -79,9 +79,9 @@ def test_pid_completes_the_nominal_square(nominal_square):
     assert m["crashed"] is False
     assert m["registrations"] == 12
     assert len(m["lap_times_s"]) == 3
-    # The reference blimp at 2 m/s: a 400 m square plus the turns takes 150..400 s (measured: 237 s).
-    assert 150.0 < m["time_per_square_s"] < 400.0
-    assert all(150.0 < t < 400.0 for t in m["lap_times_s"])
+    # At the 3 m/s speed reference a 400 m square plus the turns takes 100..300 s (measured: 139 s).
+    assert 100.0 < m["time_per_square_s"] < 300.0
+    assert all(100.0 < t < 300.0 for t in m["lap_times_s"])
     assert m["time_s"] == pytest.approx(sum(m["lap_times_s"]))
     assert abs(m["mean_altitude_error_m"]) < 2.0
     assert m["max_altitude_error_m"] < 10.0
@@ -95,6 +95,47 @@ def test_pid_commands_stay_in_the_full_presets_limits(nominal_square):
     command = run["command"]
     assert np.all(command >= -1.0) and np.all(command <= 1.0)
     assert np.any(command[:, dynamics.SERVO] != 0.0)  # the full preset vectors the thrust
+
+
+# ----------------------------------------------------------------------------------------------
+# The PID on the paper preset (50 % thrust cap, servo fixed 10 deg down): altitude from the
+# elevators alone. The targets: the square in calm air and in 2 m/s of wind, hover
+# within +-2 m of mean altitude error, and the far-start target within 10 m.
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def paper_pid_runs():
+    (controller,) = make_controllers(("pid",), noise=True, pid_preset="paper")
+    assert not controller.vectoring
+    squares = rollout(controller, SQUARE, [Condition(), Condition(wind_enu_mps=(2.0, 0.0, 0.0))], seed=0)
+    (hover,) = rollout(controller, HOVER, [Condition()], seed=0)
+    (far,) = rollout(controller, FAR, [Condition()], seed=0)
+    return {
+        "square": task_metrics(SQUARE, squares[0]),
+        "square_wind": task_metrics(SQUARE, squares[1]),
+        "hover": task_metrics(HOVER, hover),
+        "far": task_metrics(FAR, far),
+    }
+
+
+@pytest.mark.parametrize("name", ["square", "square_wind"])
+def test_paper_preset_pid_completes_the_square_in_calm_air_and_2_mps_wind(paper_pid_runs, name):
+    m = paper_pid_runs[name]
+    assert m["completed"] is True and m["registrations"] == 12 and not m["crashed"]
+    assert abs(m["mean_altitude_error_m"]) < 2.0
+
+
+def test_paper_preset_pid_hovers_within_2_m_of_altitude(paper_pid_runs):
+    m = paper_pid_runs["hover"]
+    assert abs(m["mean_altitude_error_m"]) <= 2.0
+    assert not m["crashed"]
+
+
+def test_paper_preset_pid_reaches_the_far_start_target(paper_pid_runs):
+    m = paper_pid_runs["far"]
+    assert m["time_to_reach_s"] is not None  # within 10 m of (50, 50, 70) m within 400 s
+    assert not m["crashed"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -282,7 +323,8 @@ def test_tick_moves_the_command_by_the_actions_increment():
     controller = PolicyController(_always(THRUST_UP))
     delta = action_table(controller.config)[THRUST_UP]
     carry, command = controller.tick(PolicyState(command=jnp.zeros(8), delta=delta), None, None)
-    expected = np.array([0.01, 0.01, 0, 0, 0, 0, 0, 0], np.float32)  # m0 and m1 by the thrust increment
+    # m0 and m1 by the thrust increment; the paper preset's servo command sits at its fixed angle.
+    expected = np.array([0.01, 0.01, 0, PAPER_SERVO, 0, 0, 0, 0], np.float32)
     np.testing.assert_array_equal(np.asarray(command), expected)
     np.testing.assert_array_equal(np.asarray(carry.command), expected)
 
@@ -294,7 +336,8 @@ def test_thrust_up_raises_m0_by_0_01_per_tick(backend):
     commands = _one_step(controller, ticks=5)
     np.testing.assert_allclose(commands[:, dynamics.M0], [0.01, 0.02, 0.03, 0.04, 0.05], rtol=0, atol=1e-7)
     np.testing.assert_array_equal(commands[:, dynamics.M0], commands[:, dynamics.M1])
-    assert np.all(commands[:, dynamics.M2 :] == 0.0)  # tail motor, servo and fins untouched
+    assert np.all(commands[:, dynamics.M2] == 0.0) and np.all(commands[:, dynamics.F0 :] == 0.0)  # tail motor, fins untouched
+    np.testing.assert_allclose(commands[:, dynamics.SERVO], PAPER_SERVO)  # the paper's fixed servo
 
 
 def test_thrust_stays_in_the_paper_presets_range():

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from blimpjax.config import EnvConfig, full_config, make_config, paper_config
+from blimpjax.config import PAPER_SERVO, EnvConfig, full_config, make_config, paper_config
 from blimpjax.dynamics import rest_state
 from blimpjax.env import (
     ACTION_NAMES,
@@ -23,6 +23,7 @@ from blimpjax.env import (
     BlimpEnv,
     action_table,
     command_limits,
+    idle_command,
     observe,
     reward_terms,
 )
@@ -170,8 +171,8 @@ def test_action_table_matches_paper_table(preset):
 
 def test_command_limits_follow_preset():
     low, high = command_limits(paper_config())
-    np.testing.assert_allclose(low, [0.0, 0.0, -1, 0.0, -1, -1, -1, -1])
-    np.testing.assert_allclose(high, [0.5, 0.5, 1, 0.0, 1, 1, 1, 1])
+    np.testing.assert_allclose(low, [0.0, 0.0, -1, PAPER_SERVO, -1, -1, -1, -1])
+    np.testing.assert_allclose(high, [0.5, 0.5, 1, PAPER_SERVO, 1, 1, 1, 1])
     low, high = command_limits(full_config())
     np.testing.assert_allclose(low, -np.ones(8))
     np.testing.assert_allclose(high, np.ones(8))
@@ -182,7 +183,8 @@ def test_one_step_of_each_action_changes_exactly_its_actuators(preset):
     config = PAPER_QUIET if preset == "paper" else FULL_SHORT
     s0 = _reset(config, jax.random.PRNGKey(11))
     before = np.asarray(s0.info["command"])
-    np.testing.assert_array_equal(before, 0.0)
+    np.testing.assert_array_equal(before, np.asarray(idle_command(config)))  # zero; the paper's servo at its angle
+    np.testing.assert_array_equal(np.asarray(s0.pipeline_state.actuators), before)
     for a in range(config.num_actions):
         name = ACTION_NAMES[a]
         expected = np.zeros(8)
@@ -195,7 +197,7 @@ def test_one_step_of_each_action_changes_exactly_its_actuators(preset):
         np.testing.assert_allclose(change, expected, atol=1e-6, err_msg=name)
         # Actuators not commanded stay exactly idle.
         untouched = expected == 0.0
-        np.testing.assert_array_equal(np.asarray(s1.pipeline_state.actuators)[untouched], 0.0, err_msg=name)
+        np.testing.assert_array_equal(np.asarray(s1.pipeline_state.actuators)[untouched], before[untouched], err_msg=name)
         # The actuator positions are fed back in the observation (m0, m2, servo, f0, f2).
         actuators = np.asarray(s1.pipeline_state.actuators)
         np.testing.assert_allclose(np.asarray(s1.obs)[:5], actuators[[M0, M2, SERVO, F0, F2]], atol=1e-6)
@@ -209,8 +211,8 @@ def test_paper_thrust_saturates_at_half():
         expected = min(0.05 * (i + 1), 0.5)
         np.testing.assert_allclose(np.asarray(s.info["command"])[[M0, M1]], [expected, expected], atol=1e-6)
     np.testing.assert_allclose(np.asarray(s.info["command"])[[M0, M1]], [0.5, 0.5], atol=1e-7)
-    # Servo stays fixed at 0 in the paper preset whatever the action.
-    assert float(s.info["command"][SERVO]) == 0.0
+    # Servo stays at the paper's fixed angle whatever the action.
+    assert float(s.info["command"][SERVO]) == pytest.approx(PAPER_SERVO, abs=1e-7)
 
 
 # --------------------------------------------------------------------------------------------
