@@ -131,9 +131,11 @@ def test_observation_has_ten_values_in_unit_box_at_reset_and_after_random_steps(
 def test_reset_observation_is_at_rest_with_idle_actuators(paper_batch):
     s = paper_batch
     obs = np.asarray(s.obs)
-    np.testing.assert_array_equal(obs[:, :5], 0.0)  # actuators idle
+    idle = np.zeros(5, np.float32)
+    idle[2] = PAPER_SERVO  # (m0, m2, servo, f0, f2): idle, the servo at the paper's fixed angle
+    np.testing.assert_array_equal(obs[:, :5], np.tile(idle, (BATCH, 1)))
     np.testing.assert_allclose(obs[:, 8:], 0.0, atol=1e-6)  # at rest
-    np.testing.assert_array_equal(np.asarray(s.info["command"]), 0.0)
+    np.testing.assert_array_equal(np.asarray(s.info["command"]), np.tile(np.asarray(idle_command(paper_config())), (BATCH, 1)))
     np.testing.assert_allclose(np.asarray(s.pipeline_state.position_ned), np.tile([0.0, 0.0, -100.0], (BATCH, 1)))
 
 

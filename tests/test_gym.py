@@ -15,7 +15,7 @@ import pytest
 from gymnasium import spaces
 from gymnasium.utils.env_checker import check_env
 
-from blimpjax.config import EnvConfig
+from blimpjax.config import PAPER_SERVO, EnvConfig
 from blimpjax.env import BlimpEnv
 from blimpjax.gym import ENV_IDS, STEP_INFO, BlimpGymEnv, BlimpVectorEnv
 
@@ -223,7 +223,8 @@ def test_vector_env_same_step_autoreset(vector_env):
     assert info["_final_obs"].all() and info["_final_info"].all()
     final_obs = np.stack(info["final_obs"])
     assert final_obs.shape == (4, 10) and final_obs.dtype == np.float32 and final_obs in env.observation_space
-    np.testing.assert_array_equal(obs[:, :5], 0.0)  # a fresh episode: actuators at rest, noise-free
+    # A fresh episode: actuators idle (the paper's servo at its fixed angle), noise-free.
+    np.testing.assert_array_equal(obs[:, :5], np.tile([0.0, 0.0, np.float32(PAPER_SERVO), 0.0, 0.0], (4, 1)))
     assert not np.allclose(final_obs, obs)
     np.testing.assert_array_equal(info["final_info"]["episode_steps"], 400.0)
     assert info["final_info"]["is_success"].dtype == bool

@@ -27,7 +27,7 @@ import blimpjax.env  # noqa: F401  (imported here so that import-time messages a
 from blimpjax import dynamics
 from blimpjax.config import make_config
 from blimpjax.controllers import PolicyController, load_controller
-from blimpjax.env import OBS_SIZE, BlimpEnv, command_limits, continuous_basis, observe
+from blimpjax.env import OBS_SIZE, BlimpEnv, command_limits, continuous_basis, idle_command, observe
 from blimpjax.policy import FORMAT_VERSION, PPO_FORMAT_VERSION, NumpyPolicy
 from eval import tasks
 from eval.tasks import FAR, Condition, make_controllers, rollout
@@ -313,7 +313,7 @@ def test_ppo_policy_in_a_task_follows_the_env_step_for_step(flying_policy, cli_f
 
     env = BlimpEnv(controller.config.replace(auto_reset=False))
     target_ned = jnp.array([50.0, 50.0, -70.0])  # ENU (50, 50, 70)
-    blimp = dynamics.rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0)
+    blimp = dynamics.rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0).replace(actuators=idle_command(controller.config))
     state = env.reset(jax.random.PRNGKey(0))
     info = {**state.info, "target_ned": target_ned, "params": state.info["params"].replace(buoyancy=1.0)}
     state = state.replace(pipeline_state=blimp, obs=observe(blimp, target_ned), info=info)
