@@ -96,8 +96,12 @@ def test_9_level_flight_can_be_trimmed(measured):
     assert measured["9_level_drift_60_120s_m"] < 3.0
 
 
-def test_random_commands_on_randomised_blimps_stay_finite():
-    n, ticks, hold = 4096, 10_000, 50
+@pytest.mark.parametrize(
+    "ticks",
+    [2_000, pytest.param(10_000, marks=pytest.mark.slow)],  # target 8 asks 10,000 (4 min here): slow set
+)
+def test_8_random_commands_on_randomised_blimps_stay_finite(ticks):
+    n, hold = 4096, 50
     cfg = full_config()
     key = jax.random.PRNGKey(0)
     k = jax.random.split(key, 8)

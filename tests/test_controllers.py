@@ -186,12 +186,13 @@ def _assert_same_flight(batched: dict, alone: dict):
     # vmap over a batch of 2 instead of 1 lets XLA vectorise differently, which changes the float
     # rounding, and the trajectories drift apart slowly (measured after 60 s: 2e-5 m in position on
     # ~50 m, 4e-6 rad in attitude; ~1e-4 m after 2400 s). States: within 1e-5 relative and absolute
-    # (~100 float32 ulps). Commands: 1e-4, since the pitch loop (gain 10 per rad) turns the 4e-6 rad
-    # into 3e-5 of elevator command. A mixed-up condition differs by metres.
+    # (~100 float32 ulps). Commands: 5e-4, since the pitch loop (gain 10 per rad, and the pitch-rate
+    # term) turns those rounding differences into elevator command: on the calibrated physics
+    # (statically unstable hull) up to 1.7e-4 after 55 s. A mixed-up condition differs by metres.
     for key in ("position_enu", "euler_rad", "reward"):
         np.testing.assert_allclose(batched[key], alone[key], rtol=1e-5, atol=1e-5, err_msg=key)
     for key in ("actuators", "command"):
-        np.testing.assert_allclose(batched[key], alone[key], rtol=0, atol=1e-4, err_msg=key)
+        np.testing.assert_allclose(batched[key], alone[key], rtol=0, atol=5e-4, err_msg=key)
     for key in ("waypoint_index", "crashed", "target_enu", "time_s"):
         np.testing.assert_array_equal(batched[key], alone[key], err_msg=key)
 
