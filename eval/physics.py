@@ -192,16 +192,12 @@ def measure(runs: dict) -> dict:
     out["7_b0.9_hold_max_altitude_error_m"] = float(np.abs(altitude(hold)[: at(120) + 1] - 100.0).max())
     out["7_b0.9_hold_max_pitch_deg"] = float(np.degrees(np.abs(hold["euler"][: at(120) + 1, 1])).max())
     out["7_b0.9_paper_cap_altitude_change_120s_m"] = float(altitude(runs["b0.9_paper_cap"])[at(120)] - 100.0)
-    dive = runs["dive"]
-    pitch = np.degrees(dive["euler"][at(30) : at(80) + 1, 1])
-    out["9_dive_sink_20_80s_mps"] = -mean_climb_mps(dive, 20, 80)
-    out["9_dive_pitch_mean_deg"] = float(pitch.mean())
-    out["9_dive_pitch_span_30_80s_deg"] = float(pitch.max() - pitch.min())
-    stall = runs["dive_flap_stall"]
-    pitch = np.degrees(stall["euler"][at(30) : at(80) + 1, 1])
-    out["9_stall_dive_sink_20_80s_mps"] = -mean_climb_mps(stall, 20, 80)
-    out["9_stall_dive_pitch_mean_deg"] = float(pitch.mean())
-    out["9_stall_dive_pitch_span_30_80s_deg"] = float(pitch.max() - pitch.min())
+    for prefix, name in (("9_dive", "dive"), ("9_stall_dive", "dive_flap_stall")):
+        run = runs[name]
+        pitch = np.degrees(run["euler"][at(30) : at(80) + 1, 1])
+        out[f"{prefix}_sink_20_80s_mps"] = -mean_climb_mps(run, 20, 80)
+        out[f"{prefix}_pitch_mean_deg"] = float(pitch.mean())
+        out[f"{prefix}_pitch_span_30_80s_deg"] = float(pitch.max() - pitch.min())
     out["9_climb_20_80s_mps"] = mean_climb_mps(runs["climb"], 20, 80)
     out["cruise_pitch_deg"] = float(np.degrees(runs["cruise"]["euler"][at(120), 1]))
     out["cruise_climb_20_80s_mps"] = mean_climb_mps(runs["cruise"], 20, 80)
