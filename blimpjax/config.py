@@ -25,65 +25,77 @@ PRESETS = ("paper", "full")
 PAPER_SERVO = -10.0 / 90.0
 
 
-def _f(value: float) -> Any:
-    return struct.field(default_factory=lambda: jnp.float32(value))
+def _f(value: float, help: str) -> Any:
+    return struct.field(default_factory=lambda: jnp.float32(value), metadata={"help": help})
 
 
-def _pair(low: float, high: float) -> Any:
-    return struct.field(default_factory=lambda: jnp.array([low, high], jnp.float32))
+def _pair(low: float, high: float, help: str) -> Any:
+    return struct.field(default_factory=lambda: jnp.array([low, high], jnp.float32), metadata={"help": help})
+
+
+def _static(default: Any, help: str) -> Any:
+    return struct.field(pytree_node=False, default=default, metadata={"help": help})
 
 
 @struct.dataclass
 class EnvConfig:
-    """Everything `BlimpEnv` needs besides the physics. Defaults are the paper's setting."""
+    """Everything `BlimpEnv` needs besides the physics. `EnvConfig()` is the main job's environment:
+    the paper's setting (preset "paper") with our progress term in the reward (`w_progress`);
+    `make_config(reward="paper")` is the paper's exact reward.
+
+    Every field's `help` is the documentation of the trainers' flag of the same name
+    (`train.sweep.env_flags`)."""
 
     # --- shape of the problem (static) ---
-    preset: str = struct.field(pytree_node=False, default="paper")  # "paper" or "full"
-    continuous: bool = struct.field(pytree_node=False, default=False)  # rates in [-1, 1]^k
-    episode_steps: int = struct.field(pytree_node=False, default=400)  # 200 s of policy steps
-    ticks_per_step: int = struct.field(pytree_node=False, default=5)  # 0.5 s policy step
-    dt: float = struct.field(pytree_node=False, default=0.1)  # physics tick, s
-    increment_per_tick: bool = struct.field(pytree_node=False, default=True)  # ref code: on all 5 ticks
-    reward_clip: bool = struct.field(pytree_node=False, default=True)  # ref code clips r to [-1, 1]
-    reward_from_noisy_obs: bool = struct.field(pytree_node=False, default=True)  # as the ref code
-    auto_reset: bool = struct.field(pytree_node=False, default=True)
+    preset: str = _static("paper", "paper: 7 actions, thrust [0, 0.5], servo fixed; full: servo and reverse thrust, randomised.")
+    continuous: bool = _static(False, "Continuous actions: a rate in [-1, 1] per channel instead of 7 / 9 discrete actions.")
+    episode_steps: int = _static(400, "Policy steps per episode (400 x 0.5 s = 200 s).")
+    ticks_per_step: int = _static(5, "Physics ticks per policy step.")
+    dt: float = _static(0.1, "Physics tick in s.")
+    increment_per_tick: bool = _static(
+        True, "Apply the action's command change on every tick (the reference code) or once per step."
+    )
+    reward_clip: bool = _static(True, "Clip the reward to [-1, 1] (the reference code).")
+    reward_from_noisy_obs: bool = _static(True, "Compute the reward from the noisy observation (the reference code).")
+    auto_reset: bool = _static(True, "Start a fresh episode in the step an episode ends.")
 
     # --- reward, paper eq. (5)-(9) ---
-    w_success: jax.Array = _f(1.0)  # w0
-    w_track: jax.Array = _f(0.95)  # w1
-    w_act: jax.Array = _f(0.05)  # w2
-    navigate_weights: jax.Array = struct.field(default_factory=lambda: jnp.array([0.1, 0.7, 0.2]))  # i0..i2: z, l, psi
-    hover_weights: jax.Array = struct.field(default_factory=lambda: jnp.array([0.3, 0.7]))  # j0, j1: z, l
-    action_weight: jax.Array = _f(1.0)  # k0 on ||(m0, m1, m2)||
-    # Not in the paper: w_progress * (approach speed / 4 m/s), a shaping term (0 = the paper's reward).
-    w_progress: jax.Array = _f(0.0)
-    success_radius_m: jax.Array = _f(10.0)  # eps, 3-D distance
-    # Not in the paper: paid once, outside the clip, on touching the ground (0 = the paper's reward).
-    crash_penalty: jax.Array = _f(0.0)
+    w_success: jax.Array = _f(1.0, "w0, weight of the success reward (paper 1).")
+    w_track: jax.Array = _f(0.95, "w1, weight of the tracking reward (paper 0.95).")
+    w_act: jax.Array = _f(0.05, "w2, weight of the action penalty (paper 0.05).")
+    navigate_z: jax.Array = _f(0.1, "i0, altitude weight of the navigate reward (paper 0.1).")
+    navigate_l: jax.Array = _f(0.7, "i1, planar-distance weight of the navigate reward (paper 0.7).")
+    navigate_psi: jax.Array = _f(0.2, "i2, bearing weight of the navigate reward (paper 0.2).")
+    hover_z: jax.Array = _f(0.3, "j0, altitude weight of the hover reward (paper 0.3).")
+    hover_l: jax.Array = _f(0.7, "j1, planar-distance weight of the hover reward (paper 0.7).")
+    action_weight: jax.Array = _f(1.0, "k0, weight on ||(m0, m1, m2)|| inside the action penalty (paper 1).")
+    w_progress: jax.Array = _f(0.5, "Weight of our progress term, approach speed / 4 m/s (not in the paper, which has 0).")
+    success_radius_m: jax.Array = _f(10.0, "eps, success radius in m (3-D distance; paper 10).")
+    crash_penalty: jax.Array = _f(0.0, "Paid once on touching the ground, outside the clip (not in the paper, which has 0).")
 
     # --- noise: std in scaled units, on every observation and actuator command ---
-    obs_noise_std: jax.Array = _f(0.05)
-    action_noise_std: jax.Array = _f(0.05)
+    obs_noise_std: jax.Array = _f(0.05, "Observation noise std (scaled units).")
+    action_noise_std: jax.Array = _f(0.05, "Actuator command noise std (normalised units).")
 
     # --- actions: command change per tick (normalised units) and command ranges ---
-    thrust_increment: jax.Array = _f(0.01)
-    fin_increment: jax.Array = _f(0.025)
-    servo_increment: jax.Array = _f(0.025)
-    thrust_range: jax.Array = _pair(0.0, 0.5)  # paper: no reverse thrust, 50 % cap
-    servo_range: jax.Array = _pair(PAPER_SERVO, PAPER_SERVO)  # paper: fixed, thrust 10 deg below the x axis
+    thrust_increment: jax.Array = _f(0.01, "Thrust command change per tick of a THRUST action.")
+    fin_increment: jax.Array = _f(0.025, "Fin command change per tick of a NOSE action.")
+    servo_increment: jax.Array = _f(0.025, "Servo command change per tick of a SERVO action.")
+    thrust_range: jax.Array = _pair(0.0, 0.5, "Thrust command range [low high] (paper: no reverse thrust, 50 % cap).")
+    servo_range: jax.Array = _pair(PAPER_SERVO, PAPER_SERVO, "Servo command range [low high] (paper: fixed, thrust 10 deg down).")
 
     # --- episodes: spawn at rest at (0, 0, spawn altitude), random heading; all drawn per episode ---
-    spawn_altitude_range_m: jax.Array = _pair(100.0, 100.0)  # paper: always 100 m
-    target_xy_range_m: jax.Array = _pair(-100.0, 100.0)
-    target_altitude_range_m: jax.Array = _pair(5.0, 200.0)
+    spawn_altitude_range_m: jax.Array = _pair(100.0, 100.0, "Spawn altitude in m drawn per episode (paper: always 100).")
+    target_xy_range_m: jax.Array = _pair(-100.0, 100.0, "Target x and y in m drawn per episode.")
+    target_altitude_range_m: jax.Array = _pair(5.0, 200.0, "Target altitude in m drawn per episode.")
 
     # --- domain randomisation, drawn afresh at every reset: [low, high] ---
-    buoyancy_range: jax.Array = _pair(1.0, 1.0)
-    trim_mass_range_kg: jax.Array = _pair(0.0, 0.0)
-    temperature_offset_range_k: jax.Array = _pair(0.0, 0.0)
-    wind_speed_range_mps: jax.Array = _pair(0.0, 0.0)  # horizontal, any direction
-    turbulence_range_mps: jax.Array = _pair(0.0, 0.0)
-    motor_constant_range: jax.Array = _pair(1.0, 1.0)
+    buoyancy_range: jax.Array = _pair(1.0, 1.0, "Buoyancy fraction drawn per episode.")
+    trim_mass_range_kg: jax.Array = _pair(0.0, 0.0, "Trim mass in kg drawn per episode (+ = nose heavy).")
+    temperature_offset_range_k: jax.Array = _pair(0.0, 0.0, "ISA temperature offset in K drawn per episode.")
+    wind_speed_range_mps: jax.Array = _pair(0.0, 0.0, "Horizontal wind speed in m/s drawn per episode, any direction.")
+    turbulence_range_mps: jax.Array = _pair(0.0, 0.0, "Gust standard deviation in m/s drawn per episode.")
+    motor_constant_range: jax.Array = _pair(1.0, 1.0, "Scale on the motors' thrust constants drawn per episode.")
 
     def __post_init__(self) -> None:
         coerce_sequences(self)
@@ -102,8 +114,11 @@ _RANGES: dict[str, tuple[float, float]] = {
     "w_success": (0.0, 100.0),
     "w_track": (0.0, 100.0),
     "w_act": (0.0, 100.0),
-    "navigate_weights": (0.0, 100.0),
-    "hover_weights": (0.0, 100.0),
+    "navigate_z": (0.0, 100.0),
+    "navigate_l": (0.0, 100.0),
+    "navigate_psi": (0.0, 100.0),
+    "hover_z": (0.0, 100.0),
+    "hover_l": (0.0, 100.0),
     "action_weight": (0.0, 100.0),
     "w_progress": (0.0, 100.0),
     "success_radius_m": (0.1, 1000.0),
@@ -145,34 +160,43 @@ def _validate(config: EnvConfig) -> None:
             raise ValueError(f"EnvConfig.{name} must be [low, high] with low <= high, got {pair.tolist()}")
 
 
+# Where a preset departs from `EnvConfig()`'s fields (plain numbers: the one statement of each preset).
+PRESET_FIELDS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "full": {
+        "thrust_range": (-1.0, 1.0),
+        "servo_range": (-1.0, 1.0),
+        "buoyancy_range": (0.8, 1.05),
+        "trim_mass_range_kg": (-0.3, 0.3),
+        "temperature_offset_range_k": (-15.0, 15.0),
+        "wind_speed_range_mps": (0.0, 5.0),
+        "turbulence_range_mps": (0.0, 0.5),
+        "motor_constant_range": (0.9, 1.1),
+        # Spawn anywhere between 30 and 130 m, targets 20-150 m: the eval tasks start at 50 and
+        # 100 m, where the blimp is lighter or heavier than at any single training altitude.
+        "spawn_altitude_range_m": (30.0, 130.0),
+        "target_altitude_range_m": (20.0, 150.0),
+    },
+}
+# Where a reward departs from `EnvConfig()`'s: "ours" is the main job's (the paper's eq. (5)-(9)
+# plus the progress term, which the trainer's reward sweep chose), "paper" the paper's exactly.
+REWARDS: dict[str, dict[str, Any]] = {"ours": {}, "paper": {"w_progress": 0.0, "crash_penalty": 0.0}}
+
+
+def make_config(preset: str = "paper", reward: str = "ours", **overrides: Any) -> EnvConfig:
+    """The named preset and reward with fields overridden; an unknown name is a clear ValueError."""
+    if preset not in PRESET_FIELDS:
+        raise ValueError(f"unknown preset {preset!r}: choose one of {PRESETS}")
+    if reward not in REWARDS:
+        raise ValueError(f"unknown reward {reward!r}: choose one of {tuple(REWARDS)}")
+    return EnvConfig(preset=preset, **(PRESET_FIELDS[preset] | REWARDS[reward] | overrides))
+
+
 def paper_config(**overrides: Any) -> EnvConfig:
-    """The paper's setting: 7 actions, thrust in [0, 0.5], servo fixed 10 deg down, noise on, no randomisation."""
-    return EnvConfig(preset="paper", **overrides)
+    """The paper's actuators: 7 actions, thrust in [0, 0.5], servo fixed 10 deg down, noise on, no randomisation."""
+    return make_config("paper", **overrides)
 
 
 def full_config(**overrides: Any) -> EnvConfig:
     """Our extension: servo actions and reverse thrust, with the robust randomisation and spawn ranges."""
-    defaults: dict[str, Any] = dict(
-        thrust_range=jnp.array([-1.0, 1.0]),
-        servo_range=jnp.array([-1.0, 1.0]),
-        buoyancy_range=jnp.array([0.8, 1.05]),
-        trim_mass_range_kg=jnp.array([-0.3, 0.3]),
-        temperature_offset_range_k=jnp.array([-15.0, 15.0]),
-        wind_speed_range_mps=jnp.array([0.0, 5.0]),
-        turbulence_range_mps=jnp.array([0.0, 0.5]),
-        motor_constant_range=jnp.array([0.9, 1.1]),
-        # Spawn anywhere between 30 and 130 m, targets 20-150 m: the eval tasks start at 50 and
-        # 100 m, where the blimp is lighter or heavier than at any single training altitude.
-        spawn_altitude_range_m=jnp.array([30.0, 130.0]),
-        target_altitude_range_m=jnp.array([20.0, 150.0]),
-    )
-    defaults.update(overrides)
-    return EnvConfig(preset="full", **defaults)
-
-
-def make_config(preset: str = "paper", **overrides: Any) -> EnvConfig:
-    """The named preset with fields overridden; an unknown name is a clear ValueError."""
-    builders = {"paper": paper_config, "full": full_config}
-    if preset not in builders:
-        raise ValueError(f"unknown preset {preset!r}: choose one of {PRESETS}")
-    return builders[preset](**overrides)
+    return make_config("full", **overrides)

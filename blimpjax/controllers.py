@@ -1,23 +1,24 @@
 """Controllers that fly the blimp in the evaluation tasks: a cascaded PID and trained policies.
 
-Every controller has the same two pure functions, so a task runs any of them under `jit` and
-`vmap` (tasks-and-training.md, "PID baseline"):
+Every controller has the same three pure functions, so `blimpjax.rollout.rollout` flies any of
+them through `BlimpEnv`'s own step under `jit` and `vmap` (tasks-and-training.md, "PID baseline"):
 
     carry = controller.init(blimp)
-    carry = controller.decide(carry, blimp, target_ned, key)   # once per policy step (0.5 s)
-    carry, command = controller.tick(carry, blimp, target_ned) # every physics tick (0.1 s)
+    carry = controller.decide(carry, obs, blimp, target_ned)             # once per policy step (0.5 s)
+    carry, command = controller.tick(carry, blimp, target_ned, command)  # every physics tick (0.1 s)
 
-`command` is the (8,) actuator command `[m0, m1, m2, s, f0, f1, f2, f3]`, already inside the
-preset's limits; the task adds the actuator noise and clips again, exactly as `BlimpEnv.step`
-does. The policy controller reproduces the env's mechanics: it observes (with noise) and picks
-an action once per policy step, and that action's increment moves the command on each tick:
-a row of the action table for a discrete QR-DQN policy, or, for a continuous PPO policy, its
-rates in [-1, 1]^k times `continuous_basis` (the env's `continuous=True` actions).
+`obs` is the env's noisy observation, `command` the (8,) actuator command `[m0, m1, m2, s, f0,
+f1, f2, f3]` of the previous tick; the env clips what `tick` returns to the preset's limits, adds
+the actuator noise and clips again. A policy picks an action once per policy step from `obs`, and
+that action's increment moves the command on each tick, exactly as in training: a row of the
+action table for a discrete QR-DQN policy, or, for a continuous PPO policy, its rates in
+[-1, 1]^k times `continuous_basis` (the env's `continuous=True` actions).
 """
 
 from __future__ import annotations
 
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
@@ -28,7 +29,7 @@ from flax import struct
 
 from blimpjax.config import EnvConfig, make_config
 from blimpjax.dynamics import F0, F1, F2, F3, M0, M1, M2, NUM_ACTUATORS, SERVO, BlimpState
-from blimpjax.env import OBS_SIZE, command_delta, command_limits, idle_command, observe
+from blimpjax.env import command_delta, command_limits
 from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
 from blimpjax.params import FLAP_STALL_COMMAND
 from blimpjax.policy import NumpyPolicy, ppo_forward, quantile_forward
@@ -42,7 +43,7 @@ from blimpjax.policy import NumpyPolicy, ppo_forward, quantile_forward
 class PIDGains:
     """Gains of the cascaded PID, in SI units (rad, m, s) and normalised actuator commands.
 
-    Chosen by hand on the nominal square, hover and 4 m/s wind (README, "Evaluation"); every outer
+    Chosen by hand on the nominal square, hover and 4 m/s wind (docs/results.md); every outer
     loop saturates the reference it hands the inner one.
     """
 
@@ -69,7 +70,7 @@ class PIDGains:
     # paper preset (hover +0.7 m against +2.4 m) and both presets fly the square faster.
     speed_mps: float = 3.0
     # Above the target the reference rises by this much per metre, to speed_max_mps: in this model the
-    # elevators only hold the nose down at speed, and the 0.1 kg light blimp climbs otherwise (README).
+    # elevators only hold the nose down at speed, and the 0.1 kg light blimp climbs otherwise (docs/results.md).
     descent_speed_gain: float = 0.5
     speed_max_mps: float = 5.0
     slow_down_radius_m: float = 20.0  # the reference falls linearly to 0 inside this planar distance
@@ -96,7 +97,7 @@ class PIDController:
     Reads the true state (attitude, rates, GPS velocity), as the reference autopilot reads its
     estimator. Where the preset allows the thrust-vectoring servo ("full"), the climb-rate error
     also tilts the thrust vector up or down; on the "paper" preset the servo stays forward and
-    altitude comes from pitch alone, which in this model only bites at speed (README, "Evaluation").
+    altitude comes from pitch alone, which in this model only bites at speed (docs/results.md).
     """
 
     def __init__(self, config: EnvConfig | None = None, gains: PIDGains | None = None):
@@ -110,10 +111,10 @@ class PIDController:
         zero = jnp.zeros((), jnp.float32)
         return PIDState(zero, zero, zero, zero)
 
-    def decide(self, carry: PIDState, blimp: BlimpState, target_ned: jax.Array, key: jax.Array) -> PIDState:
+    def decide(self, carry: PIDState, obs: jax.Array, blimp: BlimpState, target_ned: jax.Array) -> PIDState:
         return carry
 
-    def tick(self, carry: PIDState, blimp: BlimpState, target_ned: jax.Array) -> tuple[PIDState, jax.Array]:
+    def tick(self, carry: PIDState, blimp: BlimpState, target_ned: jax.Array, command: jax.Array) -> tuple[PIDState, jax.Array]:
         g, dt = self.gains, self.config.dt
         _, pitch, yaw = euler_from_quat(blimp.quaternion)
         velocity_ned = rotation_matrix(blimp.quaternion) @ blimp.velocity_body
@@ -179,12 +180,35 @@ class PIDController:
 
 @struct.dataclass
 class PolicyState:
-    command: jax.Array  # (8,) the actuator command the increments accumulate into
     delta: jax.Array  # (8,) the current action's command change per tick
+    pending: jax.Array  # bool: the change is still to be made this step (one increment per step, increment_per_tick off)
 
 
-class PolicyController:
-    """Runs `policy.npz` with the env's incremental actions and observation noise.
+class ActionController:
+    """Any policy `act(obs (10,)) -> action` (an int action, or k rates if `config.continuous`) flown
+    with the env's incremental actions: a Q-network, a brax PPO policy, a policy file."""
+
+    def __init__(self, act: Callable[[jax.Array], jax.Array], config: EnvConfig, name: str = "policy"):
+        self.act = act
+        self.config = config
+        self.name = name
+
+    def init(self, blimp: BlimpState) -> PolicyState:
+        return PolicyState(delta=jnp.zeros(NUM_ACTUATORS, jnp.float32), pending=jnp.bool_(False))
+
+    def decide(self, carry: PolicyState, obs: jax.Array, blimp: BlimpState, target_ned: jax.Array) -> PolicyState:
+        return PolicyState(delta=command_delta(self.config, self.act(obs)), pending=jnp.bool_(True))
+
+    def tick(
+        self, carry: PolicyState, blimp: BlimpState, target_ned: jax.Array, command: jax.Array
+    ) -> tuple[PolicyState, jax.Array]:
+        if self.config.increment_per_tick:
+            return carry, command + carry.delta
+        return carry.replace(pending=jnp.bool_(False)), command + jnp.where(carry.pending, carry.delta, 0.0)
+
+
+class PolicyController(ActionController):
+    """Runs `policy.npz` with the env's incremental actions.
 
     A QR-DQN policy picks one of the discrete actions; a PPO policy (`policy.continuous`) gives
     rates in [-1, 1]^k and flies the preset's `continuous=True` config, as it was trained.
@@ -207,20 +231,20 @@ class PolicyController:
         if backend not in ("jax", "numpy"):
             raise ValueError(f"backend must be 'jax' or 'numpy', got {backend!r}")
         preset = policy.metadata.get("preset", "paper")
-        self.config = config if config is not None else make_config(preset, continuous=policy.continuous)
-        if self.config.preset != preset:
-            raise ValueError(f"the policy was trained on the {preset!r} preset; the task config is {self.config.preset!r}")
-        if self.config.continuous != policy.continuous:
+        config = config if config is not None else make_config(preset, continuous=policy.continuous)
+        if config.preset != preset:
+            raise ValueError(f"the policy was trained on the {preset!r} preset; the task config is {config.preset!r}")
+        if config.continuous != policy.continuous:
             kind = "continuous-action (PPO)" if policy.continuous else "discrete-action (QR-DQN)"
-            raise ValueError(f"the policy is {kind}; the task config has continuous={self.config.continuous}")
-        if policy.num_actions != self.config.num_actions:
-            raise ValueError(f"the policy has {policy.num_actions} actions; the {preset!r} config has {self.config.num_actions}")
+            raise ValueError(f"the policy is {kind}; the task config has continuous={config.continuous}")
+        if policy.num_actions != config.num_actions:
+            raise ValueError(f"the policy has {policy.num_actions} actions; the {preset!r} config has {config.num_actions}")
         self.policy = policy
         self.backend = backend
-        self.name = name or "policy"
         self._weights = {k: jnp.asarray(v) for k, v in policy.weights.items()}
+        super().__init__(self.policy_action, config, name or "policy")
 
-    def act(self, obs: jax.Array) -> jax.Array:
+    def policy_action(self, obs: jax.Array) -> jax.Array:
         """The policy's action for obs (..., 10): int32 (...) greedy, or float32 (..., k) rates if continuous."""
         if self.policy.continuous:
             shape, dtype = obs.shape[:-1] + (self.policy.num_actions,), jnp.float32
@@ -234,24 +258,6 @@ class PolicyController:
             return ppo_forward(self._weights, obs, self.policy.metadata, jnp).astype(dtype)
         quantiles = quantile_forward(self._weights, obs, self.policy.metadata, jnp)
         return jnp.argmax(quantiles.mean(-1), axis=-1).astype(dtype)
-
-    def init(self, blimp: BlimpState) -> PolicyState:
-        return PolicyState(command=idle_command(self.config), delta=jnp.zeros(NUM_ACTUATORS, jnp.float32))
-
-    def decide(self, carry: PolicyState, blimp: BlimpState, target_ned: jax.Array, key: jax.Array) -> PolicyState:
-        cfg = self.config
-        obs = observe(blimp, target_ned)
-        obs = jnp.clip(obs + cfg.obs_noise_std * jax.random.normal(key, (OBS_SIZE,)), -1.0, 1.0)
-        delta = command_delta(cfg, self.act(obs))  # as BlimpEnv.step computes it
-        if cfg.increment_per_tick:
-            return carry.replace(delta=delta)
-        low, high = command_limits(cfg)  # the paper's text: one increment per policy step
-        return PolicyState(command=jnp.clip(carry.command + delta, low, high), delta=jnp.zeros_like(delta))
-
-    def tick(self, carry: PolicyState, blimp: BlimpState, target_ned: jax.Array) -> tuple[PolicyState, jax.Array]:
-        low, high = command_limits(self.config)
-        command = jnp.clip(carry.command + carry.delta, low, high)
-        return carry.replace(command=command), command
 
 
 def policy_name(path: str | Path) -> str:

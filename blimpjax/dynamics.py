@@ -6,7 +6,7 @@
 thousands. Frames: world NED, body FRD, origin at the CV. Actuators are advanced exactly
 (first-order lag, rate limits) and held constant inside the RK4 step, as are the wind and the
 air density. The 3x3 inverses and cross products are written out; matrix-vector products stay
-`@`, which measured 3x faster on CPU than broadcasts and sums (README, "Performance").
+`@`, which measured 3x faster on CPU than broadcasts and sums (docs/performance.md).
 """
 
 from __future__ import annotations

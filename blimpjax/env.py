@@ -15,6 +15,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
+from flax import struct
 
 from blimpjax import dynamics
 from blimpjax.config import EnvConfig
@@ -136,10 +137,9 @@ def reward_terms(
     """
     z_r, l_r, psi_r = jnp.abs(obs[7]), jnp.abs(obs[5]), jnp.abs(obs[6])
     inside = distance_m <= config.success_radius_m
-    i, j = config.navigate_weights, config.hover_weights
     r_success = inside.astype(jnp.float32)
-    r_navigate = -(i[0] * z_r + i[1] * l_r + i[2] * psi_r)
-    r_hover = -(j[0] * z_r + j[1] * l_r)
+    r_navigate = -(config.navigate_z * z_r + config.navigate_l * l_r + config.navigate_psi * psi_r)
+    r_hover = -(config.hover_z * z_r + config.hover_l * l_r)
     r_track = jnp.where(inside, r_hover, r_navigate)
     r_act = -config.action_weight * jnp.sqrt(jnp.sum(command[:3] ** 2) + 1e-12)
     r_progress = jnp.asarray(approach_mps, jnp.float32) / PROGRESS_SPEED_MPS
@@ -158,6 +158,16 @@ def reward_terms(
         "reward_progress": r_progress,
         "reward_crash": r_crash,
     }
+
+
+@struct.dataclass
+class Increment:
+    """The env's own action mechanics as a tick controller: the command moves by `delta` on every tick."""
+
+    delta: jax.Array
+
+    def tick(self, carry: Any, blimp: BlimpState, target_ned: jax.Array, command: jax.Array) -> tuple[Any, jax.Array]:
+        return carry, command + self.delta
 
 
 class BlimpEnv(Env):
@@ -188,6 +198,10 @@ class BlimpEnv(Env):
     def reset(self, rng: jax.Array) -> State:
         key, episode_key = jax.random.split(rng)
         blimp, params, target_ned = self.sample_episode(episode_key)
+        return self.start(key, blimp, params, target_ned)
+
+    def start(self, key: jax.Array, blimp: BlimpState, params: BlimpParams, target_ned: jax.Array) -> State:
+        """The first state of a given episode (a task's spawn, target and conditions); `key` drives its noise."""
         command = idle_command(self.config)
         obs = observe(blimp, target_ned)
         zero = jnp.float32(0.0)
@@ -206,30 +220,43 @@ class BlimpEnv(Env):
         return State(pipeline_state=blimp, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
+        """One policy step of a discrete (or continuous) action: its command change on every tick."""
+        cfg = self.config
+        delta = command_delta(cfg, action)
+        if cfg.increment_per_tick:
+            state, _ = self.step_with(state, Increment(delta), ())
+            return state
+        low, high = command_limits(cfg)  # the paper's text: one increment per policy step
+        state = state.replace(info={**state.info, "command": jnp.clip(state.info["command"] + delta, low, high)})
+        state, _ = self.step_with(state, Increment(jnp.zeros_like(delta)), ())
+        return state
+
+    def step_with(self, state: State, controller: Any, carry: Any) -> tuple[State, Any]:
+        """One policy step whose command comes from `controller.tick(carry, blimp, target_ned, command)
+        -> (carry, command)` on every tick (a PID, or an action's increment): the env's own noise,
+        physics, observation, reward and episode ends. Returns the new state and the controller's carry."""
         cfg = self.config
         info = state.info
         key, k_obs, k_act, k_gust, k_reset = jax.random.split(info["key"], 5)
         params: BlimpParams = info["params"]
-        delta = command_delta(cfg, action)
+        target_ned = info["target_ned"]
         low, high = command_limits(cfg)
         n = cfg.ticks_per_step
         act_noise = cfg.action_noise_std * jax.random.normal(k_act, (n, dynamics.NUM_ACTUATORS))
         gust_noise = jax.random.normal(k_gust, (n, 3))
 
-        def tick(carry, noise):
-            blimp, command, touched = carry
-            if cfg.increment_per_tick:
-                command = jnp.clip(command + delta, low, high)
+        def tick(tick_carry, noise):
+            blimp, command, touched, carry = tick_carry
+            carry, command = controller.tick(carry, blimp, target_ned, command)
+            command = jnp.clip(command, low, high)
             sent = jnp.clip(command + noise[0], low, high)
             blimp = dynamics.step(params, blimp, sent, cfg.dt, gust_noise=noise[1])
             # Any tick on the ground is a crash, even if lift raises the blimp again by the last.
-            return (blimp, command, touched | (blimp.position_ned[2] >= 0.0)), None
+            return (blimp, command, touched | (blimp.position_ned[2] >= 0.0), carry), None
 
-        command = info["command"] if cfg.increment_per_tick else jnp.clip(info["command"] + delta, low, high)
-        carry = (state.pipeline_state, command, jnp.bool_(False))
-        (blimp, command, crashed), _ = jax.lax.scan(tick, carry, (act_noise, gust_noise))
+        start = (state.pipeline_state, info["command"], jnp.bool_(False), carry)
+        (blimp, command, crashed, carry), _ = jax.lax.scan(tick, start, (act_noise, gust_noise))
 
-        target_ned = info["target_ned"]
         true_obs = observe(blimp, target_ned)
         noisy_obs = jnp.clip(true_obs + cfg.obs_noise_std * jax.random.normal(k_obs, (OBS_SIZE,)), -1.0, 1.0)
         distance_m = jnp.sqrt(jnp.sum((target_ned - blimp.position_ned) ** 2))
@@ -274,7 +301,16 @@ class BlimpEnv(Env):
         )
         if cfg.auto_reset:
             state = self._reset_where_done(state, done, k_reset)
-        return state
+        return state, carry
+
+    def retarget(self, state: State, target_ned: jax.Array) -> State:
+        """The same state with another target (a task's next waypoint): a fresh noisy observation of it
+        where the target changed, drawn from a key of its own so that the step's draws stay as they are."""
+        cfg = self.config
+        noise = cfg.obs_noise_std * jax.random.normal(jax.random.fold_in(state.info["key"], 1), (OBS_SIZE,))
+        obs = jnp.clip(observe(state.pipeline_state, target_ned) + noise, -1.0, 1.0)
+        moved = jnp.any(target_ned != state.info["target_ned"])
+        return state.replace(obs=jnp.where(moved, obs, state.obs), info={**state.info, "target_ned": target_ned})
 
     # ----- pieces -----
     def sample_episode(self, key: jax.Array) -> tuple[BlimpState, BlimpParams, jax.Array]:

@@ -31,6 +31,98 @@ PPO_FORMAT_VERSION = 2
 FORMATS = {FORMAT_VERSION: "qrdqn", PPO_FORMAT_VERSION: "ppo"}  # format version -> the algorithm it holds
 
 
+# ---------------------------------------------------------------------------------------------
+# Writers (training side: they read the env's observation layout, so they import JAX when called)
+# ---------------------------------------------------------------------------------------------
+
+# Continuous action channels (env.continuous_basis): + = more thrust, nose up, nose left, servo up.
+CONTINUOUS_ACTION_NAMES = ("THRUST", "NOSE_UP", "NOSE_LEFT", "SERVO")
+
+
+def export_policy(path: Path, params: dict, preset: str, num_quantiles: int, reward_config: dict | None = None) -> Path:
+    """Write a QR-DQN network (format 1): the weights of one agent (a Flax params dict) and its metadata."""
+    from blimpjax.config import EnvConfig
+    from blimpjax.env import ACTION_NAMES, OBS_NAMES, OBS_SCALE, OBS_SIZE
+
+    layers = params["params"]
+    weights = {f"{layer}/{name}": np.asarray(value) for layer, leaves in layers.items() for name, value in leaves.items()}
+    num_actions = EnvConfig(preset=preset).num_actions
+    metadata = {
+        "format_version": FORMAT_VERSION,
+        "algorithm": "qrdqn",
+        "preset": preset,
+        "obs_size": OBS_SIZE,
+        "obs_names": list(OBS_NAMES),
+        "obs_scale": [float(s) for s in OBS_SCALE],
+        "action_names": list(ACTION_NAMES[:num_actions]),
+        "num_actions": num_actions,
+        "num_quantiles": num_quantiles,
+        "layer_norm_epsilon": 1e-5,
+        "reward_config": reward_config or {},
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, metadata=np.array(json.dumps(metadata)), **weights)
+    return path
+
+
+def export_ppo_policy(
+    path: Path,
+    params: tuple,
+    preset: str,
+    activation: str,
+    normalize_observations: bool,
+    reward_config: dict | None = None,
+) -> Path:
+    """Write a brax PPO policy (format 2): `params` is `ppo.train`'s `(normalizer, policy, value)` triple.
+
+    `activation` is the MLP's ("swish", "relu" or "tanh"). The value network is not exported;
+    the policy MLP is, with the observation normaliser's mean and std (brax's
+    `running_statistics.normalize` is `(obs - mean) / std`).
+    """
+    from blimpjax.config import make_config
+    from blimpjax.env import OBS_NAMES, OBS_SCALE, OBS_SIZE
+
+    normalizer, policy = params[0], params[1]
+    layers = policy["params"]
+    names = sorted(layers, key=lambda n: int(n.split("_")[-1]))
+    if names != [f"hidden_{i}" for i in range(len(names))]:
+        raise ValueError(f"unexpected policy layers {names}: expected brax's MLP hidden_0 .. hidden_L")
+    weights = {f"policy/{layer}/{name}": np.asarray(v, np.float32) for layer in names for name, v in layers[layer].items()}
+    if normalize_observations:
+        weights["obs_mean"] = np.asarray(normalizer.mean, np.float32)
+        weights["obs_std"] = np.asarray(normalizer.std, np.float32)
+    action_size = make_config(preset, continuous=True).num_actions
+    out_size = weights[f"policy/{names[-1]}/kernel"].shape[-1]
+    if out_size != 2 * action_size:
+        raise ValueError(f"the policy's last layer has {out_size} outputs; a tanh-normal over {action_size} actions needs 2x")
+    metadata = {
+        "format_version": PPO_FORMAT_VERSION,
+        "algorithm": "ppo",
+        "preset": preset,
+        "continuous": True,
+        "obs_size": OBS_SIZE,
+        "obs_names": list(OBS_NAMES),
+        "obs_scale": [float(s) for s in OBS_SCALE],
+        "action_names": list(CONTINUOUS_ACTION_NAMES[:action_size]),
+        "action_size": action_size,
+        "action": "tanh of the Gaussian mean; per-tick rate of each channel, times env.continuous_basis",
+        "distribution": "tanh_normal",
+        "policy_layers": len(names),
+        "hidden_sizes": [int(weights[f"policy/{n}/kernel"].shape[-1]) for n in names[:-1]],
+        "activation": activation,
+        "normalize_observations": bool(normalize_observations),
+        "reward_config": reward_config or {},
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, metadata=np.array(json.dumps(metadata)), **weights)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# Reader (numpy only)
+# ---------------------------------------------------------------------------------------------
+
+
 class NumpyPolicy:
     """An exported policy: greedy QR-DQN (discrete actions) or deterministic PPO (continuous rates).
 

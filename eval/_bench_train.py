@@ -16,12 +16,15 @@ def training_steps_per_second(num_envs: int, iterations: int, devices: int = 0) 
     import jax
     import jax.numpy as jnp
 
-    from train.qrdqn import Args, compile_train, env_configs, gradient_steps, select_devices
+    from train import launch, sweep
+    from train.qrdqn import compile_train, make_args
 
-    args = Args(num_envs=num_envs, log_every=iterations, learning_starts=0, total_steps=num_envs * iterations, devices=devices)
-    used = select_devices(args)
+    args = make_args(
+        num_envs=num_envs, log_every=iterations, learning_starts=0, total_steps=num_envs * iterations, devices=devices
+    )
+    used = launch.select_devices(devices, {"num-envs": num_envs, "batch-size": args.batch_size})
     init, update, _ = compile_train(args, used)
-    configs = jax.tree.map(lambda x: x[None], env_configs(args)[0])
+    configs = jax.tree.map(lambda x: x[None], sweep.env_configs(args.env)[0])
     runner = init(configs, jax.random.PRNGKey(0)[None])
     start = time.perf_counter()
     runner, summary = update(configs, runner)  # compile and fill the replay buffer a little
@@ -31,7 +34,7 @@ def training_steps_per_second(num_envs: int, iterations: int, devices: int = 0) 
     runner, summary = update(configs, runner)
     jax.block_until_ready(summary)
     seconds = time.perf_counter() - start
-    g = gradient_steps(args)
+    g = args.algo.gradient_steps_per_iteration()
     return {
         "num_envs": num_envs,
         "devices": len(used),
@@ -49,8 +52,8 @@ def training_steps_per_second(num_envs: int, iterations: int, devices: int = 0) 
 if __name__ == "__main__":
     # python -m eval._bench_train ITERATIONS DEVICES NUM_ENVS...  (DEVICES 0: all JAX sees, 1 on CPU)
     iterations, devices = int(sys.argv[1]), int(sys.argv[2])
-    from train.qrdqn import Args, start_jax
+    from train.launch import force_host_devices
 
-    start_jax(Args(devices=devices))
+    force_host_devices(devices)
     for n in map(int, sys.argv[3:]):
         print(json.dumps(training_steps_per_second(n, iterations, devices)), flush=True)

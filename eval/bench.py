@@ -30,6 +30,8 @@ from pathlib import Path
 
 import tyro
 
+from train.launch import force_host_devices
+
 
 @dataclasses.dataclass
 class Args:
@@ -191,8 +193,7 @@ def side_by_side(budget_s: float, eval_episodes: int, ours_steps: int) -> dict |
 def main(args: Args) -> dict:
     _check(args)
     devices = args.devices or os.cpu_count() or 1
-    if "jax" not in sys.modules and devices > 1:  # must precede the first jax import
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}"
+    force_host_devices(devices)  # before JAX's first operation
     import jax
 
     from eval._bench_core import env_ticks_per_second, flops_per_tick, physics_ticks_per_second

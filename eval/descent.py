@@ -138,9 +138,9 @@ def heuristic_success(episodes: int) -> dict:
     import numpy as np
 
     from blimpjax import EnvConfig
-    from train.qrdqn import evaluate_policy, success_by_altitude
+    from train.evaluate import evaluate_policy, success_by_altitude
 
-    run = jax.jit(lambda key: evaluate_policy(jax.vmap(heuristic_action), EnvConfig(), key, episodes))
+    run = jax.jit(lambda key: evaluate_policy(heuristic_action, EnvConfig(), key, episodes))
     out = run(jax.random.PRNGKey(10_000))
     reached, altitude = np.asarray(out["reached"]), np.asarray(out["target_altitude_m"])
     return {"success_rate": float(reached.mean()), "success_by_target_altitude": success_by_altitude(reached, altitude)}

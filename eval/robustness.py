@@ -20,7 +20,8 @@ import sys
 from pathlib import Path
 from typing import Literal
 
-from eval.tasks import SQUARE, Condition, UsageError, check_condition, cli_main, make_controllers, rollout, task_metrics
+from eval.tasks import SQUARE, Condition, check_condition, cli_main, fly_task, make_controllers, task_metrics
+from train.launch import UsageError
 
 # Paper, Table I (a, b) and the wind study: average time per square in s; None = NA; True = completed,
 # no time given (the 2 m/s run was one lap only).
@@ -187,7 +188,7 @@ def run(args: Args) -> list[dict]:
     rows, runs = [], {}
     for controller in controllers:
         print(f"{controller.name}: {len(cells)} cells x {args.time_limit:.0f} s in one vectorised run ...", flush=True)
-        flights = rollout(controller, SQUARE, [c.flight for c in cells], seed=args.seed, duration_s=args.time_limit)
+        flights = fly_task(controller, SQUARE, [c.flight for c in cells], seed=args.seed, duration_s=args.time_limit)
         metrics = [task_metrics(SQUARE, f) for f in flights]
         rows += table_rows(controller.name, metrics, row_index)
         runs[controller.name] = (cells, flights)

@@ -5,7 +5,7 @@
     python -m eval.tasks --controller pid --task square --buoyancy 0.9 --wind 2 0 0 --json out.json
 
 Task definitions live here, once (tasks-and-training.md, "Evaluation tasks"), in world ENU like
-the paper's figures; the simulation converts to NED at the edge. `rollout` flies one controller
+the paper's figures; the simulation converts to NED at the edge. `fly_task` flies one controller
 through a task under a batch of conditions in one compiled, vectorised program; every run is
 deterministic for a given seed, and every condition of a batch sees the same noise stream.
 """
@@ -20,6 +20,8 @@ from typing import Literal
 
 import numpy as np
 import tyro
+
+from train.launch import UsageError, run_cli
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,78 +87,64 @@ def stack_params(conditions: list[Condition]):
     return jax.tree.map(lambda *x: jnp.stack(x), *rows)
 
 
-def rollout(controller, task: Task, conditions: list[Condition], seed: int = 0, duration_s: float | None = None) -> list[dict]:
-    """Fly `controller` through `task` once per condition, all conditions in one vmapped scan.
+def fly_task(controller, task: Task, conditions: list[Condition], seed: int = 0, duration_s: float | None = None) -> list[dict]:
+    """Fly `controller` through `task` once per condition, all conditions in one vmapped program.
+
+    The flight is `blimpjax.rollout.rollout` through the controller's env (its preset and noise,
+    no auto-reset): the env's own step, noise and reward; the task adds its waypoints on top,
+    registering the next one after any policy step that ends within `switch_radius_m`.
 
     Returns one dict of numpy arrays per condition, sampled every policy step (0.5 s):
     `time_s` (T,), `position_enu` (T, 3), `euler_rad` (T, 3: roll, pitch, compass heading),
     `actuators` (T, 8), `command` (T, 8), `target_enu` (T, 3), `waypoint_index` (T,),
-    `crashed` (T,) and the paper's reward terms `reward`, `reward_success`, `reward_track`,
-    `reward_act` (T,), computed from the noise-free observation. After touching the ground a
-    blimp stays where it crashed.
+    `crashed` (T,) and the env's reward terms `reward`, `reward_success`, `reward_track`,
+    `reward_act` (T,). From the step it touches the ground a blimp stays where it crashed.
     """
     import jax
     import jax.numpy as jnp
 
     from blimpjax import dynamics
-    from blimpjax.env import command_limits, idle_command, observe, reward_terms
+    from blimpjax.env import BlimpEnv, idle_command
     from blimpjax.frames import enu_to_ned, euler_from_quat, ned_to_enu
+    from blimpjax.rollout import rollout
     from eval.metrics import advance_waypoint, target_index
 
-    cfg = controller.config
     duration_s = task.duration_s if duration_s is None else duration_s
-    n, dt = cfg.ticks_per_step, cfg.dt
-    steps = max(1, round(duration_s / (n * dt)))
+    base = controller.config
+    steps = max(1, round(duration_s / (base.ticks_per_step * base.dt)))
+    cfg = base.replace(auto_reset=False, episode_steps=steps)
+    env = BlimpEnv(cfg)
     waypoints_ned = jnp.stack([enu_to_ned(jnp.asarray(w, jnp.float32)) for w in task.waypoints_enu])
     spawn_ned = enu_to_ned(jnp.asarray(task.spawn_enu, jnp.float32))
     total, k = task.total_registrations, len(task.waypoints_enu)
-    low, high = command_limits(cfg)
-    keys = jax.random.split(jax.random.PRNGKey(seed), steps)
+
+    def next_waypoint(state, index):
+        index = advance_waypoint(index, state.pipeline_state.position_ned, waypoints_ned, task.switch_radius_m, total)
+        return env.retarget(state, waypoints_ned[target_index(index, k, total)]), index
+
+    def record(state, index, alive):
+        blimp = state.pipeline_state
+        roll, pitch, yaw = euler_from_quat(blimp.quaternion)
+        return {
+            "position_enu": ned_to_enu(blimp.position_ned),
+            "euler_rad": jnp.stack([roll, pitch, yaw]),
+            "actuators": blimp.actuators,
+            "command": state.info["command"],
+            "target_enu": ned_to_enu(state.info["target_ned"]),
+            "waypoint_index": index,
+            "crashed": state.metrics["crashed"] > 0.0,
+            **{name: state.metrics[name] for name in ("reward", "reward_success", "reward_track", "reward_act")},
+        }
 
     def one(params):
         blimp = dynamics.rest_state(spawn_ned, jnp.deg2rad(task.spawn_heading_deg)).replace(actuators=idle_command(cfg))
-
-        def policy_step(carry, key):
-            blimp, ctrl, index, crashed = carry
-            k_decide, k_act, k_gust = jax.random.split(key, 3)
-            ctrl = controller.decide(ctrl, blimp, waypoints_ned[target_index(index, k, total)], k_decide)
-            act_noise = cfg.action_noise_std * jax.random.normal(k_act, (n, dynamics.NUM_ACTUATORS))
-            gust_noise = jax.random.normal(k_gust, (n, 3))
-
-            def tick(carry, noise):
-                blimp, ctrl, index, crashed = carry
-                ctrl, command = controller.tick(ctrl, blimp, waypoints_ned[target_index(index, k, total)])
-                sent = jnp.clip(command + noise[0], low, high)
-                moved = dynamics.step(params, blimp, sent, dt, gust_noise=noise[1])
-                blimp = jax.tree.map(lambda old, new: jnp.where(crashed, old, new), blimp, moved)
-                crashed = crashed | (moved.position_ned[2] >= 0.0)
-                index = advance_waypoint(index, blimp.position_ned, waypoints_ned, task.switch_radius_m, total)
-                return (blimp, ctrl, index, crashed), command
-
-            (blimp, ctrl, index, crashed), commands = jax.lax.scan(tick, (blimp, ctrl, index, crashed), (act_noise, gust_noise))
-            target = waypoints_ned[target_index(index, k, total)]
-            distance = jnp.sqrt(jnp.sum((target - blimp.position_ned) ** 2))
-            terms = reward_terms(cfg, observe(blimp, target), distance, commands[-1])
-            roll, pitch, yaw = euler_from_quat(blimp.quaternion)
-            sample = {
-                "position_enu": ned_to_enu(blimp.position_ned),
-                "euler_rad": jnp.stack([roll, pitch, yaw]),
-                "actuators": blimp.actuators,
-                "command": commands[-1],
-                "target_enu": ned_to_enu(target),
-                "waypoint_index": index,
-                "crashed": crashed,
-                **{name: terms[name] for name in ("reward", "reward_success", "reward_track", "reward_act")},
-            }
-            return (blimp, ctrl, index, crashed), sample
-
-        carry = (blimp, controller.init(blimp), jnp.int32(0), jnp.bool_(False))
-        _, samples = jax.lax.scan(policy_step, carry, keys)
+        state = env.start(jax.random.PRNGKey(seed), blimp, params, waypoints_ned[0])
+        _, samples = rollout(env, controller, state, steps, record, next_waypoint, jnp.int32(0))
         return samples
 
     out = jax.jit(jax.vmap(one))(stack_params(conditions))
     out = jax.tree.map(np.asarray, out)
-    time_s = (np.arange(steps) + 1) * n * dt
+    time_s = (np.arange(steps) + 1) * cfg.ticks_per_step * cfg.dt
     return [{"time_s": time_s, **{name: value[i] for name, value in out.items()}} for i in range(len(conditions))]
 
 
@@ -175,10 +163,6 @@ def task_metrics(task: Task, run: dict) -> dict:
 # ----------------------------------------------------------------------------------------------
 # Controllers from the command line
 # ----------------------------------------------------------------------------------------------
-
-
-class UsageError(ValueError):
-    """A bad command-line value: printed as one line, exit status 2."""
 
 
 def make_controllers(specs: tuple[str, ...], noise: bool, pid_preset: str = "full", backend: str = "jax") -> list:
@@ -261,7 +245,7 @@ def run(args: Args) -> list[dict]:
     results, runs = [], {}
     for controller in controllers:
         print(f"flying {controller.name} through {task.name} ...", flush=True)
-        run_ = rollout(controller, task, [condition], seed=args.seed, duration_s=args.duration)[0]
+        run_ = fly_task(controller, task, [condition], seed=args.seed, duration_s=args.duration)[0]
         runs[controller.name] = run_
         results.append({"controller": controller.name, "task": task.name, **task_metrics(task, run_)})
     print_metrics(results)
@@ -296,13 +280,7 @@ def print_metrics(results: list[dict]) -> None:
 
 def cli_main(args_type: type, run_fn, argv: list[str] | None) -> int:
     """Parse the flags, run, and turn a UsageError into one `error:` line and exit status 2."""
-    args = tyro.cli(args_type, args=argv)
-    try:
-        run_fn(args)
-    except UsageError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    return 0
+    return run_cli(lambda: run_fn(tyro.cli(args_type, args=argv)))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,7 +22,7 @@ from blimpjax.env import ACTION_NAMES, OBS_SIZE, action_table
 from blimpjax.frames import enu_to_ned
 from blimpjax.policy import FORMAT_VERSION, NumpyPolicy
 from eval import robustness, tasks
-from eval.tasks import FAR, HOVER, SQUARE, Condition, make_controllers, rollout, stack_params, task_metrics
+from eval.tasks import FAR, HOVER, SQUARE, Condition, fly_task, make_controllers, stack_params, task_metrics
 from train.export import export_policy
 from train.networks import QuantileNetwork
 
@@ -51,7 +51,7 @@ def pid():
 
 @pytest.fixture(scope="module")
 def nominal_square(pid):
-    (run,) = rollout(pid, SQUARE, [Condition()], seed=0)
+    (run,) = fly_task(pid, SQUARE, [Condition()], seed=0)
     return run, task_metrics(SQUARE, run)
 
 
@@ -108,9 +108,9 @@ def test_pid_commands_stay_in_the_full_presets_limits(nominal_square):
 def paper_pid_runs():
     (controller,) = make_controllers(("pid",), noise=True, pid_preset="paper")
     assert not controller.vectoring
-    squares = rollout(controller, SQUARE, [Condition(), Condition(wind_enu_mps=(2.0, 0.0, 0.0))], seed=0)
-    (hover,) = rollout(controller, HOVER, [Condition()], seed=0)
-    (far,) = rollout(controller, FAR, [Condition()], seed=0)
+    squares = fly_task(controller, SQUARE, [Condition(), Condition(wind_enu_mps=(2.0, 0.0, 0.0))], seed=0)
+    (hover,) = fly_task(controller, HOVER, [Condition()], seed=0)
+    (far,) = fly_task(controller, FAR, [Condition()], seed=0)
     return {
         "square": task_metrics(SQUARE, squares[0]),
         "square_wind": task_metrics(SQUARE, squares[1]),
@@ -147,7 +147,7 @@ def test_paper_preset_pid_reaches_the_far_start_target(paper_pid_runs):
 def short_runs(pid):
     """Short square flights: seed 0 twice, seed 1, and noise-free with seeds 0 and 1."""
     (quiet,) = make_controllers(("pid",), noise=False, pid_preset="full")
-    fly = lambda controller, seed: rollout(controller, SQUARE, [Condition()], seed=seed, duration_s=SHORT_S)[0]  # noqa: E731
+    fly = lambda controller, seed: fly_task(controller, SQUARE, [Condition()], seed=seed, duration_s=SHORT_S)[0]  # noqa: E731
     return SimpleNamespace(
         a=fly(pid, 0), b=fly(pid, 0), other_seed=fly(pid, 1), quiet_0=fly(quiet, 0), quiet_1=fly(quiet, 1), quiet=quiet
     )
@@ -177,8 +177,8 @@ def test_without_noise_the_seed_does_not_matter(short_runs):
 
 @pytest.fixture(scope="module")
 def cell_runs(pid):
-    batch = rollout(pid, SQUARE, [Condition(), Condition(buoyancy=0.9)], seed=0, duration_s=SHORT_S)
-    (alone,) = rollout(pid, SQUARE, [Condition(buoyancy=0.9)], seed=0, duration_s=SHORT_S)
+    batch = fly_task(pid, SQUARE, [Condition(), Condition(buoyancy=0.9)], seed=0, duration_s=SHORT_S)
+    (alone,) = fly_task(pid, SQUARE, [Condition(buoyancy=0.9)], seed=0, duration_s=SHORT_S)
     return batch, alone
 
 
@@ -224,7 +224,7 @@ def backend_runs(policy_path):
     runs = {}
     for backend in ("jax", "numpy"):
         controller = PolicyController(policy_path, backend=backend)
-        runs[backend] = rollout(controller, HOVER, conditions, seed=0, duration_s=20.0)
+        runs[backend] = fly_task(controller, HOVER, conditions, seed=0, duration_s=20.0)
     return runs
 
 

@@ -30,7 +30,7 @@ from blimpjax.controllers import PolicyController, load_controller
 from blimpjax.env import OBS_SIZE, BlimpEnv, command_limits, continuous_basis, idle_command, observe
 from blimpjax.policy import FORMAT_VERSION, PPO_FORMAT_VERSION, NumpyPolicy
 from eval import tasks
-from eval.tasks import FAR, Condition, make_controllers, rollout
+from eval.tasks import FAR, Condition, fly_task, make_controllers
 from train import export, ppo
 from train.export import export_ppo_policy
 from train.ppo import Args, UsageError, check_args
@@ -309,7 +309,7 @@ def test_ppo_policy_in_a_task_follows_the_env_step_for_step(flying_policy, cli_f
     # Same flight as the CLI's above (same program, compiled once), then BlimpEnv.step from the same start.
     (controller,) = make_controllers((str(flying_policy),), noise=False)
     assert controller.config.continuous
-    flown = rollout(controller, FAR, [Condition()], seed=0, duration_s=FLIGHT_S)[0]
+    flown = fly_task(controller, FAR, [Condition()], seed=0, duration_s=FLIGHT_S)[0]
 
     env = BlimpEnv(controller.config.replace(auto_reset=False))
     target_ned = jnp.array([50.0, 50.0, -70.0])  # ENU (50, 50, 70)

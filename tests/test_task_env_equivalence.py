@@ -13,7 +13,7 @@ import numpy as np
 
 from blimpjax import dynamics
 from blimpjax.env import BlimpEnv, observe
-from eval.tasks import Condition, Task, make_controllers, rollout
+from eval.tasks import Condition, Task, fly_task, make_controllers
 
 POLICY = Path(__file__).resolve().parents[1] / "checkpoints" / "main-qrdqn" / "policy.npz"
 
@@ -21,7 +21,7 @@ POLICY = Path(__file__).resolve().parents[1] / "checkpoints" / "main-qrdqn" / "p
 def test_policy_in_a_task_follows_the_env_step_for_step():
     controller = make_controllers((str(POLICY),), noise=False)[0]
     task = Task("probe", ((50.0, 50.0, 50.0),), spawn_enu=(0.0, 0.0, 50.0), duration_s=50.0)
-    flown = rollout(controller, task, [Condition()], seed=0)[0]
+    flown = fly_task(controller, task, [Condition()], seed=0)[0]
 
     env = BlimpEnv(controller.config.replace(auto_reset=False))
     target_ned = jnp.array([50.0, 50.0, -50.0])  # ENU (50, 50, 50)

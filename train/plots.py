@@ -15,6 +15,8 @@ import json
 import sys
 from pathlib import Path
 
+from train import sweep
+
 
 def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
     import matplotlib
@@ -70,15 +72,11 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
 
 def sweep_labels(config: dict) -> list[str]:
     """Per grid point of a train.qrdqn sweep, the values of the flags that vary ("navigate_z 1, hover_z 3, ")."""
-    from types import SimpleNamespace
-
-    from train.qrdqn import SWEEP_FIELDS, sweep_grid
-
-    if not all(isinstance(config.get(f), list) and config[f] for f in SWEEP_FIELDS):
+    if config.get("algorithm", "qrdqn") != "qrdqn" or not config:
         return []
-    grid = sweep_grid(SimpleNamespace(**config))  # the trainer's own grid order
-    varying = [f for f in SWEEP_FIELDS if len(config[f]) > 1]
-    return ["".join(f"{f} {point[f]:g}, " for f in varying) for point in grid]
+    flags_type = sweep.env_flags(sweep=True)
+    flags = flags_type(**sweep.from_saved(config, flags_type))
+    return sweep.labels(sweep.sweep_grid(flags))  # the trainer's own grid order
 
 
 def main(argv: list[str] | None = None) -> int:

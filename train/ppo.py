@@ -32,7 +32,7 @@ value of the last real observation, so `info["final_obs"]` is not needed. `episo
 
 Evaluations are ours, not brax's evaluator (`run_evals=False`): in `policy_params_fn`, which brax
 calls at step 0 and after every training epoch, the deterministic policy flies
-`train.qrdqn.evaluate_policy` (fresh random-target episodes, noise on, no auto-reset), the
+`train.evaluate.evaluate_policy` (fresh random-target episodes, noise on, no auto-reset), the
 evaluation of the QR-DQN trainer's results.json, so the two trainers' numbers compare directly.
 
 A run writes `checkpoints/runs/NAME/`: config.json, metrics.csv (one row per evaluation: env
@@ -43,34 +43,30 @@ episodes of the final policy, with the success rate per band of target altitude;
 learning_curve.png. On a CPU, `--devices 0` (default) makes one XLA host device per core before
 JAX starts, and brax `pmap`s the envs and the gradient over them.
 
-Defaults, and why (short runs of 3-6 M env steps on the 2-core machine, paper preset, one seed
-each, so only large differences mean anything). Each PPO iteration is 1024 envs x 10 steps, then
-4 passes of 8 minibatches. With discount 0.99 and entropy cost 1e-3 nothing was learned in 3 M
-steps (the policy settled on zero thrust); discount 0.97 with entropy cost 1e-2 learned (return
--231 -> -115 in 4 M steps on 512 envs); learning rate 1e-3 learned faster and then fell back. A
-value MLP of 128 x 128 (1.3x faster) settled on zero thrust in 2 of 2 runs, with or without the
-action penalty; 256 x 256 learned (-231 -> -128 in 2 M steps). Where these defaults get
-(`python -m train.ppo --num-envs 1024 --total-steps 18000000`, 10 min 23 s, ~35 k env steps/s
-while training): the return rises from -231 to -120 within 2 M steps and then oscillates
-between -120 and -190; the final policy reaches the target in 1.5 % of 1000 fresh episodes
-(return -148), far below the QR-DQN main job's 35.5 %. Like that agent it flies and climbs,
-and reaches no target below the spawn altitude. Nothing here is tuned beyond these runs.
+Defaults, and why: the short runs that chose them, and where they get, are in
+docs/training-notes.md ("PPO").
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import os
 import sys
 import time
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
-from train.qrdqn import UsageError, check_flags, force_host_devices
+from blimpjax.config import EnvConfig
+from blimpjax.policy import export_ppo_policy
+from train import runs, sweep
+from train.evaluate import evaluate_policy, print_bands, result_row
+from train.launch import UsageError, check_flags, force_host_devices, run_cli
+from train.plots import plot_learning_curve
+
+EnvFlag = sweep.env_flags(sweep=False)
 
 
 @dataclasses.dataclass
@@ -97,25 +93,8 @@ class Args:
     devices: int = 0
     """XLA host devices on a CPU backend (0: one per core). Must be set before JAX starts; ignored otherwise."""
 
-    # --- environment ---
-    preset: Literal["paper", "full"] = "paper"
-    """paper: thrust [0, 0.5], 3 channels; full: servo and reverse thrust, 4 channels, randomised conditions."""
-    obs_noise: float = 0.05
-    """Observation noise std (scaled units)."""
-    action_noise: float = 0.05
-    """Actuator command noise std (normalised units)."""
-
-    # --- reward (as train.qrdqn's flags, one value each) ---
-    w_success: float = 1.0
-    """w0, weight of the success reward (paper 1)."""
-    w_track: float = 0.95
-    """w1, weight of the tracking reward (paper 0.95)."""
-    w_act: float = 0.05
-    """w2, weight of the action penalty (paper 0.05)."""
-    w_progress: float = 0.5
-    """Weight of our progress term, approach speed / 4 m/s (not in the paper: 0 gives the paper's reward)."""
-    eps: float = 10.0
-    """Success radius in m (3-D distance)."""
+    # --- environment and reward: every numeric EnvConfig field, one value each ---
+    env: Annotated[EnvFlag, tyro.conf.OmitArgPrefixes] = dataclasses.field(default_factory=EnvFlag)
 
     # --- PPO (brax ppo.train) ---
     learning_rate: float = 3e-4
@@ -149,6 +128,8 @@ class Args:
     activation: Literal["swish", "relu", "tanh"] = "swish"
     """Activation of both MLPs."""
 
+    __getattr__ = runs.flat_getattr  # args.preset reads args.env.preset
+
 
 def check_args(args: Args) -> None:
     positive = ["num_envs", "total_steps", "num_evals", "curve_episodes", "unroll_length", "batch_size"]
@@ -173,29 +154,13 @@ def check_args(args: Args) -> None:
     env_config(args)  # EnvConfig validates every weight, noise and radius
 
 
-def env_config(args: Args):
-    """The continuous-action EnvConfig of the run (a ValueError from EnvConfig becomes a UsageError)."""
-    import jax.numpy as jnp
-
-    from blimpjax.config import make_config
-
-    fields = dict(
-        obs_noise_std=args.obs_noise,
-        action_noise_std=args.action_noise,
-        w_success=args.w_success,
-        w_track=args.w_track,
-        w_act=args.w_act,
-        w_progress=args.w_progress,
-        success_radius_m=args.eps,
-    )
-    try:
-        return make_config(args.preset, continuous=True, **{k: jnp.float32(v) for k, v in fields.items()})
-    except ValueError as error:
-        raise UsageError(str(error)) from error
+def env_config(args: Args) -> EnvConfig:
+    """The continuous-action EnvConfig of the run (an out-of-range value is a UsageError naming the flag)."""
+    return sweep.env_config(args.env, continuous=True)
 
 
 def reward_config(args: Args) -> dict[str, float]:
-    return {name: getattr(args, name) for name in ("w_success", "w_track", "w_act", "w_progress", "eps")}
+    return sweep.point_values(env_config(args))
 
 
 def iteration_steps(args: Args) -> int:
@@ -298,7 +263,7 @@ def train_kwargs(args: Args) -> dict:
         network_factory=network_factory(args),
         seed=args.seed,
         num_evals=args.num_evals,
-        # Evaluations are ours (train.qrdqn.evaluate_policy in policy_params_fn); brax still builds an
+        # Evaluations are ours (train.evaluate.evaluate_policy in policy_params_fn); brax still builds an
         # evaluator, so give it a single env to reset.
         run_evals=False,
         num_eval_envs=1,
@@ -372,15 +337,11 @@ def run(args: Args) -> Path:
     import numpy as np
     from brax.training.agents.ppo import train as ppo
 
-    from train.export import export_ppo_policy
-    from train.plots import plot_learning_curve
-
     devices = jax.local_device_count()
     if args.num_envs % devices:
         raise UsageError(f"--num-envs {args.num_envs} must be a multiple of the {devices} devices (see --devices)")
-    run_dir = (args.out_dir / (args.name or time.strftime("ppo-%Y%m%d-%H%M%S"))).resolve()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps({"algorithm": "ppo", **dataclasses.asdict(args)}, indent=2, default=str))
+    run_dir = runs.run_directory(args.name, "ppo", args.out_dir)
+    runs.write_json(run_dir / "config.json", {"algorithm": "ppo", **runs.flat_fields(args)})
     log_path = run_dir / "metrics.csv"
     log_path.write_text(CSV_HEADER)
     policy_path = run_dir / "policy.npz"
@@ -416,7 +377,7 @@ def run(args: Args) -> Path:
     def evaluate_and_save(step: int, make_policy, params) -> None:
         """brax's policy_params_fn: at step 0 and after every training epoch, before progress_fn."""
         params = host_params(params)
-        export_ppo_policy(policy_path, params, args, reward_config(args))
+        export_ppo_policy(policy_path, params, args.preset, args.activation, args.normalize_observations, reward_config(args))
         metrics = jax.tree.map(np.asarray, evaluate(params, eval_key, args.curve_episodes))
         latest.update(step=step, params=params, metrics=metrics, evaluation=latest.get("evaluation", -1) + 1)
         if step == 0:  # brax calls progress_fn only after training epochs
@@ -429,7 +390,7 @@ def run(args: Args) -> Path:
         _, params, _ = ppo.train(environment=env, progress_fn=progress, policy_params_fn=evaluate_and_save, **train_kwargs(args))
     train_wall = time.perf_counter() - t0
     params = host_params(params)
-    export_ppo_policy(policy_path, params, args, reward_config(args))
+    export_ppo_policy(policy_path, params, args.preset, args.activation, args.normalize_observations, reward_config(args))
 
     row = {"member": 0, "config": reward_config(args), "seed": args.seed, "env_steps": planned}
     row["train_wall_s"] = round(train_wall, 1)  # compilation and the evaluations included
@@ -441,7 +402,7 @@ def run(args: Args) -> Path:
             metrics = jax.tree.map(np.asarray, evaluate(params, eval_key, args.eval_episodes))
         row |= final_metrics(metrics, args.eval_episodes)
     results = {"algorithm": "ppo", "wall_s": time.perf_counter() - t0, "members": [row]}
-    (run_dir / "results.json").write_text(json.dumps(results, indent=2))
+    runs.write_json(run_dir / "results.json", results)
     print_results(row)
     print(f"policy: {policy_path}")
     print(f"learning curve: {plot_learning_curve(run_dir)}")
@@ -468,7 +429,7 @@ def host_params(params):
 
 
 def make_evaluate(args: Args):
-    """`evaluate(params, key, episodes)`: `train.qrdqn.evaluate_policy` of the deterministic policy.
+    """`evaluate(params, key, episodes)`: `train.evaluate.evaluate_policy` of the deterministic policy.
 
     Noise on, fresh random-target episodes, no auto-reset: the evaluation of train.qrdqn's
     results.json. Compiled once per number of episodes; `params` is an argument, not a constant.
@@ -476,8 +437,6 @@ def make_evaluate(args: Args):
     import functools
 
     import jax
-
-    from train.qrdqn import evaluate_policy
 
     make_policy, config = make_inference(args), env_config(args)
     compiled: dict = {}
@@ -494,15 +453,7 @@ def make_evaluate(args: Args):
 
 
 def final_metrics(metrics: dict, episodes: int) -> dict:
-    import numpy as np
-
-    from train.qrdqn import success_by_altitude
-
-    metrics = dict(metrics)
-    reached, altitude = np.asarray(metrics.pop("reached")), np.asarray(metrics.pop("target_altitude_m"))
-    row = {"episodes": episodes, **{k: float(v) for k, v in metrics.items()}}
-    row["success_by_target_altitude"] = success_by_altitude(reached, altitude)
-    return row
+    return {"episodes": episodes, **result_row(metrics)}
 
 
 def print_results(row: dict) -> None:
@@ -512,20 +463,17 @@ def print_results(row: dict) -> None:
         f"final policy on {row['episodes']} fresh episodes: success {row['success_rate']:.3f}  return {row['return_mean']:.2f}  "
         f"|alt err| {row['altitude_error_m']:.1f} m  crashes {row['crash_rate']:.3f}"
     )
-    bands = "  ".join(f"{k} m {v:.0%}" for k, v in row["success_by_target_altitude"].items())
-    print(f"success by target altitude: {bands}")
+    print_bands(None, row)
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = tyro.cli(Args, args=argv)
-    force_host_devices(args.devices or os.cpu_count() or 1)  # one XLA host device per core by default
-    try:
+    def body() -> None:
+        args = tyro.cli(Args, args=argv)
+        force_host_devices(args.devices or os.cpu_count() or 1)  # one XLA host device per core by default
         check_args(args)
         run(args)
-    except UsageError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    return 0
+
+    return run_cli(body)
 
 
 if __name__ == "__main__":

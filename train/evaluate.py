@@ -1,0 +1,74 @@
+"""The trainers' evaluation: a greedy (or deterministic) policy on fresh random-target episodes.
+
+Both trainers report it in results.json (train.ppo also at every evaluation of its learning
+curve), so their numbers compare directly. The flight is `blimpjax.rollout.rollout`: the env's
+own step, noise and reward, the same code `eval.tasks` flies.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from blimpjax.config import EnvConfig
+from blimpjax.controllers import ActionController
+from blimpjax.env import BlimpEnv
+from blimpjax.rollout import rollout
+
+
+def evaluate_policy(act: Callable[[jax.Array], jax.Array], env_config: EnvConfig, key: jax.Array, episodes: int) -> dict:
+    """Any policy `act(obs (10,)) -> action` on `episodes` fresh random-target episodes (noise as configured).
+
+    An episode lasts until its first `done` (no auto-reset). Returns the success rate, mean
+    return, mean |altitude error| while flying, crash rate, and per episode whether it reached
+    the target and the target's altitude.
+    """
+    env = BlimpEnv(env_config.replace(auto_reset=False))
+    controller = ActionController(act, env.config)
+    start = jax.vmap(env.reset)(jax.random.split(key, episodes))
+
+    def record(state, extra, alive):
+        crashed = alive * state.metrics["crashed"]
+        flown = alive - crashed
+        m = state.metrics
+        return m["reward_success"] * flown, state.reward * alive, jnp.abs(m["altitude_error_m"]) * flown, flown, crashed
+
+    fly = jax.vmap(lambda state: rollout(env, controller, state, env_config.episode_steps, record)[1])
+    inside, reward, altitude_error, flown, crashed = fly(start)  # each (episodes, steps)
+    reached = jnp.max(inside, axis=1)
+    return {
+        "success_rate": jnp.mean(reached),
+        "return_mean": jnp.mean(jnp.sum(reward, axis=1)),
+        "altitude_error_m": jnp.sum(altitude_error) / jnp.maximum(jnp.sum(flown), 1.0),  # mean |error| while flying
+        "crash_rate": jnp.mean(jnp.sum(crashed, axis=1)),
+        "reached": reached,  # per episode, with the target's altitude: where the policy fails
+        "target_altitude_m": -start.info["target_ned"][:, 2],
+    }
+
+
+def success_by_altitude(reached: np.ndarray, altitude_m: np.ndarray, band_m: float = 25.0) -> dict[str, float]:
+    """Success rate per band of target altitude ("0-25": ...)."""
+    bands = {}
+    for low in np.arange(0.0, float(np.max(altitude_m)) + band_m, band_m):
+        inside = (altitude_m >= low) & (altitude_m < low + band_m)
+        if inside.any():
+            bands[f"{low:.0f}-{low + band_m:.0f}"] = round(float(np.mean(reached[inside])), 4)
+    return bands
+
+
+def result_row(metrics: dict) -> dict:
+    """results.json's numbers of one evaluation: every scalar, and the success per target-altitude band."""
+    metrics = dict(metrics)
+    reached, altitude = np.asarray(metrics.pop("reached")), np.asarray(metrics.pop("target_altitude_m"))
+    row = {k: float(v) for k, v in metrics.items()}
+    row["success_by_target_altitude"] = success_by_altitude(reached, altitude)
+    return row
+
+
+def print_bands(member: int | None, row: dict) -> None:
+    if "success_by_target_altitude" in row:
+        bands = "  ".join(f"{k} m {v:.0%}" for k, v in row["success_by_target_altitude"].items())
+        print(f"{'' if member is None else f'member {member} '}success by target altitude: {bands}")
