@@ -21,7 +21,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from blimpjax.atmosphere import isa
-from blimpjax.dynamics import _coriolis, mass_properties
+from blimpjax.dynamics import coriolis, mass_properties
 from blimpjax.forces import actuator_forces, hull_forces
 from blimpjax.params import BlimpParams
 
@@ -32,7 +32,7 @@ def _hull_and_fins(params: BlimpParams, rho_air, airspeed_mps: float, alpha_rad:
     w = jnp.zeros(3, jnp.float32)
     mp = mass_properties(params, rho_air)
     hull_f, hull_m = hull_forces(params, rho_air, v_r, w)
-    _, munk_m = _coriolis(mp, v_r, w, v_r, params.munk_moment_factor)
+    _, munk_m = coriolis(mp, v_r, w, v_r, params.munk_moment_factor)
     fins_f, fins_m = actuator_forces(params, rho_air, jnp.zeros(8, jnp.float32), v_r, w)
     return hull_f, hull_m - munk_m, fins_f, fins_m
 

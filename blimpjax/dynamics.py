@@ -153,7 +153,7 @@ def _solve(mp: MassProperties, force: jax.Array, moment: jax.Array):
     return jnp.stack([long[0], lat[0], long[1]]), jnp.stack([lat[1], long[2], lat[2]])
 
 
-def _coriolis(mp: MassProperties, v, w, v_r, munk_factor):
+def coriolis(mp: MassProperties, v, w, v_r, munk_factor):
     """C_RB(nu) nu + C_A(nu_r) nu_r from the momenta (Kirchhoff): [w x p; w x h + v x p].
 
     The added-mass part carries the Munk moment (k2 - k1) rho V u w: counted here, once,
@@ -189,7 +189,7 @@ def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x):
     f_rest, m_rest = restoring_forces(params, rho_air, rho_helium, down_body)
     f_hull, m_hull = hull_forces(params, rho_air, v_r, w)
     f_act, m_act = actuator_forces(params, rho_air, actuators, v_r, w)
-    f_cor, m_cor = _coriolis(mp, v, w, v_r, params.munk_moment_factor)
+    f_cor, m_cor = coriolis(mp, v, w, v_r, params.munk_moment_factor)
     v_dot, w_dot = _solve(mp, f_rest + f_hull + f_act - f_cor, m_rest + m_hull + m_act - m_cor)
     qw, qx, qy, qz = q[0], q[1], q[2], q[3]
     p, qq, r = w[0], w[1], w[2]

@@ -81,22 +81,22 @@ def task_figure(task, runs: dict[str, dict], results: list[dict], path: Path) ->
     plt.close(fig)
 
 
-def wind_figure(controller: str, winds: list[tuple[float, dict]], path: Path, wind_from_deg: float | None = None) -> None:
-    """The wind study for one controller: trajectories per wind speed, motor command and distance to the target."""
-    from eval.tasks import SQUARE
+def wind_figure(controller: str, winds: list[tuple[float, dict]], path: Path, task, wind_from_deg: float | None = None) -> None:
+    """The wind study for one controller on `task` (the square): trajectories per wind speed, motor
+    command and distance to the target."""
 
     fig = plt.figure(figsize=(13, 6))
     ax_xy = fig.add_subplot(1, 2, 1)
     ax_m = fig.add_subplot(2, 2, 2)
     ax_d = fig.add_subplot(2, 2, 4, sharex=ax_m)
-    corners = np.asarray(SQUARE.waypoints_enu)
+    corners = np.asarray(task.waypoints_enu)
     loop = np.vstack([corners, corners[:1]])
     ax_xy.plot(loop[:, 0], loop[:, 1], "r-", lw=1.5, label="reference")
     for k, (speed, run) in enumerate(sorted(winds, key=lambda w: w[0])):
         colour = WIND_COLOURS[k % len(WIND_COLOURS)]
         p = run["position_enu"]
-        done = int(run["waypoint_index"][-1]) >= SQUARE.total_registrations
-        end = int(np.argmax(run["waypoint_index"] >= SQUARE.total_registrations)) + 1 if done else len(p)
+        done = int(run["waypoint_index"][-1]) >= task.total_registrations
+        end = int(np.argmax(run["waypoint_index"] >= task.total_registrations)) + 1 if done else len(p)
         label = f"{speed:g} m/s" + ("" if done else " (not completed)")
         ax_xy.plot(p[:end, 0], p[:end, 1], color=colour, lw=1, label=label)
         ax_m.plot(run["time_s"][:end], 100 * run["actuators"][:end, 0], color=colour, lw=1, label=label)
@@ -110,7 +110,7 @@ def wind_figure(controller: str, winds: list[tuple[float, dict]], path: Path, wi
     ax_xy.set(xlabel="x east (m)", ylabel="y north (m)", title=f"{controller}: square in a constant wind", aspect="equal")
     ax_xy.legend(fontsize=8)
     ax_m.set(ylabel="motor m0 (%)", title="motor command and distance to the current waypoint")
-    ax_d.axhline(SQUARE.switch_radius_m, color="grey", lw=0.8, ls="--", label="15 m switch")
+    ax_d.axhline(task.switch_radius_m, color="grey", lw=0.8, ls="--", label="15 m switch")
     ax_d.set(xlabel="time (s)", ylabel="distance to waypoint (m)")
     ax_d.legend(fontsize=8)
     fig.tight_layout()
@@ -119,9 +119,9 @@ def wind_figure(controller: str, winds: list[tuple[float, dict]], path: Path, wi
     plt.close(fig)
 
 
-def robustness_chart(rows: list[dict], path: Path, time_limit_s: float) -> None:
-    """Time per square for each condition and controller, the paper's agent included; NA as a hatched bar."""
-    from eval.robustness import PAPER_AGENT, UNITS
+def robustness_chart(rows: list[dict], path: Path, time_limit_s: float, paper_agent: dict, units: dict[str, str]) -> None:
+    """Time per square for each condition and controller, the paper's agent (`paper_agent`, its
+    Table I) included; NA as a hatched bar. `units` labels each condition's axis."""
 
     groups = list(dict.fromkeys(r["condition"] for r in rows))
     controllers = ["paper's agent", *dict.fromkeys(r["controller"] for r in rows)]
@@ -135,7 +135,7 @@ def robustness_chart(rows: list[dict], path: Path, time_limit_s: float) -> None:
         for j, name in enumerate(controllers):
             for i, (value, direction) in enumerate(keys):
                 if name == "paper's agent":
-                    paper = PAPER_AGENT.get((group, float(value)), "-")
+                    paper = paper_agent.get((group, float(value)), "-")
                     if paper == "-" or paper is True:
                         continue  # not in the paper, or done without a time
                     completed, seconds = paper is not None, paper
@@ -149,7 +149,7 @@ def robustness_chart(rows: list[dict], path: Path, time_limit_s: float) -> None:
                     ax.bar(x, cap, width, color="white", edgecolor=palette[name], hatch="//", label=name if i == 0 else None)
                     ax.text(x, cap, "NA", ha="center", va="bottom", fontsize=7)
         ax.set_xticks(range(len(keys)), [f"{v:g}" + (f"\n{d:g} deg" if d is not None and v else "") for v, d in keys])
-        ax.set(xlabel=UNITS[group], ylabel="time per square (s)", ylim=(0, cap * 1.12))
+        ax.set(xlabel=units[group], ylabel="time per square (s)", ylim=(0, cap * 1.12))
         ax.axhline(cap, color="grey", lw=0.6, ls=":")
     axes[0][0].legend(fontsize=8, loc="upper left")
     fig.suptitle(f"Robustness: time per square (NA = 3 laps not done in {time_limit_s:.0f} s)")

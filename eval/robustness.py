@@ -201,7 +201,7 @@ def run(args: Args) -> list[dict]:
     if args.plots:
         from eval import figures
 
-        figures.robustness_chart(rows, args.out / "robustness.png", args.time_limit)
+        figures.robustness_chart(rows, args.out / "robustness.png", args.time_limit, PAPER_AGENT, UNITS)
         written.append("robustness.png")
         for name, (cells_, flights) in runs.items():
             first_direction = (None, args.wind_from[0])
@@ -210,7 +210,7 @@ def run(args: Args) -> list[dict]:
                 for c, f in zip(cells_, flights, strict=True)
                 if c.condition in ("nominal", "wind_mps") and c.wind_from_deg in first_direction
             ]
-            figures.wind_figure(name, winds, args.out / f"wind-{name}.png", args.wind_from[0])
+            figures.wind_figure(name, winds, args.out / f"wind-{name}.png", SQUARE, args.wind_from[0])
             written.append(f"wind-{name}.png")
     print(f"wrote {', '.join(str(args.out / w) for w in written)}")
     return rows

@@ -13,16 +13,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from train.qrdqn import Args, UsageError, compile_train, env_configs, select_devices
+from train.launch import UsageError, select_devices
+from train.qrdqn import compile_train, make_args
+from train.sweep import env_configs
 
 TINY = dict(num_envs=16, log_every=3, batch_size=32, buffer_size=256, learning_starts=0, total_steps=16 * 3 * 2, eval_episodes=0)
 TINY |= dict(n_step=2, target_update_interval=32, gradient_steps=2, w_track=(0.5, 0.95))
 
 
 def train(devices: list, chunks: int):
-    args = Args(**TINY)
+    args = make_args(**TINY)
     init, update, _ = compile_train(args, devices, donate=False)
-    stacked = jax.tree.map(lambda *x: jnp.stack(x), *env_configs(args))  # two members: a w_track sweep
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *env_configs(args.env))  # two members: a w_track sweep
     runner = init(stacked, jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(0)]))
     summaries = []
     for _ in range(chunks):
@@ -64,7 +66,8 @@ def main() -> None:
     }
     for flags in (dict(num_envs=18), dict(batch_size=30)):
         try:
-            select_devices(Args(**(TINY | flags)))
+            args = make_args(**(TINY | flags))
+            select_devices(args.devices, {"num-envs": args.num_envs, "batch-size": args.batch_size})
         except UsageError as error:
             report.setdefault("errors", []).append(str(error))
     print(json.dumps(report), flush=True)

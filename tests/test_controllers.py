@@ -1,6 +1,6 @@
 """Tests of the controllers (`blimpjax.controllers`) flown through the paper's tasks (`eval.tasks`).
 
-Compilation dominates the runtime: every `rollout` call compiles its own program (a few seconds
+Compilation dominates the runtime: every `fly_task` call compiles its own program (a few seconds
 on a small CPU), so each flight is made once per module by a `scope="module"` fixture, and the
 short flights last 60 s of simulated time. The nominal 3-lap square (2400 s) is the one long run.
 """
@@ -18,12 +18,11 @@ import pytest
 from blimpjax import dynamics
 from blimpjax.config import PAPER_SERVO, make_config
 from blimpjax.controllers import PIDController, PolicyController, PolicyState, load_controller
-from blimpjax.env import ACTION_NAMES, OBS_SIZE, action_table
+from blimpjax.env import ACTION_NAMES, OBS_SIZE, action_table, command_limits, idle_command, observe
 from blimpjax.frames import enu_to_ned
-from blimpjax.policy import FORMAT_VERSION, NumpyPolicy
+from blimpjax.policy import FORMAT_VERSION, NumpyPolicy, export_policy
 from eval import robustness, tasks
 from eval.tasks import FAR, HOVER, SQUARE, Condition, fly_task, make_controllers, stack_params, task_metrics
-from train.export import export_policy
 from train.networks import QuantileNetwork
 
 SHORT_S = 60.0  # simulated seconds of the short flights: 120 policy steps, 600 physics ticks
@@ -215,7 +214,7 @@ def policy_path(tmp_path_factory):
     network = QuantileNetwork(7, 13)  # the paper preset's 7 actions
     params = network.init(jax.random.PRNGKey(3), jnp.zeros((1, OBS_SIZE)))
     path = tmp_path_factory.mktemp("policy") / "policy.npz"
-    return export_policy(path, params, SimpleNamespace(preset="paper", num_quantiles=13))
+    return export_policy(path, params, "paper", 13)
 
 
 @pytest.fixture(scope="module")
@@ -306,28 +305,29 @@ THRUST_DOWN = ACTION_NAMES.index("THRUST-")
 
 
 def _one_step(controller, ticks: int, command=None):
-    """decide once, then `ticks` physics ticks, from a blimp at rest at 50 m with `command`."""
+    """decide once, then `ticks` physics ticks, from a blimp at rest at 50 m with `command`,
+    clipping each tick's command to the preset as `BlimpEnv.step_with` does."""
     blimp = dynamics.rest_state(enu_to_ned(jnp.array([0.0, 0.0, 50.0])))
     target = enu_to_ned(jnp.array([30.0, 40.0, 50.0]))
-    carry = controller.init(blimp)
-    if command is not None:
-        carry = carry.replace(command=jnp.asarray(command, jnp.float32))
-    carry = controller.decide(carry, blimp, target, jax.random.PRNGKey(0))
+    low, high = command_limits(controller.config)
+    command = idle_command(controller.config) if command is None else jnp.clip(jnp.asarray(command, jnp.float32), low, high)
+    carry = controller.decide(controller.init(blimp), observe(blimp, target), blimp, target)
     commands = []
     for _ in range(ticks):
-        carry, sent = controller.tick(carry, blimp, target)
-        commands.append(np.asarray(sent))
+        carry, command = controller.tick(carry, blimp, target, command)
+        command = jnp.clip(command, low, high)
+        commands.append(np.asarray(command))
     return np.stack(commands)
 
 
 def test_tick_moves_the_command_by_the_actions_increment():
     controller = PolicyController(_always(THRUST_UP))
     delta = action_table(controller.config)[THRUST_UP]
-    carry, command = controller.tick(PolicyState(command=jnp.zeros(8), delta=delta), None, None)
+    idle = idle_command(controller.config)
+    _, command = controller.tick(PolicyState(delta=delta, pending=jnp.bool_(True)), None, None, idle)
     # m0 and m1 by the thrust increment; the paper preset's servo command sits at its fixed angle.
     expected = np.array([0.01, 0.01, 0, PAPER_SERVO, 0, 0, 0, 0], np.float32)
     np.testing.assert_array_equal(np.asarray(command), expected)
-    np.testing.assert_array_equal(np.asarray(carry.command), expected)
 
 
 @pytest.mark.parametrize("backend", ["jax", "numpy"])

@@ -19,7 +19,9 @@ import jax.numpy as jnp
 import pytest
 
 from blimpjax.config import make_config
-from train.qrdqn import Args, compile_train, evaluate
+from train.evaluate import evaluate_policy
+from train.networks import greedy_action
+from train.qrdqn import compile_train, make_args
 
 EASY = dict(
     target_xy_range_m=jnp.array([-60.0, 60.0]),
@@ -29,7 +31,7 @@ EASY = dict(
     obs_noise_std=jnp.float32(0.0),
     action_noise_std=jnp.float32(0.0),
 )
-ARGS = Args(
+ARGS = make_args(
     num_envs=256,
     total_steps=256 * 40 * 16,
     log_every=40,
@@ -53,7 +55,8 @@ def easy_config(**overrides):
 
 
 def greedy_eval(params, network, config, key, episodes=500) -> tuple[float, float]:
-    out = jax.jit(lambda p, k: evaluate(ARGS, network, p, config, k, episodes))(params, key)
+    act = lambda p: lambda obs: greedy_action(network.apply(p, obs))  # noqa: E731
+    out = jax.jit(lambda p, k: evaluate_policy(act(p), config, k, episodes))(params, key)
     return float(out["success_rate"]), float(out["return_mean"])
 
 

@@ -10,7 +10,6 @@ import json
 import subprocess
 import sys
 import textwrap
-from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -18,8 +17,7 @@ import numpy as np
 import pytest
 
 from blimpjax.env import ACTION_NAMES, OBS_NAMES, OBS_SIZE
-from blimpjax.policy import FORMAT_VERSION, NumpyPolicy
-from train.export import export_policy
+from blimpjax.policy import FORMAT_VERSION, NumpyPolicy, export_policy
 from train.networks import QuantileNetwork, greedy_action
 
 NUM_ACTIONS = 7  # the "paper" preset
@@ -38,9 +36,8 @@ def params(network):
 
 @pytest.fixture(scope="module")
 def policy_path(tmp_path_factory, params):
-    args = SimpleNamespace(preset="paper", num_quantiles=NUM_QUANTILES)
     path = tmp_path_factory.mktemp("policy") / "policy.npz"
-    assert export_policy(path, params, args, {"w_track": 0.95}) == path
+    assert export_policy(path, params, "paper", NUM_QUANTILES, {"w_track": 0.95}) == path
     return path
 
 

@@ -28,11 +28,10 @@ from blimpjax import dynamics
 from blimpjax.config import make_config
 from blimpjax.controllers import PolicyController, load_controller
 from blimpjax.env import OBS_SIZE, BlimpEnv, command_limits, continuous_basis, idle_command, observe
-from blimpjax.policy import FORMAT_VERSION, PPO_FORMAT_VERSION, NumpyPolicy
+from blimpjax.policy import FORMAT_VERSION, PPO_FORMAT_VERSION, NumpyPolicy, export_ppo_policy
 from eval import tasks
 from eval.tasks import FAR, Condition, fly_task, make_controllers
 from train import export, ppo
-from train.export import export_ppo_policy
 from train.ppo import Args, UsageError, check_args
 
 pytestmark = pytest.mark.usefixtures("compilation_cache")
@@ -94,7 +93,14 @@ def test_tiny_run_results(tiny_run):
     assert results["algorithm"] == "ppo" and results["wall_s"] > 0.0
     (member,) = results["members"]
     assert member["env_steps"] == 64 and member["episodes"] == 8
-    assert member["config"] == {"w_success": 1.0, "w_track": 0.95, "w_act": 0.05, "w_progress": 0.5, "eps": 10.0}
+    config = member["config"]
+    assert (config["w_success"], config["w_track"], config["w_act"], config["w_progress"], config["success_radius_m"]) == (
+        1.0,
+        0.95,
+        0.05,
+        0.5,
+        10.0,
+    )
     assert 0.0 <= member["success_rate"] <= 1.0
     assert member["success_rate"] * 8 == pytest.approx(round(member["success_rate"] * 8))  # 8 episodes
     assert math.isfinite(member["return_mean"]) and member["success_by_target_altitude"]
@@ -135,8 +141,8 @@ def test_export_cli_points_a_ppo_run_to_its_policy(tiny_run, tmp_path, capsys):
     [
         (["--num-envs", "0"], "--num-envs must be >= 1, got 0"),
         (["--num-envs", "48", "--batch-size", "10", "--num-minibatches", "4"], "must be a multiple of --num-envs 48"),
-        (["--w-progress", "-1"], "w_progress must be in"),
-        (["--eps", "0"], "success_radius_m must be in"),
+        (["--w-progress", "-1"], "--w-progress must be in"),
+        (["--eps", "0"], "--success-radius-m must be in"),
         (["--discounting", "1.5"], "--discounting must be in [0, 1], got 1.5"),
         (["--learning-rate", "0"], "--learning-rate must be > 0"),
         (["--policy-hidden", "64", "0"], "--policy-hidden needs one or more widths >= 1"),
@@ -199,9 +205,9 @@ def _brax_params(args: Args, seed: int = 0):
     "preset, activation, normalize", [("paper", "swish", True), ("full", "relu", False), ("paper", "tanh", True)]
 )
 def test_numpy_policy_matches_brax_deterministic_inference(tmp_path, preset, activation, normalize):
-    args = Args(preset=preset, activation=activation, normalize_observations=normalize, policy_hidden=(32, 24, 16))
+    args = ppo.make_args(preset=preset, activation=activation, normalize_observations=normalize, policy_hidden=(32, 24, 16))
     make_policy, params = _brax_params(args)
-    path = export_ppo_policy(tmp_path / "policy.npz", params, args, ppo.reward_config(args))
+    path = export_ppo_policy(tmp_path / "policy.npz", params, preset, activation, normalize, ppo.reward_config(args))
     policy = NumpyPolicy.load(path)
     k = 3 if preset == "paper" else 4
     assert policy.num_actions == k and policy.metadata["policy_layers"] == 4
@@ -233,7 +239,7 @@ def test_ppo_and_qrdqn_formats_are_told_apart(tmp_path):
     # A PPO file is format 2: a format-1 (QR-DQN-only) reader refuses it; one labelled format 1 is refused here.
     args = Args()
     _, params = _brax_params(args)
-    path = export_ppo_policy(tmp_path / "ppo.npz", params, args)
+    path = export_ppo_policy(tmp_path / "ppo.npz", params, args.preset, args.activation, args.normalize_observations)
     with np.load(path, allow_pickle=False) as data:
         contents = {k: data[k] for k in data.files}
     metadata = json.loads(str(contents.pop("metadata")))
@@ -266,7 +272,7 @@ def flying_policy(tmp_path_factory):
     last = policy["params"]["hidden_2"]
     policy = {"params": {**policy["params"], "hidden_2": {**last, "bias": last["bias"].at[0].set(2.0)}}}
     path = tmp_path_factory.mktemp("flying") / "run" / "policy.npz"
-    return export_ppo_policy(path, (normalizer, policy, value), args)
+    return export_ppo_policy(path, (normalizer, policy, value), args.preset, args.activation, args.normalize_observations)
 
 
 def test_continuous_action_moves_the_command_at_its_rate_each_tick(flying_policy):
@@ -274,15 +280,17 @@ def test_continuous_action_moves_the_command_at_its_rate_each_tick(flying_policy
     blimp = dynamics.rest_state(jnp.array([0.0, 0.0, -50.0]), 0.0)
     target = jnp.array([40.0, 30.0, -50.0])
     key = jax.random.PRNGKey(0)
-    carry = controller.decide(controller.init(blimp), blimp, target, key)
-    obs = jnp.clip(observe(blimp, target) + 0.05 * jax.random.normal(key, (OBS_SIZE,)), -1.0, 1.0)  # what decide saw
+    obs = jnp.clip(observe(blimp, target) + 0.05 * jax.random.normal(key, (OBS_SIZE,)), -1.0, 1.0)  # a noisy observation
+    carry = controller.decide(controller.init(blimp), obs, blimp, target)
     action = np.asarray(controller.act(obs))
     delta = np.clip(action, -1, 1) @ np.asarray(continuous_basis(controller.config))
     np.testing.assert_allclose(np.asarray(carry.delta), delta, rtol=0, atol=1e-7)
     assert 0.009 < delta[dynamics.M0] <= 0.01  # thrust rate ~ +0.96 x 1 % per tick
     command = np.zeros(8, np.float32)
+    sent = jnp.zeros(8)
     for _ in range(5):
-        carry, sent = controller.tick(carry, blimp, target)
+        carry, sent = controller.tick(carry, blimp, target, sent)
+        sent = jnp.clip(sent, *command_limits(controller.config))  # as BlimpEnv.step_with clips every tick
         command = np.clip(command + delta, *map(np.asarray, command_limits(controller.config)))
         np.testing.assert_allclose(np.asarray(sent), command, rtol=0, atol=1e-6)
     assert np.asarray(sent)[dynamics.M0] > 0.04

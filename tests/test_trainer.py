@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -31,9 +32,22 @@ import tyro
 
 import blimpjax.env  # noqa: F401  (imported here so that import-time messages are not captured by the CLI tests)
 from blimpjax.policy import NumpyPolicy
-from train import export, qrdqn
+from train import export, qrdqn, sweep
+from train.launch import UsageError
 from train.losses import quantile_huber_loss, quantile_midpoints
-from train.qrdqn import Args, UsageError, check_args, compile_train, env_configs, sweep_grid
+from train.qrdqn import Args, check_args, compile_train, make_args
+from train.sweep import env_configs as _env_configs
+from train.sweep import point_values
+from train.sweep import sweep_grid as _sweep_grid
+
+
+def env_configs(args):
+    return _env_configs(args.env)
+
+
+def sweep_grid(args):
+    return _sweep_grid(args.env)
+
 
 # A program this module compiles twice is compiled once (tests/conftest.py).
 pytestmark = pytest.mark.usefixtures("compilation_cache")
@@ -166,7 +180,7 @@ def _stack(configs):
 @pytest.fixture(scope="module")
 def program():
     """The training program of a 2-point w_track sweep with 2 seeds, compiled once for 4 members."""
-    args = Args(**TINY, w_track=(0.5, 0.95), num_seeds=2)
+    args = make_args(**TINY, w_track=(0.5, 0.95), num_seeds=2)
     check_args(args)
     init, update, network = compile_train(args, jax.devices()[:1], donate=False)
     return SimpleNamespace(args=args, init=init, update=update, network=network)
@@ -183,7 +197,7 @@ def _keys(seeds):
 @pytest.fixture(scope="module")
 def seeds_result(program):
     """Four members on one config (w_track 0.95) with keys 0, 1, 0, 1."""
-    (config,) = env_configs(Args(**TINY))
+    (config,) = env_configs(make_args(**TINY))
     assert float(config.w_track) == pytest.approx(0.95)
     stacked = _stack([config] * 4)
     runner0 = program.init(stacked, _keys(KEYS))
@@ -227,15 +241,17 @@ def test_same_seed_gives_bit_identical_state(program, seeds_result):
 
 
 def test_sweep_grid_is_the_cartesian_product():
-    args = Args(**TINY, w_track=(0.5, 0.95), num_seeds=2)
-    defaults = {f: getattr(Args, f)[0] for f in qrdqn.SWEEP_FIELDS}
-    assert sweep_grid(args) == [defaults | {"w_track": 0.5}, defaults | {"w_track": 0.95}]
-    args = Args(**TINY, w_track=(0.5, 0.95), eps=(5.0, 10.0, 20.0))
+    args = make_args(**TINY, w_track=(0.5, 0.95), num_seeds=2)
     grid = sweep_grid(args)
-    assert [(p["w_track"], p["eps"]) for p in grid] == [(w, e) for w in (0.5, 0.95) for e in (5.0, 10.0, 20.0)]
+    assert [p["w_track"] for p in grid] == [0.5, 0.95]
+    assert all(p["w_success"] == 1.0 and "w_progress" not in p for p in grid)  # w_progress: the reward's default
+    args = make_args(**TINY, w_track=(0.5, 0.95), eps=(5.0, 10.0, 20.0))  # --eps: the old spelling of --success-radius-m
+    grid = sweep_grid(args)
+    assert [(p["w_track"], p["success_radius_m"]) for p in grid] == [(w, e) for w in (0.5, 0.95) for e in (5.0, 10.0, 20.0)]
     configs = env_configs(args)
     np.testing.assert_allclose([float(c.w_track) for c in configs], [p["w_track"] for p in grid], rtol=1e-6)
-    np.testing.assert_allclose([float(c.success_radius_m) for c in configs], [p["eps"] for p in grid], rtol=1e-6)
+    np.testing.assert_allclose([float(c.success_radius_m) for c in configs], [p["success_radius_m"] for p in grid], rtol=1e-6)
+    assert sweep.labels(grid)[1] == "w_track 0.5, success_radius_m 10, "
 
 
 @pytest.fixture(scope="module")
@@ -250,7 +266,7 @@ def sweep_result(program):
 
 
 def test_sweep_trains_four_members(sweep_result):
-    assert len(sweep_grid(Args(**TINY, w_track=(0.5, 0.95), num_seeds=2))) == 2
+    assert len(sweep_grid(make_args(**TINY, w_track=(0.5, 0.95), num_seeds=2))) == 2
     np.testing.assert_array_equal(sweep_result.runner1.env_steps, [32, 32, 32, 32])
     assert np.all(np.isfinite(np.asarray(sweep_result.summary["loss"])))
     # Rewards depend on w_track: the two configurations see different mean rewards.
@@ -283,17 +299,18 @@ def test_sweep_member_does_not_depend_on_the_other_members(sweep_result, seeds_r
     "argv, message",
     [
         (["--num-envs", "0"], "--num-envs must be >= 1, got 0"),
-        (["--w-track", "-1"], "w_track must be in"),
-        (["--w-track", "0.5", "-1"], "w_track must be in"),
+        (["--w-track", "-1"], "--w-track must be in"),
+        (["--w-track", "0.5", "-1"], "--w-track must be in"),
+        (["--w-track"], "--w-track needs at least one value"),
         (["--total-steps", "10"], "--total-steps 10 is smaller than one chunk"),
         (["--gamma", "2"], "--gamma must be in [0, 1], got 2.0"),
         (["--learning-rate", "0"], "--learning-rate must be > 0"),
         (["--num-envs", "64", "--buffer-size", "32", "--total-steps", "100000"], "--buffer-size must hold one iteration"),
         (["--eval-episodes", "-1"], "--eval-episodes and --learning-starts must be >= 0"),
-        (["--buoyancy-range", "1.1", "0.9"], "buoyancy_range must be [low, high]"),
-        (["--spawn-altitude-range", "120", "40"], "spawn_altitude_range_m must be [low, high]"),
-        (["--target-altitude-range", "0", "50"], "target_altitude_range_m must be in"),
-        (["--crash-penalty", "-5"], "crash_penalty must be in"),
+        (["--buoyancy-range", "1.1", "0.9"], "--buoyancy-range must be [low, high]"),
+        (["--spawn-altitude-range", "120", "40"], "--spawn-altitude-range-m must be [low, high]"),
+        (["--target-altitude-range-m", "0", "50"], "--target-altitude-range-m must be in"),
+        (["--crash-penalty", "-5"], "--crash-penalty must be in"),
         (["--resume", "no/such/run"], "--resume no/such/run: no config.json there"),
     ],
 )
@@ -310,10 +327,10 @@ def test_cli_usage_error_is_one_line_and_exit_2(argv, message, capsys, tmp_path,
 
 
 def test_spawn_and_target_altitude_flags_reach_the_env_config():
-    (config,) = env_configs(Args(**TINY, preset="full", spawn_altitude_range=(40.0, 60.0)))
+    (config,) = env_configs(make_args(**TINY, preset="full", spawn_altitude_range=(40.0, 60.0)))
     np.testing.assert_array_equal(np.asarray(config.spawn_altitude_range_m), [40.0, 60.0])
     np.testing.assert_array_equal(np.asarray(config.target_altitude_range_m), [20.0, 150.0])  # the full preset's
-    (paper,) = env_configs(Args(**TINY, target_altitude_range=(50.0, 50.0)))
+    (paper,) = env_configs(make_args(**TINY, target_altitude_range=(50.0, 50.0)))
     assert float(paper.crash_penalty) == 0.0  # the paper's reward unless asked
     np.testing.assert_array_equal(np.asarray(paper.spawn_altitude_range_m), [100.0, 100.0])
     np.testing.assert_array_equal(np.asarray(paper.target_altitude_range_m), [50.0, 50.0])
@@ -321,9 +338,9 @@ def test_spawn_and_target_altitude_flags_reach_the_env_config():
 
 def test_check_args_raises_usage_error():
     with pytest.raises(UsageError, match="--gamma"):
-        check_args(Args(**TINY, gamma=1.5))
+        check_args(make_args(**TINY, gamma=1.5))
     assert issubclass(UsageError, ValueError)
-    check_args(Args(**TINY))  # the tiny configuration itself is valid
+    check_args(make_args(**TINY))  # the tiny configuration itself is valid
 
 
 def test_cli_unknown_preset_exits_2(capsys):
@@ -372,7 +389,9 @@ def test_tiny_run_writes_the_run_directory(tiny_run):
     config = json.loads((tiny_run.run_dir / "config.json").read_text())
     assert config["total_steps"] == 64 and config["num_envs"] == 16 and config["name"] == "t" and config["resume"] is None
     cli_args = tyro.cli(Args, args=E2E_FLAGS)
-    assert qrdqn._load_args(tiny_run.run_dir / "config.json", resume=None) == cli_args
+    loaded = qrdqn.load_args(tiny_run.run_dir)
+    assert loaded.run.resume == tiny_run.run_dir
+    assert dataclasses.replace(loaded, run=dataclasses.replace(loaded.run, resume=None)) == cli_args
     # max_to_keep = 2: both chunk checkpoints are there.
     assert ocp.CheckpointManager(tiny_run.run_dir / "orbax").all_steps() == [1, 2]
     assert "[100.0%]" in tiny_run.stdout
@@ -399,13 +418,14 @@ def test_tiny_run_results_and_policy(tiny_run):
     (member,) = results["members"]
     args = tyro.cli(Args, args=E2E_FLAGS)
     assert member["member"] == 0 and member["seed"] == 0
-    assert member["config"] == sweep_grid(args)[0]
+    assert member["config"] == point_values(env_configs(args)[0])
+    assert member["config"]["w_progress"] == 0.5 and member["config"]["success_radius_m"] == 10.0
     assert 0.0 <= member["success_rate"] <= 1.0
     assert member["success_rate"] * 8 == pytest.approx(round(member["success_rate"] * 8))  # 8 evaluation episodes
     assert math.isfinite(member["return_mean"])
     assert results["wall_s"] > 0.0
     policy = NumpyPolicy.load(tiny_run.run_dir / "policy.npz")
-    assert policy.metadata["reward_config"] == sweep_grid(args)[0]
+    assert policy.metadata["reward_config"] == member["config"]
     assert policy.metadata["preset"] == "paper" and policy.num_actions == 7
     assert 0 <= policy.act(np.zeros(10, np.float32)) < 7
 

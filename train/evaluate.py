@@ -12,6 +12,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from brax.envs.base import State
 
 from blimpjax.config import EnvConfig
 from blimpjax.controllers import ActionController
@@ -19,8 +20,11 @@ from blimpjax.env import BlimpEnv
 from blimpjax.rollout import rollout
 
 
-def evaluate_policy(act: Callable[[jax.Array], jax.Array], env_config: EnvConfig, key: jax.Array, episodes: int) -> dict:
-    """Any policy `act(obs (10,)) -> action` on `episodes` fresh random-target episodes (noise as configured).
+def evaluate_policy(
+    act: Callable[[jax.Array], jax.Array], env_config: EnvConfig, key: jax.Array, episodes: int, start: State | None = None
+) -> dict:
+    """Any policy `act(obs (10,)) -> action` on `episodes` fresh random-target episodes (noise as configured),
+    or on the batch of first states `start` (`BlimpEnv.start`) when given.
 
     An episode lasts until its first `done` (no auto-reset). Returns the success rate, mean
     return, mean |altitude error| while flying, crash rate, and per episode whether it reached
@@ -28,7 +32,8 @@ def evaluate_policy(act: Callable[[jax.Array], jax.Array], env_config: EnvConfig
     """
     env = BlimpEnv(env_config.replace(auto_reset=False))
     controller = ActionController(act, env.config)
-    start = jax.vmap(env.reset)(jax.random.split(key, episodes))
+    if start is None:
+        start = jax.vmap(env.reset)(jax.random.split(key, episodes))
 
     def record(state, extra, alive):
         crashed = alive * state.metrics["crashed"]
@@ -72,3 +77,17 @@ def print_bands(member: int | None, row: dict) -> None:
     if "success_by_target_altitude" in row:
         bands = "  ".join(f"{k} m {v:.0%}" for k, v in row["success_by_target_altitude"].items())
         print(f"{'' if member is None else f'member {member} '}success by target altitude: {bands}")
+
+
+def print_table(results: list[dict], names: list[str]) -> None:
+    """results.json's members as a table: the swept fields `names`, the seed and the evaluation."""
+    print("".join(f"{f:>13}" for f in names) + f"{'seed':>6}{'success':>9}{'return':>10}{'|alt err| m':>13}{'crashes':>9}")
+    nan = float("nan")
+    for r in results:
+        cells = "".join(f"{r['config'][f]:>13g}" for f in names)
+        print(
+            f"{cells}{r['seed']:>6}{r.get('success_rate', nan):>9.3f}{r.get('return_mean', nan):>10.2f}"
+            f"{r.get('altitude_error_m', nan):>13.1f}{r.get('crash_rate', nan):>9.3f}"
+        )
+    for r in results:
+        print_bands(r["member"], r)

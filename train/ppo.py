@@ -55,7 +55,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import tyro
 
@@ -129,6 +129,11 @@ class Args:
     """Activation of both MLPs."""
 
     __getattr__ = runs.flat_getattr  # args.preset reads args.env.preset
+
+
+def make_args(**flags: Any) -> Args:
+    """Args from flat flag values (as config.json stores them; earlier spellings accepted)."""
+    return runs.from_flat(Args, sweep.from_saved(flags, EnvFlag) | flags)
 
 
 def check_args(args: Args) -> None:

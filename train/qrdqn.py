@@ -22,16 +22,14 @@ from typing import Annotated, Any
 import flax.struct as struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
-import orbax.checkpoint as ocp
 import tyro
 from jax.sharding import PartitionSpec as P
 
 from blimpjax.env import OBS_SIZE, BlimpEnv
 from blimpjax.policy import export_policy
 from train import launch, replay, runs, sweep
-from train.evaluate import evaluate_policy, print_bands, result_row
+from train.evaluate import evaluate_policy, print_table, result_row
 from train.launch import UsageError, check_flags
 from train.losses import quantile_huber_loss
 from train.networks import QuantileNetwork, greedy_action
@@ -159,11 +157,7 @@ def check_args(args: Args) -> None:
         raise UsageError(f"--devices must be >= 0 (0: all), got {args.placement.devices}")
     if args.run.eval_episodes < 0 or a.learning_starts < 0:
         raise UsageError("--eval-episodes and --learning-starts must be >= 0")
-    for name in sweep.scalar_fields():
-        value = getattr(args.env, name)
-        if value is not None and len(value) == 0:
-            raise UsageError(f"{sweep.flag_name(name)} needs at least one value")
-    sweep.env_configs(args.env)  # EnvConfig validates every weight, radius and range
+    sweep.env_configs(args.env)  # every swept flag has a value; EnvConfig validates every weight, radius and range
 
 
 # ----------------------------------------------------------------------------------------------
@@ -354,17 +348,12 @@ def compile_train(args: Args, devices: list, donate: bool = True):
 # The run: progress, metrics.csv, checkpoints, evaluation, export (process 0 writes the files).
 # ----------------------------------------------------------------------------------------------
 
-CSV_HEADER = "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,return_mean,crashes,loss,epsilon"
-
 
 def train(args: Args, devices: list) -> Path:
     """Train every member of the sweep, checkpoint, evaluate and export; returns the run directory."""
     resume = args.run.resume
     run_dir = resume.resolve() if resume is not None else runs.run_directory(args.run.name, "qrdqn")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    lead = jax.process_index() == 0
-    say = print if lead else (lambda *a, **k: None)
-    if lead:
+    if jax.process_index() == 0:
         runs.write_json(run_dir / "config.json", runs.flat_fields(args, skip=launch.PLACEMENT_FIELDS))
 
     a, grid = args.algo, sweep.sweep_grid(args.env)
@@ -376,57 +365,17 @@ def train(args: Args, devices: list) -> Path:
     start, chunk, network = compile_train(args, devices)
     runner = start(stacked_config, keys)
 
-    manager = ocp.CheckpointManager(run_dir / "orbax", options=ocp.CheckpointManagerOptions(max_to_keep=2))
-    chunk_steps, num_chunks, first = a.num_envs * a.log_every, a.total_steps // (a.num_envs * a.log_every), 0
-    if resume is not None and manager.latest_step() is not None:
-        first = manager.latest_step()
-        runner = manager.restore(first, args=ocp.args.StandardRestore(runner))
-        say(f"resumed {run_dir} at chunk {first} / {num_chunks}")
-    log = runs.MetricsLog(run_dir / "metrics.csv" if lead else Path("/dev/null"), CSV_HEADER, chunk_column=3, resume_from=first)
-
-    where = f"{len(devices)} {devices[0].platform} device(s)" + (
-        f" on {jax.process_count()} processes" if jax.process_count() > 1 else ""
-    )
-    say(f"training {len(members)} agent(s) x {a.num_envs} envs on {where}, {a.total_steps:,} env steps each -> {run_dir}")
-    t0 = time.perf_counter()
-    for c in range(first, num_chunks):
-        tc = time.perf_counter()
-        runner, summary = chunk(stacked_config, runner)
-        summary = to_host(summary)
-        wall, rate = time.perf_counter() - t0, chunk_steps * len(members) / (time.perf_counter() - tc)
-        env_steps = (c + 1) * chunk_steps
-        episodes = np.maximum(summary["episodes"], 1)
-        success, ret = summary["reached_sum"] / episodes, summary["return_sum"] / episodes
-        log.write(
-            [
-                i,
-                g,
-                args.run.seed + s,
-                c + 1,
-                env_steps,
-                f"{wall:.1f}",
-                f"{rate:.0f}",
-                int(summary["episodes"][i]),
-                f"{success[i]:.4f}",
-            ]
-            + [f"{ret[i]:.3f}", int(summary["crashes"][i]), f"{summary['loss'][i]:.5f}", f"{summary['epsilon'][i]:.3f}"]
-            for i, (g, s) in enumerate(members)
-        )
-        say(
-            f"[{env_steps / a.total_steps:6.1%}] {env_steps:>12,} steps  {rate:>9,.0f} steps/s  "
-            f"success {success.mean():.2f}  return {ret.mean():8.2f}  eps {summary['epsilon'].mean():.2f}  "
-            f"loss {summary['loss'].mean():.4f}  {wall:6.0f} s",
-            flush=True,
-        )
-        if (c + 1) % args.run.checkpoint_every == 0 or c + 1 == num_chunks:
-            manager.save(c + 1, args=ocp.args.StandardSave(runner))
-    manager.wait_until_finished()
-    if lead:
-        finish(args, run_dir, network, to_host(runner.params), [(g, s, configs[g]) for g, s in members], time.perf_counter() - t0)
+    where = f"{a.num_envs} envs on {len(devices)} {devices[0].platform} device(s)"
+    runner, t0 = runs.train_chunks(
+        run_dir, runner, lambda r: chunk(stacked_config, r), members, args.run.seed, a.num_envs * a.log_every,
+        a.total_steps, args.run.checkpoint_every, resume is not None, where,
+    )  # fmt: skip
+    if jax.process_index() == 0:  # process 0 alone writes the results and policies
+        finish(args, run_dir, network, to_host(runner.params), [(g, s, configs[g]) for g, s in members], t0)
     return run_dir
 
 
-def finish(args: Args, run_dir: Path, network, params, members: list, wall_s: float) -> None:
+def finish(args: Args, run_dir: Path, network, params, members: list, t0: float) -> None:
     """Evaluate and export every member; write results.json, the table and the learning curve."""
     results = []
     eval_key = jax.random.PRNGKey(10_000 + args.run.seed)
@@ -442,23 +391,9 @@ def finish(args: Args, run_dir: Path, network, params, members: list, wall_s: fl
         name = "policy.npz" if len(members) == 1 else f"policy-{i}.npz"
         export_policy(run_dir / name, mine, config.preset, args.algo.num_quantiles, point)
         results.append(row)
-    runs.write_json(run_dir / "results.json", {"wall_s": wall_s, "members": results})
-    print_table(results)
+    runs.write_json(run_dir / "results.json", {"wall_s": time.perf_counter() - t0, "members": results})
+    print_table(results, sweep.varying([r["config"] for r in results]))
     print(f"learning curve: {plot_learning_curve(run_dir)}")
-
-
-def print_table(results: list[dict]) -> None:
-    names = sweep.varying([r["config"] for r in results])
-    print("".join(f"{f:>13}" for f in names) + f"{'seed':>6}{'success':>9}{'return':>10}{'|alt err| m':>13}{'crashes':>9}")
-    nan = float("nan")
-    for r in results:
-        cells = "".join(f"{r['config'][f]:>13g}" for f in names)
-        print(
-            f"{cells}{r['seed']:>6}{r.get('success_rate', nan):>9.3f}{r.get('return_mean', nan):>10.2f}"
-            f"{r.get('altitude_error_m', nan):>13.1f}{r.get('crash_rate', nan):>9.3f}"
-        )
-    for r in results:
-        print_bands(r["member"], r)
 
 
 def load_args(run_dir: Path) -> Args:

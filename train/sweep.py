@@ -124,6 +124,8 @@ def sweep_grid(flags: Any) -> list[dict[str, float]]:
         value = getattr(flags, name)
         if value is not None:
             given[name] = tuple(value) if isinstance(value, tuple | list) else (value,)
+            if not given[name]:
+                raise UsageError(f"{flag_name(name)} needs at least one value")
     return [dict(zip(given, values, strict=True)) for values in itertools.product(*given.values())]
 
 
