@@ -27,6 +27,8 @@ gymnasium's `SyncVectorEnv` gives them in that mode.
 
 from __future__ import annotations
 
+import functools
+
 from typing import Any
 
 import gymnasium
@@ -63,8 +65,6 @@ _PACKED = _TARGET.stop
 CONDITIONS = ("buoyancy", "trim_mass", "temperature_offset", "wind", "turbulence", "motor_constant")
 _CONDITION_SIZES = (1, 1, 1, 3, 1, 1)
 
-_CACHE: dict[Any, Any] = {}  # config key -> _Compiled
-_CACHE_LIMIT = 16
 
 
 def _config_key(config: EnvConfig) -> Any:
@@ -175,13 +175,28 @@ class _Compiled:
         self.unpack = jax.jit(layout.unpack)
 
 
+class _Keyed:
+    """A config that hashes and compares by its values (`_config_key`), for the compile cache."""
+
+    def __init__(self, config: EnvConfig):
+        self.config, self.key = config, _config_key(config)
+
+    def __hash__(self) -> int:
+        return hash(self.key)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _Keyed) and self.key == other.key
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled_for(keyed: _Keyed) -> _Compiled:
+    return _Compiled(keyed.config)
+
+
 def _compiled(config: EnvConfig) -> _Compiled:
-    key = _config_key(config)
-    if key not in _CACHE:
-        if len(_CACHE) >= _CACHE_LIMIT:
-            _CACHE.pop(next(iter(_CACHE)))
-        _CACHE[key] = _Compiled(config)
-    return _CACHE[key]
+    """The compiled functions of a config: built once for equal configs (the 16 most recent kept),
+    so that a vector env and its sub-envs, or a re-made env, share one compilation."""
+    return _compiled_for(_Keyed(config))
 
 
 def resolve_config(

@@ -112,38 +112,41 @@ def fly_task(controller, task: Task, conditions: list[Condition], seed: int = 0,
     duration_s = task.duration_s if duration_s is None else duration_s
     base = controller.config
     steps = max(1, round(duration_s / (base.ticks_per_step * base.dt)))
-    cfg = base.replace(auto_reset=False, episode_steps=steps)
-    env = BlimpEnv(cfg)
     waypoints_ned = jnp.stack([enu_to_ned(jnp.asarray(w, jnp.float32)) for w in task.waypoints_enu])
     spawn_ned = enu_to_ned(jnp.asarray(task.spawn_enu, jnp.float32))
     total, k = task.total_registrations, len(task.waypoints_enu)
 
-    def next_waypoint(state, index):
-        index = advance_waypoint(index, state.pipeline_state.position_ned, waypoints_ned, task.switch_radius_m, total)
-        return env.retarget(state, waypoints_ned[target_index(index, k, total)]), index
+    # The env config and the seed are arguments, not constants: flights that differ only in them
+    # (noise, seeds) are one program, which XLA's compilation cache then compiles once.
+    def one(params, key, cfg):
+        env = BlimpEnv(cfg)
 
-    def record(state, index, alive):
-        blimp = state.pipeline_state
-        roll, pitch, yaw = euler_from_quat(blimp.quaternion)
-        return {
-            "position_enu": ned_to_enu(blimp.position_ned),
-            "euler_rad": jnp.stack([roll, pitch, yaw]),
-            "actuators": blimp.actuators,
-            "command": state.info["command"],
-            "target_enu": ned_to_enu(state.info["target_ned"]),
-            "waypoint_index": index,
-            "crashed": state.metrics["crashed"] > 0.0,
-            **{name: state.metrics[name] for name in ("reward", "reward_success", "reward_track", "reward_act")},
-        }
+        def next_waypoint(state, index):
+            index = advance_waypoint(index, state.pipeline_state.position_ned, waypoints_ned, task.switch_radius_m, total)
+            return env.retarget(state, waypoints_ned[target_index(index, k, total)]), index
 
-    def one(params):
+        def record(state, index, alive):
+            blimp = state.pipeline_state
+            roll, pitch, yaw = euler_from_quat(blimp.quaternion)
+            return {
+                "position_enu": ned_to_enu(blimp.position_ned),
+                "euler_rad": jnp.stack([roll, pitch, yaw]),
+                "actuators": blimp.actuators,
+                "command": state.info["command"],
+                "target_enu": ned_to_enu(state.info["target_ned"]),
+                "waypoint_index": index,
+                "crashed": state.metrics["crashed"] > 0.0,
+                **{name: state.metrics[name] for name in ("reward", "reward_success", "reward_track", "reward_act")},
+            }
+
         blimp = dynamics.rest_state(spawn_ned, jnp.deg2rad(task.spawn_heading_deg)).replace(actuators=idle_command(cfg))
-        state = env.start(jax.random.PRNGKey(seed), blimp, params, waypoints_ned[0])
+        state = env.start(key, blimp, params, waypoints_ned[0])
         _, samples = rollout(env, controller, state, steps, record, next_waypoint, jnp.int32(0))
         return samples
 
-    out = jax.jit(jax.vmap(one))(stack_params(conditions))
-    out = jax.tree.map(np.asarray, out)
+    cfg = base.replace(auto_reset=False, episode_steps=steps)
+    fly = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+    out = jax.tree.map(np.asarray, fly(stack_params(conditions), jax.random.PRNGKey(seed), cfg))
     time_s = (np.arange(steps) + 1) * cfg.ticks_per_step * cfg.dt
     return [{"time_s": time_s, **{name: value[i] for name, value in out.items()}} for i in range(len(conditions))]
 

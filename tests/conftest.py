@@ -1,7 +1,20 @@
-"""Fixtures shared by the test modules."""
+"""Fixtures shared by the test modules, and the XLA setting of the suite.
 
-import jax
-import pytest
+The suite is bound by compilation, not by running: most tests compile a program (a vmapped env
+step, a task flight, a training chunk) and run it briefly. XLA's CPU backend at optimisation
+level 0 compiles those programs in about half the time, so the suite runs with it unless the
+caller's XLA_FLAGS choose a level (subprocesses inherit it). The HLO, and so the operations and
+their order, are the same; only LLVM's code generation is cheaper. Timings belong in
+`python -m eval.bench`, which runs at XLA's default level.
+"""
+
+import os
+
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 
 @pytest.fixture(scope="module")

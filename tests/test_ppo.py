@@ -64,6 +64,7 @@ def tiny_run(tmp_path_factory):
     return SimpleNamespace(rc=rc, stdout=stdout, run_dir=root / "t")
 
 
+@pytest.mark.slow  # a whole train.ppo run through main(): 1.5 min of compiling brax's trainer
 def test_tiny_run_writes_the_run_directory(tiny_run):
     assert tiny_run.rc == 0, tiny_run.stdout
     for name in ("config.json", "metrics.csv", "policy.npz", "results.json", "learning_curve.png"):
@@ -74,6 +75,7 @@ def test_tiny_run_writes_the_run_directory(tiny_run):
     assert "[100.0%]" in tiny_run.stdout
 
 
+@pytest.mark.slow  # a whole train.ppo run through main(): 1.5 min of compiling brax's trainer
 def test_tiny_run_metrics_csv(tiny_run):
     path = tiny_run.run_dir / "metrics.csv"
     assert path.read_text().splitlines()[0] == CSV_HEADER
@@ -88,6 +90,7 @@ def test_tiny_run_metrics_csv(tiny_run):
     assert math.isfinite(float(rows[1]["value_loss"])) and float(rows[1]["steps_per_s"]) > 0.0
 
 
+@pytest.mark.slow  # a whole train.ppo run through main(): 1.5 min of compiling brax's trainer
 def test_tiny_run_results(tiny_run):
     results = json.loads((tiny_run.run_dir / "results.json").read_text())
     assert results["algorithm"] == "ppo" and results["wall_s"] > 0.0
@@ -109,6 +112,7 @@ def test_tiny_run_results(tiny_run):
     assert float(last["return_mean"]) == pytest.approx(member["return_mean"], abs=1e-3)
 
 
+@pytest.mark.slow  # a whole train.ppo run through main(): 1.5 min of compiling brax's trainer
 def test_tiny_run_policy_reads_with_numpy(tiny_run):
     policy = NumpyPolicy.load(tiny_run.run_dir / "policy.npz")
     assert policy.algorithm == "ppo" and policy.continuous
@@ -129,6 +133,7 @@ def test_tiny_run_policy_reads_with_numpy(tiny_run):
     assert controller.config.continuous and controller.config.preset == "paper" and controller.name == "t"
 
 
+@pytest.mark.slow  # a whole train.ppo run through main(): 1.5 min of compiling brax's trainer
 def test_export_cli_points_a_ppo_run_to_its_policy(tiny_run, tmp_path, capsys):
     assert export.main([str(tiny_run.run_dir), "--out", str(tmp_path / "p.npz")]) == 2
     err = capsys.readouterr().err.strip()

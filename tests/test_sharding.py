@@ -35,6 +35,7 @@ def report() -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # training on 1 and on 4 host devices in a subprocess: 2 min
 def test_four_devices_agree_with_one(report):
     # The same envs with the same keys and the same actions: equal up to XLA's per-shape codegen.
     assert report["env_state_max_diff"] < 1e-6
@@ -48,6 +49,7 @@ def test_four_devices_agree_with_one(report):
     np.testing.assert_allclose(report["loss"][0], report["loss"][1], rtol=1e-5)
 
 
+@pytest.mark.slow  # training on 1 and on 4 host devices in a subprocess: 2 min
 def test_each_device_holds_only_its_shard(report):
     # 2 members x 16 envs over 4 devices: 4 envs each; the buffer is (members, slots, envs, obs).
     assert report["env_obs_shards"] == [[d, [2, 4, 10]] for d in range(4)]
@@ -56,6 +58,7 @@ def test_each_device_holds_only_its_shard(report):
     assert report["params_replicated"] and report["params_shards"] == [[d, [2, 64]] for d in range(4)]
 
 
+@pytest.mark.slow  # training on 1 and on 4 host devices in a subprocess: 2 min
 def test_sizes_must_divide_by_the_device_count(report):
     assert report["errors"] == [
         "--num-envs 18 must divide by the number of devices, 4",
