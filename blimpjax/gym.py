@@ -28,7 +28,6 @@ gymnasium's `SyncVectorEnv` gives them in that mode.
 from __future__ import annotations
 
 import functools
-
 from typing import Any
 
 import gymnasium
@@ -64,7 +63,6 @@ _PACKED = _TARGET.stop
 # After a reset, the episode's conditions follow (the full preset draws them afresh at every reset).
 CONDITIONS = ("buoyancy", "trim_mass", "temperature_offset", "wind", "turbulence", "motor_constant")
 _CONDITION_SIZES = (1, 1, 1, 3, 1, 1)
-
 
 
 def _config_key(config: EnvConfig) -> Any:

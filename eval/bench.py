@@ -107,7 +107,7 @@ def training_throughput(sizes: tuple[int, ...], iterations: int, devices: tuple[
     rows = []
     for d in devices:
         for n in sizes:
-            command = ["-m", "eval._bench_train", str(iterations), str(d), str(n)]
+            command = ["-m", "eval.bench_train", str(iterations), str(d), str(n)]
             row = _python_json(command, f"the training benchmark at num_envs {n}")
             print(
                 f"{row['devices']:>7} {n:>8} {row['env_steps_per_s']:>14,.0f} {row['gradient_steps']:>16} "
@@ -123,7 +123,7 @@ def gym_comparison(steps: int, vectorised: list[dict]) -> dict | None:
     if not steps:
         return None
     # In a fresh process, as a single-env trainer runs it: not beside this one's host devices.
-    one_at_a_time = _python_json(["-m", "eval._bench_sb3", "gym", str(steps)], "the gymnasium env benchmark")["gym_ticks_per_s"]
+    one_at_a_time = _python_json(["-m", "eval.bench_sb3", "gym", str(steps)], "the gymnasium env benchmark")["gym_ticks_per_s"]
     best = max(vectorised, key=lambda r: r.get("env_ticks_per_s", 0.0))
     vectorised_ticks = best.get("env_ticks_per_s", float("nan"))
     ratio = vectorised_ticks / one_at_a_time
@@ -149,7 +149,7 @@ def side_by_side(budget_s: float, eval_episodes: int, ours_steps: int) -> dict |
         print('\nside by side with SB3: skipped, sb3-contrib is not installed (pip install -e ".[peers]" "torch==2.13.0")')
         return None
     print(f"\nside by side: sb3-contrib QR-DQN, the paper's hyperparameters, 1 env, {budget_s:.0f} s budget ...", flush=True)
-    sb3 = _python_json(["-m", "eval._bench_sb3", str(budget_s), str(eval_episodes)], "the SB3 benchmark")
+    sb3 = _python_json(["-m", "eval.bench_sb3", str(budget_s), str(eval_episodes)], "the SB3 benchmark")
     print(f"  and train.qrdqn, main-job defaults, 4096 envs, {ours_steps:,} env steps ...", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         flags = ["--num-envs", "4096", "--total-steps", str(ours_steps), "--eval-episodes", str(eval_episodes), "--name", "bench"]
@@ -196,7 +196,7 @@ def main(args: Args) -> dict:
     force_host_devices(devices)  # before JAX's first operation
     import jax
 
-    from eval._bench_core import env_ticks_per_second, flops_per_tick, physics_ticks_per_second
+    from eval.bench_core import env_ticks_per_second, flops_per_tick, physics_ticks_per_second
 
     backend = jax.default_backend()
     used = jax.devices()[: (devices if backend == "cpu" else 1)]

@@ -54,10 +54,16 @@ def easy_config(**overrides):
     return config.replace(episode_steps=120)
 
 
-def greedy_eval(params, network, config, key, episodes=500) -> tuple[float, float]:
+def make_greedy_eval(network, config, episodes=500):
+    """`greedy_eval(params, key) -> (success, return)`, compiled once for any parameters."""
     act = lambda p: lambda obs: greedy_action(network.apply(p, obs))  # noqa: E731
-    out = jax.jit(lambda p, k: evaluate_policy(act(p), config, k, episodes))(params, key)
-    return float(out["success_rate"]), float(out["return_mean"])
+    evaluate = jax.jit(lambda p, k: evaluate_policy(act(p), config, k, episodes))
+
+    def greedy_eval(params, key) -> tuple[float, float]:
+        out = evaluate(params, key)
+        return float(out["success_rate"]), float(out["return_mean"])
+
+    return greedy_eval
 
 
 @pytest.fixture(scope="module")
@@ -75,13 +81,14 @@ def trained():
 def test_learned_policy_beats_idle_and_the_untrained_network(trained):
     params, untrained, network, config = trained
     key = jax.random.PRNGKey(123)
-    success, ret = greedy_eval(params, network, config, key)
+    greedy_eval = make_greedy_eval(network, config)
+    success, ret = greedy_eval(params, key)
     # IDLE everywhere: a network whose last layer favours action 0 for every input.
     idle = jax.tree.map(jnp.zeros_like, params)
     bias = idle["params"]["dense_2"]["bias"].reshape(-1, ARGS.num_quantiles)
     idle["params"]["dense_2"]["bias"] = bias.at[0].set(1.0).reshape(-1)
-    idle_success, idle_ret = greedy_eval(idle, network, config, key)
-    init_success, init_ret = greedy_eval(untrained, network, config, key)
+    idle_success, idle_ret = greedy_eval(idle, key)
+    init_success, init_ret = greedy_eval(untrained, key)
     print(f"easy task (success / return): trained {success:.3f} / {ret:.1f}, idle {idle_success:.3f} / {idle_ret:.1f}")
     print(f"  untrained {init_success:.3f} / {init_ret:.1f}")
     assert ret >= max(idle_ret, init_ret) + 10.0

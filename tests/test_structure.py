@@ -56,8 +56,11 @@ def test_no_import_cycles():
 
 
 def test_no_private_name_is_imported_from_another_module():
-    private = [(m, t, n) for m, edges in _imports(_modules()).items() for t, n in edges if n is not None and n.startswith("_")]
+    imports = _imports(_modules())
+    private = [(m, t, n) for m, edges in imports.items() for t, n in edges if n is not None and n.startswith("_")]
     assert private == []
+    hidden_modules = [(m, t) for m, edges in imports.items() for t, _ in edges if t.rsplit(".", 1)[-1].startswith("_")]
+    assert [(m, t) for m, t in hidden_modules if not t.endswith("__init__")] == []
 
 
 def test_the_library_imports_nothing_from_the_trainers_or_the_evaluation():

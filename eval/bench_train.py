@@ -50,7 +50,7 @@ def training_steps_per_second(num_envs: int, iterations: int, devices: int = 0) 
 
 
 if __name__ == "__main__":
-    # python -m eval._bench_train ITERATIONS DEVICES NUM_ENVS...  (DEVICES 0: all JAX sees, 1 on CPU)
+    # python -m eval.bench_train ITERATIONS DEVICES NUM_ENVS...  (DEVICES 0: all JAX sees, 1 on CPU)
     iterations, devices = int(sys.argv[1]), int(sys.argv[2])
     from train.launch import force_host_devices
 

@@ -6,8 +6,8 @@
   (tasks-and-training.md, "QR-DQN as the reference code ran it") on that env for a wall-time
   budget, then the greedy policy on fresh episodes.
 
-    python -m eval._bench_sb3 BUDGET_S [EVAL_EPISODES] [SEED] [TORCH_THREADS]   # one JSON line
-    python -m eval._bench_sb3 gym STEPS                                          # the env alone
+    python -m eval.bench_sb3 BUDGET_S [EVAL_EPISODES] [SEED] [TORCH_THREADS]   # one JSON line
+    python -m eval.bench_sb3 gym STEPS                                          # the env alone
 
 Differences from the paper's run: SB3 2.x / sb3-contrib 2.x instead of SB3 1.1, and SB3's
 QR-DQN MLP has no LayerNorm (the paper's network had one after the second Linear). The budget
@@ -188,7 +188,7 @@ def sb3_qrdqn_throughput(budget_s: float, eval_episodes: int = 100, seed: int = 
 
 
 if __name__ == "__main__":
-    usage = "usage: python -m eval._bench_sb3 BUDGET_S [EVAL_EPISODES] [SEED] [TORCH_THREADS] | gym STEPS"
+    usage = "usage: python -m eval.bench_sb3 BUDGET_S [EVAL_EPISODES] [SEED] [TORCH_THREADS] | gym STEPS"
     if len(sys.argv) == 3 and sys.argv[1] == "gym":  # the gymnasium env alone, in a process of its own
         print(json.dumps({"gym_ticks_per_s": gym_env_ticks_per_second("paper", int(sys.argv[2]))}), flush=True)
         sys.exit(0)
