@@ -42,7 +42,7 @@ CONTINUOUS_ACTION_NAMES = ("THRUST", "NOSE_UP", "NOSE_LEFT", "SERVO")
 def export_policy(path: Path, params: dict, preset: str, num_quantiles: int, reward_config: dict | None = None) -> Path:
     """Write a QR-DQN network (format 1): the weights of one agent (a Flax params dict) and its metadata."""
     from blimpjax.config import EnvConfig
-    from blimpjax.env import ACTION_NAMES, OBS_NAMES, OBS_SCALE, OBS_SIZE
+    from blimpjax.env import ACTION_NAMES
 
     layers = params["params"]
     weights = {f"{layer}/{name}": np.asarray(value) for layer, leaves in layers.items() for name, value in leaves.items()}
@@ -51,18 +51,12 @@ def export_policy(path: Path, params: dict, preset: str, num_quantiles: int, rew
         "format_version": FORMAT_VERSION,
         "algorithm": "qrdqn",
         "preset": preset,
-        "obs_size": OBS_SIZE,
-        "obs_names": list(OBS_NAMES),
-        "obs_scale": [float(s) for s in OBS_SCALE],
         "action_names": list(ACTION_NAMES[:num_actions]),
         "num_actions": num_actions,
         "num_quantiles": num_quantiles,
         "layer_norm_epsilon": 1e-5,
-        "reward_config": reward_config or {},
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, metadata=np.array(json.dumps(metadata)), **weights)
-    return path
+    return _write(path, metadata, weights, reward_config)
 
 
 def export_ppo_policy(
@@ -80,7 +74,6 @@ def export_ppo_policy(
     `running_statistics.normalize` is `(obs - mean) / std`).
     """
     from blimpjax.config import make_config
-    from blimpjax.env import OBS_NAMES, OBS_SCALE, OBS_SIZE
 
     normalizer, policy = params[0], params[1]
     layers = policy["params"]
@@ -100,9 +93,6 @@ def export_ppo_policy(
         "algorithm": "ppo",
         "preset": preset,
         "continuous": True,
-        "obs_size": OBS_SIZE,
-        "obs_names": list(OBS_NAMES),
-        "obs_scale": [float(s) for s in OBS_SCALE],
         "action_names": list(CONTINUOUS_ACTION_NAMES[:action_size]),
         "action_size": action_size,
         "action": "tanh of the Gaussian mean; per-tick rate of each channel, times env.continuous_basis",
@@ -111,8 +101,16 @@ def export_ppo_policy(
         "hidden_sizes": [int(weights[f"policy/{n}/kernel"].shape[-1]) for n in names[:-1]],
         "activation": activation,
         "normalize_observations": bool(normalize_observations),
-        "reward_config": reward_config or {},
     }
+    return _write(path, metadata, weights, reward_config)
+
+
+def _write(path: Path, metadata: dict, weights: dict, reward_config: dict | None) -> Path:
+    """policy.npz: the weights, and the metadata with the env's observation layout and the reward trained on."""
+    from blimpjax.env import OBS_NAMES, OBS_SCALE, OBS_SIZE
+
+    layout = {"obs_size": OBS_SIZE, "obs_names": list(OBS_NAMES), "obs_scale": [float(s) for s in OBS_SCALE]}
+    metadata = {**metadata, **layout, "reward_config": reward_config or {}}
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, metadata=np.array(json.dumps(metadata)), **weights)
     return path
