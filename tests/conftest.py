@@ -4,8 +4,11 @@ The suite is bound by compilation, not by running: most tests compile a program 
 step, a task flight, a training chunk) and run it briefly. XLA's CPU backend at optimisation
 level 0 compiles those programs in about half the time, so the suite runs with it unless the
 caller's XLA_FLAGS choose a level (subprocesses inherit it). The HLO, and so the operations and
-their order, are the same; only LLVM's code generation is cheaper. Timings belong in
-`python -m eval.bench`, which runs at XLA's default level.
+their order, are the same; only LLVM's code generation is cheaper. One program gives the same
+bits run after run, but two different programs of the same arithmetic (the gym env's packed step
+and `BlimpEnv.step`) can differ in the last float32 bit at level 0, where at the default level
+they agree exactly (tests/test_gym.py). Timings belong in `python -m eval.bench`, which runs at
+XLA's default level.
 """
 
 import os

@@ -6,6 +6,7 @@ this module shares one compilation (the paper preset's step, vector step and ref
 the full preset's step are the four programs compiled here).
 """
 
+import os
 import warnings
 
 import gymnasium
@@ -84,8 +85,13 @@ def test_reset_and_steps_are_deterministic_for_a_seed(paper_env):
     np.testing.assert_array_equal(o1, o2)
 
 
+ULPS = 0 if "xla_backend_optimization_level=0" not in os.environ.get("XLA_FLAGS", "") else 2
+
+
 def test_trajectory_equals_blimpenv_step_exactly(paper_env):
-    """Same key, same actions: the gym env returns exactly what jitted BlimpEnv.step computes."""
+    """Same key, same actions: the gym env returns what jitted BlimpEnv.step computes, to the last bit
+    at XLA's default optimisation level. The packed gym step is another XLA program, and at the
+    suite's level 0 (conftest.py) LLVM may round its float scalars differently in the last bit."""
     ref = BlimpEnv(EnvConfig(auto_reset=False))
     reset, step = jax.jit(ref.reset), jax.jit(ref.step)
     obs, info = paper_env.reset(seed=5)
@@ -97,15 +103,18 @@ def test_trajectory_equals_blimpenv_step_exactly(paper_env):
         obs, reward, terminated, truncated, info = paper_env.step(int(a))
         state = step(state, np.int32(a))
         np.testing.assert_array_equal(obs, np.asarray(state.obs))
-        assert reward == float(state.reward)
+        np.testing.assert_array_max_ulp(np.float32(reward), np.asarray(state.reward), maxulp=ULPS)
         assert terminated == bool(state.metrics["crashed"]) and truncated == bool(state.info["truncation"])
         for name in STEP_INFO:
-            assert info[name] == float(state.metrics[name]), name
+            np.testing.assert_array_max_ulp(np.float32(info[name]), np.asarray(state.metrics[name]), maxulp=ULPS)
         assert info["steps"] == int(state.info["steps"])
     # The brax state the env holds is the same state.
     held = paper_env.state
     for a, b in zip(jax.tree.leaves(held), jax.tree.leaves(state), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        if np.issubdtype(np.asarray(a).dtype, np.floating):
+            np.testing.assert_array_max_ulp(np.asarray(a), np.asarray(b), maxulp=ULPS)
+        else:
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # A reset from an explicit key is BlimpEnv.reset(key).
     key = jax.random.PRNGKey(42)
     obs, _ = paper_env.reset(options={"key": key})
