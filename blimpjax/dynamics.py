@@ -73,6 +73,11 @@ class MassProperties(NamedTuple):
     inverse_lateral: jax.Array  # (3, 3) inverse of the (v, p, r) block
 
 
+def matvec(m: jax.Array, v: jax.Array) -> jax.Array:
+    """m (3, 3) times v (3,), written out: elementwise, so that it fuses with its neighbours."""
+    return jnp.stack([m[i, 0] * v[0] + m[i, 1] * v[1] + m[i, 2] * v[2] for i in range(3)])
+
+
 def _inverse3(a: jax.Array) -> jax.Array:
     """Closed-form 3x3 inverse (cofactors): elementwise, so it fuses under vmap."""
     c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
@@ -148,8 +153,8 @@ def mass_matrix(params: BlimpParams, rho_air: jax.Array) -> jax.Array:
 
 def _solve(mp: MassProperties, force: jax.Array, moment: jax.Array):
     """nu_dot = M^-1 tau with the two blocks."""
-    long = mp.inverse_longitudinal @ jnp.stack([force[0], force[2], moment[1]])
-    lat = mp.inverse_lateral @ jnp.stack([force[1], moment[0], moment[2]])
+    long = matvec(mp.inverse_longitudinal, jnp.stack([force[0], force[2], moment[1]]))
+    lat = matvec(mp.inverse_lateral, jnp.stack([force[1], moment[0], moment[2]]))
     return jnp.stack([long[0], lat[0], long[1]]), jnp.stack([lat[1], long[2], lat[2]])
 
 
@@ -160,7 +165,7 @@ def coriolis(mp: MassProperties, v, w, v_r, munk_factor):
     scaled by `munk_moment_factor` (see BlimpParams).
     """
     p_rb = mp.mass_kg * v + cross(w, mp.first_moment)
-    h_rb = mp.inertia @ w + cross(mp.first_moment, v)
+    h_rb = matvec(mp.inertia, w) + cross(mp.first_moment, v)
     p_a = mp.added_mass[:3] * v_r
     h_a = mp.added_mass[3:] * w
     force = cross(w, p_rb + p_a)
@@ -183,7 +188,7 @@ def _rotation(q: jax.Array) -> jax.Array:
 def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x):
     _, q, v, w = x
     rot = _rotation(q)
-    v_r = v - rot.T @ wind_ned
+    v_r = v - matvec(rot.T, wind_ned)
     down_body = rot[2]  # R^T e_z: the world "down" direction in body axes
 
     f_rest, m_rest = restoring_forces(params, rho_air, rho_helium, down_body)
@@ -196,7 +201,7 @@ def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x):
     q_dot = 0.5 * jnp.stack(  # q * [0, w]
         [-qx * p - qy * qq - qz * r, qw * p + qy * r - qz * qq, qw * qq - qx * r + qz * p, qw * r + qx * qq - qy * p]
     )
-    return rot @ v, q_dot, v_dot, w_dot
+    return matvec(rot, v), q_dot, v_dot, w_dot
 
 
 def advance_actuators(params: BlimpParams, actuators: jax.Array, command: jax.Array, dt: float) -> jax.Array:
@@ -268,7 +273,7 @@ def _ground_contact(position_ned: jax.Array, quaternion: jax.Array, velocity_bod
     """The ground is z = 0 NED: an inelastic stop (no penetration, no sinking, no sliding)."""
     on_ground = position_ned[2] >= 0.0
     rot = _rotation(quaternion)
-    down_speed = jnp.minimum((rot @ velocity_body)[2], 0.0)
+    down_speed = jnp.minimum(matvec(rot, velocity_body)[2], 0.0)
     stopped = rot[2] * down_speed  # R^T [0, 0, down_speed]
     velocity_body = jnp.where(on_ground, stopped, velocity_body)
     position_ned = position_ned.at[2].set(jnp.minimum(position_ned[2], 0.0))

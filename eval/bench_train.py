@@ -9,22 +9,25 @@ from __future__ import annotations
 import json
 import sys
 import time
+from typing import Any
 
 
-def training_steps_per_second(num_envs: int, iterations: int, devices: int = 0) -> dict:
-    """The main job's defaults at `num_envs`, learning from the first iteration, over `devices` devices."""
+def training_steps_per_second(num_envs: int, iterations: int, devices: int = 0, **flags: Any) -> dict:
+    """The main job's defaults at `num_envs` (and any other `flags`, e.g. batch_size), learning
+    from the first iteration, over `devices` devices."""
     import jax
     import jax.numpy as jnp
 
     from train import launch, sweep
     from train.qrdqn import compile_train, make_args
+    from train.sharding import stack
 
     args = make_args(
-        num_envs=num_envs, log_every=iterations, learning_starts=0, total_steps=num_envs * iterations, devices=devices
+        num_envs=num_envs, log_every=iterations, learning_starts=0, total_steps=num_envs * iterations, devices=devices, **flags
     )
     used = launch.select_devices(devices, {"num-envs": num_envs, "batch-size": args.batch_size})
     init, update, _ = compile_train(args, used)
-    configs = jax.tree.map(lambda x: x[None], sweep.env_configs(args.env)[0])
+    configs = stack(sweep.env_configs(args.env)[:1])
     runner = init(configs, jax.random.PRNGKey(0)[None])
     start = time.perf_counter()
     runner, summary = update(configs, runner)  # compile and fill the replay buffer a little
@@ -50,10 +53,13 @@ def training_steps_per_second(num_envs: int, iterations: int, devices: int = 0) 
 
 
 if __name__ == "__main__":
-    # python -m eval.bench_train ITERATIONS DEVICES NUM_ENVS...  (DEVICES 0: all JAX sees, 1 on CPU)
+    # python -m eval.bench_train ITERATIONS DEVICES NUM_ENVS... [FLAG=VALUE...]  (DEVICES 0: all JAX sees)
+    # e.g. python -m eval.bench_train 20 1 4096 batch_size=1024 learning_rate=6e-4
     iterations, devices = int(sys.argv[1]), int(sys.argv[2])
+    sizes = [int(a) for a in sys.argv[3:] if "=" not in a]
+    flags = {k: float(v) if "." in v or "e" in v else int(v) for k, v in (a.split("=", 1) for a in sys.argv[3:] if "=" in a)}
     from train.launch import force_host_devices
 
     force_host_devices(devices)
-    for n in map(int, sys.argv[3:]):
-        print(json.dumps(training_steps_per_second(n, iterations, devices)), flush=True)
+    for n in sizes:
+        print(json.dumps(training_steps_per_second(n, iterations, devices, **flags)), flush=True)

@@ -16,11 +16,24 @@ import pytest
 from blimpjax import BlimpParams
 from blimpjax.config import PAPER_SERVO, paper_config
 from blimpjax.derivatives import static_derivatives
-from blimpjax.forces import actuator_forces, drag_coefficient, hull_forces, lift_coefficient, surface_force
+from blimpjax.forces import actuator_forces, atan2, drag_coefficient, hull_forces, lift_coefficient, surface_force
 
 RHO = 1.2
 STALL = math.radians(22.0)
 HULL_ONLY_LIFT = dict(hull_axial_cd=0.0, hull_crossflow_cd=0.0, roll_damping=0.0, pitch_yaw_damping=0.0)
+
+
+def test_atan2_is_as_accurate_as_jnp_in_every_quadrant():
+    """The vectorisable atan2 of the lift segments against float64 numpy: every quadrant, the
+    axes, magnitudes 1e-6 to 1e3, and (0, 0)."""
+    rng = np.random.default_rng(0)
+    y, x = (rng.normal(size=200_000) * 10.0 ** rng.uniform(-6, 3, 200_000) for _ in range(2))
+    y, x = np.concatenate([y, [0.0, 0.0, 1.0, -1.0, 0.0]]), np.concatenate([x, [0.0, -1.0, 0.0, 0.0, 2.0]])
+    y, x = y.astype(np.float32), x.astype(np.float32)
+    reference = np.arctan2(y.astype(np.float64), x.astype(np.float64))
+    ours = np.asarray(atan2(jnp.asarray(y), jnp.asarray(x)), np.float64)
+    assert np.abs(ours - reference).max() < 4e-7  # jnp.arctan2's own error here is 2.4e-7
+    assert np.abs(ours - np.asarray(jnp.arctan2(y, x), np.float64)).max() < 5e-7
 
 
 def test_lift_curve_is_linear_to_the_stall_then_falls_to_zero_at_90_deg():
