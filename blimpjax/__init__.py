@@ -16,7 +16,7 @@ def _prefer_xla_cpu_fusions() -> None:
     """Keep XLA's own CPU fusions instead of handing them to YNNPACK (jaxlib >= 0.10's default).
 
     On this project's programs, many small per-blimp vectors and the batch-256 MLP, YNNPACK's
-    fusions made the physics 1.8x and QR-DQN training 4x slower on the 2-core CPU
+    fusions made the physics 1.3x and QR-DQN training 4x slower on the 2-core CPU
     (docs/performance.md). XLA reads XLA_FLAGS when its first backend starts, so this works when
     blimpjax is imported before JAX runs anything; an XLA_FLAGS that names the flag wins.
     """

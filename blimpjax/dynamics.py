@@ -5,8 +5,9 @@
 `step(params, state, command, dt)` advances one blimp by one tick; `jax.vmap` makes it
 thousands. Frames: world NED, body FRD, origin at the CV. Actuators are advanced exactly
 (first-order lag, rate limits) and held constant inside the RK4 step, as are the wind and the
-air density. The 3x3 inverses and cross products are written out; matrix-vector products stay
-`@`, which measured 3x faster on CPU than broadcasts and sums (docs/performance.md).
+air density. The 3x3 inverses, cross products and matrix-vector products are written out
+(`matvec`): elementwise code that XLA fuses, where each `@` was a kernel of its own
+(docs/performance.md; broadcasts and sums instead measured 3x slower).
 """
 
 from __future__ import annotations
