@@ -52,12 +52,22 @@ def training_steps_per_second(num_envs: int, iterations: int, devices: int = 0, 
     }
 
 
+def _value(text: str) -> int | float | str:
+    """A FLAG=VALUE value as the int, float or string it spells."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
 if __name__ == "__main__":
     # python -m eval.bench_train ITERATIONS DEVICES NUM_ENVS... [FLAG=VALUE...]  (DEVICES 0: all JAX sees)
     # e.g. python -m eval.bench_train 20 1 4096 batch_size=1024 learning_rate=6e-4
     iterations, devices = int(sys.argv[1]), int(sys.argv[2])
     sizes = [int(a) for a in sys.argv[3:] if "=" not in a]
-    flags = {k: float(v) if "." in v or "e" in v else int(v) for k, v in (a.split("=", 1) for a in sys.argv[3:] if "=" in a)}
+    flags = {k: _value(v) for k, v in (a.split("=", 1) for a in sys.argv[3:] if "=" in a)}
     from train.launch import force_host_devices
 
     force_host_devices(devices)

@@ -4,9 +4,9 @@
 #     bash eval/gpu_bench.sh [OUT_DIR]          # default OUT_DIR: bench-gpu/
 #
 # Run from the repository root on a machine whose python already has a CUDA jax (jax[cuda12] or
-# jax[cuda13]). It installs this checkout without touching that jax (pip --no-deps over the
-# project's other requirements; if the machine has no network, put their wheels in .whl/ first,
-# e.g. `pip download --only-binary=:all: -d .whl brax tyro gymnasium mujoco ...` elsewhere), then
+# jax[cuda13]). It installs pyproject.toml's requirements (`pip install -e .`; the CUDA jax
+# already satisfies jax's). On a machine without network, put the missing wheels in .whl/ first
+# (e.g. `pip download --only-binary=:all: -d .whl brax tyro gymnasium mujoco ...` elsewhere). Then it
 # writes OUT_DIR/bench.json (physics, env and training rates; the same `python -m eval.bench`
 # as on CPU) and OUT_DIR/train.json (a 4 M-step main job: steps/s and greedy success).
 set -euo pipefail
@@ -21,7 +21,7 @@ if [ -d .whl ]; then
   python3 -m pip install -q --no-index --no-deps --target /tmp/blimpjax-site .whl/*.whl
   export PYTHONPATH="/tmp/blimpjax-site:${PYTHONPATH:-}"
 else
-  python3 -m pip install -q brax tyro gymnasium matplotlib orbax-checkpoint chex optax flax
+  python3 -m pip install -q -e .  # pyproject.toml's requirements; the installed CUDA jax satisfies jax's
 fi
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
 python3 -m eval.bench --sizes 256 4096 16384 65536 --train-sizes 4096 16384 65536 --gym-steps 500 \
