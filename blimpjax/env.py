@@ -14,10 +14,10 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State
 from flax import struct
 
 from blimpjax import dynamics
+from blimpjax.brax_base import Env, State
 from blimpjax.config import EnvConfig
 from blimpjax.dynamics import F0, F2, M0, M1, M2, SERVO, BlimpState
 from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle

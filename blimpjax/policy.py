@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from blimpjax.files import atomic_write
+
 FORMAT_VERSION = 1  # QR-DQN; unchanged since the first export, so old files and old readers keep working
 PPO_FORMAT_VERSION = 2
 FORMATS = {FORMAT_VERSION: "qrdqn", PPO_FORMAT_VERSION: "ppo"}  # format version -> the algorithm it holds
@@ -111,8 +113,8 @@ def _write(path: Path, metadata: dict, weights: dict, reward_config: dict | None
 
     layout = {"obs_size": OBS_SIZE, "obs_names": list(OBS_NAMES), "obs_scale": [float(s) for s in OBS_SCALE]}
     metadata = {**metadata, **layout, "reward_config": reward_config or {}}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, metadata=np.array(json.dumps(metadata)), **weights)
+    with atomic_write(path, "wb") as f:  # a run killed mid-export leaves the previous policy whole
+        np.savez(f, metadata=np.array(json.dumps(metadata)), **weights)
     return path
 
 

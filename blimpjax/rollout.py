@@ -23,9 +23,8 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import State
 
-from blimpjax.env import BlimpEnv
+from blimpjax.env import BlimpEnv, State  # brax's State, imported without its start-up noise
 
 Record = Callable[[State, Any, jax.Array], Any]
 Hook = Callable[[State, Any], tuple[State, Any]]

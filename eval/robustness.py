@@ -22,6 +22,7 @@ from typing import Literal
 
 from eval.tasks import SQUARE, Condition, check_condition, cli_main, fly_task, make_controllers, task_metrics
 from train.launch import UsageError
+from train.runs import writable_dir
 
 # Paper, Table I (a, b) and the wind study: average time per square in s; None = NA; True = completed,
 # no time given (the 2 m/s run was one lap only).
@@ -183,8 +184,8 @@ def run(args: Args) -> list[dict]:
     cells, row_index = grid(args.buoyancy, args.trim_mass_g, args.wind, args.wind_from)
     for cell in cells:
         check_condition(cell.flight)
+    writable_dir(args.out, "--out")  # before the flights, not after them
     controllers = make_controllers(args.controller, args.noise, args.pid_preset, args.backend)
-    args.out.mkdir(parents=True, exist_ok=True)
     rows, runs = [], {}
     for controller in controllers:
         print(f"{controller.name}: {len(cells)} cells x {args.time_limit:.0f} s in one vectorised run ...", flush=True)

@@ -13,15 +13,14 @@ deterministic for a given seed, and every condition of a batch sees the same noi
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import tyro
 
-from train.launch import UsageError, run_cli
+from train.launch import UsageError, parse, run_cli
+from train.runs import writable_file, write_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,6 +243,9 @@ def run(args: Args) -> list[dict]:
         raise UsageError(f"--duration must be in [1, 36000] s, got {args.duration}")
     condition = Condition(args.buoyancy, args.trim_mass, tuple(args.wind), args.turbulence, args.temperature_offset)
     check_condition(condition)
+    for flag, path in (("--json", args.json), ("--plot", args.plot)):
+        if path is not None:
+            writable_file(path, flag)  # before the flight, not after it
     controllers = make_controllers(args.controller, args.noise, args.pid_preset, args.backend)
     results, runs = [], {}
     for controller in controllers:
@@ -253,8 +255,7 @@ def run(args: Args) -> list[dict]:
         results.append({"controller": controller.name, "task": task.name, **task_metrics(task, run_)})
     print_metrics(results)
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results[0] if len(results) == 1 else results, indent=2) + "\n")
+        write_json(args.json, results[0] if len(results) == 1 else results)
         print(f"wrote {args.json}")
     if args.plot is not None:
         from eval import figures
@@ -283,7 +284,7 @@ def print_metrics(results: list[dict]) -> None:
 
 def cli_main(args_type: type, run_fn, argv: list[str] | None) -> int:
     """Parse the flags, run, and turn a UsageError into one `error:` line and exit status 2."""
-    return run_cli(lambda: run_fn(tyro.cli(args_type, args=argv)))
+    return run_cli(lambda: run_fn(parse(args_type, argv)))
 
 
 def main(argv: list[str] | None = None) -> int:

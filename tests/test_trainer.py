@@ -306,6 +306,7 @@ def test_sweep_member_does_not_depend_on_the_other_members(sweep_result, seeds_r
         (["--gamma", "2"], "--gamma must be in [0, 1], got 2.0"),
         (["--learning-rate", "0"], "--learning-rate must be > 0"),
         (["--num-envs", "64", "--buffer-size", "32", "--total-steps", "100000"], "--buffer-size must hold one iteration"),
+        (["--num-envs", "64", "--buffer-size", "128", "--batch-size", "256"], "--buffer-size must hold one iteration and one batch"),
         (["--eval-episodes", "-1"], "--eval-episodes and --learning-starts must be >= 0"),
         (["--buoyancy-range", "1.1", "0.9"], "--buoyancy-range must be [low, high]"),
         (["--spawn-altitude-range", "120", "40"], "--spawn-altitude-range-m must be [low, high]"),
@@ -343,11 +344,10 @@ def test_check_args_raises_usage_error():
     check_args(make_args(**TINY))  # the tiny configuration itself is valid
 
 
-def test_cli_unknown_preset_exits_2(capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        qrdqn.main(["--preset", "bogus"])
-    assert exit_info.value.code == 2
-    assert "bogus" in capsys.readouterr().err
+def test_cli_unknown_preset_is_one_line_and_exit_2(capsys):
+    assert qrdqn.main(["--preset", "bogus"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: invalid choice 'bogus' for argument '--preset'"), err
 
 
 # ----------------------------------------------------------------------------------------------
@@ -487,7 +487,7 @@ def resume_runs(tmp_path_factory, tiny_run):  # after tiny_run: reuses its compi
 
 def test_interrupted_run_left_checkpoint_2(resume_runs):
     assert resume_runs.interrupted.steps == [1, 2]
-    assert resume_runs.interrupted.files == ["config.json", "metrics.csv", "orbax"]
+    assert resume_runs.interrupted.files == ["config.json", "metrics.csv", "orbax", "tensorboard"]
     assert resume_runs.interrupted.chunks == ["1", "2", "3"]
 
 
@@ -519,3 +519,143 @@ def test_resumed_log_rows_match_the_uninterrupted_run(resume_runs):
 
 def test_resumed_log_has_each_chunk_once(resume_runs):
     assert [r["chunk"] for r in _rows(resume_runs.b / "metrics.csv")] == ["1", "2", "3", "4"]
+
+
+# ----------------------------------------------------------------------------------------------
+# Reliability: a diverging run stops, a damaged checkpoint is skipped, a run can be extended,
+# a name is never reused silently, and TensorBoard sees every run
+# ----------------------------------------------------------------------------------------------
+
+
+def _main_captured(argv) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = qrdqn.main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
+def _all_finite(tree) -> bool:
+    return all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(tree) if np.asarray(x).dtype.kind == "f")
+
+
+@pytest.fixture(scope="module")
+def diverged_run(tmp_path_factory):
+    """The issue's report: a learning rate of 1e30 makes the loss NaN within a few chunks."""
+    root = tmp_path_factory.mktemp("nan")
+    flags = RESUME_FLAGS + ["--total-steps", str(16 * 2 * 8), "--learning-rate", "1e30", "--name", "nan"]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(root)
+        rc, out, err = _main_captured(flags)
+    return SimpleNamespace(rc=rc, out=out, err=err, run_dir=root / "checkpoints" / "runs" / "nan")
+
+
+def test_a_diverging_run_stops_with_one_line_and_keeps_its_finite_checkpoints(diverged_run):
+    assert diverged_run.rc == 1, diverged_run.out + diverged_run.err
+    (line,) = diverged_run.err.strip().splitlines()
+    chunk = int(re.search(r"training diverged in chunk (\d+)", line).group(1))
+    assert "Traceback" not in diverged_run.out + diverged_run.err
+    assert not (diverged_run.run_dir / "policy.npz").exists() and not (diverged_run.run_dir / "results.json").exists()
+    manager = ocp.CheckpointManager(diverged_run.run_dir / "orbax")
+    steps = manager.all_steps()
+    assert steps and max(steps) == chunk - 1 and f"checkpoint {chunk - 1} in" in line
+    for step in steps:  # every kept checkpoint is finite: the divergence was never saved over them
+        assert _all_finite(manager.restore(step, args=ocp.args.StandardRestore())), step
+    rows = _rows(diverged_run.run_dir / "metrics.csv")
+    assert rows[-1]["chunk"] == str(chunk) and not math.isfinite(float(rows[-1]["loss"]))
+
+
+def _damage_latest(run_dir) -> int:
+    step = max(ocp.CheckpointManager(run_dir / "orbax").all_steps())
+    data = sorted((run_dir / "orbax" / str(step)).rglob("d/*"), key=lambda p: p.stat().st_size)[-1]
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 3])  # cut short, as a full disk would
+    return step
+
+
+@pytest.fixture(scope="module")
+def damaged_run(tmp_path_factory, resume_runs):
+    """Run A (4 chunks, finished) with its checkpoint 4 cut short, exported, then resumed and extended to 6 chunks."""
+    import shutil
+
+    root = tmp_path_factory.mktemp("damaged")
+    run_dir = root / "checkpoints" / "runs" / "a"
+    shutil.copytree(resume_runs.a, run_dir)
+    damaged = _damage_latest(run_dir)
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc_export = export.main([str(run_dir), "--out", str(root / "exported.npz")])
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(root)
+        rc, stdout, err = _main_captured(["--resume", "checkpoints/runs/a", "--total-steps", str(16 * 2 * 6)])
+    return SimpleNamespace(
+        root=root, run_dir=run_dir.resolve(), damaged=damaged, rc_export=rc_export, export_out=out.getvalue(), rc=rc, out=stdout, err=err
+    )
+
+
+def test_export_falls_back_to_the_newest_intact_checkpoint(damaged_run):
+    assert damaged_run.damaged == 4 and damaged_run.rc_export == 0
+    assert "note: checkpoint 4 is damaged" in damaged_run.export_out
+    assert "checkpoint 3)" in damaged_run.export_out
+    assert (damaged_run.run_dir / "orbax-damaged" / "4").is_dir()  # set aside, not deleted
+
+
+def test_resume_extends_a_run_from_its_newest_intact_checkpoint(damaged_run, resume_runs):
+    assert damaged_run.rc == 0, damaged_run.err
+    assert f"resumed {damaged_run.run_dir} at chunk 3 / 6" in damaged_run.out
+    assert json.loads((damaged_run.run_dir / "config.json").read_text())["total_steps"] == 16 * 2 * 6
+    assert ocp.CheckpointManager(damaged_run.run_dir / "orbax").all_steps() == [5, 6]
+    rows = _rows(damaged_run.run_dir / "metrics.csv")
+    assert [r["chunk"] for r in rows] == ["1", "2", "3", "4", "5", "6"]
+    # Chunk 4 trained again from checkpoint 3 is the uninterrupted run's chunk 4 (epsilon has decayed in both).
+    timing = ("wall_s", "steps_per_s")
+    again = {k: v for k, v in rows[3].items() if k not in timing}
+    assert again == {k: v for k, v in _rows(resume_runs.a / "metrics.csv")[3].items() if k not in timing}
+
+
+def test_tensorboard_has_the_scalars_and_hparams_of_a_run(tiny_run, damaged_run):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    board = EventAccumulator(str(tiny_run.run_dir / "tensorboard" / "member-0"))
+    board.Reload()
+    assert {"train/success_rate", "train/loss", "train/return_mean", "train/epsilon"} <= set(board.Tags()["scalars"])
+    losses = [(e.step, e.value) for e in board.Scalars("train/loss")]
+    csv_losses = [(int(r["env_steps"]), float(r["loss"])) for r in _rows(tiny_run.run_dir / "metrics.csv")]
+    assert [s for s, _ in losses] == [s for s, _ in csv_losses]
+    np.testing.assert_allclose([v for _, v in losses], [v for _, v in csv_losses], rtol=1e-4)
+    hparams = board.PluginTagToContent("hparams")
+    assert hparams, "no HParams entry"
+    results = json.loads((tiny_run.run_dir / "results.json").read_text())["members"][0]
+    assert [e.value for e in board.Scalars("hparam/success_rate")] == [pytest.approx(results["success_rate"])]
+    # A resumed run's events after its checkpoint replace the earlier ones (TensorBoard's purge step):
+    # run A logged 32 .. 128, the resume from checkpoint 3 (96 steps) logged 128 .. 192.
+    resumed = EventAccumulator(str(damaged_run.run_dir / "tensorboard" / "member-0"))
+    resumed.Reload()
+    assert [e.step for e in resumed.Scalars("train/loss")] == [32, 64, 96, 128, 160, 192]
+
+
+def test_a_reused_name_is_refused_and_overwrite_replaces_it(tiny_run, tmp_path, monkeypatch):
+    monkeypatch.chdir(tiny_run.root)
+    before = (tiny_run.run_dir / "metrics.csv").read_text()
+    rc, out, err = _main_captured(E2E_FLAGS)
+    assert rc == 2 and err.count("\n") == 1 and "exists: --resume" in err and "--overwrite replaces it" in err
+    assert (tiny_run.run_dir / "metrics.csv").read_text() == before  # nothing of the old run touched
+    from train import runs
+
+    old = tmp_path / "runs" / "x"
+    old.mkdir(parents=True)
+    (old / "metrics.csv").write_text("old")
+    assert runs.run_directory("x", "qrdqn", tmp_path / "runs", overwrite=True) == old.resolve()
+    assert list(old.iterdir()) == []
+
+
+def test_resume_refuses_a_checkpoint_of_another_network_size(resume_runs, tmp_path, monkeypatch):
+    import shutil
+
+    run_dir = tmp_path / "checkpoints" / "runs" / "a"
+    shutil.copytree(resume_runs.a, run_dir)
+    config = json.loads((run_dir / "config.json").read_text())
+    (run_dir / "config.json").write_text(json.dumps({**config, "hidden": 8}))  # the checkpoints hold 64
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = _main_captured(["--resume", "checkpoints/runs/a"])
+    assert rc == 2 and "Traceback" not in out + err
+    (line,) = err.strip().splitlines()
+    assert "does not fit this run's settings: params/params/dense_0/bias is (1, 64) there and (1, 8) here" in line

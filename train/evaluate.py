@@ -7,16 +7,16 @@ own step, noise and reward, the same code `eval.tasks` flies.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import State
 
 from blimpjax.config import EnvConfig
 from blimpjax.controllers import ActionController
-from blimpjax.env import BlimpEnv
+from blimpjax.env import BlimpEnv, State  # brax's State, imported without its start-up noise
 from blimpjax.rollout import rollout
 
 
@@ -91,3 +91,31 @@ def print_table(results: list[dict], names: list[str]) -> None:
         )
     for r in results:
         print_bands(r["member"], r)
+
+
+def finish_run(run_dir, act, params, members: list, seed: int, episodes: int, num_quantiles: int, t0: float) -> None:
+    """The end of a QR-DQN run: evaluate (`act(params) -> policy`) and export every member (grid point,
+    seed offset, env config) of the stacked `params`; write results.json, the TensorBoard HParams,
+    the table and the learning curve."""
+    from blimpjax.policy import export_policy
+    from train import runs, sweep
+    from train.plots import plot_learning_curve
+
+    results = []
+    eval_key = jax.random.PRNGKey(10_000 + seed)
+    # One compilation for every member: their configs differ only in array leaves.
+    evaluate = jax.jit(lambda p, c, k: evaluate_policy(act(p), c, k, episodes))
+    for i, (_, s, config) in enumerate(members):
+        mine = jax.tree.map(lambda x, i=i: x[i], params)
+        point = sweep.point_values(config)
+        row = {"member": i, "config": point, "seed": seed + s}
+        if episodes:
+            row |= result_row(evaluate(mine, config, eval_key))
+        export_policy(
+            run_dir / ("policy.npz" if len(members) == 1 else f"policy-{i}.npz"), mine, config.preset, num_quantiles, point
+        )
+        results.append(row)
+    runs.write_json(run_dir / "results.json", {"wall_s": time.perf_counter() - t0, "members": results})
+    runs.write_hparams(run_dir, results)
+    print_table(results, sweep.varying([r["config"] for r in results]))
+    print(f"learning curve: {plot_learning_curve(run_dir)}")

@@ -18,7 +18,8 @@ import orbax.checkpoint as ocp
 import tyro
 
 from blimpjax.policy import export_policy
-from train import qrdqn, sweep
+from train import qrdqn, runs, sweep
+from train.launch import RunError, UsageError, parse, run_cli
 from train.sharding import stack
 
 
@@ -35,34 +36,34 @@ class ExportArgs:
 
 
 def main(argv: list[str] | None = None) -> int:
-    cli = tyro.cli(ExportArgs, args=argv)
+    return run_cli(lambda: export(parse(ExportArgs, argv)))
+
+
+def export(cli: ExportArgs) -> None:
     config_path = cli.run_dir / "config.json"
     if not config_path.exists():
-        print(f"error: {cli.run_dir} is not a training run (no config.json)", file=sys.stderr)
-        return 2
+        raise UsageError(f"{cli.run_dir} is not a training run (no config.json)")
     if json.loads(config_path.read_text()).get("algorithm") == "ppo":
-        print(f"error: {cli.run_dir} is a train.ppo run: it writes its policy.npz itself, at every evaluation", file=sys.stderr)
-        return 2
+        raise UsageError(f"{cli.run_dir} is a train.ppo run: it writes its policy.npz itself, at every evaluation")
     args = qrdqn.load_args(cli.run_dir)
-    manager = ocp.CheckpointManager((cli.run_dir / "orbax").resolve())
-    step = manager.latest_step()
-    if step is None:
-        print(f"error: {cli.run_dir} has no checkpoint yet", file=sys.stderr)
-        return 2
     configs = sweep.env_configs(args.env)
     members = [c for c in configs for _ in range(args.run.num_seeds)]
     if not 0 <= cli.member < len(members):
-        print(f"error: --member must be in [0, {len(members) - 1}]", file=sys.stderr)
-        return 2
+        raise UsageError(f"--member must be in [0, {len(members) - 1}]")
+    runs.writable_file(cli.out, "--out")
+    manager = ocp.CheckpointManager((cli.run_dir / "orbax").resolve())
+    if manager.latest_step() is None:
+        raise UsageError(f"{cli.run_dir} has no checkpoint yet")
     init, _, _ = qrdqn.make_train(args.algo, configs[0].num_actions)
     keys = jax.numpy.stack([jax.random.PRNGKey(0)] * len(members))
     abstract = jax.eval_shape(jax.vmap(init), stack(members), keys)
-    runner = manager.restore(step, args=ocp.args.StandardRestore(abstract))
+    step, runner = runs.restore_intact(manager, abstract, print)
+    if step == 0:
+        raise RunError(f"{cli.run_dir}: no intact checkpoint (the damaged ones are in orbax-damaged/)")
     params = jax.tree.map(lambda x: x[cli.member], runner.params)
     config = members[cli.member]
     export_policy(cli.out, params, config.preset, args.algo.num_quantiles, sweep.point_values(config))
     print(f"wrote {cli.out} (member {cli.member}, checkpoint {step})")
-    return 0
 
 
 if __name__ == "__main__":

@@ -8,17 +8,55 @@ at the top of a module is fine; `force_host_devices` must only run before that f
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import os
 import sys
-from collections.abc import Callable, Iterable
-from typing import Any
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any, TypeVar
 
 import jax
+
+T = TypeVar("T")
 
 
 class UsageError(ValueError):
     """A bad command-line value: printed as one line, exit status 2."""
+
+
+class RunError(RuntimeError):
+    """A run that cannot go on (it diverged, or its checkpoints are unusable): one line, exit status 1."""
+
+
+def parse(cls: type[T], argv: Sequence[str] | None) -> T:
+    """`tyro.cli(cls, args=argv)`, with tyro's multi-line error box turned into one UsageError line
+    (--help still prints the whole help and exits 0)."""
+    import tyro
+
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return tyro.cli(cls, args=argv)
+    except SystemExit as exit_:
+        if exit_.code in (0, None):
+            sys.stderr.write(err.getvalue())
+            raise
+        raise UsageError(_first_section(err.getvalue()) + " (see --help)") from None
+
+
+def _first_section(text: str) -> str:
+    """The message of a tyro error box: its first section below the title, and the first flag it
+    suggests ("Perhaps you meant")."""
+    lines = [line.strip(" \t│╭╮╰╯") for line in text.splitlines()]
+    rules = [i for i, line in enumerate(lines) if line and set(line) <= set("-─")] + [len(lines)]
+    start = rules[0] + 1 if rules[0] == 1 else 1  # a title line, then either a rule or the message
+    end = next(i for i in rules if i >= start)
+    message = " ".join(line for line in lines[start:end] if line) or "invalid command line"
+    if "Perhaps you meant:" in lines:
+        suggestion = lines[lines.index("Perhaps you meant:") + 1].split()
+        message += f"; perhaps you meant {suggestion[0]}" if suggestion else ""
+    return message
 
 
 def check_flags(args: Any, names: Iterable[str], ok: Callable[[Any], bool], requirement: str) -> None:
@@ -109,10 +147,14 @@ def int_env(name: str) -> int | None:
 
 
 def run_cli(body: Callable[[], Any]) -> int:
-    """Run an entry point's body; a UsageError becomes one `error:` line and exit status 2."""
+    """Run an entry point's body; a UsageError becomes one `error:` line and exit status 2, a
+    RunError one `error:` line and exit status 1."""
     try:
         body()
     except UsageError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    except RunError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     return 0

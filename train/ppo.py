@@ -63,7 +63,7 @@ from blimpjax.config import EnvConfig
 from blimpjax.policy import export_ppo_policy
 from train import runs, sweep
 from train.evaluate import evaluate_policy, print_bands, result_row
-from train.launch import UsageError, check_flags, force_host_devices, run_cli
+from train.launch import UsageError, check_flags, force_host_devices, parse, run_cli
 from train.plots import plot_learning_curve
 
 EnvFlag = sweep.env_flags(sweep=False)
@@ -81,9 +81,11 @@ class Args:
     seed: int = 0
     """Seed of the networks, the envs and the evaluations."""
     name: str | None = None
-    """Run directory name under --out-dir (default: generated from the time)."""
-    out_dir: Path = Path("checkpoints/runs")
+    """Run directory name, one folder under --runs-dir (default: generated from the time); an existing one is refused."""
+    runs_dir: Annotated[Path, tyro.conf.arg(aliases=("--out-dir",))] = runs.RUNS_DIR
     """Where run directories go."""
+    overwrite: bool = False
+    """Replace an existing run of the same --name (it is deleted first)."""
     num_evals: int = 20
     """Evaluations over the run, the first at step 0: one progress line, metrics.csv row and policy.npz each."""
     curve_episodes: int = 256
@@ -345,7 +347,8 @@ def run(args: Args) -> Path:
     devices = jax.local_device_count()
     if args.num_envs % devices:
         raise UsageError(f"--num-envs {args.num_envs} must be a multiple of the {devices} devices (see --devices)")
-    run_dir = runs.run_directory(args.name, "ppo", args.out_dir)
+    run_dir = runs.run_directory(args.name, "ppo", args.runs_dir, args.overwrite)
+    board = runs.Board(run_dir, 1)
     runs.write_json(run_dir / "config.json", {"algorithm": "ppo", **runs.flat_fields(args)})
     log_path = run_dir / "metrics.csv"
     log_path.write_text(CSV_HEADER)
@@ -373,6 +376,8 @@ def run(args: Args) -> Path:
         row += [f"{x:.5f}" for x in losses]
         with log_path.open("a") as log:
             log.write(",".join(str(c) for c in row) + "\n")
+        scalars = {k: e[k] for k in ("success_rate", "return_mean", "crash_rate", "altitude_error_m")}
+        board.scalars(0, step, scalars | dict(zip(("policy_loss", "value_loss", "entropy_loss", "kl"), losses, strict=True)))
         print(
             f"[{step / planned:6.1%}] {step:>12,} steps  {sps:>9,.0f} steps/s  success {e['success_rate']:.2f}  "
             f"return {e['return_mean']:8.2f}  crashes {e['crash_rate']:.2f}  v_loss {losses[1]:.4f}  {wall:6.0f} s",
@@ -408,6 +413,8 @@ def run(args: Args) -> Path:
         row |= final_metrics(metrics, args.eval_episodes)
     results = {"algorithm": "ppo", "wall_s": time.perf_counter() - t0, "members": [row]}
     runs.write_json(run_dir / "results.json", results)
+    board.close()
+    runs.write_hparams(run_dir, [row])
     print_results(row)
     print(f"policy: {policy_path}")
     print(f"learning curve: {plot_learning_curve(run_dir)}")
@@ -473,7 +480,7 @@ def print_results(row: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     def body() -> None:
-        args = tyro.cli(Args, args=argv)
+        args = parse(Args, argv)
         force_host_devices(args.devices or os.cpu_count() or 1)  # one XLA host device per core by default
         check_args(args)
         run(args)

@@ -15,7 +15,7 @@ The environment and reward flags come from `blimpjax.config.EnvConfig` (`train.s
 from __future__ import annotations
 
 import dataclasses
-import time
+import sys
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -27,13 +27,11 @@ import tyro
 from jax.sharding import PartitionSpec as P
 
 from blimpjax.env import OBS_SIZE, BlimpEnv
-from blimpjax.policy import export_policy
 from train import launch, replay, runs, sweep
-from train.evaluate import evaluate_policy, print_table, result_row
+from train.evaluate import finish_run
 from train.launch import UsageError, check_flags
 from train.losses import quantile_huber_loss
 from train.networks import QuantileNetwork, greedy_action
-from train.plots import plot_learning_curve
 from train.sharding import AXIS, compile_stack, on_env_axis, replicated, stack, to_host
 
 # ----------------------------------------------------------------------------------------------
@@ -104,9 +102,14 @@ class RunConfig:
     num_seeds: int = 1
     """Independent agents per reward configuration."""
     name: str | None = None
-    """Run directory name under checkpoints/runs/ (default: generated from the time)."""
+    """Run directory name, one folder under --runs-dir (default: generated from the time); an existing one is refused."""
+    runs_dir: Path = runs.RUNS_DIR
+    """Where run directories go."""
+    overwrite: bool = False
+    """Replace an existing run of the same --name (it is deleted first)."""
     resume: Path | None = None
-    """Continue the run in this directory from its last checkpoint (its saved config is used)."""
+    """Continue the run in this directory from its newest intact checkpoint, with its saved config;
+    --total-steps, --eval-episodes and --checkpoint-every may be given to extend or change it."""
     checkpoint_every: int = 10
     """Chunks between orbax checkpoints of the whole training state."""
     eval_episodes: int = 1000
@@ -148,8 +151,10 @@ def check_args(args: Args) -> None:
             f"--total-steps {a.total_steps} is smaller than one chunk of training "
             f"(--num-envs x --log-every = {a.num_envs * a.log_every} env steps)"
         )
-    if a.buffer_size < a.num_envs:
-        raise UsageError(f"--buffer-size must hold one iteration (>= --num-envs {a.num_envs})")
+    if a.buffer_size < max(a.num_envs, a.batch_size):
+        raise UsageError(
+            f"--buffer-size must hold one iteration and one batch (>= --num-envs {a.num_envs} and --batch-size {a.batch_size})"
+        )
     unit = ("gamma", "target_tau", "epsilon_start", "epsilon_end", "epsilon_fraction")
     check_flags(a, unit, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
     check_flags(a, ("learning_rate", "adam_eps", "kappa", "max_grad_norm"), lambda v: v > 0.0, "> 0")
@@ -314,6 +319,8 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
             k: jnp.sum(v) if k in ("episodes", "return_sum", "reached_sum", "crashes") else jnp.mean(v) for k, v in stats.items()
         }
         summary["epsilon"] = epsilon(runner.env_steps)
+        leaves = [runner.loss, *jax.tree.leaves(runner.params)]  # the divergence guard (train.runs.train_chunks)
+        summary["finite"] = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
         return runner, summary
 
     return init, update, network
@@ -352,9 +359,13 @@ def compile_train(args: Args, devices: list, donate: bool = True):
 def train(args: Args, devices: list) -> Path:
     """Train every member of the sweep, checkpoint, evaluate and export; returns the run directory."""
     resume = args.run.resume
-    run_dir = resume.resolve() if resume is not None else runs.run_directory(args.run.name, "qrdqn")
+    run_dir = (
+        resume.resolve()
+        if resume is not None
+        else runs.run_directory(args.run.name, "qrdqn", args.run.runs_dir, args.run.overwrite)
+    )
     if jax.process_index() == 0:
-        runs.write_json(run_dir / "config.json", runs.flat_fields(args, skip=launch.PLACEMENT_FIELDS))
+        runs.write_json(run_dir / "config.json", runs.flat_fields(args, skip=runs.NOT_SAVED))
 
     a, grid = args.algo, sweep.sweep_grid(args.env)
     configs = sweep.env_configs(args.env)
@@ -371,44 +382,33 @@ def train(args: Args, devices: list) -> Path:
         a.total_steps, args.run.checkpoint_every, resume is not None, where,
     )  # fmt: skip
     if jax.process_index() == 0:  # process 0 alone writes the results and policies
-        finish(args, run_dir, network, to_host(runner.params), [(g, s, configs[g]) for g, s in members], t0)
+        act = lambda p: lambda obs: greedy_action(network.apply(p, obs))  # noqa: E731
+        members_ = [(g, s, configs[g]) for g, s in members]
+        finish_run(
+            run_dir, act, to_host(runner.params), members_, args.run.seed, args.run.eval_episodes, args.algo.num_quantiles, t0
+        )
     return run_dir
 
 
-def finish(args: Args, run_dir: Path, network, params, members: list, t0: float) -> None:
-    """Evaluate and export every member; write results.json, the table and the learning curve."""
-    results = []
-    eval_key = jax.random.PRNGKey(10_000 + args.run.seed)
-    # One compilation for every member: their configs differ only in array leaves.
-    act = lambda p: lambda obs: greedy_action(network.apply(p, obs))  # noqa: E731
-    evaluate = jax.jit(lambda p, c, k: evaluate_policy(act(p), c, k, args.run.eval_episodes))
-    for i, (_, s, config) in enumerate(members):
-        mine = jax.tree.map(lambda x, i=i: x[i], params)
-        point = sweep.point_values(config)
-        row = {"member": i, "config": point, "seed": args.run.seed + s}
-        if args.run.eval_episodes:
-            row |= result_row(evaluate(mine, config, eval_key))
-        name = "policy.npz" if len(members) == 1 else f"policy-{i}.npz"
-        export_policy(run_dir / name, mine, config.preset, args.algo.num_quantiles, point)
-        results.append(row)
-    runs.write_json(run_dir / "results.json", {"wall_s": time.perf_counter() - t0, "members": results})
-    print_table(results, sweep.varying([r["config"] for r in results]))
-    print(f"learning curve: {plot_learning_curve(run_dir)}")
-
-
-def load_args(run_dir: Path) -> Args:
-    """The Args a run was started with (its config.json), resuming into `run_dir`."""
-    args = make_args(**runs.read_config(run_dir))
+def load_args(run_dir: Path, argv: list[str] | None = None, asked: Args | None = None) -> Args:
+    """The Args a run was started with (its config.json), resuming into `run_dir`; with the command
+    line `argv` parsed as `asked`, the flags that may change on resume taken from it (train.runs)."""
+    saved = runs.read_config(run_dir)
+    if asked is not None:
+        given = runs.given_flags(argv or [], list(runs.flat_fields(asked)), sweep.ALIASES) - {"resume", *launch.PLACEMENT_FIELDS}
+        saved = runs.resumed_flags(saved, runs.flat_fields(asked), given, ("total_steps", "eval_episodes", "checkpoint_every"))
+    args = make_args(**saved)
     return dataclasses.replace(args, run=dataclasses.replace(args.run, resume=run_dir))
 
 
 def main(argv: list[str] | None = None) -> int:
     def body() -> None:
-        args = tyro.cli(Args, args=argv)
+        argv_ = sys.argv[1:] if argv is None else argv
+        args = launch.parse(Args, argv_)
         if args.run.resume is not None:
             if not (args.run.resume / "config.json").exists():
                 raise UsageError(f"--resume {args.run.resume}: no config.json there")
-            args = dataclasses.replace(load_args(args.run.resume), placement=args.placement)
+            args = dataclasses.replace(load_args(args.run.resume, argv_, args), placement=args.placement)
         launch.start(args.placement)  # before anything touches a device
         if jax.process_count() > 1 and args.run.name is None and args.run.resume is None:
             raise UsageError("--name is required with several processes (they must write one run directory)")

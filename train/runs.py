@@ -2,28 +2,73 @@
 
 config.json      every flag of the run, flat (what --resume and train.export read back)
 metrics.csv      one row per chunk and member (train.qrdqn) or per evaluation (train.ppo)
-orbax/           checkpoints of the whole training state (train.qrdqn)
+orbax/           checkpoints of the whole training state (train.qrdqn); only finite states are saved
 policy.npz       the exported policy (policy-K.npz per member of a sweep)
 results.json     the final evaluation
 learning_curve.png
+tensorboard/     TensorBoard event files: member-K/ scalars per chunk, and each member's HParams
+
+A name is one directory under the runs directory; an existing run is only continued (--resume) or
+replaced (--overwrite), never mixed with a new one. The small files are written whole or not at
+all (`blimpjax.files.atomic_write`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import logging
 import os
+import shutil
+import tempfile
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from blimpjax.files import atomic_write
+from train.launch import PLACEMENT_FIELDS, RunError, UsageError
+
 RUNS_DIR = Path("checkpoints/runs")
+# Flags of where a run is placed, not of the run: left out of its config.json (a resume names the run directory itself).
+NOT_SAVED = ("runs_dir", "overwrite", *PLACEMENT_FIELDS)
 
 
-def run_directory(name: str | None, prefix: str, runs_dir: Path = RUNS_DIR) -> Path:
-    """The absolute directory of a new run (a name made from the time when none is given), created."""
+def run_directory(name: str | None, prefix: str, runs_dir: Path = RUNS_DIR, overwrite: bool = False) -> Path:
+    """The absolute directory of a new run (a name made from the time when none is given), created
+    and checked writable. A name is one path component; an existing non-empty run directory is
+    refused unless `overwrite`, which removes it first."""
+    if name is not None and (name in ("", ".", "..") or Path(name).name != name or "\\" in name):
+        raise UsageError(f"--name {name!r} must be a single directory name (the run goes under {runs_dir})")
     path = (runs_dir / (name or time.strftime(f"{prefix}-%Y%m%d-%H%M%S"))).resolve()
-    path.mkdir(parents=True, exist_ok=True)
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        if not overwrite:
+            raise UsageError(f"{path} exists: --resume {path} continues that run, --overwrite replaces it")
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
+    writable_dir(path, "run directory")
+    return path
+
+
+def writable_dir(path: Path, what: str) -> Path:
+    """Create `path` (a directory) and check that a file can be written in it, before any work."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write-check-"):
+            pass
+    except OSError as error:
+        raise UsageError(f"{what} {path}: cannot write there ({error.strerror or error})") from None
+    return path
+
+
+def writable_file(path: Path, what: str) -> Path:
+    """Check, before any work, that the file `path` can be written (its folder is created)."""
+    if path.is_dir():
+        raise UsageError(f"{what} {path} is a directory, not a file")
+    writable_dir(path.parent, what)
     return path
 
 
@@ -67,7 +112,8 @@ def flat_getattr(self: Any, name: str) -> Any:
 
 
 def write_json(path: Path, data: Any) -> None:
-    path.write_text(json.dumps(data, indent=2, default=str) + "\n")
+    with atomic_write(path) as f:
+        f.write(json.dumps(data, indent=2, default=str) + "\n")
 
 
 def read_config(run_dir: Path) -> dict[str, Any]:
@@ -81,14 +127,17 @@ class MetricsLog:
         self.path = path
         if resume_from > 0 and path.exists() and chunk_column is not None:
             head, *rows = path.read_text().splitlines(keepends=True)
-            path.write_text(head + "".join(r for r in rows if int(r.split(",")[chunk_column]) <= resume_from))
+            text = head + "".join(r for r in rows if int(r.split(",")[chunk_column]) <= resume_from)
         else:
-            path.write_text(header.rstrip("\n") + "\n")
+            text = header.rstrip("\n") + "\n"
+        with atomic_write(path) as f:
+            f.write(text)
 
     def write(self, rows: list[list[Any]]) -> None:
+        """Append whole rows in one write (a kill leaves at most the last chunk's rows out, never half a row)."""
         with self.path.open("a") as log:
-            for row in rows:
-                log.write(",".join(str(c) for c in row) + "\n")
+            log.write("".join(",".join(str(c) for c in row) + "\n" for row in rows))
+            log.flush()
 
 
 CSV_HEADER = "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,return_mean,crashes,loss,epsilon"
@@ -125,11 +174,15 @@ def train_chunks(
     say = print if lead else (lambda *a, **k: None)
     manager = ocp.CheckpointManager(run_dir / "orbax", options=ocp.CheckpointManagerOptions(max_to_keep=2))
     num_chunks, first = total_steps // chunk_steps, 0
-    if resume and manager.latest_step() is not None:
-        first = manager.latest_step()
-        runner = manager.restore(first, args=ocp.args.StandardRestore(runner))
-        say(f"resumed {run_dir} at chunk {first} / {num_chunks}")
+    if resume:
+        first, runner = restore_intact(manager, runner, lambda line: say(line, flush=True))
+        say(
+            f"resumed {run_dir} at chunk {first} / {num_chunks}"
+            if first
+            else f"no intact checkpoint in {run_dir}: from the start"
+        )
     log = MetricsLog(run_dir / "metrics.csv" if lead else Path(os.devnull), CSV_HEADER, chunk_column=3, resume_from=first)
+    board = Board(run_dir, len(members), purge_step=(first + 1) * chunk_steps if resume else None, enabled=lead)
     where += f" on {jax.process_count()} processes" if jax.process_count() > 1 else ""
     say(f"training {len(members)} agent(s) x {where}, {total_steps:,} env steps each -> {run_dir}")
     t0 = time.perf_counter()
@@ -146,13 +199,197 @@ def train_chunks(
             + [f"{ret[i]:.3f}", int(summary["crashes"][i]), f"{summary['loss'][i]:.5f}", f"{summary['epsilon'][i]:.3f}"]
             for i, (g, s) in enumerate(members)
         )
+        for i in range(len(members)):
+            values = {"success_rate": success[i], "return_mean": ret[i], "episodes": summary["episodes"][i]}
+            values |= {"crashes": summary["crashes"][i], "loss": summary["loss"][i], "epsilon": summary["epsilon"][i]}
+            board.scalars(i, env_steps, values | {"env_steps_per_s": rate})
         say(
             f"[{env_steps / total_steps:6.1%}] {env_steps:>12,} steps  {rate:>9,.0f} steps/s  "
             f"success {success.mean():.2f}  return {ret.mean():8.2f}  eps {summary['epsilon'].mean():.2f}  "
             f"loss {summary['loss'].mean():.4f}  {wall:6.0f} s",
             flush=True,
         )
+        if "finite" in summary and not np.all(summary["finite"]):
+            manager.wait_until_finished()
+            board.close()
+            raise RunError(diverged_message(run_dir, c + 1, np.flatnonzero(~summary["finite"]), manager.latest_step()))
         if (c + 1) % checkpoint_every == 0 or c + 1 == num_chunks:
             manager.save(c + 1, args=ocp.args.StandardSave(runner))
+    board.close()
     manager.wait_until_finished()
     return runner, t0
+
+
+def diverged_message(run_dir: Path, chunk: int, members: Any, last_good: int | None) -> str:
+    """The one line a diverged run stops with: which chunk and members, and the last good checkpoint."""
+    good = (
+        f"checkpoint {last_good} in {run_dir / 'orbax'} holds the last finite state"
+        if last_good
+        else "no checkpoint was saved yet"
+    )
+    return (
+        f"training diverged in chunk {chunk}: non-finite loss or parameters in member(s) "
+        f"{', '.join(str(int(m)) for m in members)}; {good} (resuming repeats the same steps: start a new run "
+        f"with a smaller --learning-rate or --max-grad-norm); no policy.npz or results.json was written"
+    )
+
+
+# ----- resume -----
+
+
+def given_flags(argv: Sequence[str], names: Sequence[str], aliases: dict[str, str]) -> set[str]:
+    """The field names of the flags a command line names (`--x-y V`, `--x-y=V`, `--no-x-y`, an old alias)."""
+    by_alias = {old: new for new, old in aliases.items()}
+    given = set()
+    for token in argv:
+        if not token.startswith("--"):
+            continue
+        name = token[2:].split("=")[0].replace("-", "_")
+        name = by_alias.get(name, name)
+        if name not in names and name.startswith("no_") and name[3:] in names:
+            name = name[3:]
+        given.add(name)
+    return given
+
+
+def resumed_flags(saved: dict[str, Any], asked: dict[str, Any], given: set[str], changeable: Sequence[str]) -> dict[str, Any]:
+    """The flat config a resumed run continues with: the saved one, with the `changeable` flags the
+    command line gives. A given flag that would change anything else is refused by name."""
+    for name in sorted(given & set(asked) - set(changeable)):
+        if asked[name] != saved.get(name):
+            allowed = ", ".join(f"--{c.replace('_', '-')}" for c in changeable)
+            raise UsageError(
+                f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved.get(name)}, given "
+                f"{asked[name]}); only {allowed} can: start a new run (--name) to change it"
+            )
+    changes = {name: asked[name] for name in changeable if name in given}
+    if "total_steps" in changes and changes["total_steps"] < saved["total_steps"]:
+        raise UsageError(f"--total-steps on --resume extends a run: {changes['total_steps']} < its {saved['total_steps']}")
+    return saved | changes
+
+
+def restore_intact(manager: Any, target: Any, say: Callable[[str], None]) -> tuple[int, Any]:
+    """The newest checkpoint that restores, as (step, state); (0, target) when there is none.
+
+    A damaged checkpoint (a file cut short, a missing piece) is moved aside to `orbax-damaged/`
+    with a one-line note, and the one before it is tried; a checkpoint whose arrays have other
+    shapes than `target` (another network or env size) is a UsageError naming the first one."""
+    import orbax.checkpoint as ocp
+
+    wanted = _shapes(target)
+    for step in sorted(manager.all_steps(), reverse=True):
+        try:
+            shapes = _stored_shapes(manager, step)
+        except Exception as error:  # noqa: BLE001  (any unreadable metadata is damage)
+            _set_aside(manager, step, error, say)
+            continue
+        if set(shapes) != set(wanted):
+            extra = sorted(set(shapes) ^ set(wanted))[0]
+            raise UsageError(f"checkpoint {step} does not fit this run's settings: {extra} is in one of them only")
+        for path, shape in wanted.items():
+            if shapes[path] != shape:
+                raise UsageError(
+                    f"checkpoint {step} does not fit this run's settings: {path} is {shapes[path]} there and "
+                    f"{shape} here (another network or env size?)"
+                )
+        try:
+            return step, manager.restore(step, args=ocp.args.StandardRestore(target))
+        except Exception as error:  # noqa: BLE001
+            _set_aside(manager, step, error, say)
+    return 0, target
+
+
+def _stored_shapes(manager: Any, step: int) -> dict[str, tuple]:
+    """Leaf path -> shape of a checkpoint's arrays, from its metadata (raises when that is unreadable)."""
+    import orbax.checkpoint as ocp
+
+    with _quiet_absl():  # orbax warns that the item folder has no step metadata of its own: it never does
+        metadata = ocp.StandardCheckpointer().metadata(Path(manager.directory) / str(step) / "default")
+    return _shapes(getattr(metadata, "item_metadata", metadata))
+
+
+def _shapes(tree: Any) -> dict[str, tuple]:
+    """Leaf path ("params/dense_0/kernel") -> shape, for a state or a checkpoint's metadata alike."""
+    import jax
+
+    def name(entry: Any) -> str:
+        return str(next(getattr(entry, a) for a in ("name", "key", "idx") if hasattr(entry, a)))
+
+    leaves = jax.tree_util.tree_leaves_with_path(tree, is_leaf=lambda x: hasattr(x, "shape"))
+    return {"/".join(name(e) for e in path): tuple(leaf.shape) for path, leaf in leaves if hasattr(leaf, "shape")}
+
+
+@contextlib.contextmanager
+def _quiet_absl() -> Any:
+    logger = logging.getLogger("absl")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
+def _set_aside(manager: Any, step: int, error: Exception, say: Callable[[str], None]) -> None:
+    directory = Path(manager.directory)
+    aside = directory.parent / "orbax-damaged" / str(step)
+    aside.parent.mkdir(exist_ok=True)
+    shutil.rmtree(aside, ignore_errors=True)
+    shutil.move(str(directory / str(step)), aside)
+    manager.reload()
+    reason = (str(error).strip().splitlines() or [type(error).__name__])[0][:160]
+    say(f"note: checkpoint {step} is damaged ({reason}); moved it to {aside} and took the one before")
+
+
+# ----- TensorBoard -----
+
+
+class Board:
+    """TensorBoard event files of a run: `tensorboard/member-K/` per agent (scalars per chunk or
+    evaluation, and at the end its HParams entry: sweep values, seed and final metrics).
+    `purge_step` (a resumed run) drops the events an interrupted run logged after its checkpoint."""
+
+    def __init__(self, run_dir: Path, members: int, purge_step: int | None = None, enabled: bool = True):
+        self.root, self.members, self.purge_step = run_dir / "tensorboard", members, purge_step
+        self.writers: dict[int, Any] = {}
+        self.enabled = enabled
+        logging.getLogger("tensorboardX.x2num").setLevel(logging.ERROR)  # a NaN loss is reported by the guard
+
+    def _writer(self, member: int) -> Any:
+        if member not in self.writers:
+            from tensorboardX import SummaryWriter
+
+            self.writers[member] = SummaryWriter(str(self.root / f"member-{member}"), purge_step=self.purge_step)
+        return self.writers[member]
+
+    def scalars(self, member: int, step: int, values: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        writer = self._writer(member)
+        for name, value in values.items():
+            writer.add_scalar(f"train/{name}", float(value), step)
+        writer.flush()
+
+    def hparams(self, member: int, hparams: dict[str, Any], metrics: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        numbers = {f"hparam/{k}": float(v) for k, v in metrics.items() if isinstance(v, int | float)}
+        self._writer(member).add_hparams(dict(hparams), numbers, name=".")
+        self._writer(member).flush()
+
+    def close(self) -> None:
+        for writer in self.writers.values():
+            writer.close()
+        self.writers.clear()
+
+
+def write_hparams(run_dir: Path, rows: list[dict[str, Any]]) -> None:
+    """One TensorBoard HParams entry per member of a finished run (its sweep values, seed, final metrics)."""
+    board = Board(run_dir, len(rows))
+    for row in rows:
+        board.hparams(
+            row["member"],
+            {**row["config"], "seed": row["seed"]},
+            {k: v for k, v in row.items() if k not in ("member", "config", "seed")},
+        )
+    board.close()
