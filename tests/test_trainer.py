@@ -306,7 +306,10 @@ def test_sweep_member_does_not_depend_on_the_other_members(sweep_result, seeds_r
         (["--gamma", "2"], "--gamma must be in [0, 1], got 2.0"),
         (["--learning-rate", "0"], "--learning-rate must be > 0"),
         (["--num-envs", "64", "--buffer-size", "32", "--total-steps", "100000"], "--buffer-size must hold one iteration"),
-        (["--num-envs", "64", "--buffer-size", "128", "--batch-size", "256"], "--buffer-size must hold one iteration and one batch"),
+        (
+            ["--num-envs", "64", "--buffer-size", "128", "--batch-size", "256"],
+            "--buffer-size must hold one iteration and one batch",
+        ),
         (["--eval-episodes", "-1"], "--eval-episodes and --learning-starts must be >= 0"),
         (["--buoyancy-range", "1.1", "0.9"], "--buoyancy-range must be [low, high]"),
         (["--spawn-altitude-range", "120", "40"], "--spawn-altitude-range-m must be [low, high]"),
@@ -587,7 +590,14 @@ def damaged_run(tmp_path_factory, resume_runs):
         mp.chdir(root)
         rc, stdout, err = _main_captured(["--resume", "checkpoints/runs/a", "--total-steps", str(16 * 2 * 6)])
     return SimpleNamespace(
-        root=root, run_dir=run_dir.resolve(), damaged=damaged, rc_export=rc_export, export_out=out.getvalue(), rc=rc, out=stdout, err=err
+        root=root,
+        run_dir=run_dir.resolve(),
+        damaged=damaged,
+        rc_export=rc_export,
+        export_out=out.getvalue(),
+        rc=rc,
+        out=stdout,
+        err=err,
     )
 
 
