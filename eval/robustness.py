@@ -184,8 +184,8 @@ def run(args: Args) -> list[dict]:
     cells, row_index = grid(args.buoyancy, args.trim_mass_g, args.wind, args.wind_from)
     for cell in cells:
         check_condition(cell.flight)
-    writable_dir(args.out, "--out")  # before the flights, not after them
     controllers = make_controllers(args.controller, args.noise, args.pid_preset, args.backend)
+    writable_dir(args.out, "--out")  # before the flights, not after them
     rows, runs = [], {}
     for controller in controllers:
         print(f"{controller.name}: {len(cells)} cells x {args.time_limit:.0f} s in one vectorised run ...", flush=True)

@@ -51,8 +51,9 @@ def export(cli: ExportArgs) -> None:
     if not 0 <= cli.member < len(members):
         raise UsageError(f"--member must be in [0, {len(members) - 1}]")
     runs.writable_file(cli.out, "--out")
-    manager = ocp.CheckpointManager((cli.run_dir / "orbax").resolve())
-    if manager.latest_step() is None:
+    orbax_dir = (cli.run_dir / "orbax").resolve()
+    manager = ocp.CheckpointManager(orbax_dir) if orbax_dir.is_dir() else None
+    if manager is None or manager.latest_step() is None:
         raise UsageError(f"{cli.run_dir} has no checkpoint yet")
     init, _, _ = qrdqn.make_train(args.algo, configs[0].num_actions)
     keys = jax.numpy.stack([jax.random.PRNGKey(0)] * len(members))

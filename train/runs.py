@@ -53,14 +53,14 @@ def run_directory(name: str | None, prefix: str, runs_dir: Path = RUNS_DIR, over
     return path
 
 
-def writable_dir(path: Path, what: str) -> Path:
+def writable_dir(path: Path, what: str, shown: Path | None = None) -> Path:
     """Create `path` (a directory) and check that a file can be written in it, before any work."""
     try:
         path.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=path, prefix=".write-check-"):
             pass
     except OSError as error:
-        raise UsageError(f"{what} {path}: cannot write there ({error.strerror or error})") from None
+        raise UsageError(f"{what} {shown or path}: cannot write there ({error.strerror or error})") from None
     return path
 
 
@@ -68,7 +68,7 @@ def writable_file(path: Path, what: str) -> Path:
     """Check, before any work, that the file `path` can be written (its folder is created)."""
     if path.is_dir():
         raise UsageError(f"{what} {path} is a directory, not a file")
-    writable_dir(path.parent, what)
+    writable_dir(path.parent, what, shown=path)
     return path
 
 
@@ -256,7 +256,9 @@ def resumed_flags(saved: dict[str, Any], asked: dict[str, Any], given: set[str],
     """The flat config a resumed run continues with: the saved one, with the `changeable` flags the
     command line gives. A given flag that would change anything else is refused by name."""
     for name in sorted(given & set(asked) - set(changeable)):
-        if asked[name] != saved.get(name):
+        if name not in saved:
+            raise UsageError(f"--{name.replace('_', '-')} cannot be given with --resume (the run's directory is the one resumed)")
+        if asked[name] != saved[name]:
             allowed = ", ".join(f"--{c.replace('_', '-')}" for c in changeable)
             raise UsageError(
                 f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved.get(name)}, given "
