@@ -91,6 +91,18 @@ def test_tiny_run_metrics_csv(tiny_run):
 
 
 @pytest.mark.slow  # a whole train.ppo run through main(): 1.5 min of compiling brax's trainer
+def test_tiny_run_tensorboard(tiny_run):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    board = EventAccumulator(str(tiny_run.run_dir / "tensorboard" / "member-0"))
+    board.Reload()
+    assert [e.step for e in board.Scalars("train/success_rate")] == [0, 64]
+    assert board.PluginTagToContent("hparams")
+    results = json.loads((tiny_run.run_dir / "results.json").read_text())["members"][0]
+    assert [e.value for e in board.Scalars("hparam/success_rate")] == [pytest.approx(results["success_rate"])]
+
+
+@pytest.mark.slow  # a whole train.ppo run through main(): 1.5 min of compiling brax's trainer
 def test_tiny_run_results(tiny_run):
     results = json.loads((tiny_run.run_dir / "results.json").read_text())
     assert results["algorithm"] == "ppo" and results["wall_s"] > 0.0

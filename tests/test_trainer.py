@@ -610,6 +610,7 @@ def test_export_falls_back_to_the_newest_intact_checkpoint(damaged_run):
 
 def test_resume_extends_a_run_from_its_newest_intact_checkpoint(damaged_run, resume_runs):
     assert damaged_run.rc == 0, damaged_run.err
+    assert damaged_run.err == ""  # no absl or orbax warnings on a resume
     assert f"resumed {damaged_run.run_dir} at chunk 3 / 6" in damaged_run.out
     assert json.loads((damaged_run.run_dir / "config.json").read_text())["total_steps"] == 16 * 2 * 6
     assert ocp.CheckpointManager(damaged_run.run_dir / "orbax").all_steps() == [5, 6]
