@@ -50,6 +50,9 @@ class EnvConfig:
     preset: str = _static("paper", "paper: 7 actions, thrust [0, 0.5], servo fixed; full: servo and reverse thrust, randomised.")
     continuous: bool = _static(False, "Continuous actions: a rate in [-1, 1] per channel instead of 7 / 9 discrete actions.")
     episode_steps: int = _static(400, "Policy steps per episode (400 x 0.5 s = 200 s).")
+    held_window_s: float = _static(
+        60.0, "'Held': the share of an episode's last this-many seconds spent inside the success radius (after a crash: outside)."
+    )
     ticks_per_step: int = _static(5, "Physics ticks per policy step.")
     dt: float = _static(0.1, "Physics tick in s.")
     increment_per_tick: bool = _static(

@@ -94,6 +94,12 @@ def idle_command(config: EnvConfig) -> jax.Array:
     return jnp.clip(jnp.zeros(dynamics.NUM_ACTUATORS, jnp.float32), low, high)
 
 
+def held_window_steps(config: EnvConfig) -> int:
+    """Policy steps of the final `held_window_s` of an episode (at least 1, at most the episode)."""
+    step_s = config.ticks_per_step * config.dt
+    return int(min(max(round(config.held_window_s / step_s), 1), config.episode_steps))
+
+
 def observe(blimp: BlimpState, target_ned: jax.Array) -> jax.Array:
     """The paper's 10-value observation, scaled to [-1, 1] and clipped (noise-free)."""
     act = blimp.actuators[jnp.array([M0, M2, SERVO, F0, F2])]
@@ -214,6 +220,7 @@ class BlimpEnv(Env):
             "final_obs": obs,
             "episode_return": zero,
             "episode_reached": zero,
+            "episode_held": zero,
             "key": key,
         }
         metrics = {name: zero for name in self._metric_names()}
@@ -274,6 +281,9 @@ class BlimpEnv(Env):
         done = crashed | truncated
         episode_return = info["episode_return"] + reward
         reached = jnp.maximum(info["episode_reached"], terms["reward_success"])
+        hold_steps = held_window_steps(cfg)  # the episode's last steps, counted even if a crash ends it before
+        inside = terms["reward_success"] * (1.0 - crashed)  # touching the ground inside the radius is not holding
+        held = info["episode_held"] + (steps > cfg.episode_steps - hold_steps) * inside / hold_steps
         metrics = {
             **terms,
             "distance_m": distance_m,
@@ -282,6 +292,7 @@ class BlimpEnv(Env):
             # Valid where `done`: the statistics of the episode that just ended.
             "episode_return": episode_return,
             "episode_reached": reached,
+            "episode_held": held,
             "episode_steps": steps.astype(jnp.float32),
         }
         new_info = {
@@ -292,6 +303,7 @@ class BlimpEnv(Env):
             "final_obs": noisy_obs,
             "episode_return": episode_return,
             "episode_reached": reached,
+            "episode_held": held,
             "key": key,
         }
         state = state.replace(
@@ -373,6 +385,7 @@ class BlimpEnv(Env):
             "crashed",
             "episode_return",
             "episode_reached",
+            "episode_held",
             "episode_steps",
         )
 

@@ -9,13 +9,15 @@ import io
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 import blimpjax.env  # noqa: F401  (import-time work happens here, outside the captured calls)
-from eval import robustness, tasks
+from eval import robustness, success, tasks
 from train import export, ppo, qrdqn, runs
 
+ROOT = Path(__file__).resolve().parents[1]
 OLD = "checkpoints/runs/old"  # a run directory with a config.json and no checkpoint (made by the fixture)
 
 CASES = [
@@ -65,6 +67,9 @@ CASES = [
     (robustness, ["--controller", "missing.npz"], "no such file"),
     (robustness, ["--wind", "abc"], "Error parsing --wind"),
     (robustness, ["--buoyancy", "-0.5"], "buoyancy must be in"),
+    (success, ["no/such.npz"], "does not exist"),
+    (success, [str(ROOT / "checkpoints/main-qrdqn/policy.npz"), "--episodes", "0"], "--episodes must be >= 1"),
+    (success, [str(ROOT / "checkpoints/main-qrdqn/policy.npz"), "--json", "/proc/x/o.json"], "cannot write there"),
 ]
 
 
@@ -94,7 +99,7 @@ def test_bad_input_is_one_error_line_and_exit_2(module, argv, message, workdir, 
 
 def test_at_least_30_cases_over_the_five_entry_points():
     assert len(CASES) >= 30
-    assert {m for m, _, _ in CASES} == {qrdqn, ppo, export, tasks, robustness}
+    assert {m for m, _, _ in CASES} >= {qrdqn, ppo, export, tasks, robustness}
 
 
 def test_start_up_is_quiet():

@@ -360,7 +360,9 @@ def test_cli_unknown_preset_is_one_line_and_exit_2(capsys):
 BASE_FLAGS = ["--num-envs", "16", "--log-every", "2", "--batch-size", "32", "--buffer-size", "256", "--learning-starts", "0"]
 BASE_FLAGS += ["--checkpoint-every", "1", "--target-update-interval", "48", "--n-step", "2", "--epsilon-end", "0.02"]
 E2E_FLAGS = BASE_FLAGS + ["--total-steps", str(16 * 2 * 2), "--epsilon-fraction", "0.2", "--eval-episodes", "8", "--name", "t"]
-CSV_HEADER = "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,return_mean,crashes,loss,epsilon"
+CSV_HEADER = (
+    "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,held_rate,return_mean,crashes,loss,epsilon"
+)
 
 
 def _main_quietly(argv) -> tuple[int, str]:
@@ -412,7 +414,7 @@ def test_tiny_run_metrics_csv(tiny_run):
     for r in rows:
         assert math.isfinite(float(r["loss"])) and float(r["loss"]) > 0.0
         assert float(r["epsilon"]) == pytest.approx(0.02)  # decayed over 12.8 env steps
-        assert 0.0 <= float(r["success_rate"]) <= 1.0
+        assert 0.0 <= float(r["held_rate"]) <= float(r["success_rate"]) <= 1.0  # held implies reached
         assert int(r["episodes"]) >= 0 and int(r["crashes"]) >= 0
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from blimpjax.config import EnvConfig
 from blimpjax.controllers import ActionController
-from blimpjax.env import BlimpEnv, State  # brax's State, imported without its start-up noise
+from blimpjax.env import BlimpEnv, State, held_window_steps  # brax's State, imported without its start-up noise
 from blimpjax.rollout import rollout
 
 
@@ -44,8 +44,11 @@ def evaluate_policy(
     fly = jax.vmap(lambda state: rollout(env, controller, state, env_config.episode_steps, record)[1])
     inside, reward, altitude_error, flown, crashed = fly(start)  # each (episodes, steps)
     reached = jnp.max(inside, axis=1)
+    hold_steps = held_window_steps(env.config)
+    held = jnp.sum(inside[:, -hold_steps:], axis=1) / hold_steps  # as the env's metrics["episode_held"]
     return {
         "success_rate": jnp.mean(reached),
+        "held_rate": jnp.mean(held),
         "return_mean": jnp.mean(jnp.sum(reward, axis=1)),
         "altitude_error_m": jnp.sum(altitude_error) / jnp.maximum(jnp.sum(flown), 1.0),  # mean |error| while flying
         "crash_rate": jnp.mean(jnp.sum(crashed, axis=1)),
@@ -81,13 +84,16 @@ def print_bands(member: int | None, row: dict) -> None:
 
 def print_table(results: list[dict], names: list[str]) -> None:
     """results.json's members as a table: the swept fields `names`, the seed and the evaluation."""
-    print("".join(f"{f:>13}" for f in names) + f"{'seed':>6}{'success':>9}{'return':>10}{'|alt err| m':>13}{'crashes':>9}")
+    print(
+        "".join(f"{f:>13}" for f in names)
+        + f"{'seed':>6}{'success':>9}{'held':>7}{'return':>10}{'|alt err| m':>13}{'crashes':>9}"
+    )
     nan = float("nan")
     for r in results:
         cells = "".join(f"{r['config'][f]:>13g}" for f in names)
         print(
-            f"{cells}{r['seed']:>6}{r.get('success_rate', nan):>9.3f}{r.get('return_mean', nan):>10.2f}"
-            f"{r.get('altitude_error_m', nan):>13.1f}{r.get('crash_rate', nan):>9.3f}"
+            f"{cells}{r['seed']:>6}{r.get('success_rate', nan):>9.3f}{r.get('held_rate', nan):>7.3f}"
+            f"{r.get('return_mean', nan):>10.2f}{r.get('altitude_error_m', nan):>13.1f}{r.get('crash_rate', nan):>9.3f}"
         )
     for r in results:
         print_bands(r["member"], r)

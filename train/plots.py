@@ -1,4 +1,4 @@
-"""The learning curve of a run: success rate against env steps and against wall time.
+"""The learning curve of a run: success rate (and held rate, dashed) against env steps and against wall time.
 
     python -m train.plots checkpoints/runs/NAME            # writes NAME/learning_curve.png
 
@@ -51,13 +51,17 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
         label = f"member {m}: {point}seed {mine[0]['seed']}" if len(members) > 1 else curve
         (line,) = axes[0].plot(steps, success, lw=1.2, label=label)
         axes[1].plot(wall, success, lw=1.2, color=line.get_color())
+        if all(r.get("held_rate") not in (None, "") for r in mine):  # runs before the held metric have none
+            held = [100 * float(r["held_rate"]) for r in mine]
+            axes[0].plot(steps, held, "--", lw=1.0, color=line.get_color(), label="held (last 60 s)" if m == members[0] else None)
+            axes[1].plot(wall, held, "--", lw=1.0, color=line.get_color())
         if m in results and "success_rate" in results[m]:
             final = 100 * results[m]["success_rate"]
             axes[0].plot(steps[-1], final, "o", color=line.get_color(), label=final_label if m == members[0] else None)
             axes[1].plot(wall[-1], final, "o", color=line.get_color())
     axes[0].set_xlabel("env steps (millions, per agent)")
     axes[1].set_xlabel("wall time (min)")
-    axes[0].set_ylabel("episodes reaching the target (%)")
+    axes[0].set_ylabel("episodes reaching the target (%); dashed: held")
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.set_ylim(0, 100)

@@ -295,28 +295,22 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
             "episodes": jnp.sum(done),
             "return_sum": jnp.sum(done * next_state.metrics["episode_return"]),
             "reached_sum": jnp.sum(done * next_state.metrics["episode_reached"]),
+            "held_sum": jnp.sum(done * next_state.metrics["episode_held"]),
             "crashes": jnp.sum(next_state.metrics["crashed"]),
         }
         stats = jax.lax.psum(sums, AXIS) | {"reward_mean": jax.lax.pmean(jnp.mean(next_state.reward), AXIS), "loss": loss}
         runner = runner.replace(
-            params=params,
-            target_params=target_params,
-            opt_state=opt_state,
-            buffer=buffer,
-            env_state=next_state,
-            window=window,
-            window_done=window_done,
-            key=key,
-            env_steps=env_steps,
-            loss=loss,
-        )
+            params=params, target_params=target_params, opt_state=opt_state, buffer=buffer, env_state=next_state,
+            window=window, window_done=window_done, key=key, env_steps=env_steps, loss=loss,
+        )  # fmt: skip
         return runner, stats
 
     def update(env_config, runner: RunnerState):
         """`log_every` iterations; returns the new state and the chunk's summed statistics."""
         runner, stats = jax.lax.scan(lambda r, x: iteration(env_config, r, x), runner, None, length=config.log_every)
         summary = {
-            k: jnp.sum(v) if k in ("episodes", "return_sum", "reached_sum", "crashes") else jnp.mean(v) for k, v in stats.items()
+            k: jnp.sum(v) if k in ("episodes", "return_sum", "reached_sum", "held_sum", "crashes") else jnp.mean(v)
+            for k, v in stats.items()
         }
         summary["epsilon"] = epsilon(runner.env_steps)
         leaves = [runner.loss, *jax.tree.leaves(runner.params)]  # the divergence guard (train.runs.train_chunks)

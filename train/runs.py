@@ -140,7 +140,9 @@ class MetricsLog:
             log.flush()
 
 
-CSV_HEADER = "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,return_mean,crashes,loss,epsilon"
+CSV_HEADER = (
+    "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,held_rate,return_mean,crashes,loss,epsilon"
+)
 
 
 def train_chunks(
@@ -160,7 +162,8 @@ def train_chunks(
     `checkpoint_every` chunks and at the end; on `resume`, from the last checkpoint.
 
     `members` are (grid point, seed offset) pairs; `summary` holds per member the chunk's
-    `episodes`, `reached_sum`, `return_sum`, `crashes`, `loss` and `epsilon`. Every process of a
+    `episodes`, `reached_sum`, `held_sum`, `return_sum`, `crashes`, `loss`, `epsilon` and `finite`
+    (a chunk whose loss or parameters are not finite stops the run: a RunError). Every process of a
     multi-host run calls it (orbax saves from all of them); process 0 alone logs. Returns the
     last state and the `time.perf_counter()` at which the loop began.
     """
@@ -194,19 +197,21 @@ def train_chunks(
         env_steps = (c + 1) * chunk_steps
         episodes = np.maximum(summary["episodes"], 1)
         success, ret = summary["reached_sum"] / episodes, summary["return_sum"] / episodes
+        held = summary["held_sum"] / episodes
         log.write(
             [i, g, seed + s, c + 1, env_steps, f"{wall:.1f}", f"{rate:.0f}", int(summary["episodes"][i]), f"{success[i]:.4f}"]
-            + [f"{ret[i]:.3f}", int(summary["crashes"][i]), f"{summary['loss'][i]:.5f}", f"{summary['epsilon'][i]:.3f}"]
+            + [f"{held[i]:.4f}", f"{ret[i]:.3f}", int(summary["crashes"][i]), f"{summary['loss'][i]:.5f}"]
+            + [f"{summary['epsilon'][i]:.3f}"]
             for i, (g, s) in enumerate(members)
         )
         for i in range(len(members)):
-            values = {"success_rate": success[i], "return_mean": ret[i], "episodes": summary["episodes"][i]}
+            values = {"success_rate": success[i], "held_rate": held[i], "return_mean": ret[i], "episodes": summary["episodes"][i]}
             values |= {"crashes": summary["crashes"][i], "loss": summary["loss"][i], "epsilon": summary["epsilon"][i]}
             board.scalars(i, env_steps, values | {"env_steps_per_s": rate})
         say(
             f"[{env_steps / total_steps:6.1%}] {env_steps:>12,} steps  {rate:>9,.0f} steps/s  "
-            f"success {success.mean():.2f}  return {ret.mean():8.2f}  eps {summary['epsilon'].mean():.2f}  "
-            f"loss {summary['loss'].mean():.4f}  {wall:6.0f} s",
+            f"success {success.mean():.2f}  held {held.mean():.2f}  return {ret.mean():8.2f}  "
+            f"eps {summary['epsilon'].mean():.2f}  loss {summary['loss'].mean():.4f}  {wall:6.0f} s",
             flush=True,
         )
         if "finite" in summary and not np.all(summary["finite"]):

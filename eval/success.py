@@ -1,0 +1,79 @@
+"""Greedy success and held rate of exported policies on fresh random-target episodes: the trainer's
+own final evaluation (results.json), for any policy.npz, e.g. a shipped agent.
+
+    python -m eval.success checkpoints/main-qrdqn/policy.npz checkpoints/paper-qrdqn/policy.npz --json out.json
+
+Each policy flies its own preset with the reward settings stored in its file (noise on, as in
+training) on `--episodes` episodes drawn from `PRNGKey(10_000 + --seed)`, the trainer's key, so
+a run's results.json is reproduced. Success: within the success radius at any step of the 200 s;
+held: the share of the last 60 s inside it (docs/training-notes.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import jax
+import tyro
+
+from blimpjax.config import make_config
+from blimpjax.controllers import load_controller
+from train import sweep
+from train.evaluate import evaluate_policy, print_bands, result_row
+from train.launch import UsageError, parse, run_cli
+from train.runs import writable_file, write_json
+
+
+@dataclasses.dataclass
+class Args:
+    """Greedy success and held rate of policies on fresh random-target episodes (the trainer's evaluation)."""
+
+    policy: tyro.conf.Positional[tuple[Path, ...]]
+    """policy.npz files (train.qrdqn or train.ppo)."""
+    episodes: int = 1000
+    """Fresh random-target episodes per policy."""
+    seed: int = 0
+    """The trainer's --seed: episodes are drawn from PRNGKey(10000 + seed), as in its results.json."""
+    json: Path | None = None
+    """Write one row per policy here."""
+
+
+def run(args: Args) -> list[dict]:
+    if args.episodes < 1:
+        raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.json is not None:
+        writable_file(args.json, "--json")
+    rows = []
+    for path in args.policy:
+        try:
+            controller = load_controller(str(path), backend="jax", noise=True)
+        except ValueError as error:
+            raise UsageError(str(error)) from None
+        saved = controller.policy.metadata.get("reward_config", {})
+        stored = sweep.from_saved(saved, sweep.env_flags(sweep=False))  # old spellings ("eps") included
+        config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
+        metrics = jax.jit(lambda k, c=controller, cfg=config: evaluate_policy(c.policy_action, cfg, k, args.episodes))(
+            jax.random.PRNGKey(10_000 + args.seed)
+        )
+        row = {"policy": str(path), "preset": config.preset, **result_row(metrics)}
+        print(
+            f"{path}: success {row['success_rate']:.1%}  held {row['held_rate']:.1%}  return {row['return_mean']:.2f}  "
+            f"|alt err| {row['altitude_error_m']:.1f} m  crashes {row['crash_rate']:.1%}",
+            flush=True,
+        )
+        print_bands(None, row)
+        rows.append(row)
+    if args.json is not None:
+        write_json(args.json, rows)
+        print(f"wrote {args.json}")
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_cli(lambda: run(parse(Args, argv)))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
