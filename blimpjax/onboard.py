@@ -31,6 +31,8 @@ import numpy as np
 
 from blimpjax.policy import NumpyPolicy
 
+Vector = Sequence[float] | np.ndarray  # a 3-vector, a quaternion or 8 commands, as a list or an array
+
 # Actuator order of blimpjax.dynamics: main motors, tail motor, thrust-vectoring servo, four fins.
 M0, M1, M2, SERVO, F0, F1, F2, F3 = range(8)
 NUM_ACTUATORS = 8
@@ -70,7 +72,7 @@ _PRESET_RANGES: dict[str, dict[str, tuple[float, float]]] = {
 }
 
 
-def yaw_from_attitude(attitude: Sequence[float] | np.ndarray) -> float:
+def yaw_from_attitude(attitude: Vector) -> float:
     """Heading in rad from north (+ = nose right, NED): from a quaternion [w, x, y, z] body FRD -> NED
     (normalised here), or from ZYX Euler angles (roll, pitch, yaw) in rad."""
     a = np.asarray(attitude, np.float64)
@@ -83,11 +85,11 @@ def yaw_from_attitude(attitude: Sequence[float] | np.ndarray) -> float:
 
 
 def observation(
-    position_ned_m: Sequence[float] | np.ndarray,
-    velocity_ned_mps: Sequence[float] | np.ndarray,
-    attitude: Sequence[float] | np.ndarray,
-    actuators: Sequence[float] | np.ndarray,
-    target_ned_m: Sequence[float] | np.ndarray,
+    position_ned_m: Vector,
+    velocity_ned_mps: Vector,
+    attitude: Vector,
+    actuators: Vector,
+    target_ned_m: Vector,
     obs_scale: Sequence[float] = OBS_SCALE,
 ) -> np.ndarray:
     """The env's 10-value observation (`env.observe`, without its noise), float32 in [-1, 1].
@@ -174,7 +176,7 @@ class Actuation:
         names = channel_names if channel_names is not None else CONTINUOUS_ACTION_NAMES[: 3 if self.preset == "paper" else 4]
         return np.stack([self.channel(name) for name in names])
 
-    def command_ticks(self, command: Sequence[float] | np.ndarray, delta: np.ndarray, ticks: int | None = None) -> np.ndarray:
+    def command_ticks(self, command: Vector, delta: np.ndarray, ticks: int | None = None) -> np.ndarray:
         """(ticks, 8) float32: the command the env holds on each tick of one policy step, from the
         command it held before the step and the action's per-tick change `delta` (8,).
 
@@ -208,7 +210,7 @@ class ActuatorModel(NamedTuple):
     fin_rate_rad_s: float = 2.0
     fin_max_deflection_rad: float = math.radians(45.0)
 
-    def advance(self, actuators: Sequence[float] | np.ndarray, command: Sequence[float] | np.ndarray, dt: float) -> np.ndarray:
+    def advance(self, actuators: Vector, command: Vector, dt: float) -> np.ndarray:
         """(8,) float32 actuator positions after holding `command` (normalised, clipped to [-1, 1]) for dt s."""
         actuators = np.asarray(actuators, np.float32)
         target = np.clip(np.asarray(command, np.float32), -1.0, 1.0)
@@ -220,7 +222,7 @@ class ActuatorModel(NamedTuple):
         return moved
 
 
-Action = int | np.integer | Sequence[float] | np.ndarray  # a discrete action's index, or (PPO) k rates in [-1, 1]
+Action = int | np.integer | Vector  # a discrete action's index, or (PPO) k rates in [-1, 1]
 
 
 class Decision(NamedTuple):
@@ -280,11 +282,11 @@ class OnboardController:
 
     def observation(
         self,
-        position_ned_m: Sequence[float] | np.ndarray,
-        velocity_ned_mps: Sequence[float] | np.ndarray,
-        attitude: Sequence[float] | np.ndarray,
-        actuators: Sequence[float] | np.ndarray,
-        target_ned_m: Sequence[float] | np.ndarray,
+        position_ned_m: Vector,
+        velocity_ned_mps: Vector,
+        attitude: Vector,
+        actuators: Vector,
+        target_ned_m: Vector,
     ) -> np.ndarray:
         """`observation` with the policy file's scales: (10,) float32."""
         return observation(position_ned_m, velocity_ned_mps, attitude, actuators, target_ned_m, self.obs_scale)
@@ -297,22 +299,22 @@ class OnboardController:
             return (rates[:, None] * self._deltas).sum(0)
         return self._deltas[int(action)]
 
-    def command_ticks(self, command: Sequence[float] | np.ndarray, action: Action, ticks: int | None = None) -> np.ndarray:
+    def command_ticks(self, command: Vector, action: Action, ticks: int | None = None) -> np.ndarray:
         """(ticks, 8) float32 commands of each tick of the step that applies `action` (`Actuation.command_ticks`)."""
         return self.actuation.command_ticks(command, self.command_delta(action), ticks)
 
-    def command_after(self, command: Sequence[float] | np.ndarray, action: Action, ticks: int | None = None) -> np.ndarray:
+    def command_after(self, command: Vector, action: Action, ticks: int | None = None) -> np.ndarray:
         """(8,) float32: the command after one policy step of `action` (the env's next info["command"])."""
         return self.command_ticks(command, action, ticks)[-1]
 
     def step(
         self,
-        position_ned_m: Sequence[float] | np.ndarray,
-        velocity_ned_mps: Sequence[float] | np.ndarray,
-        attitude: Sequence[float] | np.ndarray,
-        command: Sequence[float] | np.ndarray,
-        target_ned_m: Sequence[float] | np.ndarray,
-        actuators: Sequence[float] | np.ndarray | None = None,
+        position_ned_m: Vector,
+        velocity_ned_mps: Vector,
+        attitude: Vector,
+        command: Vector,
+        target_ned_m: Vector,
+        actuators: Vector | None = None,
     ) -> Decision:
         """One decision: observation -> the policy's action -> the commands of the next `ticks_per_step` ticks.
 

@@ -178,11 +178,10 @@ def test_cli_usage_error_is_one_line_and_exit_2(argv, message, capsys, tmp_path,
     assert not (tmp_path / "checkpoints").exists()  # nothing was written
 
 
-def test_cli_unknown_preset_exits_2(capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        ppo.main(["--preset", "bogus"])
-    assert exit_info.value.code == 2
-    assert "bogus" in capsys.readouterr().err
+def test_cli_unknown_preset_is_one_line_and_exits_2(capsys):
+    assert ppo.main(["--preset", "bogus"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "invalid choice 'bogus'" in err
 
 
 def test_check_args_raises_usage_error():

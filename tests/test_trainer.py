@@ -672,3 +672,20 @@ def test_resume_refuses_a_checkpoint_of_another_network_size(resume_runs, tmp_pa
     assert rc == 2 and "Traceback" not in out + err
     (line,) = err.strip().splitlines()
     assert "does not fit this run's settings: params/params/dense_0/bias is (1, 64) there and (1, 8) here" in line
+
+
+def test_a_damaged_checkpoint_costs_one_note_and_no_noise(resume_runs, tmp_path):
+    """In a process of its own (as a user runs it): orbax's abandoned reads of the damaged
+    checkpoint printed thousands of "Event loop is closed" lines to stderr before the fix."""
+    import shutil
+    import subprocess
+    import sys
+
+    run_dir = tmp_path / "a"
+    shutil.copytree(resume_runs.a, run_dir)
+    _damage_latest(run_dir)
+    command = [sys.executable, "-m", "train.export", str(run_dir), "--out", str(tmp_path / "p.npz")]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stderr == "", done.stderr[-2000:]
+    assert "note: checkpoint 4 is damaged" in done.stdout and "(member 0, checkpoint 3)" in done.stdout

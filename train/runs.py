@@ -21,6 +21,7 @@ import json
 import logging
 import os
 import shutil
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -292,7 +293,10 @@ def restore_intact(manager: Any, target: Any, say: Callable[[str], None]) -> tup
             continue
         if set(shapes) != set(wanted):
             extra = sorted(set(shapes) ^ set(wanted))[0]
-            raise UsageError(f"checkpoint {step} does not fit this run's settings: {extra} is in one of them only")
+            side = "the checkpoint" if extra in shapes else "this run's state"
+            raise UsageError(
+                f"checkpoint {step} does not fit this run: {extra} is only in {side} (written by another version of the code?)"
+            )
         for path, shape in wanted.items():
             if shapes[path] != shape:
                 raise UsageError(
@@ -300,10 +304,55 @@ def restore_intact(manager: Any, target: Any, say: Callable[[str], None]) -> tup
                     f"{shape} here (another network or env size?)"
                 )
         try:
-            return step, manager.restore(step, args=ocp.args.StandardRestore(target))
+            with _quiet_fd2() as settle:
+                try:
+                    return step, manager.restore(step, args=ocp.args.StandardRestore(target))
+                except Exception:
+                    settle()
+                    raise
         except Exception as error:  # noqa: BLE001
             _set_aside(manager, step, error, say)
     return 0, target
+
+
+def _drop_orbax_leftovers() -> None:
+    """From now on, drop the "Exception ignored" reports of a failed restore's abandoned reads
+    (garbage-collected coroutines, or callbacks onto orbax's closed event loop); pass the rest on."""
+    previous = sys.unraisablehook
+
+    def hook(unraisable: Any) -> None:
+        text = f"{unraisable.object!r} {unraisable.exc_value!r}"
+        if any(mark in text for mark in ("_read_array", "orbax", "Event loop is closed", "reading array index")):
+            return
+        previous(unraisable)
+
+    sys.unraisablehook = hook
+
+
+@contextlib.contextmanager
+def _quiet_fd2() -> Any:
+    """Standard error (the file descriptor: C++ threads write there too) to /dev/null. A restore that
+    fails leaves orbax's other reads in flight; they end in thousands of lines of "Event loop is
+    closed" tracebacks. `settle()` waits for them, still silenced, so that only our note is seen."""
+    import gc
+
+    sys.stderr.flush()
+    saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 2)
+    os.close(null)
+
+    def settle() -> None:
+        _drop_orbax_leftovers()
+        for _ in range(5):
+            time.sleep(0.1)
+            gc.collect()
+
+    try:
+        yield settle
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def _stored_shapes(manager: Any, step: int) -> dict[str, tuple]:
