@@ -350,8 +350,7 @@ def run(args: Args) -> Path:
     run_dir = runs.run_directory(args.name, "ppo", args.runs_dir, args.overwrite)
     board = runs.Board(run_dir, 1)
     runs.write_json(run_dir / "config.json", {"algorithm": "ppo", **runs.flat_fields(args)})
-    log_path = run_dir / "metrics.csv"
-    log_path.write_text(CSV_HEADER)
+    log = runs.MetricsLog(run_dir / "metrics.csv", CSV_HEADER)
     policy_path = run_dir / "policy.npz"
 
     env = make_env(args)
@@ -374,8 +373,7 @@ def run(args: Args) -> Path:
         row = [0, args.seed, latest["evaluation"], step, f"{wall:.1f}", f"{sps:.0f}", f"{e['success_rate']:.4f}"]
         row += [f"{e['return_mean']:.3f}", f"{e['crash_rate']:.4f}", f"{e['altitude_error_m']:.2f}"]
         row += [f"{x:.5f}" for x in losses]
-        with log_path.open("a") as log:
-            log.write(",".join(str(c) for c in row) + "\n")
+        log.write([row])
         scalars = {k: e[k] for k in ("success_rate", "return_mean", "crash_rate", "altitude_error_m")}
         board.scalars(0, step, scalars | dict(zip(("policy_loss", "value_loss", "entropy_loss", "kl"), losses, strict=True)))
         print(
