@@ -19,6 +19,7 @@ import csv
 import dataclasses
 import io
 import json
+import logging
 import math
 import re
 from types import SimpleNamespace
@@ -622,6 +623,29 @@ def test_resume_extends_a_run_from_its_newest_intact_checkpoint(damaged_run, res
     timing = ("wall_s", "steps_per_s")
     again = {k: v for k, v in rows[3].items() if k not in timing}
     assert again == {k: v for k, v in _rows(resume_runs.a / "metrics.csv")[3].items() if k not in timing}
+
+
+def test_after_a_failed_restore_asyncio_drops_only_the_abandoned_reads_reports(damaged_run, caplog):
+    """CI once printed "ERROR:asyncio:_GatheringFuture exception was never retrieved" for a damaged
+    checkpoint's abandoned read, garbage-collected after the silenced window: now filtered for good,
+    deterministically here (a future with that exception, collected), while other asyncio errors pass."""
+    import asyncio
+    import gc
+
+    def collected_future(message: str) -> None:
+        loop = asyncio.new_event_loop()
+        future = loop.create_future()
+        future.set_exception(ValueError(message))
+        del future
+        gc.collect()
+        loop.close()
+
+    assert damaged_run.rc_export == 0  # the failed restore of checkpoint 4 happened in this process
+    with caplog.at_level(logging.ERROR, logger="asyncio"):
+        collected_future('OUT_OF_RANGE: Error reading "window.next_obs/0.0.0.0" in OCDBT database at local file')
+        assert not [r for r in caplog.records if r.name == "asyncio"]
+        collected_future("an error of someone else's")
+        assert [r for r in caplog.records if r.name == "asyncio" and "never retrieved" in r.getMessage()]
 
 
 def test_tensorboard_has_the_scalars_and_hparams_of_a_run(tiny_run, damaged_run):

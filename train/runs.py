@@ -316,8 +316,9 @@ def restore_intact(manager: Any, target: Any, say: Callable[[str], None]) -> tup
 
 
 def _drop_orbax_leftovers() -> None:
-    """From now on, drop the "Exception ignored" reports of a failed restore's abandoned reads
-    (garbage-collected coroutines, or callbacks onto orbax's closed event loop); pass the rest on."""
+    """From now on, drop the reports of a failed restore's abandoned reads ("Exception ignored" for
+    garbage-collected coroutines or callbacks onto orbax's closed event loop, and asyncio's logged
+    "exception was never retrieved"); pass the rest on."""
     previous = sys.unraisablehook
 
     def hook(unraisable: Any) -> None:
@@ -327,6 +328,15 @@ def _drop_orbax_leftovers() -> None:
         previous(unraisable)
 
     sys.unraisablehook = hook
+    logging.getLogger("asyncio").addFilter(_abandoned_read)
+
+
+def _abandoned_read(record: logging.LogRecord) -> bool:
+    """False (drop it) for asyncio's "exception was never retrieved" report of a failed restore's
+    abandoned read, logged whenever its future is garbage-collected; True for every other record."""
+    text = record.getMessage() + (repr(record.exc_info[1]) if record.exc_info else "")
+    marks = ("_read_array", "orbax", "OCDBT", "reading array index", "TensorStore")
+    return not ("never retrieved" in text and any(mark in text for mark in marks))
 
 
 @contextlib.contextmanager
