@@ -332,11 +332,13 @@ def _drop_orbax_leftovers() -> None:
 
 
 def _abandoned_read(record: logging.LogRecord) -> bool:
-    """False (drop it) for asyncio's "exception was never retrieved" report of a failed restore's
-    abandoned read, logged whenever its future is garbage-collected; True for every other record."""
+    """False (drop it) for asyncio's "exception was never retrieved" or "Task was destroyed but it is
+    pending" report of a failed restore's abandoned read, logged whenever its future is
+    garbage-collected; True for every other record."""
     text = record.getMessage() + (repr(record.exc_info[1]) if record.exc_info else "")
     marks = ("_read_array", "orbax", "OCDBT", "reading array index", "TensorStore")
-    return not ("never retrieved" in text and any(mark in text for mark in marks))
+    abandoned = ("never retrieved", "destroyed but it is pending")
+    return not (any(kind in text for kind in abandoned) and any(mark in text for mark in marks))
 
 
 @contextlib.contextmanager
