@@ -2,6 +2,7 @@
 own final evaluation (results.json), for any policy.npz, e.g. a shipped agent.
 
     python -m eval.success checkpoints/main-qrdqn/policy.npz checkpoints/paper-qrdqn/policy.npz --json out.json
+    python -m eval.success pid --pid-preset paper     # the PID baseline on the same episodes
 
 Each policy flies its own preset with the reward settings stored in its file (noise on, as in
 training) on `--episodes` episodes drawn from `PRNGKey(10_000 + --seed)`, the trainer's key, so
@@ -14,12 +15,13 @@ from __future__ import annotations
 import dataclasses
 import sys
 from pathlib import Path
+from typing import Literal
 
 import jax
 import tyro
 
 from blimpjax.config import make_config
-from blimpjax.controllers import load_controller
+from blimpjax.controllers import PIDController, load_controller
 from train import sweep
 from train.evaluate import evaluate_policy, print_bands, result_row
 from train.launch import UsageError, parse, run_cli
@@ -31,13 +33,15 @@ class Args:
     """Greedy success and held rate of policies on fresh random-target episodes (the trainer's evaluation)."""
 
     policy: tyro.conf.Positional[tuple[Path, ...]]
-    """policy.npz files (train.qrdqn or train.ppo)."""
+    """policy.npz files (train.qrdqn or train.ppo), or `pid` for the PID controller."""
     episodes: int = 1000
     """Fresh random-target episodes per policy."""
     seed: int = 0
     """The trainer's --seed: episodes are drawn from PRNGKey(10000 + seed), as in its results.json."""
     json: Path | None = None
     """Write one row per policy here."""
+    pid_preset: Literal["paper", "full"] = "paper"
+    """The preset `pid` flies (the main job's reward, noise on)."""
 
 
 def run(args: Args) -> list[dict]:
@@ -47,14 +51,19 @@ def run(args: Args) -> list[dict]:
         writable_file(args.json, "--json")
     rows = []
     for path in args.policy:
-        try:
-            controller = load_controller(str(path), backend="jax", noise=True)
-        except ValueError as error:
-            raise UsageError(str(error)) from None
-        saved = controller.policy.metadata.get("reward_config", {})
-        stored = sweep.from_saved(saved, sweep.env_flags(sweep=False))  # old spellings ("eps") included
-        config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
-        metrics = jax.jit(lambda k, c=controller, cfg=config: evaluate_policy(c.policy_action, cfg, k, args.episodes))(
+        if str(path) == "pid":
+            config = make_config(args.pid_preset)
+            act = PIDController(config)
+        else:
+            try:
+                controller = load_controller(str(path), backend="jax", noise=True)
+            except ValueError as error:
+                raise UsageError(str(error)) from None
+            saved = controller.policy.metadata.get("reward_config", {})
+            stored = sweep.from_saved(saved, sweep.env_flags(sweep=False))  # old spellings ("eps") included
+            config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
+            act = controller.policy_action
+        metrics = jax.jit(lambda k, a=act, cfg=config: evaluate_policy(a, cfg, k, args.episodes))(
             jax.random.PRNGKey(10_000 + args.seed)
         )
         row = {"policy": str(path), "preset": config.preset, **result_row(metrics)}

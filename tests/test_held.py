@@ -55,3 +55,29 @@ def test_the_trainers_evaluation_reports_the_same_held_rate(episodes):
     state, _, evaluation = episodes
     assert float(evaluation["held_rate"]) == pytest.approx(float(np.mean(state.metrics["episode_held"])), abs=1e-6)
     assert float(evaluation["success_rate"]) == pytest.approx(np.mean(np.asarray(state.metrics["episode_reached"])))
+
+
+def test_the_pid_is_evaluated_like_a_policy_and_eval_success_reports_it(tmp_path, capsys):
+    """`evaluate_policy` takes a tick controller (the PID) as it is: its success and held rate are
+    those of the same episodes flown with `rollout`; `python -m eval.success pid` prints and writes them."""
+    import json
+
+    from blimpjax.controllers import PIDController
+    from blimpjax.rollout import rollout
+    from eval import success
+
+    env = BlimpEnv(CONFIG)
+    blimp = dynamics.rest_state(jnp.array([0.0, 0.0, -50.0]), 0.0).replace(actuators=idle_command(CONFIG))
+    start = jax.vmap(lambda t: env.start(jax.random.PRNGKey(0), blimp, BlimpParams(), t))(TARGETS)
+    pid = PIDController(CONFIG)
+    evaluation = jax.jit(lambda s: evaluate_policy(pid, CONFIG, None, len(TARGETS), s))(start)
+    flown = jax.jit(jax.vmap(lambda s: rollout(env, pid, s, CONFIG.episode_steps)[1]["reward_success"]))(start)
+    assert float(evaluation["success_rate"]) == pytest.approx(float(np.mean(np.max(np.asarray(flown), axis=1))))
+    assert float(evaluation["held_rate"]) == pytest.approx(float(np.mean(np.asarray(flown)[:, -4:])))
+    assert float(evaluation["success_rate"]) >= 1 / 3  # the target at the blimp is reached at once
+
+    out = tmp_path / "pid.json"
+    assert success.main(["pid", "--episodes", "3", "--json", str(out)]) == 0
+    (row,) = json.loads(out.read_text())
+    assert row["policy"] == "pid" and row["preset"] == "paper" and 0.0 <= row["held_rate"] <= row["success_rate"] <= 1.0
+    assert "pid: success" in capsys.readouterr().out

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -21,17 +22,18 @@ from blimpjax.rollout import rollout
 
 
 def evaluate_policy(
-    act: Callable[[jax.Array], jax.Array], env_config: EnvConfig, key: jax.Array, episodes: int, start: State | None = None
+    act: Callable[[jax.Array], jax.Array] | Any, env_config: EnvConfig, key: jax.Array, episodes: int, start: State | None = None
 ) -> dict:
-    """Any policy `act(obs (10,)) -> action` on `episodes` fresh random-target episodes (noise as configured),
-    or on the batch of first states `start` (`BlimpEnv.start`) when given.
+    """Any policy `act(obs (10,)) -> action`, or a tick controller (`PIDController`), on `episodes`
+    fresh random-target episodes (noise as configured), or on the batch of first states `start`
+    (`BlimpEnv.start`) when given.
 
     An episode lasts until its first `done` (no auto-reset). Returns the success rate, mean
     return, mean |altitude error| while flying, crash rate, and per episode whether it reached
     the target and the target's altitude.
     """
     env = BlimpEnv(env_config.replace(auto_reset=False))
-    controller = ActionController(act, env.config)
+    controller = act if hasattr(act, "tick") else ActionController(act, env.config)  # a tick controller (the PID) as it is
     if start is None:
         start = jax.vmap(env.reset)(jax.random.split(key, episodes))
 

@@ -27,7 +27,7 @@ import tyro
 from jax.sharding import PartitionSpec as P
 
 from blimpjax.env import OBS_SIZE, BlimpEnv
-from train import launch, replay, runs, sweep
+from train import explore, launch, replay, runs, sweep
 from train.evaluate import finish_run
 from train.launch import UsageError, check_flags
 from train.losses import quantile_huber_loss
@@ -81,6 +81,8 @@ class QRDQNConfig:
     """Final exploration rate [0.01]."""
     epsilon_fraction: float = 0.05
     """Share of total_steps over which epsilon decays linearly [0.1]."""
+    explore_repeat: int = 1
+    """ez-greedy: a random action is repeated for n ~ zeta(2) steps, n <= this (train/explore.py) [1, epsilon-greedy]."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip [0.5]."""
     hidden: int = 64
@@ -140,7 +142,7 @@ def make_args(**flags: Any) -> Args:
 def check_args(args: Args) -> None:
     a = args.algo
     positive = ["num_envs", "total_steps", "log_every", "batch_size", "buffer_size", "num_quantiles", "target_update_interval"]
-    check_flags(a, positive + ["hidden", "n_step"], lambda v: v >= 1, ">= 1")
+    check_flags(a, positive + ["hidden", "n_step", "explore_repeat"], lambda v: v >= 1, ">= 1")
     check_flags(args.run, ["num_seeds", "checkpoint_every"], lambda v: v >= 1, ">= 1")
     if a.gradient_steps is not None and a.gradient_steps < 1:
         raise UsageError(f"--gradient-steps must be >= 1, got {a.gradient_steps}")
@@ -182,6 +184,7 @@ class RunnerState:
     window_done: jax.Array  # (n_step, num_envs) 1.0 where that step ended an episode
     env_steps: jax.Array  # int32 env steps so far (all envs)
     loss: jax.Array
+    repeat: explore.Repeat  # per env, the exploratory action being repeated (ez-greedy)
 
 
 def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
@@ -229,6 +232,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
             key=key,
             env_steps=jnp.int32(0),
             loss=jnp.float32(0.0),
+            repeat=explore.init(n),
         )
 
     def loss_fn(params, target_params, batch: replay.Transition):
@@ -247,8 +251,10 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         mine = lambda x: jax.lax.dynamic_slice_in_dim(x, offset, n_local)  # noqa: E731
         state = runner.env_state
         q = network.apply(runner.params, state.obs)
-        explore = mine(jax.random.uniform(k_explore, (n,))) < epsilon(runner.env_steps)
-        action = jnp.where(explore, mine(jax.random.randint(k_random, (n,), 0, num_actions)), greedy_action(q))
+        keys = (k_explore, k_random, jax.random.fold_in(k_random, 1))
+        action, repeat = explore.choose(
+            greedy_action(q), runner.repeat, epsilon(runner.env_steps), keys, n, num_actions, config.explore_repeat, 2.0, mine
+        )
         next_state = jax.vmap(env.step)(state, action)
         crashed = next_state.done * (1.0 - next_state.info["truncation"])
         one_step = replay.Transition(
@@ -302,6 +308,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         runner = runner.replace(
             params=params, target_params=target_params, opt_state=opt_state, buffer=buffer, env_state=next_state,
             window=window, window_done=window_done, key=key, env_steps=env_steps, loss=loss,
+            repeat=explore.after_step(repeat, next_state.done),
         )  # fmt: skip
         return runner, stats
 
@@ -334,6 +341,7 @@ def partition_specs(abstract: RunnerState) -> RunnerState:
         window_done=P(None, None, AXIS),
         env_steps=P(),
         loss=P(),
+        repeat=on_env_axis(abstract.repeat, 0),
     )
 
 
@@ -353,11 +361,8 @@ def compile_train(args: Args, devices: list, donate: bool = True):
 def train(args: Args, devices: list) -> Path:
     """Train every member of the sweep, checkpoint, evaluate and export; returns the run directory."""
     resume = args.run.resume
-    run_dir = (
-        resume.resolve()
-        if resume is not None
-        else runs.run_directory(args.run.name, "qrdqn", args.run.runs_dir, args.run.overwrite)
-    )
+    fresh = lambda: runs.run_directory(args.run.name, "qrdqn", args.run.runs_dir, args.run.overwrite)  # noqa: E731
+    run_dir = resume.resolve() if resume is not None else fresh()
     if jax.process_index() == 0:
         runs.write_json(run_dir / "config.json", runs.flat_fields(args, skip=runs.NOT_SAVED))
 
