@@ -12,17 +12,21 @@
 3. A hand-written heuristic on the paper's task (noise on, the paper's 7 incremental actions):
    thrust to 50 %, rudder against the bearing, elevator against the altitude difference. Its
    success rate per band of target altitude is a reference for what a simple controller reaches.
+4. How the PID, and each `--policy`, fly the low targets of the trainer's evaluation episodes
+   (PRNGKey(10000), spawn at 100 m, targets below `--low-m`): mean altitude, thrust and elevator
+   command over the episode. Where a policy's thrust falls, the buoyant blimp climbs.
+
+    python -m eval.descent --policy checkpoints/main-qrdqn/policy.npz --json docs/eval/descent.json
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
-import tyro
-
 from blimpjax.params import FLAP_STALL_COMMAND as FLAP_STALL
+from train.launch import UsageError, parse, run_cli
+from train.runs import writable_file, write_json
 
 ELEVATORS = (-1.0, -FLAP_STALL, 0.0, 1.0)
 
@@ -37,6 +41,10 @@ class Args:
     """Random-target episodes for the heuristic."""
     json: Path | None = None
     """Write the results here as JSON."""
+    policy: tuple[Path, ...] = ()
+    """policy.npz files whose flight to low targets is profiled beside the PID's."""
+    low_m: float = 60.0
+    """Profile the episodes whose target is below this altitude."""
 
 
 def fly(thrust, elevator, servo=None, seconds: float = 200.0):
@@ -146,9 +154,58 @@ def heuristic_success(episodes: int) -> dict:
     return {"success_rate": float(reached.mean()), "success_by_target_altitude": success_by_altitude(reached, altitude)}
 
 
+PROFILE_S = (0, 10, 20, 40, 60, 100, 150, 200)
+
+
+def low_target_profile(policies: tuple[Path, ...], episodes: int, low_m: float) -> dict:
+    """Per controller ("pid" and each policy file), the mean altitude, thrust m0 and elevator f0
+    at the times PROFILE_S over the evaluation episodes whose target is below `low_m`."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from blimpjax.config import make_config
+    from blimpjax.controllers import PIDController, load_controller
+    from blimpjax.env import BlimpEnv
+    from blimpjax.rollout import rollout
+
+    config = make_config("paper")
+    env = BlimpEnv(config.replace(auto_reset=False))
+    start = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(10_000), episodes))
+    low = np.flatnonzero(-np.asarray(start.info["target_ned"][:, 2]) < low_m)
+    start = jax.tree.map(lambda x: x[low], start)
+
+    def record(state, extra, alive):
+        command = state.info["command"]
+        return jnp.stack([-state.pipeline_state.position_ned[2], command[0], command[4]])
+
+    controllers = {"pid": PIDController(env.config)}
+    try:
+        controllers |= {str(p): load_controller(str(p), backend="jax", noise=True) for p in policies}
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    steps = [min(round(t / (config.ticks_per_step * config.dt)), config.episode_steps) - 1 for t in PROFILE_S]
+    result = {"episodes": int(len(low)), "mean_target_altitude_m": float(np.mean(-np.asarray(start.info["target_ned"][:, 2])))}
+    for name, controller in controllers.items():
+        fly = jax.jit(jax.vmap(lambda s, c=controller: rollout(env, c, s, config.episode_steps, record)[1]))
+        trace = np.asarray(fly(start))[:, np.maximum(steps, 0)]  # (episodes, times, 3)
+        result[name] = {
+            "time_s": list(PROFILE_S),
+            "altitude_m": trace[..., 0].mean(0).round(1).tolist(),
+            "thrust": trace[..., 1].mean(0).round(3).tolist(),
+            "elevator": trace[..., 2].mean(0).round(3).tolist(),
+        }
+    return result
+
+
 def main(args: Args) -> dict:
     if args.seconds <= 0 or args.episodes < 1:
-        raise SystemExit("error: --seconds must be > 0 and --episodes >= 1")
+        raise UsageError("--seconds must be > 0 and --episodes >= 1")
+    if args.json is not None:
+        writable_file(args.json, "--json")
+    for path in args.policy:
+        if not path.is_file():
+            raise UsageError(f"--policy {path} does not exist")
     rows = constant_commands(args.seconds)
     print(f"altitude (m) after {args.seconds:g} s of a constant command, from rest at 100 m (nominal, calm air):")
     print(f"{'thrust':>8}" + "".join(f"{f'f0 = {e:+.2f}':>12}" for e in ELEVATORS))
@@ -173,18 +230,28 @@ def main(args: Args) -> dict:
     heuristic = heuristic_success(args.episodes)
     print(f"\nheuristic on the paper task ({args.episodes} episodes, noise on): success {heuristic['success_rate']:.1%}")
     print("  by target altitude: " + "  ".join(f"{k} m {v:.0%}" for k, v in heuristic["success_by_target_altitude"].items()))
+    profile = low_target_profile(args.policy, args.episodes, args.low_m)
+    print(
+        f"\nflying the {profile['episodes']} targets below {args.low_m:g} m (mean {profile['mean_target_altitude_m']:.1f} m) "
+        "from 100 m: mean altitude / thrust / elevator at"
+    )
+    print(f"{'':>40}" + "".join(f"{f'{t} s':>16}" for t in PROFILE_S))
+    for name in ["pid", *map(str, args.policy)]:
+        row = profile[name]
+        cells = (f"{a:5.1f} {m:.2f} {e:+.2f}" for a, m, e in zip(row["altitude_m"], row["thrust"], row["elevator"], strict=True))
+        print(f"{name[-40:]:>40}" + "".join(f"{c:>16}" for c in cells))
     result = {
         "seconds": args.seconds,
         "constant_commands": rows,
         "full_preset": full,
         "force_balance": balance,
         "heuristic": heuristic,
+        "low_target_profile": profile,
     }
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        write_json(args.json, result)
     return result
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    raise SystemExit(run_cli(lambda: main(parse(Args, None))))
