@@ -235,11 +235,11 @@ def main(args: Args) -> dict:
         f"\nflying the {profile['episodes']} targets below {args.low_m:g} m (mean {profile['mean_target_altitude_m']:.1f} m) "
         "from 100 m: mean altitude / thrust / elevator at"
     )
-    print(f"{'':>40}" + "".join(f"{f'{t} s':>16}" for t in PROFILE_S))
+    print(f"{'':>40}" + "".join(f"{f'{t} s':>18}" for t in PROFILE_S))
     for name in ["pid", *map(str, args.policy)]:
         row = profile[name]
         cells = (f"{a:5.1f} {m:.2f} {e:+.2f}" for a, m, e in zip(row["altitude_m"], row["thrust"], row["elevator"], strict=True))
-        print(f"{name[-40:]:>40}" + "".join(f"{c:>16}" for c in cells))
+        print(f"{name[-40:]:>40}" + "".join(f"{c:>18}" for c in cells))
     result = {
         "seconds": args.seconds,
         "constant_commands": rows,

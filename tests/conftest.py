@@ -32,3 +32,13 @@ def compilation_cache(tmp_path_factory):
     yield
     jax.config.update("jax_compilation_cache_dir", previous)
     cc.reset_cache()
+
+
+# The modules that take longest (compile-bound), first: with `-n 2 --dist loadfile` (pyproject's
+# addopts) each module runs whole on one worker, so the longest ones must not start last.
+LONGEST_FIRST = ("test_trainer.py", "test_controllers.py", "test_learning.py", "test_ppo.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONGEST_FIRST)))
