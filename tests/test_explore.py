@@ -56,3 +56,56 @@ def test_a_repeat_ends_with_its_episode_and_a_running_one_is_not_restarted():
     going = np.asarray(after.left) > 0
     action, _ = explore.choose(greedy, after, 1.0, _keys(3), N, A, 50, 2.0)
     np.testing.assert_array_equal(np.asarray(action)[going], np.asarray(after.action)[going])
+
+
+def test_the_teacher_flies_the_first_share_of_all_envs_on_every_device():
+    # 8 envs over 2 devices of 4, share 0.25: global envs 0 and 1, both on device 0.
+    np.testing.assert_array_equal(explore.teacher_envs(8, 0.25, jnp.int32(0), 4), [1, 1, 0, 0])
+    np.testing.assert_array_equal(explore.teacher_envs(8, 0.25, jnp.int32(4), 4), [0, 0, 0, 0])
+    np.testing.assert_array_equal(explore.teacher_envs(8, 0.0, jnp.int32(0), 4), [0, 0, 0, 0])
+
+
+def test_the_teachers_action_moves_the_channel_furthest_from_the_pids_command():
+    """From rest at idle, a target 80 m ahead and 50 m below: the PID wants thrust first (0.5 is
+    10 thrust steps away), then the elevator at its stall (-0.49, 4 steps); once at its command it idles."""
+    from blimpjax import dynamics
+    from blimpjax.config import make_config
+    from blimpjax.controllers import PIDController
+    from blimpjax.dynamics import F0, F1, M0, M1
+    from blimpjax.env import idle_command
+
+    config = make_config("paper")
+    pid = PIDController(config)
+    target = jnp.array([80.0, 0.0, -50.0])
+    blimp = dynamics.rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0).replace(actuators=idle_command(config))
+    action, _ = explore.teacher_action(pid, pid.init(blimp), blimp, target)
+    assert int(action) == 1  # THRUST+
+    _, want = pid.tick(pid.init(blimp), blimp, target, blimp.actuators)
+    full = blimp.actuators.at[jnp.array([M0, M1])].set(want[M0])
+    action, _ = explore.teacher_action(pid, pid.init(blimp), blimp.replace(actuators=full), target)
+    assert float(want[F0]) < -0.4 and int(action) == 4  # NOSE_DOWN
+    there = full.at[jnp.array([F0, F1])].set(want[F0])
+    action, _ = explore.teacher_action(pid, pid.init(blimp), blimp.replace(actuators=there), target)
+    assert int(action) == 0  # IDLE: every channel within half a step of the PID's command (rudder: straight ahead)
+
+
+def test_in_the_trainer_the_teacher_acts_for_its_envs_and_its_episodes_stay_out_of_the_statistics():
+    from train.qrdqn import check_args, compile_train, make_args
+    from train.sweep import env_configs
+
+    tiny = dict(num_envs=16, log_every=4, batch_size=32, buffer_size=256, learning_starts=0, total_steps=16 * 4 * 2)
+    tiny |= dict(n_step=1, eval_episodes=0, gradient_steps=1, epsilon_start=1.0, epsilon_end=1.0, episode_steps=3)
+    args = make_args(**tiny, teacher_share=0.5)
+    check_args(args)
+    init, update, _ = compile_train(args, jax.devices()[:1], donate=False)
+    configs = env_configs(args.env)
+    stacked = jax.tree.map(lambda x: jnp.stack([x]), configs[0])
+    runner, summary = update(stacked, init(stacked, jnp.stack([jax.random.PRNGKey(0)])))
+    filled = int(runner.buffer.size[0])
+    assert filled == 4
+    actions = np.asarray(runner.buffer.data.action[0])[:filled]  # (iterations, envs): every transition of the chunk
+    # Episodes of 3 steps from idle, targets mostly far: the PID's first wish is thrust, THRUST+.
+    assert np.mean(actions[:, :8] == 1) > 0.8, actions[:, :8]
+    assert np.mean(actions[:, 8:] == 1) < 0.4, actions[:, 8:]  # the agent's envs: epsilon 1, uniform
+    # 4 iterations of 16 envs, staggered 3-step episodes: only the 8 agent envs' endings are counted.
+    assert 0 < int(summary["episodes"][0]) <= 8 * 4 // 2 + 8

@@ -71,7 +71,7 @@ def test_the_library_imports_nothing_from_the_trainers_or_the_evaluation():
 
 
 def test_the_algorithm_file_reads_in_one_sitting():
-    assert len((ROOT / "train" / "qrdqn.py").read_text().splitlines()) <= 425
+    assert len((ROOT / "train" / "qrdqn.py").read_text().splitlines()) <= 430
 
 
 def test_arrows_point_down_eval_to_train_to_the_library():

@@ -13,21 +13,30 @@ epsilon-greedy never shows the learner a descent.
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 
 @struct.dataclass
-class Repeat:
-    """Per env: the random action being repeated and how many more steps it is repeated for."""
+class Exploration:
+    """Per env: the random action being repeated, how many more steps it is repeated for, and the
+    teacher's PID state (used only by the envs the teacher flies)."""
 
     action: jax.Array  # (num_envs,) int32
     left: jax.Array  # (num_envs,) int32, 0 = not repeating
+    teacher: Any  # blimpjax.controllers.PIDState of (num_envs,) leaves
 
 
-def init(num_envs: int) -> Repeat:
-    return Repeat(action=jnp.zeros((num_envs,), jnp.int32), left=jnp.zeros((num_envs,), jnp.int32))
+def init(num_envs: int) -> Exploration:
+    from blimpjax.controllers import PIDState
+
+    zeros = jnp.zeros((num_envs,), jnp.float32)
+    return Exploration(
+        action=jnp.zeros((num_envs,), jnp.int32), left=jnp.zeros((num_envs,), jnp.int32), teacher=PIDState(*[zeros] * 4)
+    )
 
 
 def repeat_lengths(key: jax.Array, shape: tuple[int, ...], max_repeat: int, mu: float) -> jax.Array:
@@ -38,7 +47,7 @@ def repeat_lengths(key: jax.Array, shape: tuple[int, ...], max_repeat: int, mu: 
 
 def choose(
     greedy: jax.Array,
-    repeat: Repeat,
+    repeat: Exploration,
     epsilon: jax.Array,
     keys: tuple[jax.Array, jax.Array, jax.Array],
     num_envs: int,
@@ -46,7 +55,7 @@ def choose(
     max_repeat: int,
     mu: float,
     mine=lambda x: x,
-) -> tuple[jax.Array, Repeat]:
+) -> tuple[jax.Array, Exploration]:
     """The actions to take (`greedy` where not exploring) and the repeat state after them.
 
     `keys` are the (explore, random action, duration) keys; every draw is made for all
@@ -62,9 +71,80 @@ def choose(
     length = mine(repeat_lengths(k_length, (num_envs,), max_repeat, mu))
     action = jnp.where(going, repeat.action.astype(greedy.dtype), jnp.where(start, random_action, greedy))
     left = jnp.where(going, repeat.left - 1, jnp.where(start, length - 1, 0))
-    return action, Repeat(action=action.astype(jnp.int32), left=left.astype(jnp.int32))
+    return action, repeat.replace(action=action.astype(jnp.int32), left=left.astype(jnp.int32))
 
 
-def after_step(repeat: Repeat, done: jax.Array) -> Repeat:
-    """A repeat does not outlive its episode."""
-    return repeat.replace(left=jnp.where(done > 0, 0, repeat.left))
+def after_step(exploration: Exploration, done: jax.Array) -> Exploration:
+    """A repeat, and the teacher's integrators, do not outlive their episode."""
+    fresh = lambda x: jnp.where(done > 0, jnp.zeros_like(x), x)  # noqa: E731
+    return exploration.replace(left=fresh(exploration.left), teacher=jax.tree.map(fresh, exploration.teacher))
+
+
+# ----------------------------------------------------------------------------------------------
+# The PID as a teacher: a share of the envs is flown by the PID (blimpjax.controllers), its
+# commands turned into the agent's own discrete actions; their transitions train the agent
+# off-policy like any others (the replay does not know who acted).
+# ----------------------------------------------------------------------------------------------
+
+# Command change of one 0.5 s step of each channel's action at the paper preset's increments
+# (thrust 0.01, fins 0.025 per tick, 5 ticks): the teacher moves the channel furthest from the
+# PID's command, in these units, and idles once every channel is within half a step of it.
+_STEP = (0.05, 0.125, 0.125)
+
+
+def teacher_action(pid: Any, pid_state: Any, blimp: Any, target_ned: jax.Array) -> tuple[jax.Array, Any]:
+    """One env's discrete action toward the PID's command (IDLE 0, THRUST+- 1/2, NOSE_UP/DOWN 3/4,
+    NOSE_LEFT/RIGHT 5/6, as `env.action_table`), and the PID's new state."""
+    from blimpjax.dynamics import F0, F2, M0
+
+    channels = jnp.array([M0, F0, F2])
+    pid_state, want = pid.tick(pid_state, blimp, target_ned, blimp.actuators)
+    error = want[channels] - blimp.actuators[channels]
+    scaled = jnp.abs(error) / jnp.asarray(_STEP)
+    channel = jnp.argmax(scaled)
+    action = 1 + 2 * channel + (error[channel] < 0)  # up: 1, 3, 5; down: 2, 4, 6
+    return jnp.where(scaled[channel] < 0.5, 0, action).astype(jnp.int32), pid_state
+
+
+def teacher_envs(num_envs: int, share: float, offset: jax.Array, local: int) -> jax.Array:
+    """1.0 for this device's envs that the teacher flies: the first round(share * num_envs) of all."""
+    return ((offset + jnp.arange(local)) < round(share * num_envs)).astype(jnp.float32)
+
+
+def act(
+    greedy: jax.Array,
+    exploration: Exploration,
+    epsilon: jax.Array,
+    keys: tuple[jax.Array, jax.Array, jax.Array],
+    state: Any,
+    preset: str,
+    algo: Any,
+    sizes: tuple[int, int],
+    offset: jax.Array,
+    mine=lambda x: x,
+) -> tuple[jax.Array, Exploration, jax.Array]:
+    """The trainer's behaviour policy: `choose` (epsilon- or ez-greedy, `algo.explore_repeat`), then
+    `teach` (the teacher's actions for its `algo.teacher_share` of the envs). `sizes`: (num_envs, num_actions)."""
+    num_envs, num_actions = sizes
+    action, exploration = choose(greedy, exploration, epsilon, keys, num_envs, num_actions, algo.explore_repeat, 2.0, mine)
+    return teach(preset, state, action, exploration, algo.teacher_share, num_envs, offset)
+
+
+def teach(
+    preset: str, state: Any, action: jax.Array, exploration: Exploration, share: float, num_envs: int, offset: jax.Array
+) -> tuple[jax.Array, Exploration, jax.Array]:
+    """The actions with the teacher's in place for its envs, the new exploration state, and the
+    0/1 mask of the envs the agent itself flies (for the training statistics). `share` 0: unchanged."""
+    local = action.shape[0]
+    if share == 0.0:
+        return action, exploration, jnp.ones((local,), jnp.float32)
+    from blimpjax.config import make_config
+    from blimpjax.controllers import PIDController
+
+    with jax.ensure_compile_time_eval():  # a concrete config, also when traced: the PID reads its servo range
+        pid = PIDController(make_config(preset))  # the preset's limits: the teacher flies the paper's actuators
+    taught, teacher = jax.vmap(lambda p, b, t: teacher_action(pid, p, b, t))(
+        exploration.teacher, state.pipeline_state, state.info["target_ned"]
+    )
+    flown = teacher_envs(num_envs, share, offset, local)
+    return jnp.where(flown > 0, taught, action), exploration.replace(teacher=teacher), 1.0 - flown

@@ -83,6 +83,8 @@ class QRDQNConfig:
     """Share of total_steps over which epsilon decays linearly [0.1]."""
     explore_repeat: int = 1
     """ez-greedy: a random action is repeated for n ~ zeta(2) steps, n <= this (train/explore.py) [1, epsilon-greedy]."""
+    teacher_share: float = 0.0
+    """Share of the envs the PID flies, in the agent's actions; the agent learns from them off-policy (paper preset) [0]."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip [0.5]."""
     hidden: int = 64
@@ -157,13 +159,15 @@ def check_args(args: Args) -> None:
         raise UsageError(
             f"--buffer-size must hold one iteration and one batch (>= --num-envs {a.num_envs} and --batch-size {a.batch_size})"
         )
-    unit = ("gamma", "target_tau", "epsilon_start", "epsilon_end", "epsilon_fraction")
+    unit = ("gamma", "target_tau", "epsilon_start", "epsilon_end", "epsilon_fraction", "teacher_share")
     check_flags(a, unit, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
     check_flags(a, ("learning_rate", "adam_eps", "kappa", "max_grad_norm"), lambda v: v > 0.0, "> 0")
     if args.placement.devices < 0:
         raise UsageError(f"--devices must be >= 0 (0: all), got {args.placement.devices}")
     if args.run.eval_episodes < 0 or a.learning_starts < 0:
         raise UsageError("--eval-episodes and --learning-starts must be >= 0")
+    if a.teacher_share > 0 and (args.env.preset != "paper" or a.teacher_share == 1.0):
+        raise UsageError("--teacher-share (the PID in the paper's 7 actions) needs --preset paper and a share < 1")
     sweep.env_configs(args.env)  # every swept flag has a value; EnvConfig validates every weight, radius and range
 
 
@@ -184,7 +188,7 @@ class RunnerState:
     window_done: jax.Array  # (n_step, num_envs) 1.0 where that step ended an episode
     env_steps: jax.Array  # int32 env steps so far (all envs)
     loss: jax.Array
-    repeat: explore.Repeat  # per env, the exploratory action being repeated (ez-greedy)
+    exploration: explore.Exploration  # per env: the random action being repeated (ez-greedy), the teacher's PID
 
 
 def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
@@ -232,7 +236,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
             key=key,
             env_steps=jnp.int32(0),
             loss=jnp.float32(0.0),
-            repeat=explore.init(n),
+            exploration=explore.init(n),
         )
 
     def loss_fn(params, target_params, batch: replay.Transition):
@@ -251,9 +255,9 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         mine = lambda x: jax.lax.dynamic_slice_in_dim(x, offset, n_local)  # noqa: E731
         state = runner.env_state
         q = network.apply(runner.params, state.obs)
-        keys = (k_explore, k_random, jax.random.fold_in(k_random, 1))
-        action, repeat = explore.choose(
-            greedy_action(q), runner.repeat, epsilon(runner.env_steps), keys, n, num_actions, config.explore_repeat, 2.0, mine
+        eps, keys = epsilon(runner.env_steps), (k_explore, k_random, jax.random.fold_in(k_random, 1))
+        action, exploration, own = explore.act(  # own: 1.0 for the envs the agent flies, 0.0 for the teacher's
+            greedy_action(q), runner.exploration, eps, keys, state, env_config.preset, config, (n, num_actions), offset, mine
         )
         next_state = jax.vmap(env.step)(state, action)
         crashed = next_state.done * (1.0 - next_state.info["truncation"])
@@ -296,19 +300,19 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
             runner.target_params,
             params,
         )
-        done = next_state.done
+        done = next_state.done * own  # the agent's own episodes, not the teacher's
         sums = {
             "episodes": jnp.sum(done),
             "return_sum": jnp.sum(done * next_state.metrics["episode_return"]),
             "reached_sum": jnp.sum(done * next_state.metrics["episode_reached"]),
             "held_sum": jnp.sum(done * next_state.metrics["episode_held"]),
-            "crashes": jnp.sum(next_state.metrics["crashed"]),
+            "crashes": jnp.sum(next_state.metrics["crashed"] * own),
         }
         stats = jax.lax.psum(sums, AXIS) | {"reward_mean": jax.lax.pmean(jnp.mean(next_state.reward), AXIS), "loss": loss}
         runner = runner.replace(
             params=params, target_params=target_params, opt_state=opt_state, buffer=buffer, env_state=next_state,
             window=window, window_done=window_done, key=key, env_steps=env_steps, loss=loss,
-            repeat=explore.after_step(repeat, next_state.done),
+            exploration=explore.after_step(exploration, next_state.done),
         )  # fmt: skip
         return runner, stats
 
@@ -341,7 +345,7 @@ def partition_specs(abstract: RunnerState) -> RunnerState:
         window_done=P(None, None, AXIS),
         env_steps=P(),
         loss=P(),
-        repeat=on_env_axis(abstract.repeat, 0),
+        exploration=on_env_axis(abstract.exploration, 0),
     )
 
 
