@@ -2,7 +2,7 @@
 own final evaluation (results.json), for any policy.npz, e.g. a shipped agent.
 
     python -m eval.success checkpoints/main-qrdqn/policy.npz checkpoints/paper-qrdqn/policy.npz --json out.json
-    python -m eval.success pid --pid-preset paper     # the PID baseline on the same episodes
+    python -m eval.success pid teacher   # the PID on the same episodes, and the PID in the agent's actions
 
 Each policy flies its own preset with the reward settings stored in its file (noise on, as in
 training) on `--episodes` episodes drawn from `PRNGKey(10_000 + --seed)`, the trainer's key, so
@@ -22,7 +22,7 @@ import tyro
 
 from blimpjax.config import make_config
 from blimpjax.controllers import PIDController, load_controller
-from train import sweep
+from train import explore, sweep
 from train.evaluate import evaluate_policy, print_bands, result_row
 from train.launch import UsageError, parse, run_cli
 from train.runs import writable_file, write_json
@@ -33,7 +33,8 @@ class Args:
     """Greedy success and held rate of policies on fresh random-target episodes (the trainer's evaluation)."""
 
     policy: tyro.conf.Positional[tuple[Path, ...]]
-    """policy.npz files (train.qrdqn or train.ppo), or `pid` for the PID controller."""
+    """policy.npz files (train.qrdqn or train.ppo); `pid`: the PID controller; `teacher`: the PID
+    in the paper preset's 7 actions, one per 0.5 s step (train.qrdqn --teacher-share)."""
     episodes: int = 1000
     """Fresh random-target episodes per policy."""
     seed: int = 0
@@ -54,6 +55,9 @@ def run(args: Args) -> list[dict]:
         if str(path) == "pid":
             config = make_config(args.pid_preset)
             act = PIDController(config)
+        elif str(path) == "teacher":
+            config = make_config("paper")
+            act = explore.teacher_controller(config)
         else:
             try:
                 controller = load_controller(str(path), backend="jax", noise=True)

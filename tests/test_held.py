@@ -59,7 +59,8 @@ def test_the_trainers_evaluation_reports_the_same_held_rate(episodes):
 
 def test_the_pid_is_evaluated_like_a_policy_and_eval_success_reports_it(tmp_path, capsys):
     """`evaluate_policy` takes a tick controller (the PID) as it is: its success and held rate are
-    those of the same episodes flown with `rollout`; `python -m eval.success pid` prints and writes them."""
+    those of the same episodes flown with `rollout`; `python -m eval.success pid teacher` prints and
+    writes them (teacher: the PID in the agent's actions)."""
     import json
 
     from blimpjax.controllers import PIDController
@@ -77,7 +78,9 @@ def test_the_pid_is_evaluated_like_a_policy_and_eval_success_reports_it(tmp_path
     assert float(evaluation["success_rate"]) >= 1 / 3  # the target at the blimp is reached at once
 
     out = tmp_path / "pid.json"
-    assert success.main(["pid", "--episodes", "3", "--json", str(out)]) == 0
-    (row,) = json.loads(out.read_text())
-    assert row["policy"] == "pid" and row["preset"] == "paper" and 0.0 <= row["held_rate"] <= row["success_rate"] <= 1.0
-    assert "pid: success" in capsys.readouterr().out
+    assert success.main(["pid", "teacher", "--episodes", "3", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert [r["policy"] for r in rows] == ["pid", "teacher"] and {r["preset"] for r in rows} == {"paper"}
+    assert all(0.0 <= r["held_rate"] <= r["success_rate"] <= 1.0 for r in rows)
+    printed = capsys.readouterr().out
+    assert "pid: success" in printed and "teacher: success" in printed

@@ -148,3 +148,31 @@ def teach(
     )
     flown = teacher_envs(num_envs, share, offset, local)
     return jnp.where(flown > 0, taught, action), exploration.replace(teacher=teacher), 1.0 - flown
+
+
+@struct.dataclass
+class TeacherState:
+    delta: jax.Array  # (8,) the action's command change per tick
+    pending: jax.Array  # bool, as blimpjax.controllers.PolicyState
+    pid: Any
+
+
+def teacher_controller(config: Any) -> Any:
+    """The teacher as a tick controller (`python -m eval.success teacher`): the trainer's teacher
+    envs fly exactly this, one `teacher_action` per 0.5 s step through the env's increments."""
+    from blimpjax.controllers import ActionController, PIDController
+    from blimpjax.env import command_delta
+
+    class Teacher(ActionController):
+        def __init__(self) -> None:
+            super().__init__(lambda obs: jnp.int32(0), config, name="teacher")
+            self.pid = PIDController(config)
+
+        def init(self, blimp: Any) -> TeacherState:
+            return TeacherState(delta=jnp.zeros(8, jnp.float32), pending=jnp.bool_(False), pid=self.pid.init(blimp))
+
+        def decide(self, carry: TeacherState, obs: jax.Array, blimp: Any, target_ned: jax.Array) -> TeacherState:
+            action, pid = teacher_action(self.pid, carry.pid, blimp, target_ned)
+            return TeacherState(delta=command_delta(config, action), pending=jnp.bool_(True), pid=pid)
+
+    return Teacher()
