@@ -12,9 +12,12 @@
 3. A hand-written heuristic on the paper's task (noise on, the paper's 7 incremental actions):
    thrust to 50 %, rudder against the bearing, elevator against the altitude difference. Its
    success rate per band of target altitude is a reference for what a simple controller reaches.
-4. How the PID, and each `--policy`, fly the low targets of the trainer's evaluation episodes
-   (PRNGKey(10000), spawn at 100 m, targets below `--low-m`): mean altitude, thrust and elevator
-   command over the episode. Where a policy's thrust falls, the buoyant blimp climbs.
+4. How the PID, the trainer's teacher (the PID in the agent's 7 actions) and each `--policy` fly
+   the low targets of the trainer's evaluation episodes (PRNGKey(10000), spawn at 100 m, targets
+   below `--low-m`): mean altitude, thrust and elevator command over the episode, success, and
+   the mean return under the main job's reward and with the altitude weights at 1, at discounts
+   0.98, 0.995 and 1. Where a policy's thrust falls, the buoyant blimp climbs; where a controller
+   that descends earns less than one that does not, the reward itself says not to descend.
 
     python -m eval.descent --policy checkpoints/main-qrdqn/policy.npz --json docs/eval/descent.json
 """
@@ -25,6 +28,7 @@ import dataclasses
 from pathlib import Path
 
 from blimpjax.params import FLAP_STALL_COMMAND as FLAP_STALL
+from train.explore import teacher_controller
 from train.launch import UsageError, parse, run_cli
 from train.runs import writable_file, write_json
 
@@ -157,9 +161,16 @@ def heuristic_success(episodes: int) -> dict:
 PROFILE_S = (0, 10, 20, 40, 60, 100, 150, 200)
 
 
+# The rewards whose returns the profile reports: the main job's, and with the altitude weights at 1.
+RETURN_REWARDS = {"main job": {}, "navigate_z = hover_z = 1": {"navigate_z": 1.0, "hover_z": 1.0}}
+RETURN_GAMMAS = (0.98, 0.995, 1.0)
+
+
 def low_target_profile(policies: tuple[Path, ...], episodes: int, low_m: float) -> dict:
-    """Per controller ("pid" and each policy file), the mean altitude, thrust m0 and elevator f0
-    at the times PROFILE_S over the evaluation episodes whose target is below `low_m`."""
+    """Per controller ("pid", "teacher": the PID in the agent's actions, and each policy file), the
+    mean altitude, thrust m0 and elevator f0 at the times PROFILE_S over the evaluation episodes
+    whose target is below `low_m`, their success rate, and their mean return under each of
+    RETURN_REWARDS discounted by each of RETURN_GAMMAS (the objective a Q-learner maximises)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -177,9 +188,14 @@ def low_target_profile(policies: tuple[Path, ...], episodes: int, low_m: float) 
 
     def record(state, extra, alive):
         command = state.info["command"]
-        return jnp.stack([-state.pipeline_state.position_ned[2], command[0], command[4]])
+        altitude = -state.pipeline_state.position_ned[2]
+        return jnp.stack([altitude, command[0], command[4], state.reward * alive, state.metrics["reward_success"] * alive])
 
-    controllers = {"pid": PIDController(env.config)}
+    def fly(controller, config_):  # the reward weights change the returns, not the flight
+        rollout_ = lambda s: rollout(BlimpEnv(config_.replace(auto_reset=False)), controller, s, config.episode_steps, record)  # noqa: E731
+        return jax.vmap(lambda s: rollout_(s)[1])(start)
+
+    controllers = {"pid": PIDController(env.config), "teacher": teacher_controller(env.config)}
     try:
         controllers |= {str(p): load_controller(str(p), backend="jax", noise=True) for p in policies}
     except ValueError as error:
@@ -187,13 +203,20 @@ def low_target_profile(policies: tuple[Path, ...], episodes: int, low_m: float) 
     steps = [min(round(t / (config.ticks_per_step * config.dt)), config.episode_steps) - 1 for t in PROFILE_S]
     result = {"episodes": int(len(low)), "mean_target_altitude_m": float(np.mean(-np.asarray(start.info["target_ned"][:, 2])))}
     for name, controller in controllers.items():
-        fly = jax.jit(jax.vmap(lambda s, c=controller: rollout(env, c, s, config.episode_steps, record)[1]))
-        trace = np.asarray(fly(start))[:, np.maximum(steps, 0)]  # (episodes, times, 3)
+        flown = jax.jit(lambda cfg, c=controller: fly(c, cfg))
+        returns = {}
+        for label, weights in RETURN_REWARDS.items():
+            full = np.asarray(flown(make_config("paper", **weights)))  # (episodes, steps, 5)
+            rewards = full[..., 3]
+            returns[label] = {f"{g:g}": float(np.mean(rewards @ g ** np.arange(rewards.shape[1]))) for g in RETURN_GAMMAS}
+        trace = full[:, np.maximum(steps, 0)]
         result[name] = {
             "time_s": list(PROFILE_S),
             "altitude_m": trace[..., 0].mean(0).round(1).tolist(),
             "thrust": trace[..., 1].mean(0).round(3).tolist(),
             "elevator": trace[..., 2].mean(0).round(3).tolist(),
+            "success_rate": float(np.mean(full[..., 4].max(axis=1))),
+            "returns": returns,
         }
     return result
 
@@ -236,10 +259,18 @@ def main(args: Args) -> dict:
         "from 100 m: mean altitude / thrust / elevator at"
     )
     print(f"{'':>40}" + "".join(f"{f'{t} s':>18}" for t in PROFILE_S))
-    for name in ["pid", *map(str, args.policy)]:
+    names = ["pid", "teacher", *map(str, args.policy)]
+    for name in names:
         row = profile[name]
         cells = (f"{a:5.1f} {m:.2f} {e:+.2f}" for a, m, e in zip(row["altitude_m"], row["thrust"], row["elevator"], strict=True))
         print(f"{name[-40:]:>40}" + "".join(f"{c:>18}" for c in cells))
+    print("\nsuccess, and mean return (discount " + " / ".join(f"{g:g}" for g in RETURN_GAMMAS) + ") on those episodes:")
+    for name in names:
+        row = profile[name]
+        cells = "".join(
+            f"  {label}: " + " / ".join(f"{v:7.1f}" for v in row["returns"][label].values()) for label in RETURN_REWARDS
+        )
+        print(f"{name[-40:]:>40}  success {row['success_rate']:5.1%}{cells}")
     result = {
         "seconds": args.seconds,
         "constant_commands": rows,
