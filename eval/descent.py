@@ -28,7 +28,7 @@ import dataclasses
 from pathlib import Path
 
 from blimpjax.params import FLAP_STALL_COMMAND as FLAP_STALL
-from train.explore import teacher_controller
+from train.explore import TeacherController
 from train.launch import UsageError, parse, run_cli
 from train.runs import writable_file, write_json
 
@@ -195,7 +195,7 @@ def low_target_profile(policies: tuple[Path, ...], episodes: int, low_m: float) 
         rollout_ = lambda s: rollout(BlimpEnv(config_.replace(auto_reset=False)), controller, s, config.episode_steps, record)  # noqa: E731
         return jax.vmap(lambda s: rollout_(s)[1])(start)
 
-    controllers = {"pid": PIDController(env.config), "teacher": teacher_controller(env.config)}
+    controllers = {"pid": PIDController(env.config), "teacher": TeacherController(env.config)}
     try:
         controllers |= {str(p): load_controller(str(p), backend="jax", noise=True) for p in policies}
     except ValueError as error:

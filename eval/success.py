@@ -57,7 +57,7 @@ def run(args: Args) -> list[dict]:
             act = PIDController(config)
         elif str(path) == "teacher":
             config = make_config("paper")
-            act = explore.teacher_controller(config)
+            act = explore.TeacherController(config)
         else:
             try:
                 controller = load_controller(str(path), backend="jax", noise=True)

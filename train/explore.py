@@ -5,10 +5,13 @@ With `max_repeat` 1 this is plain epsilon-greedy: each step is random with proba
 With `max_repeat` > 1, a step that is not already repeating an action starts a random one with
 probability epsilon and repeats it for n steps, n drawn from a zeta distribution
 P(n) ~ n^-mu on 1 .. max_repeat (mu = 2: most repeats are short, some are long). A repeat ends
-early when the episode ends. Why the blimp needs it: the paper preset descends only at full
-thrust with the nose held down, commands that the actions change in small increments; single
-random steps are a random walk around half thrust, where the blimp climbs, so plain
-epsilon-greedy never shows the learner a descent.
+early when the episode ends. Why it was tried: the paper preset descends only at full thrust
+with the nose held down, commands that the actions change in small increments, and single random
+steps are a random walk around half thrust, where the blimp climbs. Measured: it did not make
+the agent descend (docs/training-notes.md, "Why the agent does not descend").
+
+The teacher (`teach`, `TeacherController`) is the second behaviour policy: the PID flying a
+share of the envs through the agent's own actions.
 """
 
 from __future__ import annotations
@@ -18,6 +21,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from flax import struct
+
+from blimpjax.config import make_config
+from blimpjax.controllers import ActionController, PIDController, PIDState
+from blimpjax.dynamics import F0, F2, M0
+from blimpjax.env import command_delta
 
 
 @struct.dataclass
@@ -31,8 +39,6 @@ class Exploration:
 
 
 def init(num_envs: int) -> Exploration:
-    from blimpjax.controllers import PIDState
-
     zeros = jnp.zeros((num_envs,), jnp.float32)
     return Exploration(
         action=jnp.zeros((num_envs,), jnp.int32), left=jnp.zeros((num_envs,), jnp.int32), teacher=PIDState(*[zeros] * 4)
@@ -47,7 +53,7 @@ def repeat_lengths(key: jax.Array, shape: tuple[int, ...], max_repeat: int, mu: 
 
 def choose(
     greedy: jax.Array,
-    repeat: Exploration,
+    exploration: Exploration,
     epsilon: jax.Array,
     keys: tuple[jax.Array, jax.Array, jax.Array],
     num_envs: int,
@@ -65,13 +71,13 @@ def choose(
     start = mine(jax.random.uniform(k_explore, (num_envs,))) < epsilon
     random_action = mine(jax.random.randint(k_random, (num_envs,), 0, num_actions)).astype(greedy.dtype)
     if max_repeat == 1:
-        return jnp.where(start, random_action, greedy), repeat
-    going = repeat.left > 0
+        return jnp.where(start, random_action, greedy), exploration
+    going = exploration.left > 0
     start = start & ~going
     length = mine(repeat_lengths(k_length, (num_envs,), max_repeat, mu))
-    action = jnp.where(going, repeat.action.astype(greedy.dtype), jnp.where(start, random_action, greedy))
-    left = jnp.where(going, repeat.left - 1, jnp.where(start, length - 1, 0))
-    return action, repeat.replace(action=action.astype(jnp.int32), left=left.astype(jnp.int32))
+    action = jnp.where(going, exploration.action.astype(greedy.dtype), jnp.where(start, random_action, greedy))
+    left = jnp.where(going, exploration.left - 1, jnp.where(start, length - 1, 0))
+    return action, exploration.replace(action=action.astype(jnp.int32), left=left.astype(jnp.int32))
 
 
 def after_step(exploration: Exploration, done: jax.Array) -> Exploration:
@@ -86,21 +92,19 @@ def after_step(exploration: Exploration, done: jax.Array) -> Exploration:
 # off-policy like any others (the replay does not know who acted).
 # ----------------------------------------------------------------------------------------------
 
-# Command change of one 0.5 s step of each channel's action at the paper preset's increments
-# (thrust 0.01, fins 0.025 per tick, 5 ticks): the teacher moves the channel furthest from the
-# PID's command, in these units, and idles once every channel is within half a step of it.
-_STEP = (0.05, 0.125, 0.125)
 
-
-def teacher_action(pid: Any, pid_state: Any, blimp: Any, target_ned: jax.Array) -> tuple[jax.Array, Any]:
+def teacher_action(pid: PIDController, pid_state: PIDState, blimp: Any, target_ned: jax.Array) -> tuple[jax.Array, PIDState]:
     """One env's discrete action toward the PID's command (IDLE 0, THRUST+- 1/2, NOSE_UP/DOWN 3/4,
-    NOSE_LEFT/RIGHT 5/6, as `env.action_table`), and the PID's new state."""
-    from blimpjax.dynamics import F0, F2, M0
-
+    NOSE_LEFT/RIGHT 5/6, as `env.action_table`), and the PID's new state: the channel furthest
+    from the PID's command, in units of one step's change of its action (`pid.config`'s increments
+    over one 0.5 s step), moves; IDLE once every channel is within half a step of it."""
     channels = jnp.array([M0, F0, F2])
     pid_state, want = pid.tick(pid_state, blimp, target_ned, blimp.actuators)
     error = want[channels] - blimp.actuators[channels]
-    scaled = jnp.abs(error) / jnp.asarray(_STEP)
+    cfg = pid.config
+    per_step = cfg.ticks_per_step if cfg.increment_per_tick else 1
+    step = per_step * jnp.stack([cfg.thrust_increment, cfg.fin_increment, cfg.fin_increment])
+    scaled = jnp.abs(error) / step
     channel = jnp.argmax(scaled)
     action = 1 + 2 * channel + (error[channel] < 0)  # up: 1, 3, 5; down: 2, 4, 6
     return jnp.where(scaled[channel] < 0.5, 0, action).astype(jnp.int32), pid_state
@@ -138,9 +142,6 @@ def teach(
     local = action.shape[0]
     if share == 0.0:
         return action, exploration, jnp.ones((local,), jnp.float32)
-    from blimpjax.config import make_config
-    from blimpjax.controllers import PIDController
-
     with jax.ensure_compile_time_eval():  # a concrete config, also when traced: the PID reads its servo range
         pid = PIDController(make_config(preset))  # the preset's limits: the teacher flies the paper's actuators
     taught, teacher = jax.vmap(lambda p, b, t: teacher_action(pid, p, b, t))(
@@ -157,22 +158,17 @@ class TeacherState:
     pid: Any
 
 
-def teacher_controller(config: Any) -> Any:
+class TeacherController(ActionController):
     """The teacher as a tick controller (`python -m eval.success teacher`): the trainer's teacher
     envs fly exactly this, one `teacher_action` per 0.5 s step through the env's increments."""
-    from blimpjax.controllers import ActionController, PIDController
-    from blimpjax.env import command_delta
 
-    class Teacher(ActionController):
-        def __init__(self) -> None:
-            super().__init__(lambda obs: jnp.int32(0), config, name="teacher")
-            self.pid = PIDController(config)
+    def __init__(self, config: Any) -> None:
+        super().__init__(lambda obs: jnp.int32(0), config, name="teacher")
+        self.pid = PIDController(config)
 
-        def init(self, blimp: Any) -> TeacherState:
-            return TeacherState(delta=jnp.zeros(8, jnp.float32), pending=jnp.bool_(False), pid=self.pid.init(blimp))
+    def init(self, blimp: Any) -> TeacherState:
+        return TeacherState(delta=jnp.zeros(8, jnp.float32), pending=jnp.bool_(False), pid=self.pid.init(blimp))
 
-        def decide(self, carry: TeacherState, obs: jax.Array, blimp: Any, target_ned: jax.Array) -> TeacherState:
-            action, pid = teacher_action(self.pid, carry.pid, blimp, target_ned)
-            return TeacherState(delta=command_delta(config, action), pending=jnp.bool_(True), pid=pid)
-
-    return Teacher()
+    def decide(self, carry: TeacherState, obs: jax.Array, blimp: Any, target_ned: jax.Array) -> TeacherState:
+        action, pid = teacher_action(self.pid, carry.pid, blimp, target_ned)
+        return TeacherState(delta=command_delta(self.config, action), pending=jnp.bool_(True), pid=pid)
