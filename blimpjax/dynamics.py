@@ -12,6 +12,7 @@ air density. The 3x3 inverses, cross products and matrix-vector products are wri
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -110,7 +111,8 @@ def _blocks(params: BlimpParams, rho_air):
         ]
     )
     # The trim point mass adds dm (|r|^2 I - r r^T).
-    inertia = rigid + params.trim_mass * (jnp.sum(trim_r * trim_r) * jnp.eye(3) - trim_r[:, None] * trim_r[None, :])
+    eye = jnp.eye(3).reshape((3, 3) + (1,) * jnp.ndim(mass))  # over any trailing batch axes
+    inertia = rigid + params.trim_mass * (jnp.sum(trim_r * trim_r, 0) * eye - trim_r[:, None] * trim_r[None, :])
 
     a, b = 0.5 * params.hull_length_m, 0.5 * params.hull_diameter_m
     m_a = rho_air * params.hull_volume_m3
@@ -189,7 +191,7 @@ def _rotation(q: jax.Array) -> jax.Array:
 def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x):
     _, q, v, w = x
     rot = _rotation(q)
-    v_r = v - matvec(rot.T, wind_ned)
+    v_r = v - matvec(jnp.swapaxes(rot, 0, 1), wind_ned)
     down_body = rot[2]  # R^T e_z: the world "down" direction in body axes
 
     f_rest, m_rest = restoring_forces(params, rho_air, rho_helium, down_body)
@@ -220,26 +222,16 @@ def advance_actuators(params: BlimpParams, actuators: jax.Array, command: jax.Ar
 def advance_gust(params: BlimpParams, state: BlimpState, dt: float, noise: jax.Array | None) -> jax.Array:
     """Exact Ornstein-Uhlenbeck update of the Dryden gust (MIL-F-8785C low-altitude length scale)."""
     if noise is None:
-        noise = jnp.zeros(3, jnp.float32)
+        noise = jnp.zeros_like(state.gust_ned)
     altitude_ft = jnp.clip(-state.position_ned[2], 3.0, 300.0) / 0.3048
     length_m = 0.3048 * altitude_ft / (0.177 + 0.000823 * altitude_ft) ** 1.2
-    speed = jnp.sqrt(jnp.sum(params.wind**2) + 1e-6)
+    speed = jnp.sqrt(jnp.sum(params.wind**2, 0) + 1e-6)
     decay = jnp.exp(-dt * jnp.maximum(speed, 1.0) / length_m)
     return decay * state.gust_ned + params.turbulence * jnp.sqrt(1.0 - decay * decay) * noise
 
 
-def step(
-    params: BlimpParams,
-    state: BlimpState,
-    command: jax.Array,
-    dt: float = 0.1,
-    gust_noise: jax.Array | None = None,
-) -> BlimpState:
-    """Advance one blimp by `dt` seconds towards the actuator `command` (8,) in [-1, 1].
-
-    `gust_noise` is a (3,) standard-normal draw that drives the turbulence; without it the
-    gust state only decays (the env passes fresh noise every tick).
-    """
+def _step(params: BlimpParams, state: BlimpState, command: jax.Array, gust_noise: jax.Array, dt: float) -> BlimpState:
+    """`step` for one blimp, or for a batch laid out components first (batch on the trailing axes)."""
     actuators = advance_actuators(params, state.actuators, command, dt)
     gust = advance_gust(params, state, dt, gust_noise)
     wind_ned = params.wind + gust
@@ -258,7 +250,7 @@ def step(
     position, quaternion, velocity, angular_velocity = jax.tree.map(
         lambda x, a, b, c, d: x + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d), x0, k1, k2, k3, k4
     )
-    quaternion = quaternion / jnp.sqrt(jnp.sum(quaternion**2))
+    quaternion = quaternion / jnp.sqrt(jnp.sum(quaternion**2, 0))
     position, velocity = _ground_contact(position, quaternion, velocity)
     return BlimpState(
         position_ned=position,
@@ -268,6 +260,57 @@ def step(
         actuators=actuators,
         gust_ned=gust,
     )
+
+
+@functools.cache
+def _batchable_step(dt: float):
+    """`_step` at a fixed dt whose `jax.vmap` lays the batch out components first.
+
+    Under `jax.vmap` the batch axis comes first: (n, 3) per vector, so every 3-vector the tick
+    stacks is a minor axis of 3 that XLA on CPU cannot vectorise. This rule moves the batch to
+    the trailing axis, (3, n), runs the same code (each component a contiguous row) and moves it
+    back: 1.6x the ticks per second at 4096 blimps (docs/performance.md), the same numbers up
+    to float32 rounding. Unbatched arguments (one set of params for many blimps) are broadcast.
+    """
+
+    def plain(params, state, command, gust_noise):
+        return _step(params, state, command, gust_noise, dt)
+
+    @jax.custom_batching.custom_vmap
+    def one(params, state, command, gust_noise):
+        return plain(params, state, command, gust_noise)
+
+    @one.def_vmap
+    def batched(axis_size, in_batched, params, state, command, gust_noise):
+        def trailing(x, is_batched):
+            return jnp.moveaxis(x, 0, -1) if is_batched else jnp.broadcast_to(x[..., None], (*jnp.shape(x), axis_size))
+
+        args = jax.tree.map(trailing, (params, state, command, gust_noise), tuple(in_batched))
+        out = jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), _step(*args, dt))
+        return out, jax.tree.map(lambda _: True, out)
+
+    # custom_vmap has no reverse-mode rule: derivatives come from the plain code.
+    differentiable = jax.custom_jvp(one)
+    differentiable.defjvp(lambda primals, tangents: jax.jvp(plain, primals, tangents))
+    return differentiable
+
+
+def step(
+    params: BlimpParams,
+    state: BlimpState,
+    command: jax.Array,
+    dt: float = 0.1,
+    gust_noise: jax.Array | None = None,
+) -> BlimpState:
+    """Advance one blimp by `dt` seconds towards the actuator `command` (8,) in [-1, 1].
+
+    `gust_noise` is a (3,) standard-normal draw that drives the turbulence; without it the
+    gust state only decays (the env passes fresh noise every tick). `jax.vmap` it for many
+    blimps: its batching rule runs the batch components first (`_batchable_step`).
+    """
+    if gust_noise is None:
+        gust_noise = jnp.zeros_like(state.gust_ned)
+    return _batchable_step(float(dt))(params, state, jnp.asarray(command, jnp.float32), gust_noise)
 
 
 def _ground_contact(position_ned: jax.Array, quaternion: jax.Array, velocity_body: jax.Array):

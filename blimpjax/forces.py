@@ -2,8 +2,13 @@
 
 Each function returns `(force, moment)`, two (3,) arrays. Every aerodynamic term uses the
 air-relative velocity `v_r`; safe norms keep values and gradients finite at zero airspeed.
-Cross products are written out (jnp.cross lowers to gathers), so that a batched tick stays
-inside XLA's elementwise fusions on CPU.
+
+Layout: components first. A vector is (3,), the fins' points (3, 8), and a batch of blimps
+adds *trailing* axes ((3, n), (3, 8, n); `dynamics.step`'s batching rule lays it out so):
+every component is then a contiguous row that XLA on CPU vectorises, where a leading batch
+axis made each 3-vector an unvectorisable minor axis of 3 (docs/performance.md). So the code
+indexes components with `v[0]`, sums over axis 0 (stations) or 1 (fins, motors), and shapes
+its constants with `_col`. Cross products are written out (jnp.cross lowers to gathers).
 """
 
 from __future__ import annotations
@@ -24,11 +29,16 @@ _RADIUS_WEIGHTS = (_GL_WEIGHTS * np.sqrt(1.0 - _GL_NODES**2)).astype(np.float32)
 _MIRROR_Y = np.array([1.0, -1.0, 1.0], np.float32)
 
 
+def _col(c: np.ndarray, like) -> np.ndarray:
+    """Constant `c` shaped to broadcast over the trailing batch axes of `like` (none for one blimp)."""
+    return c.reshape(c.shape + (1,) * jnp.ndim(like))
+
+
 def cross(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Cross product over the last axis, written out (jnp.cross lowers to gathers)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    """Cross product over the first (component) axis, written out (jnp.cross lowers to gathers)."""
+    a0, a1, a2 = a[0], a[1], a[2]
+    b0, b1, b2 = b[0], b[1], b[2]
+    return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def atan2(y: jax.Array, x: jax.Array) -> jax.Array:
@@ -119,43 +129,43 @@ def hull_forces(params: BlimpParams, rho_air, v_r, w):
     a = 0.5 * params.hull_length_m
     b = 0.5 * params.hull_diameter_m
     # Force per metre -1/2 rho eta C_DC 2R(x) |v_perp| v_perp at station x, times the weight a w_k.
-    coeff = -rho_air * params.hull_crossflow_efficiency * params.hull_crossflow_cd * a * b * _RADIUS_WEIGHTS
-    x = a * _NODES
+    coeff = -rho_air * params.hull_crossflow_efficiency * params.hull_crossflow_cd * a * b * _col(_RADIUS_WEIGHTS, a)
+    x = a * _col(_NODES, a)
     vy = v_r[1] + w[2] * x
     vz = v_r[2] - w[1] * x
     c = coeff * jnp.sqrt(vy * vy + vz * vz + _EPS)
     fy, fz = c * vy, c * vz
-    force = jnp.stack([x_force, jnp.sum(fy) + jnp.sum(lift_y), jnp.sum(fz) + jnp.sum(lift_z)])
+    force = jnp.stack([x_force, jnp.sum(fy, 0) + jnp.sum(lift_y, 0), jnp.sum(fz, 0) + jnp.sum(lift_z, 0)])
     damping = jnp.stack([params.roll_damping, params.pitch_yaw_damping, params.pitch_yaw_damping])
-    pitch = -jnp.sum(x * fz) - jnp.sum(x_lift * lift_z)
-    yaw = jnp.sum(x * fy) + jnp.sum(x_lift * lift_y)
+    pitch = -jnp.sum(x * fz, 0) - jnp.sum(x_lift * lift_z, 0)
+    yaw = jnp.sum(x * fy, 0) + jnp.sum(x_lift * lift_y, 0)
     moment = jnp.stack([0.0 * x_force, pitch, yaw]) - damping * w
     return force, moment
 
 
 def fin_positions(params: BlimpParams) -> jax.Array:
-    """Lift-segment points of the fins, FRD (8, 3): fixed parts (left, right, top, bottom), then flaps."""
-    d = params.fin_offset_m
-    rows = []
-    for x in (params.fin_fixed_x_m, params.fin_flap_x_m):
-        zero = 0.0 * x
-        rows += [jnp.stack([x, -d, zero]), jnp.stack([x, d, zero]), jnp.stack([x, zero, -d]), jnp.stack([x, zero, d])]
-    return jnp.stack(rows)
+    """Lift-segment points of the fins, FRD (3, 8): fixed parts (left, right, top, bottom), then flaps."""
+    d, fixed, flap = params.fin_offset_m, params.fin_fixed_x_m, params.fin_flap_x_m
+    zero = 0.0 * d
+    xs = [fixed] * 4 + [flap] * 4
+    ys = [-d, d, zero, zero] * 2
+    zs = [zero, zero, -d, d] * 2
+    return jnp.stack([jnp.stack(xs), jnp.stack(ys), jnp.stack(zs)])
 
 
 def actuator_forces(params: BlimpParams, rho_air, actuators, v_r, w):
     """Fins (+f0/f1 nose up, +f2/f3 nose left), main motors (+s vectors up), tail motor (+m2 nose left)."""
     fin_r = fin_positions(params)  # (8, 3)
-    local = v_r + cross(w, fin_r)
+    local = v_r[:, None] + cross(w[:, None], fin_r)
     # Left/right fins are horizontal (normal z), top/bottom vertical (normal y): positive
     # deflection pushes the tail down (nose up) or to the right (nose left).
-    fin_normal = jnp.concatenate([local[0:2, 2], local[2:4, 1], local[4:6, 2], local[6:8, 1]])
+    fin_normal = jnp.concatenate([local[2, 0:2], local[1, 2:4], local[2, 4:6], local[1, 6:8]])
     flap = actuators[4:] * params.fin_max_deflection_rad * params.flap_effectiveness
     # Two calls (fixed parts, flaps) of four segments each, so each part's scalars broadcast.
     p = params
     fixed_x, fixed_n = surface_force(
         rho_air,
-        local[:4, 0],
+        local[0, :4],
         fin_normal[:4],
         0.0,
         p.fin_fixed_area_m2,
@@ -167,7 +177,7 @@ def actuator_forces(params: BlimpParams, rho_air, actuators, v_r, w):
     )
     flap_x, flap_n = surface_force(
         rho_air,
-        local[4:, 0],
+        local[0, 4:],
         fin_normal[4:],
         flap,
         p.fin_flap_area_m2,
@@ -179,19 +189,20 @@ def actuator_forces(params: BlimpParams, rho_air, actuators, v_r, w):
     )
     fx, fn = jnp.concatenate([fixed_x, flap_x]), jnp.concatenate([fixed_n, flap_n])
     horizontal = np.array([1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0], np.float32)
-    fin_f = jnp.stack([fx, fn * (1.0 - horizontal), fn * horizontal], axis=-1)
+    horizontal = _col(horizontal, fx[0])
+    fin_f = jnp.stack([fx, fn * (1.0 - horizontal), fn * horizontal])
 
     speed = actuators[:2] * params.motor_max_speed_rad_s
     thrust = params.motor_constant * params.motor_thrust_coeff * speed * jnp.abs(speed)  # m0 left, m1 right
     mu = actuators[3] * params.servo_max_rad
     direction = jnp.stack([jnp.cos(mu), 0.0 * mu, -jnp.sin(mu)])  # s = 0 forward, s = +1 straight up
-    motor_f = thrust[:, None] * direction
-    motor_r = jnp.stack([params.motor_position_m * _MIRROR_Y, params.motor_position_m])
+    motor_f = direction[:, None] * thrust[None]
+    motor_r = jnp.stack([params.motor_position_m * _col(_MIRROR_Y, mu), params.motor_position_m], axis=1)
 
     m2 = actuators[2]
     tail = params.motor_constant * params.tail_motor_max_thrust_n * m2 * jnp.abs(m2)
     tail_f = jnp.stack([0.0 * tail, tail, 0.0 * tail])
 
-    force = jnp.sum(fin_f, 0) + jnp.sum(motor_f, 0) + tail_f
-    moment = jnp.sum(cross(fin_r, fin_f), 0) + jnp.sum(cross(motor_r, motor_f), 0) + cross(params.tail_motor_position_m, tail_f)
+    force = jnp.sum(fin_f, 1) + jnp.sum(motor_f, 1) + tail_f
+    moment = jnp.sum(cross(fin_r, fin_f), 1) + jnp.sum(cross(motor_r, motor_f), 1) + cross(params.tail_motor_position_m, tail_f)
     return force, moment

@@ -1,23 +1,26 @@
 """Physical parameters of the blimp and the per-episode conditions (model spec, `blimp-model.md`).
 
 One source of truth for every number of the physics: `BlimpParams()` is the nominal blimp of
-the paper's reference simulator. It is a `flax.struct` dataclass, so a batch of blimps is the
-same dataclass with a leading axis on its leaves and domain randomisation is a `vmap` over it.
+the paper's reference simulator. It is a frozen dataclass and a jax pytree, so a batch of
+blimps is the same dataclass with a leading axis on its leaves and domain randomisation is a
+`vmap` over it.
 
 Values a user gives are checked here, where the mistake is made: `BlimpParams(buoyancy=-1)` or
 a NaN wind raises a `ValueError` naming the field and its allowed range, instead of producing
-NaN deep inside a jitted rollout. Traced values (inside `jit`/`vmap`) are not checked.
+NaN deep inside a jitted rollout. Traced values (inside `jit`/`vmap`) are not checked, and
+neither are the trees jax rebuilds from leaves (a jit's output, a batching rule's flags): those
+skip `__init__`, so that returning params from a jit never waits on the device to check them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from blimpjax.validation import check_range, coerce_sequences, is_concrete
 
@@ -31,14 +34,14 @@ def _vec(*values: float) -> jax.Array:
 
 
 def _f(value: float) -> Any:
-    return struct.field(default_factory=lambda: jnp.float32(value))
+    return dataclasses.field(default_factory=lambda: jnp.float32(value))
 
 
 def _v(*values: float) -> Any:
-    return struct.field(default_factory=lambda: _vec(*values))
+    return dataclasses.field(default_factory=lambda: _vec(*values))
 
 
-@struct.dataclass
+@dataclasses.dataclass(frozen=True)
 class BlimpParams:
     """Geometry, masses, coefficients and limits of one blimp, plus its flight conditions.
 
@@ -151,6 +154,29 @@ class BlimpParams:
     def __post_init__(self) -> None:
         coerce_sequences(self)
         _validate(self)
+
+    def replace(self, **updates: Any) -> BlimpParams:
+        """A copy with `updates` (checked like a new BlimpParams)."""
+        return dataclasses.replace(self, **updates)
+
+
+_FIELDS = tuple(f.name for f in dataclasses.fields(BlimpParams))
+
+
+def _rebuilt(_: None, leaves: Any) -> BlimpParams:
+    """The unflatten of the pytree: fields set directly, without __init__'s checks."""
+    params = object.__new__(BlimpParams)
+    for name, leaf in zip(_FIELDS, leaves, strict=True):
+        object.__setattr__(params, name, leaf)
+    return params
+
+
+jax.tree_util.register_pytree_with_keys(
+    BlimpParams,
+    lambda p: (tuple((jax.tree_util.GetAttrKey(name), getattr(p, name)) for name in _FIELDS), None),
+    _rebuilt,
+    lambda p: (tuple(getattr(p, name) for name in _FIELDS), None),
+)
 
 
 # Allowed range of each field a user may set: (low, high), inclusive. Chosen wide enough for
