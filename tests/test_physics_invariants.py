@@ -139,3 +139,51 @@ def test_bad_parameters_are_a_clear_value_error(kwargs, field):
 def test_traced_parameters_are_not_checked():
     out = jax.jit(lambda b: BlimpParams().replace(buoyancy=b).buoyancy)(jnp.float32(0.9))
     assert float(out) == pytest.approx(0.9)
+
+
+def test_trees_jax_rebuilds_from_leaves_skip_the_checks():
+    # A jit's output or a batching rule's flag tree is rebuilt from leaves, not given by a user:
+    # checking it would wait on the device (and reject jax's own placeholder trees).
+    flipped = jax.tree.map(lambda x: -x, BlimpParams())  # negative lengths and masses
+    assert float(flipped.hull_length_m) == -5.0
+    flags = jax.tree.map(lambda _: True, BlimpParams())
+    assert flags.wind is True
+    with pytest.raises(ValueError, match="hull_length_m"):
+        BlimpParams().replace(hull_length_m=flipped.hull_length_m)  # a user's value is checked
+
+
+def _batch_of_three():
+    n = 3
+    states = jax.vmap(lambda z: rest_state(jnp.stack([0.0, 0.0, z]), 0.4 * z))(jnp.linspace(-20.0, -60.0, n))
+    states = states.replace(velocity_body=jnp.array([[2.0, 0.3, -0.2], [0.0, 0.0, 0.0], [-1.0, 0.5, 1.0]]))
+    command = jnp.array([0.6, 0.4, -0.3, 0.2, 0.5, -0.5, 0.3, 0.1])
+    return BlimpParams(wind=jnp.array([2.0, -1.0, 0.0]), trim_mass=0.1), states, command
+
+
+def test_vmap_with_shared_params_and_nested_vmap_match_one_blimp():
+    """The batching rule of `step` (batch components first) for the cases the env meets:
+    one set of params for a batch, and a sweep's vmap over members around the vmap over envs."""
+    params, states, command = _batch_of_three()
+    nested = jax.jit(jax.vmap(jax.vmap(step, in_axes=(None, 0, None, None)), in_axes=(None, 0, None, None)), static_argnums=3)(
+        params, jax.tree.map(lambda x: jnp.stack([x, 0.5 * x]), states), command, 0.1
+    )
+    for member, scale in ((0, 1.0), (1, 0.5)):
+        for i in range(3):
+            state = jax.tree.map(lambda x, i=i, s=scale: s * x[i], states)
+            one = jit_step(params, state, command, 0.1)
+            for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(nested), strict=True):
+                np.testing.assert_allclose(b[member, i], a, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_gradients_of_a_vmapped_step_match_one_blimps():
+    params, states, command = _batch_of_three()
+
+    def altitude_after(command, state):
+        return -step(params, state, command, 0.1).position_ned[2]
+
+    grads = jax.jit(jax.vmap(jax.grad(altitude_after), in_axes=(None, 0)))(command, states)
+    one = jax.jit(jax.grad(altitude_after))
+    for i in range(3):
+        np.testing.assert_allclose(grads[i], one(command, jax.tree.map(lambda x, i=i: x[i], states)), rtol=1e-5, atol=1e-9)
+    assert float(jnp.abs(grads[0][0])) > 0.0  # thrust moves the blimp within a tick
