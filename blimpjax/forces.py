@@ -155,7 +155,7 @@ def fin_positions(params: BlimpParams) -> jax.Array:
 
 def actuator_forces(params: BlimpParams, rho_air, actuators, v_r, w):
     """Fins (+f0/f1 nose up, +f2/f3 nose left), main motors (+s vectors up), tail motor (+m2 nose left)."""
-    fin_r = fin_positions(params)  # (8, 3)
+    fin_r = fin_positions(params)  # (3, 8)
     local = v_r[:, None] + cross(w[:, None], fin_r)
     # Left/right fins are horizontal (normal z), top/bottom vertical (normal y): positive
     # deflection pushes the tail down (nose up) or to the right (nose left).
