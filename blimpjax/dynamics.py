@@ -262,9 +262,8 @@ def _step(params: BlimpParams, state: BlimpState, command: jax.Array, gust_noise
     )
 
 
-@functools.cache
-def _batchable_step(dt: float):
-    """`_step` at a fixed dt whose `jax.vmap` lays the batch out components first.
+def _components_first(plain):
+    """`plain(params, state, commands, gust_noise)` whose `jax.vmap` lays the batch out components first.
 
     Under `jax.vmap` the batch axis comes first: (n, 3) per vector, so every 3-vector the tick
     stacks is a minor axis of 3 that XLA on CPU cannot vectorise. This rule moves the batch to
@@ -272,9 +271,6 @@ def _batchable_step(dt: float):
     back: 1.6x the ticks per second at 4096 blimps (docs/performance.md), the same numbers up
     to float32 rounding. Unbatched arguments (one set of params for many blimps) are broadcast.
     """
-
-    def plain(params, state, command, gust_noise):
-        return _step(params, state, command, gust_noise, dt)
 
     @jax.custom_batching.custom_vmap
     def one(params, state, command, gust_noise):
@@ -286,13 +282,57 @@ def _batchable_step(dt: float):
             return jnp.moveaxis(x, 0, -1) if is_batched else jnp.broadcast_to(x[..., None], (*jnp.shape(x), axis_size))
 
         args = jax.tree.map(trailing, (params, state, command, gust_noise), tuple(in_batched))
-        out = jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), _step(*args, dt))
+        out = jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), plain(*args))
         return out, jax.tree.map(lambda _: True, out)
 
     # custom_vmap has no reverse-mode rule: derivatives come from the plain code.
     differentiable = jax.custom_jvp(one)
     differentiable.defjvp(lambda primals, tangents: jax.jvp(plain, primals, tangents))
     return differentiable
+
+
+@functools.cache
+def _batchable_step(dt: float):
+    """`_step` at a fixed dt, components first under `jax.vmap`."""
+    return _components_first(functools.partial(_step, dt=dt))
+
+
+def _advance(params: BlimpParams, state: BlimpState, commands: jax.Array, gust_noise: jax.Array, dt: float):
+    """`_step` once per row of `commands` (ticks first, in either layout), and whether any tick ended on the ground."""
+
+    def tick(carry, xs):
+        state, touched = carry
+        state = _step(params, state, xs[0], xs[1], dt)
+        return (state, touched | (state.position_ned[2] >= 0.0)), None
+
+    (state, touched), _ = jax.lax.scan(tick, (state, state.position_ned[2] > jnp.inf), (commands, gust_noise))
+    return state, touched
+
+
+@functools.cache
+def _batchable_advance(dt: float):
+    """`_advance` at a fixed dt, components first under `jax.vmap`: one transpose in and out for all its ticks."""
+    return _components_first(functools.partial(_advance, dt=dt))
+
+
+def advance(
+    params: BlimpParams,
+    state: BlimpState,
+    commands: jax.Array,
+    dt: float = 0.1,
+    gust_noise: jax.Array | None = None,
+) -> tuple[BlimpState, jax.Array]:
+    """`step` once for each row of `commands` (ticks, 8), with `gust_noise` (ticks, 3) per tick.
+
+    Returns the last state and whether any tick ended on the ground (z >= 0). The same numbers
+    as a `lax.scan` of `step` (up to float32 rounding); under `jax.vmap` the batch is laid out
+    components first once for all the ticks instead of once per tick, which is what an open-loop
+    command sequence (the env's action increments) allows.
+    """
+    commands = jnp.asarray(commands, jnp.float32)
+    if gust_noise is None:
+        gust_noise = jnp.zeros((commands.shape[0], 3), jnp.float32)
+    return _batchable_advance(float(dt))(params, state, commands, gust_noise)
 
 
 def step(

@@ -255,17 +255,28 @@ class BlimpEnv(Env):
         act_noise = cfg.action_noise_std * noise[:a].reshape(n, dynamics.NUM_ACTUATORS)
         gust_noise = noise[a : a + g].reshape(n, 3)
 
-        def tick(tick_carry, noise):
-            blimp, command, touched, carry = tick_carry
-            carry, command = controller.tick(carry, blimp, target_ned, command)
-            command = jnp.clip(command, low, high)
-            sent = jnp.clip(command + noise[0], low, high)
-            blimp = dynamics.step(params, blimp, sent, cfg.dt, gust_noise=noise[1])
-            # Any tick on the ground is a crash, even if lift raises the blimp again by the last.
-            return (blimp, command, touched | (blimp.position_ned[2] >= 0.0), carry), None
+        # Any tick on the ground is a crash, even if lift raises the blimp again by the last.
+        if isinstance(controller, Increment):
+            # Open loop: every tick's command is known before the first, so the ticks run in one
+            # `dynamics.advance` (the batch laid out components first once per step, not per tick).
+            def command_tick(command, noise):
+                command = jnp.clip(command + controller.delta, low, high)
+                return command, jnp.clip(command + noise, low, high)
 
-        start = (state.pipeline_state, info["command"], jnp.bool_(False), carry)
-        (blimp, command, crashed, carry), _ = jax.lax.scan(tick, start, (act_noise, gust_noise))
+            command, sent = jax.lax.scan(command_tick, info["command"], act_noise)
+            blimp, crashed = dynamics.advance(params, state.pipeline_state, sent, cfg.dt, gust_noise=gust_noise)
+        else:
+
+            def tick(tick_carry, noise):
+                blimp, command, touched, carry = tick_carry
+                carry, command = controller.tick(carry, blimp, target_ned, command)
+                command = jnp.clip(command, low, high)
+                sent = jnp.clip(command + noise[0], low, high)
+                blimp = dynamics.step(params, blimp, sent, cfg.dt, gust_noise=noise[1])
+                return (blimp, command, touched | (blimp.position_ned[2] >= 0.0), carry), None
+
+            start = (state.pipeline_state, info["command"], jnp.bool_(False), carry)
+            (blimp, command, crashed, carry), _ = jax.lax.scan(tick, start, (act_noise, gust_noise))
 
         true_obs = observe(blimp, target_ned)
         noisy_obs = jnp.clip(true_obs + cfg.obs_noise_std * noise[a + g :], -1.0, 1.0)

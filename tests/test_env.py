@@ -21,6 +21,7 @@ from blimpjax.env import (
     OBS_SCALE,
     OBS_SIZE,
     BlimpEnv,
+    Increment,
     action_table,
     command_limits,
     idle_command,
@@ -551,3 +552,40 @@ def test_vmapped_step_matches_unbatched_step(paper_noisy, paper_batch):
     obs = np.asarray(batched.obs)
     assert not np.allclose(obs[0], obs[1])
     assert len({tuple(k) for k in np.asarray(batched.info["key"]).tolist()}) == BATCH
+
+
+class _IncrementAsFeedback:
+    """`Increment`'s tick, but not an `Increment`: `step_with` runs it through the per-tick loop."""
+
+    def __init__(self, delta):
+        self.delta = delta
+
+    def tick(self, carry, blimp, target_ned, command):
+        return carry, command + self.delta
+
+
+def test_open_loop_ticks_match_the_per_tick_loop_on_a_batch_with_ground_strikes():
+    """`step` runs an action's ticks in one `dynamics.advance` (components first once per step);
+    the generic per-tick loop of `step_with` must give the same states, rewards and episode ends,
+    for noisy envs, for crashes inside a step and across auto-resets."""
+    config = CRASH.replace(obs_noise_std=jnp.float32(0.05), action_noise_std=jnp.float32(0.05))
+    env = BlimpEnv(config)
+    delta_of = jax.vmap(lambda a: action_table(config)[a])
+
+    @jax.jit
+    def both(states, actions):
+        deltas = delta_of(actions)
+        fast = jax.vmap(lambda s, d: env.step_with(s, Increment(d), ())[0])(states, deltas)
+        slow = jax.vmap(lambda s, d: env.step_with(s, _IncrementAsFeedback(d), ())[0])(states, deltas)
+        return fast, slow
+
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), 16))
+    crashes = 0.0
+    for i in range(12):
+        actions = jax.random.randint(jax.random.PRNGKey(100 + i), (16,), 0, env.action_size)
+        fast, slow = both(states, actions)
+        _leaves_close(fast, slow, atol=1e-4)
+        np.testing.assert_array_equal(np.asarray(fast.done), np.asarray(slow.done))
+        crashes += float(jnp.sum(fast.metrics["crashed"]))
+        states = fast
+    assert crashes >= 8  # the half-lift blimps spawned at 1 m strike the ground within the run
