@@ -15,7 +15,8 @@
 4. How the PID, the trainer's teacher (the PID in the agent's 7 actions) and each `--policy` fly
    the low targets of the trainer's evaluation episodes (PRNGKey(10000), spawn at 100 m, targets
    below `--low-m`): mean altitude, thrust and elevator command over the episode, success, and
-   the mean return under the main job's reward and with the altitude weights at 1, at discounts
+   the mean return under the main job's reward, with the altitude weights at 1 and with the
+   progress term in place of the tracking term, at discounts
    0.98, 0.995 and 1. Where a policy's thrust falls, the buoyant blimp climbs; where a controller
    that descends earns less than one that does not, the reward itself says not to descend.
 
@@ -161,8 +162,13 @@ def heuristic_success(episodes: int) -> dict:
 PROFILE_S = (0, 10, 20, 40, 60, 100, 150, 200)
 
 
-# The rewards whose returns the profile reports: the main job's, and with the altitude weights at 1.
-RETURN_REWARDS = {"main job": {}, "navigate_z = hover_z = 1": {"navigate_z": 1.0, "hover_z": 1.0}}
+# The rewards whose returns the profile reports: the main job's, with the altitude weights at 1,
+# and the progress term alone (no tracking term: success, action penalty and approach speed).
+RETURN_REWARDS = {
+    "main job": {},
+    "navigate_z = hover_z = 1": {"navigate_z": 1.0, "hover_z": 1.0},
+    "w_track = 0, w_progress = 1": {"w_track": 0.0, "w_progress": 1.0},
+}
 RETURN_GAMMAS = (0.98, 0.995, 1.0)
 
 

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from train import explore
 
@@ -109,3 +110,43 @@ def test_in_the_trainer_the_teacher_acts_for_its_envs_and_its_episodes_stay_out_
     assert np.mean(actions[:, 8:] == 1) < 0.4, actions[:, 8:]  # the agent's envs: epsilon 1, uniform
     # 4 iterations of 16 envs, staggered 3-step episodes: only the 8 agent envs' endings are counted.
     assert 0 < int(summary["episodes"][0]) <= 8 * 4 // 2 + 8
+
+
+def test_the_large_margin_loss_is_zero_only_where_the_teachers_action_wins_by_the_margin():
+    from train.losses import large_margin_loss
+
+    q = jnp.array([[1.0, 2.0, 0.0], [3.0, 0.0, 0.0], [0.0, 5.0, 0.0]])
+    action = jnp.array([1, 0, 0])
+    # Row 0: a_E = 1 beats the others by 1.0 >= 0.8: 0. Row 1: by 3.0: 0. Row 2: max(0, 5.8, 0.8) - 0 = 5.8.
+    assert float(large_margin_loss(q, action, jnp.ones(3))) == pytest.approx(5.8 / 3)
+    assert float(large_margin_loss(q, action, jnp.array([1.0, 1.0, 0.0]))) == 0.0  # not a demonstration: no loss
+    # Row 0 with a_E = 1 winning by only 0.5: max(1 + 0.8, 1.5, 0 + 0.8) - 1.5 = 0.3.
+    close = jnp.array([[1.0, 1.5, 0.0]])
+    assert float(large_margin_loss(close, jnp.array([1]), jnp.ones(1))) == pytest.approx(0.3)
+    grad = jax.grad(lambda v: large_margin_loss(v, jnp.array([1]), jnp.ones(1)))(close)
+    np.testing.assert_allclose(grad, [[1.0, -1.0, 0.0]])  # the best other action down, the teacher's up
+
+
+def test_with_the_margin_loss_the_agent_takes_the_teachers_actions_on_the_teachers_states():
+    """DQfD's margin on the rows of the teacher's envs: after a few hundred gradient steps the greedy
+    action on the observations the teacher flew is the action it took there."""
+    from train.networks import greedy_action
+    from train.qrdqn import check_args, compile_train, make_args
+    from train.sweep import env_configs
+
+    tiny = dict(num_envs=16, log_every=10, batch_size=64, buffer_size=1024, learning_starts=0, total_steps=16 * 10 * 8)
+    tiny |= dict(n_step=1, eval_episodes=0, gradient_steps=8, epsilon_start=1.0, epsilon_end=1.0, episode_steps=20)
+    args = make_args(**tiny, teacher_share=0.5, teacher_margin=5.0, learning_rate=1e-3)
+    check_args(args)
+    init, update, network = compile_train(args, jax.devices()[:1], donate=False)
+    stacked = jax.tree.map(lambda x: jnp.stack([x]), env_configs(args.env)[0])
+    runner = init(stacked, jnp.stack([jax.random.PRNGKey(0)]))
+    for _ in range(8):
+        runner, summary = update(stacked, runner)
+    filled = int(runner.buffer.size[0])
+    obs = np.asarray(runner.buffer.data.obs[0])[:filled, :8].reshape(-1, 10)  # the teacher's envs are the first 8
+    taught = np.asarray(runner.buffer.data.action[0])[:filled, :8].reshape(-1)
+    params = jax.tree.map(lambda x: x[0], runner.params)
+    greedy = np.asarray(greedy_action(network.apply(params, jnp.asarray(obs))))
+    # 0.73 with the margin; 0.14 (about chance among 7 actions) with --teacher-margin 0.
+    assert np.mean(greedy == taught) > 0.5, np.mean(greedy == taught)

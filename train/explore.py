@@ -112,7 +112,12 @@ def teacher_action(pid: PIDController, pid_state: PIDState, blimp: Any, target_n
 
 def teacher_envs(num_envs: int, share: float, offset: jax.Array, local: int) -> jax.Array:
     """1.0 for this device's envs that the teacher flies: the first round(share * num_envs) of all."""
-    return ((offset + jnp.arange(local)) < round(share * num_envs)).astype(jnp.float32)
+    return flown_by_teacher(offset + jnp.arange(local), num_envs, share)
+
+
+def flown_by_teacher(env: jax.Array, num_envs: int, share: float) -> jax.Array:
+    """1.0 where the global env index `env` is one of the teacher's envs (the first round(share * num_envs))."""
+    return (env < round(share * num_envs)).astype(jnp.float32)
 
 
 def act(

@@ -23,3 +23,17 @@ def quantile_huber_loss(predicted: jax.Array, target: jax.Array, kappa: float = 
     huber = jnp.where(abs_u <= kappa, 0.5 * u * u, kappa * (abs_u - 0.5 * kappa))
     weight = jnp.abs(tau[None, :, None] - (u < 0.0).astype(u.dtype))
     return jnp.mean(jnp.sum(jnp.mean(weight * huber / kappa, axis=-1), axis=-1))
+
+
+def large_margin_loss(q_values: jax.Array, action: jax.Array, weight: jax.Array, margin: float = 0.8) -> jax.Array:
+    """DQfD's supervised loss (Hester et al. 2018): mean over the batch of
+    weight * (max_a [Q(s, a) + margin * 1{a != a_E}] - Q(s, a_E)).
+
+    q_values: (batch, A) action values (QR-DQN: the mean quantile); action: (batch,) the
+    demonstrator's action a_E; weight: (batch,) 1.0 for a demonstration, 0.0 otherwise. It is zero
+    where the demonstrated action beats every other by at least `margin`, and pushes Q(s, a_E)
+    up and the best other action down where it does not.
+    """
+    margins = margin * (1.0 - jax.nn.one_hot(action, q_values.shape[-1], dtype=q_values.dtype))
+    taken = jnp.take_along_axis(q_values, action[:, None], axis=1)[:, 0]
+    return jnp.mean(weight * (jnp.max(q_values + margins, axis=-1) - taken))

@@ -30,7 +30,7 @@ from blimpjax.env import OBS_SIZE, BlimpEnv
 from train import explore, launch, replay, runs, sweep
 from train.evaluate import finish_run
 from train.launch import UsageError, check_flags
-from train.losses import quantile_huber_loss
+from train.losses import large_margin_loss, quantile_huber_loss
 from train.networks import QuantileNetwork, greedy_action
 from train.sharding import AXIS, compile_stack, on_env_axis, replicated, stack, to_host
 
@@ -85,6 +85,9 @@ class QRDQNConfig:
     """ez-greedy: a random action is repeated for n ~ zeta(2) steps, n <= this (train/explore.py) [1, epsilon-greedy]."""
     teacher_share: float = 0.0
     """Share of the envs the PID flies, in the agent's actions; the agent learns from them off-policy (paper preset) [0]."""
+    teacher_margin: float = 0.0
+    """Weight of DQfD's large-margin loss on the teacher's transitions (needs --teacher-share): the teacher's
+    action must beat every other by 0.8 in mean quantile; 0 = learn from the teacher off-policy only [0]."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip [0.5]."""
     hidden: int = 64
@@ -168,6 +171,8 @@ def check_args(args: Args) -> None:
         raise UsageError("--eval-episodes and --learning-starts must be >= 0")
     if a.teacher_share > 0 and (args.env.preset != "paper" or a.teacher_share == 1.0):
         raise UsageError("--teacher-share (the PID in the paper's 7 actions) needs --preset paper and a share < 1")
+    if a.teacher_margin < 0 or (a.teacher_margin > 0 and a.teacher_share == 0):
+        raise UsageError(f"--teacher-margin must be >= 0 and needs --teacher-share > 0, got {a.teacher_margin}")
     sweep.env_configs(args.env)  # every swept flag has a value; EnvConfig validates every weight, radius and range
 
 
@@ -239,14 +244,17 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
             exploration=explore.init(n),
         )
 
-    def loss_fn(params, target_params, batch: replay.Transition):
+    def loss_fn(params, target_params, batch: replay.Transition, taught: jax.Array):
         quantiles = network.apply(params, batch.obs)  # (B, A, N)
         taken = jnp.take_along_axis(quantiles, batch.action[:, None, None], axis=1)[:, 0]
         next_q = network.apply(target_params, batch.next_obs)
         best = jnp.take_along_axis(next_q, greedy_action(next_q)[:, None, None], axis=1)[:, 0]
         # discount is gamma^k, or 0 after a ground crash: bootstrap through the time limit, not through a crash.
         target = batch.reward[:, None] + batch.discount[:, None] * best
-        return quantile_huber_loss(taken, target, config.kappa)
+        loss = quantile_huber_loss(taken, target, config.kappa)
+        if config.teacher_margin > 0:  # taught: 1.0 for the rows of the teacher's envs
+            loss = loss + config.teacher_margin * large_margin_loss(jnp.mean(quantiles, -1), batch.action, taught)
+        return loss
 
     def iteration(env_config, runner: RunnerState, _):
         env = BlimpEnv(env_config)
@@ -279,20 +287,29 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         # Every gradient step's batch at once (the buffer does not change while they run): every
         # device draws the same rows and fills those of its own envs; the sum, scattered, gives
         # each device its share of each batch, in one collective per iteration.
+        batch_keys = jax.random.split(k_sample, config.gradient_steps_per_iteration())
         draw = lambda k: replay.sample(buffer, k, config.batch_size, num_envs=n, env_offset=offset)  # noqa: E731
-        batches = jax.vmap(draw)(jax.random.split(k_sample, config.gradient_steps_per_iteration()))
+        batches = jax.vmap(draw)(batch_keys)
         batches = jax.tree.map(lambda x: jax.lax.psum_scatter(x, AXIS, scatter_dimension=1, tiled=True), batches)
+        # Which rows came from the teacher's envs, for this device's share of each batch.
+        rows_env = jax.vmap(lambda k: replay.sample_rows(buffer, k, config.batch_size, n)[1])(batch_keys)
+        share_size = config.batch_size // num_devices
+        taught = jax.lax.dynamic_slice_in_dim(
+            explore.flown_by_teacher(rows_env, n, config.teacher_share), jax.lax.axis_index(AXIS) * share_size, share_size, 1
+        )
 
-        def gradient_step(carry, batch):
+        def gradient_step(carry, xs):
             params, opt_state, _ = carry
-            loss, grads = jax.value_and_grad(loss_fn)(params, runner.target_params, batch)
+            batch, batch_taught = xs
+            loss, grads = jax.value_and_grad(loss_fn)(params, runner.target_params, batch, batch_taught)
             loss, grads = jax.lax.pmean((loss, grads), AXIS)  # the mean over devices' shares: the batch's
             updates, new_opt_state = optimiser.update(grads, opt_state, params)
             new_params = optax.apply_updates(params, updates)
             keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(learning, a, b), new, old)  # noqa: E731
             return (keep(new_params, params), keep(new_opt_state, opt_state), loss), None
 
-        (params, opt_state, loss), _ = jax.lax.scan(gradient_step, (runner.params, runner.opt_state, runner.loss), batches)
+        start = (runner.params, runner.opt_state, runner.loss)
+        (params, opt_state, loss), _ = jax.lax.scan(gradient_step, start, (batches, taught))
         # Scheduled in env steps (crossing a multiple), never `step % interval == 0`.
         update_target = (env_steps // config.target_update_interval) > (runner.env_steps // config.target_update_interval)
         target_params = jax.tree.map(

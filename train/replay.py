@@ -54,6 +54,12 @@ def add(buffer: Buffer, batch: Transition, valid: jax.Array | bool = True) -> Bu
     return Buffer(data=data, position=(buffer.position + step) % slots, size=jnp.minimum(buffer.size + step, slots))
 
 
+def sample_rows(buffer: Buffer, key: jax.Array, batch_size: int, num_envs: int) -> tuple[jax.Array, jax.Array]:
+    """The (slot, env) of each row `sample` draws with `key`: env counts over all `num_envs` envs."""
+    rows = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size * num_envs, 1))
+    return rows // num_envs, rows % num_envs
+
+
 def sample(buffer: Buffer, key: jax.Array, batch_size: int, num_envs: int | None = None, env_offset=0) -> Transition:
     """Uniform sample of filled rows (with replacement).
 
@@ -64,8 +70,8 @@ def sample(buffer: Buffer, key: jax.Array, batch_size: int, num_envs: int | None
     """
     local_envs = buffer.data.reward.shape[1]
     num_envs = local_envs if num_envs is None else num_envs
-    rows = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size * num_envs, 1))
-    slot, env = rows // num_envs, rows % num_envs - env_offset
+    slot, env = sample_rows(buffer, key, batch_size, num_envs)
+    env = env - env_offset
     mine = (env >= 0) & (env < local_envs)
     env = jnp.clip(env, 0, local_envs - 1)
 
