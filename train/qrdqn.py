@@ -291,12 +291,14 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         draw = lambda k: replay.sample(buffer, k, config.batch_size, num_envs=n, env_offset=offset)  # noqa: E731
         batches = jax.vmap(draw)(batch_keys)
         batches = jax.tree.map(lambda x: jax.lax.psum_scatter(x, AXIS, scatter_dimension=1, tiled=True), batches)
-        # Which rows came from the teacher's envs, for this device's share of each batch.
-        rows_env = jax.vmap(lambda k: replay.sample_rows(buffer, k, config.batch_size, n)[1])(batch_keys)
+        # Which rows came from the teacher's envs, for this device's share of each batch (for --teacher-margin).
         share_size = config.batch_size // num_devices
-        taught = jax.lax.dynamic_slice_in_dim(
-            explore.flown_by_teacher(rows_env, n, config.teacher_share), jax.lax.axis_index(AXIS) * share_size, share_size, 1
-        )
+        taught = jnp.zeros((len(batch_keys), share_size))
+        if config.teacher_margin > 0:
+            rows_env = jax.vmap(lambda k: replay.sample_rows(buffer, k, config.batch_size, n)[1])(batch_keys)
+            taught = jax.lax.dynamic_slice_in_dim(
+                explore.flown_by_teacher(rows_env, n, config.teacher_share), jax.lax.axis_index(AXIS) * share_size, share_size, 1
+            )
 
         def gradient_step(carry, xs):
             params, opt_state, _ = carry
