@@ -48,7 +48,7 @@ CASES = [
     (qrdqn, ["--teacher-share", "2"], "--teacher-share must be in [0, 1]"),
     (qrdqn, ["--teacher-share", "0.3", "--preset", "full"], "--teacher-share (the PID in the paper's 7 actions) needs"),
     (qrdqn, ["--teacher-share", "1"], "and a share < 1"),
-    (qrdqn, ["--teacher-margin", "1"], "--teacher-margin must be >= 0 and needs --teacher-share > 0"),
+    (qrdqn, ["--teacher-margin", "-1"], "--teacher-margin must be >= 0"),
     (ppo, ["--num-envs", "abc"], "Error parsing --num-envs"),
     (ppo, ["--out-dir", "/proc/x"], "cannot write there"),
     (ppo, ["--runs-dir", "/proc/x"], "cannot write there"),

@@ -63,8 +63,8 @@ class QRDQNConfig:
     """Replay capacity in transitions, per agent [1e6]."""
     learning_starts: int = 100_000
     """Env steps collected before learning starts [3e4]."""
-    gamma: float = 0.98
-    """Discount per 0.5 s step [0.999]."""
+    gamma: float = 0.995
+    """Discount per 0.5 s step: a 100 s horizon, under which the teacher's descents pay (0.98 before the teacher) [0.999]."""
     n_step: int = 5
     """Steps summed in each return before bootstrapping [1]; an episode end stops the sum."""
     num_quantiles: int = 13
@@ -83,11 +83,12 @@ class QRDQNConfig:
     """Share of total_steps over which epsilon decays linearly [0.1]."""
     explore_repeat: int = 1
     """ez-greedy: a random action is repeated for n ~ zeta(2) steps, n <= this (train/explore.py) [1, epsilon-greedy]."""
-    teacher_share: float = 0.0
-    """Share of the envs the PID flies, in the agent's actions; the agent learns from them off-policy (paper preset) [0]."""
-    teacher_margin: float = 0.0
-    """Weight of DQfD's large-margin loss on the teacher's transitions (needs --teacher-share): the teacher's
-    action must beat every other by 0.8 in mean quantile; 0 = learn from the teacher off-policy only [0]."""
+    teacher_share: float | None = None
+    """Share of the envs the PID flies, in the agent's actions (paper preset only); the agent learns from
+    their transitions (default: the preset's, 0.5 on paper, 0 on full) [0]."""
+    teacher_margin: float = 5.0
+    """Weight of DQfD's large-margin loss on the teacher's transitions: the teacher's action must beat every
+    other by 0.8 in mean quantile; 0 = learn from the teacher off-policy only; no effect without a teacher [0]."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip [0.5]."""
     hidden: int = 64
@@ -139,13 +140,24 @@ class Args:
     __getattr__ = runs.flat_getattr
 
 
+# The teacher's share of the envs where --teacher-share is not given (the teacher flies the paper's actuators only).
+PRESET_TEACHER_SHARE = {"paper": 0.5, "full": 0.0}
+
+
+def algo_config(args: Args) -> QRDQNConfig:
+    """`args.algo` with the preset's teacher share where --teacher-share was not given."""
+    if args.algo.teacher_share is not None:
+        return args.algo
+    return dataclasses.replace(args.algo, teacher_share=PRESET_TEACHER_SHARE[args.env.preset])
+
+
 def make_args(**flags: Any) -> Args:
     """Args from flat flag values (as config.json stores them; earlier spellings accepted)."""
     return runs.from_flat(Args, sweep.from_saved(flags, EnvFlags) | flags)
 
 
 def check_args(args: Args) -> None:
-    a = args.algo
+    a = algo_config(args)
     positive = ["num_envs", "total_steps", "log_every", "batch_size", "buffer_size", "num_quantiles", "target_update_interval"]
     check_flags(a, positive + ["hidden", "n_step", "explore_repeat"], lambda v: v >= 1, ">= 1")
     check_flags(args.run, ["num_seeds", "checkpoint_every"], lambda v: v >= 1, ">= 1")
@@ -171,8 +183,8 @@ def check_args(args: Args) -> None:
         raise UsageError("--eval-episodes and --learning-starts must be >= 0")
     if a.teacher_share > 0 and (args.env.preset != "paper" or a.teacher_share == 1.0):
         raise UsageError("--teacher-share (the PID in the paper's 7 actions) needs --preset paper and a share < 1")
-    if a.teacher_margin < 0 or (a.teacher_margin > 0 and a.teacher_share == 0):
-        raise UsageError(f"--teacher-margin must be >= 0 and needs --teacher-share > 0, got {a.teacher_margin}")
+    if a.teacher_margin < 0:
+        raise UsageError(f"--teacher-margin must be >= 0, got {a.teacher_margin}")
     sweep.env_configs(args.env)  # every swept flag has a value; EnvConfig validates every weight, radius and range
 
 
@@ -252,7 +264,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         # discount is gamma^k, or 0 after a ground crash: bootstrap through the time limit, not through a crash.
         target = batch.reward[:, None] + batch.discount[:, None] * best
         loss = quantile_huber_loss(taken, target, config.kappa)
-        if config.teacher_margin > 0:  # taught: 1.0 for the rows of the teacher's envs
+        if config.teacher_margin > 0 and config.teacher_share > 0:  # taught: 1.0 for the rows of the teacher's envs
             loss = loss + config.teacher_margin * large_margin_loss(jnp.mean(quantiles, -1), batch.action, taught)
         return loss
 
@@ -294,7 +306,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         # Which rows came from the teacher's envs, for this device's share of each batch (for --teacher-margin).
         share_size = config.batch_size // num_devices
         taught = jnp.zeros((len(batch_keys), share_size))
-        if config.teacher_margin > 0:
+        if config.teacher_margin > 0 and config.teacher_share > 0:
             rows_env = jax.vmap(lambda k: replay.sample_rows(buffer, k, config.batch_size, n)[1])(batch_keys)
             taught = jax.lax.dynamic_slice_in_dim(
                 explore.flown_by_teacher(rows_env, n, config.teacher_share), jax.lax.axis_index(AXIS) * share_size, share_size, 1
@@ -371,7 +383,7 @@ def partition_specs(abstract: RunnerState) -> RunnerState:
 def compile_train(args: Args, devices: list, donate: bool = True):
     """`make_train` for the stack of a sweep's members, jitted, sharded over `devices`: `(start, chunk, network)`."""
     configs = sweep.env_configs(args.env)
-    init, update, network = make_train(args.algo, configs[0].num_actions, len(devices))
+    init, update, network = make_train(algo_config(args), configs[0].num_actions, len(devices))
     start, chunk = compile_stack(init, update, partition_specs, configs[0], devices, donate)
     return start, chunk, network
 
@@ -415,7 +427,8 @@ def train(args: Args, devices: list) -> Path:
 def load_args(run_dir: Path, argv: list[str] | None = None, asked: Args | None = None) -> Args:
     """The Args a run was started with (its config.json), resuming into `run_dir`; with the command
     line `argv` parsed as `asked`, the flags that may change on resume taken from it (train.runs)."""
-    saved = runs.read_config(run_dir)
+    # Runs saved before the teacher existed, or before its margin loss, had neither.
+    saved = {"teacher_share": 0.0, "teacher_margin": 0.0} | runs.read_config(run_dir)
     if asked is not None:
         given = runs.given_flags(argv or [], list(runs.flat_fields(asked)), sweep.ALIASES) - {"resume", *launch.PLACEMENT_FIELDS}
         saved = runs.resumed_flags(saved, runs.flat_fields(asked), given, ("total_steps", "eval_episodes", "checkpoint_every"))
