@@ -16,6 +16,7 @@ share of the envs through the agent's own actions.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -26,6 +27,9 @@ from blimpjax.config import make_config
 from blimpjax.controllers import ActionController, PIDController, PIDState
 from blimpjax.dynamics import F0, F2, M0
 from blimpjax.env import command_delta
+from train import replay
+from train.launch import UsageError
+from train.sharding import AXIS
 
 
 @struct.dataclass
@@ -118,6 +122,37 @@ def teacher_envs(num_envs: int, share: float, offset: jax.Array, local: int) -> 
 def flown_by_teacher(env: jax.Array, num_envs: int, share: float) -> jax.Array:
     """1.0 where the global env index `env` is one of the teacher's envs (the first round(share * num_envs))."""
     return (env < round(share * num_envs)).astype(jnp.float32)
+
+
+# The teacher's share of the envs where --teacher-share is not given (the teacher flies the paper's actuators only).
+PRESET_TEACHER_SHARE = {"paper": 0.5, "full": 0.0}
+
+
+def with_teacher_share(algo: Any, preset: str) -> Any:
+    """The trainer's config (`QRDQNConfig`) with the preset's teacher share where --teacher-share was not given."""
+    if algo.teacher_share is not None:
+        return algo
+    return dataclasses.replace(algo, teacher_share=PRESET_TEACHER_SHARE[preset])
+
+
+def check_teacher(share: float, margin: float, preset: str) -> None:
+    """A clear error for a teacher the preset cannot have, or a negative margin weight."""
+    if share > 0 and (preset != "paper" or share == 1.0):
+        raise UsageError("--teacher-share (the PID in the paper's 7 actions) needs --preset paper and a share < 1")
+    if margin < 0:
+        raise UsageError(f"--teacher-margin must be >= 0, got {margin}")
+
+
+def taught_rows(buffer: replay.Buffer, keys: jax.Array, algo: Any, num_envs: int, devices: int) -> jax.Array:
+    """(len(keys), batch_size / devices): 1.0 for the rows of this device's share of each batch that
+    `replay.sample` draws with `keys` (and the trainer scatters over the devices) from the teacher's
+    envs; zeros where the margin loss is off (`algo.teacher_margin` or `algo.teacher_share` 0)."""
+    size = algo.batch_size // devices
+    if not (algo.teacher_margin > 0 and algo.teacher_share > 0):
+        return jnp.zeros((len(keys), size))
+    rows_env = jax.vmap(lambda k: replay.sample_rows(buffer, k, algo.batch_size, num_envs)[1])(keys)
+    flown = flown_by_teacher(rows_env, num_envs, algo.teacher_share)
+    return jax.lax.dynamic_slice_in_dim(flown, jax.lax.axis_index(AXIS) * size, size, 1)
 
 
 def act(

@@ -84,11 +84,9 @@ class QRDQNConfig:
     explore_repeat: int = 1
     """ez-greedy: a random action is repeated for n ~ zeta(2) steps, n <= this (train/explore.py) [1, epsilon-greedy]."""
     teacher_share: float | None = None
-    """Share of the envs the PID flies, in the agent's actions (paper preset only); the agent learns from
-    their transitions (default: the preset's, 0.5 on paper, 0 on full) [0]."""
+    """Share of the envs the PID flies in the agent's actions, learnt from (default: the preset's: paper 0.5, full 0) [0]."""
     teacher_margin: float = 5.0
-    """Weight of DQfD's large-margin loss on the teacher's transitions: the teacher's action must beat every
-    other by 0.8 in mean quantile; 0 = learn from the teacher off-policy only; no effect without a teacher [0]."""
+    """Weight of DQfD's margin loss: on the teacher's rows its action must win by 0.8 (0: off-policy only) [0]."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip [0.5]."""
     hidden: int = 64
@@ -140,24 +138,13 @@ class Args:
     __getattr__ = runs.flat_getattr
 
 
-# The teacher's share of the envs where --teacher-share is not given (the teacher flies the paper's actuators only).
-PRESET_TEACHER_SHARE = {"paper": 0.5, "full": 0.0}
-
-
-def algo_config(args: Args) -> QRDQNConfig:
-    """`args.algo` with the preset's teacher share where --teacher-share was not given."""
-    if args.algo.teacher_share is not None:
-        return args.algo
-    return dataclasses.replace(args.algo, teacher_share=PRESET_TEACHER_SHARE[args.env.preset])
-
-
 def make_args(**flags: Any) -> Args:
     """Args from flat flag values (as config.json stores them; earlier spellings accepted)."""
     return runs.from_flat(Args, sweep.from_saved(flags, EnvFlags) | flags)
 
 
 def check_args(args: Args) -> None:
-    a = algo_config(args)
+    a = explore.with_teacher_share(args.algo, args.env.preset)
     positive = ["num_envs", "total_steps", "log_every", "batch_size", "buffer_size", "num_quantiles", "target_update_interval"]
     check_flags(a, positive + ["hidden", "n_step", "explore_repeat"], lambda v: v >= 1, ">= 1")
     check_flags(args.run, ["num_seeds", "checkpoint_every"], lambda v: v >= 1, ">= 1")
@@ -166,14 +153,11 @@ def check_args(args: Args) -> None:
     if not a.replay_ratio > 0.0:
         raise UsageError(f"--replay-ratio must be > 0, got {a.replay_ratio}")
     if a.total_steps < a.num_envs * a.log_every:
-        raise UsageError(
-            f"--total-steps {a.total_steps} is smaller than one chunk of training "
-            f"(--num-envs x --log-every = {a.num_envs * a.log_every} env steps)"
-        )
+        too_short = f"--total-steps {a.total_steps} is smaller than one chunk of training"
+        raise UsageError(f"{too_short} (--num-envs x --log-every = {a.num_envs * a.log_every} env steps)")
     if a.buffer_size < max(a.num_envs, a.batch_size):
-        raise UsageError(
-            f"--buffer-size must hold one iteration and one batch (>= --num-envs {a.num_envs} and --batch-size {a.batch_size})"
-        )
+        sizes = f"--num-envs {a.num_envs} and --batch-size {a.batch_size}"
+        raise UsageError(f"--buffer-size must hold one iteration and one batch (>= {sizes})")
     unit = ("gamma", "target_tau", "epsilon_start", "epsilon_end", "epsilon_fraction", "teacher_share")
     check_flags(a, unit, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
     check_flags(a, ("learning_rate", "adam_eps", "kappa", "max_grad_norm"), lambda v: v > 0.0, "> 0")
@@ -181,10 +165,7 @@ def check_args(args: Args) -> None:
         raise UsageError(f"--devices must be >= 0 (0: all), got {args.placement.devices}")
     if args.run.eval_episodes < 0 or a.learning_starts < 0:
         raise UsageError("--eval-episodes and --learning-starts must be >= 0")
-    if a.teacher_share > 0 and (args.env.preset != "paper" or a.teacher_share == 1.0):
-        raise UsageError("--teacher-share (the PID in the paper's 7 actions) needs --preset paper and a share < 1")
-    if a.teacher_margin < 0:
-        raise UsageError(f"--teacher-margin must be >= 0, got {a.teacher_margin}")
+    explore.check_teacher(a.teacher_share, a.teacher_margin, args.env.preset)
     sweep.env_configs(args.env)  # every swept flag has a value; EnvConfig validates every weight, radius and range
 
 
@@ -263,10 +244,8 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         best = jnp.take_along_axis(next_q, greedy_action(next_q)[:, None, None], axis=1)[:, 0]
         # discount is gamma^k, or 0 after a ground crash: bootstrap through the time limit, not through a crash.
         target = batch.reward[:, None] + batch.discount[:, None] * best
-        loss = quantile_huber_loss(taken, target, config.kappa)
-        if config.teacher_margin > 0 and config.teacher_share > 0:  # taught: 1.0 for the rows of the teacher's envs
-            loss = loss + config.teacher_margin * large_margin_loss(jnp.mean(quantiles, -1), batch.action, taught)
-        return loss
+        taught_loss = large_margin_loss(jnp.mean(quantiles, -1), batch.action, taught) if config.teacher_margin else 0.0
+        return quantile_huber_loss(taken, target, config.kappa) + config.teacher_margin * taught_loss
 
     def iteration(env_config, runner: RunnerState, _):
         env = BlimpEnv(env_config)
@@ -303,18 +282,10 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         draw = lambda k: replay.sample(buffer, k, config.batch_size, num_envs=n, env_offset=offset)  # noqa: E731
         batches = jax.vmap(draw)(batch_keys)
         batches = jax.tree.map(lambda x: jax.lax.psum_scatter(x, AXIS, scatter_dimension=1, tiled=True), batches)
-        # Which rows came from the teacher's envs, for this device's share of each batch (for --teacher-margin).
-        share_size = config.batch_size // num_devices
-        taught = jnp.zeros((len(batch_keys), share_size))
-        if config.teacher_margin > 0 and config.teacher_share > 0:
-            rows_env = jax.vmap(lambda k: replay.sample_rows(buffer, k, config.batch_size, n)[1])(batch_keys)
-            taught = jax.lax.dynamic_slice_in_dim(
-                explore.flown_by_teacher(rows_env, n, config.teacher_share), jax.lax.axis_index(AXIS) * share_size, share_size, 1
-            )
+        taught = explore.taught_rows(buffer, batch_keys, config, n, num_devices)  # 1.0: a row of the teacher's envs
 
         def gradient_step(carry, xs):
-            params, opt_state, _ = carry
-            batch, batch_taught = xs
+            (params, opt_state, _), (batch, batch_taught) = carry, xs
             loss, grads = jax.value_and_grad(loss_fn)(params, runner.target_params, batch, batch_taught)
             loss, grads = jax.lax.pmean((loss, grads), AXIS)  # the mean over devices' shares: the batch's
             updates, new_opt_state = optimiser.update(grads, opt_state, params)
@@ -382,8 +353,8 @@ def partition_specs(abstract: RunnerState) -> RunnerState:
 
 def compile_train(args: Args, devices: list, donate: bool = True):
     """`make_train` for the stack of a sweep's members, jitted, sharded over `devices`: `(start, chunk, network)`."""
-    configs = sweep.env_configs(args.env)
-    init, update, network = make_train(algo_config(args), configs[0].num_actions, len(devices))
+    configs, algo = sweep.env_configs(args.env), explore.with_teacher_share(args.algo, args.env.preset)
+    init, update, network = make_train(algo, configs[0].num_actions, len(devices))
     start, chunk = compile_stack(init, update, partition_specs, configs[0], devices, donate)
     return start, chunk, network
 
@@ -427,8 +398,7 @@ def train(args: Args, devices: list) -> Path:
 def load_args(run_dir: Path, argv: list[str] | None = None, asked: Args | None = None) -> Args:
     """The Args a run was started with (its config.json), resuming into `run_dir`; with the command
     line `argv` parsed as `asked`, the flags that may change on resume taken from it (train.runs)."""
-    # Runs saved before the teacher existed, or before its margin loss, had neither.
-    saved = {"teacher_share": 0.0, "teacher_margin": 0.0} | runs.read_config(run_dir)
+    saved = {"teacher_share": 0.0, "teacher_margin": 0.0} | runs.read_config(run_dir)  # runs from before the teacher
     if asked is not None:
         given = runs.given_flags(argv or [], list(runs.flat_fields(asked)), sweep.ALIASES) - {"resume", *launch.PLACEMENT_FIELDS}
         saved = runs.resumed_flags(saved, runs.flat_fields(asked), given, ("total_steps", "eval_episodes", "checkpoint_every"))
