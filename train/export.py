@@ -18,7 +18,7 @@ import orbax.checkpoint as ocp
 import tyro
 
 from blimpjax.policy import export_policy
-from train import qrdqn, runs, sweep
+from train import explore, qrdqn, runs, sweep
 from train.launch import RunError, UsageError, parse, run_cli
 from train.sharding import stack
 
@@ -55,13 +55,13 @@ def export(cli: ExportArgs) -> None:
     manager = ocp.CheckpointManager(orbax_dir) if orbax_dir.is_dir() else None
     if manager is None or manager.latest_step() is None:
         raise UsageError(f"{cli.run_dir} has no checkpoint yet")
-    init, _, _ = qrdqn.make_train(args.algo, configs[0].num_actions)
+    init, _, _ = qrdqn.make_train(explore.with_teacher_share(args.algo, args.env.preset), configs[0].num_actions)
     keys = jax.numpy.stack([jax.random.PRNGKey(0)] * len(members))
     abstract = jax.eval_shape(jax.vmap(init), stack(members), keys)
     step, runner = runs.restore_intact(manager, abstract, print)
     if step == 0:
         raise RunError(f"{cli.run_dir}: no intact checkpoint (the damaged ones are in orbax-damaged/)")
-    params = jax.tree.map(lambda x: x[cli.member], runner.params)
+    params = jax.tree.map(lambda x: x[cli.member], runner.target_params)  # as train.qrdqn exports: the averaged weights
     config = members[cli.member]
     export_policy(cli.out, params, config.preset, args.algo.num_quantiles, sweep.point_values(config))
     print(f"wrote {cli.out} (member {cli.member}, checkpoint {step})")

@@ -386,12 +386,10 @@ def train(args: Args, devices: list) -> Path:
         run_dir, runner, lambda r: chunk(stacked_config, r), members, args.run.seed, a.num_envs * a.log_every,
         a.total_steps, args.run.checkpoint_every, resume is not None, where,
     )  # fmt: skip
-    if jax.process_index() == 0:  # process 0 alone writes the results and policies
+    if jax.process_index() == 0:  # process 0 alone writes the results and policies: the target network's averaged weights
         act = lambda p: lambda obs: greedy_action(network.apply(p, obs))  # noqa: E731
-        members_ = [(g, s, configs[g]) for g, s in members]
-        finish_run(
-            run_dir, act, to_host(runner.params), members_, args.run.seed, args.run.eval_episodes, args.algo.num_quantiles, t0
-        )
+        members_, weights = [(g, s, configs[g]) for g, s in members], to_host(runner.target_params)
+        finish_run(run_dir, act, weights, members_, args.run.seed, args.run.eval_episodes, args.algo.num_quantiles, t0)
     return run_dir
 
 
