@@ -427,7 +427,10 @@ class Board:
         if member not in self.writers:
             from tensorboardX import SummaryWriter
 
-            self.writers[member] = SummaryWriter(str(self.root / f"member-{member}"), purge_step=self.purge_step)
+            # tensorboardX names event files by the second: a resume within the same second as its run
+            # would overwrite the run's file. A nanosecond suffix keeps both, in the order written.
+            logdir, suffix = str(self.root / f"member-{member}"), f".{time.time_ns()}"
+            self.writers[member] = SummaryWriter(logdir, purge_step=self.purge_step, filename_suffix=suffix)
         return self.writers[member]
 
     def scalars(self, member: int, step: int, values: dict[str, float]) -> None:
