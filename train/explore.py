@@ -143,12 +143,17 @@ def check_teacher(share: float, margin: float, preset: str) -> None:
         raise UsageError(f"--teacher-margin must be >= 0, got {margin}")
 
 
+def margin_on(algo: Any) -> bool:
+    """Whether the trainer's margin loss runs: a margin weight and a teacher that flies."""
+    return algo.teacher_margin > 0 and algo.teacher_share > 0
+
+
 def taught_rows(buffer: replay.Buffer, keys: jax.Array, algo: Any, num_envs: int, devices: int) -> jax.Array:
     """(len(keys), batch_size / devices): 1.0 for the rows of this device's share of each batch that
     `replay.sample` draws with `keys` (and the trainer scatters over the devices) from the teacher's
     envs; zeros where the margin loss is off (`algo.teacher_margin` or `algo.teacher_share` 0)."""
     size = algo.batch_size // devices
-    if not (algo.teacher_margin > 0 and algo.teacher_share > 0):
+    if not margin_on(algo):
         return jnp.zeros((len(keys), size))
     rows_env = jax.vmap(lambda k: replay.sample_rows(buffer, k, algo.batch_size, num_envs)[1])(keys)
     flown = flown_by_teacher(rows_env, num_envs, algo.teacher_share)

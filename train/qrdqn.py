@@ -244,7 +244,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         best = jnp.take_along_axis(next_q, greedy_action(next_q)[:, None, None], axis=1)[:, 0]
         # discount is gamma^k, or 0 after a ground crash: bootstrap through the time limit, not through a crash.
         target = batch.reward[:, None] + batch.discount[:, None] * best
-        taught_loss = large_margin_loss(jnp.mean(quantiles, -1), batch.action, taught) if config.teacher_margin else 0.0
+        taught_loss = large_margin_loss(jnp.mean(quantiles, -1), batch.action, taught) if explore.margin_on(config) else 0.0
         return quantile_huber_loss(taken, target, config.kappa) + config.teacher_margin * taught_loss
 
     def iteration(env_config, runner: RunnerState, _):
