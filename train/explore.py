@@ -27,7 +27,6 @@ from blimpjax.config import make_config
 from blimpjax.controllers import ActionController, PIDController, PIDState
 from blimpjax.dynamics import F0, F2, M0
 from blimpjax.env import command_delta
-from train import replay
 from train.launch import UsageError
 from train.sharding import AXIS
 
@@ -148,14 +147,13 @@ def margin_on(algo: Any) -> bool:
     return algo.teacher_margin > 0 and algo.teacher_share > 0
 
 
-def taught_rows(buffer: replay.Buffer, keys: jax.Array, algo: Any, num_envs: int, devices: int) -> jax.Array:
-    """(len(keys), batch_size / devices): 1.0 for the rows of this device's share of each batch that
-    `replay.sample` draws with `keys` (and the trainer scatters over the devices) from the teacher's
-    envs; zeros where the margin loss is off (`algo.teacher_margin` or `algo.teacher_share` 0)."""
+def taught_rows(rows_env: jax.Array, algo: Any, num_envs: int, devices: int) -> jax.Array:
+    """(batches, batch_size / devices): 1.0 for the rows of this device's share of each batch (the
+    trainer scatters each batch over the devices) whose env, `rows_env` (batches, batch_size) counted
+    over all envs, is one of the teacher's; zeros where the margin loss is off (`margin_on`)."""
     size = algo.batch_size // devices
     if not margin_on(algo):
-        return jnp.zeros((len(keys), size))
-    rows_env = jax.vmap(lambda k: replay.sample_rows(buffer, k, algo.batch_size, num_envs)[1])(keys)
+        return jnp.zeros((rows_env.shape[0], size))
     flown = flown_by_teacher(rows_env, num_envs, algo.teacher_share)
     return jax.lax.dynamic_slice_in_dim(flown, jax.lax.axis_index(AXIS) * size, size, 1)
 

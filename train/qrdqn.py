@@ -279,10 +279,10 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         # device draws the same rows and fills those of its own envs; the sum, scattered, gives
         # each device its share of each batch, in one collective per iteration.
         batch_keys = jax.random.split(k_sample, config.gradient_steps_per_iteration())
-        draw = lambda k: replay.sample(buffer, k, config.batch_size, num_envs=n, env_offset=offset)  # noqa: E731
-        batches = jax.vmap(draw)(batch_keys)
+        slots, envs = jax.vmap(lambda k: replay.sample_rows(buffer, k, config.batch_size, n))(batch_keys)
+        batches = jax.vmap(lambda s, e: replay.gather_rows(buffer, s, e, offset))(slots, envs)
         batches = jax.tree.map(lambda x: jax.lax.psum_scatter(x, AXIS, scatter_dimension=1, tiled=True), batches)
-        taught = explore.taught_rows(buffer, batch_keys, config, n, num_devices)  # 1.0: a row of the teacher's envs
+        taught = explore.taught_rows(envs, config, n, num_devices)  # 1.0: a row of the teacher's envs
 
         def gradient_step(carry, xs):
             (params, opt_state, _), (batch, batch_taught) = carry, xs

@@ -68,9 +68,14 @@ def sample(buffer: Buffer, key: jax.Array, batch_size: int, num_envs: int | None
     key and fills only those of its own envs (the others are zeros): the sum over devices of
     their samples is the sample one device holding every env would draw.
     """
+    num_envs = buffer.data.reward.shape[1] if num_envs is None else num_envs
+    return gather_rows(buffer, *sample_rows(buffer, key, batch_size, num_envs), env_offset)
+
+
+def gather_rows(buffer: Buffer, slot: jax.Array, env: jax.Array, env_offset=0) -> Transition:
+    """The transitions at (slot, env) (`sample_rows`, env counted over all envs): this device's
+    envs `env_offset ..` filled, the other rows zeros (see `sample`)."""
     local_envs = buffer.data.reward.shape[1]
-    num_envs = local_envs if num_envs is None else num_envs
-    slot, env = sample_rows(buffer, key, batch_size, num_envs)
     env = env - env_offset
     mine = (env >= 0) & (env < local_envs)
     env = jnp.clip(env, 0, local_envs - 1)
