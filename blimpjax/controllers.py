@@ -27,9 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from blimpjax import memory
 from blimpjax.config import EnvConfig, make_config
 from blimpjax.dynamics import F0, F1, F2, F3, M0, M1, M2, NUM_ACTUATORS, SERVO, BlimpState
-from blimpjax.env import command_delta, command_limits
+from blimpjax.env import OBS_SIZE, command_delta, command_limits
 from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
 from blimpjax.params import FLAP_STALL_COMMAND
 from blimpjax.policy import NumpyPolicy, ppo_forward, quantile_forward
@@ -182,22 +183,41 @@ class PIDController:
 class PolicyState:
     delta: jax.Array  # (8,) the current action's command change per tick
     pending: jax.Array  # bool: the change is still to be made this step (one increment per step, increment_per_tick off)
+    stack: jax.Array  # the policy's input at its last decision (`blimpjax.memory`); unused when obs_stack is 1
+    action: jax.Array  # int32: its last discrete action, -1 before the first
 
 
 class ActionController:
     """Any policy `act(obs (10,)) -> action` (an int action, or k rates if `config.continuous`) flown
-    with the env's incremental actions: a Q-network, a brax PPO policy, a policy file."""
+    with the env's incremental actions: a Q-network, a brax PPO policy, a policy file.
 
-    def __init__(self, act: Callable[[jax.Array], jax.Array], config: EnvConfig, name: str = "policy"):
+    With `obs_stack` k > 1 (a discrete policy with memory) `act` reads the stack of the last k
+    observations and actions instead (`blimpjax.memory`), which the carry keeps per episode."""
+
+    def __init__(self, act: Callable[[jax.Array], jax.Array], config: EnvConfig, name: str = "policy", obs_stack: int = 1):
+        if obs_stack < 1 or (config.continuous and obs_stack != 1):
+            raise ValueError(f"obs_stack must be >= 1 (and 1 for continuous actions), got {obs_stack}")
         self.act = act
         self.config = config
         self.name = name
+        self.obs_stack = obs_stack
 
     def init(self, blimp: BlimpState) -> PolicyState:
-        return PolicyState(delta=jnp.zeros(NUM_ACTUATORS, jnp.float32), pending=jnp.bool_(False))
+        size = memory.input_size(self.obs_stack, self.config.num_actions, OBS_SIZE)
+        return PolicyState(
+            delta=jnp.zeros(NUM_ACTUATORS, jnp.float32), pending=jnp.bool_(False), stack=jnp.zeros(size), action=jnp.int32(-1)
+        )
 
     def decide(self, carry: PolicyState, obs: jax.Array, blimp: BlimpState, target_ned: jax.Array) -> PolicyState:
-        return PolicyState(delta=command_delta(self.config, self.act(obs)), pending=jnp.bool_(True))
+        k, n = self.obs_stack, self.config.num_actions
+        stack = obs
+        if k > 1:  # the first decision of an episode starts the memory
+            stack = jnp.where(
+                carry.action < 0, memory.start(obs, k, n, jnp), memory.push(carry.stack, obs, carry.action, k, n, jnp)
+            )
+        action = self.act(stack)
+        remembered = action.astype(jnp.int32) if k > 1 else carry.action
+        return PolicyState(delta=command_delta(self.config, action), pending=jnp.bool_(True), stack=stack, action=remembered)
 
     def tick(
         self, carry: PolicyState, blimp: BlimpState, target_ned: jax.Array, command: jax.Array
@@ -242,10 +262,11 @@ class PolicyController(ActionController):
         self.policy = policy
         self.backend = backend
         self._weights = {k: jnp.asarray(v) for k, v in policy.weights.items()}
-        super().__init__(self.policy_action, config, name or "policy")
+        super().__init__(self.policy_action, config, name or "policy", policy.obs_stack)
 
     def policy_action(self, obs: jax.Array) -> jax.Array:
-        """The policy's action for obs (..., 10): int32 (...) greedy, or float32 (..., k) rates if continuous."""
+        """The policy's action for its input (..., input_size: the obs, or its stack with memory):
+        int32 (...) greedy, or float32 (..., k) rates if continuous."""
         if self.policy.continuous:
             shape, dtype = obs.shape[:-1] + (self.policy.num_actions,), jnp.float32
         else:

@@ -271,6 +271,10 @@ class OnboardController:
         values = {name: recorded[name] for name in fields if name in recorded}
         return cls(policy, Actuation.for_preset(policy.metadata.get("preset", "paper"), **(values | overrides)))
 
+    def reset(self) -> None:
+        """Call at the start of every flight or episode: a policy with memory (`obs_stack` > 1) forgets the last."""
+        self.policy.reset()
+
     @property
     def dt(self) -> float:
         """The physics tick in s: one command every dt, `ticks_per_step` of them per decision."""

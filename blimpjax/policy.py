@@ -4,6 +4,11 @@
     policy = NumpyPolicy.load("checkpoints/main-qrdqn/policy.npz")
     action = policy.act(observation)        # QR-DQN: one observation (10,) -> int; a batch (n, 10) -> (n,)
     # PPO (train.ppo): (10,) -> float32 (k,) rates in [-1, 1]; a batch (n, 10) -> (n, k)
+    policy.reset()                          # at an episode's start: a policy with memory forgets the last one
+
+A QR-DQN policy trained with `--obs-stack k` (k > 1) sees its last k observations and actions
+(`blimpjax.memory`). Given one observation (10,) per step, `act` keeps that stack itself (call
+`reset()` between episodes); given the whole stacked input (`input_size` values) it is stateless.
 
 `policy.npz` holds the network's weights and the metadata needed to run it: the observation
 layout and scales, the action names, the preset and the algorithm. Two formats, one per
@@ -12,6 +17,7 @@ algorithm, so that a reader that knows only QR-DQN refuses a PPO file instead of
 - format 1, QR-DQN (`train.qrdqn`): the quantile network `dense_0`, `dense_1`, `layer_norm`,
   `dense_2`; the greedy action is the argmax over actions of the mean quantile. Files written
   before PPO existed (no "algorithm" key, e.g. `checkpoints/main-qrdqn/`) are this format.
+  "obs_stack" (k, 1 when absent) and "input_size" say what the network reads (`blimpjax.memory`).
 - format 2, PPO (`train.ppo`, "algorithm": "ppo"): brax's observation normaliser `obs_mean`,
   `obs_std` (when the run normalised observations) and the policy MLP `policy/hidden_i/kernel`,
   `policy/hidden_i/bias`. The MLP gives the mean and the (pre-softplus) scale of a Gaussian per
@@ -26,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from blimpjax import memory
 from blimpjax.files import atomic_write
 
 FORMAT_VERSION = 1  # QR-DQN; unchanged since the first export, so old files and old readers keep working
@@ -41,10 +48,13 @@ FORMATS = {FORMAT_VERSION: "qrdqn", PPO_FORMAT_VERSION: "ppo"}  # format version
 CONTINUOUS_ACTION_NAMES = ("THRUST", "NOSE_UP", "NOSE_LEFT", "SERVO")
 
 
-def export_policy(path: Path, params: dict, preset: str, num_quantiles: int, reward_config: dict | None = None) -> Path:
-    """Write a QR-DQN network (format 1): the weights of one agent (a Flax params dict) and its metadata."""
+def export_policy(
+    path: Path, params: dict, preset: str, num_quantiles: int, reward_config: dict | None = None, obs_stack: int = 1
+) -> Path:
+    """Write a QR-DQN network (format 1): the weights of one agent (a Flax params dict) and its metadata;
+    `obs_stack` is the k of its input (`blimpjax.memory`)."""
     from blimpjax.config import EnvConfig
-    from blimpjax.env import ACTION_NAMES
+    from blimpjax.env import ACTION_NAMES, OBS_SIZE
 
     layers = params["params"]
     weights = {f"{layer}/{name}": np.asarray(value) for layer, leaves in layers.items() for name, value in leaves.items()}
@@ -57,7 +67,13 @@ def export_policy(path: Path, params: dict, preset: str, num_quantiles: int, rew
         "num_actions": num_actions,
         "num_quantiles": num_quantiles,
         "layer_norm_epsilon": 1e-5,
+        "obs_stack": int(obs_stack),
+        "input_size": memory.input_size(int(obs_stack), num_actions, OBS_SIZE),
     }
+    if weights["dense_0/kernel"].shape[0] != metadata["input_size"]:
+        raise ValueError(
+            f"the network reads {weights['dense_0/kernel'].shape[0]} inputs; obs_stack {obs_stack} makes {metadata['input_size']}"
+        )
     return _write(path, metadata, weights, reward_config)
 
 
@@ -144,6 +160,12 @@ class NumpyPolicy:
         else:
             self.num_actions = int(metadata["num_actions"])
             self.num_quantiles = int(metadata["num_quantiles"])
+        self.obs_stack = int(metadata.get("obs_stack", 1))  # k: observations (and k - 1 actions) the network reads
+        self.input_size = memory.input_size(self.obs_stack, 0 if self.continuous else self.num_actions, self.obs_size)
+        if self.obs_stack < 1 or (self.continuous and self.obs_stack != 1):
+            raise ValueError(f"obs_stack {self.obs_stack}: must be >= 1, and 1 for a PPO policy")
+        self._stack: np.ndarray | None = None  # the memory of the episode so far, when fed one observation per step
+        self._last_action: np.ndarray | None = None
 
     @classmethod
     def load(cls, path: str | Path) -> NumpyPolicy:
@@ -159,27 +181,47 @@ class NumpyPolicy:
         return cls(weights, metadata)
 
     def quantiles(self, obs: np.ndarray) -> np.ndarray:
-        """QR-DQN: obs (..., 10) -> quantiles (..., num_actions, num_quantiles), float32 like the JAX network."""
+        """QR-DQN: input (..., input_size) -> quantiles (..., num_actions, num_quantiles), float32 like the JAX
+        network; the input is the observation (10 values) itself unless the policy has memory (`obs_stack` > 1)."""
         if self.continuous:
             raise ValueError("a PPO policy has no quantiles; use act()")
         return quantile_forward(self.weights, np.asarray(obs, np.float32), self.metadata, np)
+
+    def reset(self) -> None:
+        """Forget the episode so far: the next one-observation `act` starts a fresh memory."""
+        self._stack, self._last_action = None, None
 
     def act(self, obs: np.ndarray) -> int | np.ndarray:
         """QR-DQN: greedy action, an int (one observation) or int array (a batch).
 
         PPO: the deterministic action tanh(mean), float32 (k,) for one observation, (..., k) for a batch.
+
+        With memory (`obs_stack` > 1), `obs` is either this step's observation (10 values; the
+        policy adds it to its memory of the episode, `reset()` between episodes) or a whole stacked
+        input (`input_size` values, stateless).
         """
         obs = np.asarray(obs, np.float32)
-        if obs.ndim == 0 or obs.shape[-1] != self.obs_size:
-            raise ValueError(f"observation must have {self.obs_size} values in its last axis, got shape {obs.shape}")
+        remembering = self.obs_stack > 1 and obs.ndim > 0 and obs.shape[-1] == self.obs_size
+        if obs.ndim == 0 or (obs.shape[-1] != self.input_size and not remembering):
+            wanted = f"{self.obs_size} values" + (
+                "" if self.obs_stack == 1 else f" (or the {self.input_size} of a stacked input)"
+            )
+            raise ValueError(f"observation must have {wanted} in its last axis, got shape {obs.shape}")
         if self.continuous:
             return ppo_forward(self.weights, obs, self.metadata, np).astype(np.float32)
+        if remembering:
+            k, n = self.obs_stack, self.num_actions
+            fresh = self._stack is None or self._stack.shape[:-1] != obs.shape[:-1]
+            obs = memory.start(obs, k, n, np) if fresh else memory.push(self._stack, obs, self._last_action, k, n, np)
+            self._stack = obs
         action = np.argmax(self.quantiles(obs).mean(-1), axis=-1)
+        if remembering:
+            self._last_action = action
         return int(action) if obs.ndim == 1 else action
 
 
 def quantile_forward(weights: dict, x, metadata: dict, xp):
-    """The quantile network on observations `x` (..., 10), written once for any array module.
+    """The quantile network on inputs `x` (..., input_size: the observation, or its stack with memory), for any array module.
 
     `xp` is `numpy` here, on the onboard computer, and `jax.numpy` in
     `blimpjax.controllers.PolicyController`, which flies the same weights vectorised under `jit`.

@@ -52,6 +52,7 @@ def run(args: Args) -> list[dict]:
         writable_file(args.json, "--json")
     rows = []
     for path in args.policy:
+        obs_stack = 1
         if str(path) == "pid":
             config = make_config(args.pid_preset)
             act = PIDController(config)
@@ -66,8 +67,8 @@ def run(args: Args) -> list[dict]:
             saved = controller.policy.metadata.get("reward_config", {})
             stored = sweep.from_saved(saved, sweep.env_flags(sweep=False))  # old spellings ("eps") included
             config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
-            act = controller.policy_action
-        metrics = jax.jit(lambda k, a=act, cfg=config: evaluate_policy(a, cfg, k, args.episodes))(
+            act, obs_stack = controller.policy_action, controller.obs_stack
+        metrics = jax.jit(lambda k, a=act, cfg=config, m=obs_stack: evaluate_policy(a, cfg, k, args.episodes, obs_stack=m))(
             jax.random.PRNGKey(10_000 + args.seed)
         )
         row = {"policy": str(path), "preset": config.preset, **result_row(metrics)}

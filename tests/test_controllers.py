@@ -17,7 +17,7 @@ import pytest
 
 from blimpjax import dynamics
 from blimpjax.config import PAPER_SERVO, make_config
-from blimpjax.controllers import PIDController, PolicyController, PolicyState, load_controller
+from blimpjax.controllers import PIDController, PolicyController, load_controller
 from blimpjax.env import ACTION_NAMES, OBS_SIZE, action_table, command_limits, idle_command, observe
 from blimpjax.frames import enu_to_ned
 from blimpjax.policy import FORMAT_VERSION, NumpyPolicy, export_policy
@@ -324,7 +324,8 @@ def test_tick_moves_the_command_by_the_actions_increment():
     controller = PolicyController(_always(THRUST_UP))
     delta = action_table(controller.config)[THRUST_UP]
     idle = idle_command(controller.config)
-    _, command = controller.tick(PolicyState(delta=delta, pending=jnp.bool_(True)), None, None, idle)
+    carry = controller.init(None).replace(delta=delta, pending=jnp.bool_(True))
+    _, command = controller.tick(carry, None, None, idle)
     # m0 and m1 by the thrust increment; the paper preset's servo command sits at its fixed angle.
     expected = np.array([0.01, 0.01, 0, PAPER_SERVO, 0, 0, 0, 0], np.float32)
     np.testing.assert_array_equal(np.asarray(command), expected)

@@ -22,18 +22,24 @@ from blimpjax.rollout import rollout
 
 
 def evaluate_policy(
-    act: Callable[[jax.Array], jax.Array] | Any, env_config: EnvConfig, key: jax.Array, episodes: int, start: State | None = None
+    act: Callable[[jax.Array], jax.Array] | Any,
+    env_config: EnvConfig,
+    key: jax.Array,
+    episodes: int,
+    start: State | None = None,
+    obs_stack: int = 1,
 ) -> dict:
     """Any policy `act(obs (10,)) -> action`, or a tick controller (`PIDController`), on `episodes`
     fresh random-target episodes (noise as configured), or on the batch of first states `start`
-    (`BlimpEnv.start`) when given.
+    (`BlimpEnv.start`) when given. A policy with memory reads the stack of its last `obs_stack`
+    observations and actions (`blimpjax.memory`) instead of one observation.
 
     An episode lasts until its first `done` (no auto-reset). Returns the success rate, mean
     return, mean |altitude error| while flying, crash rate, and per episode whether it reached
     the target and the target's altitude.
     """
     env = BlimpEnv(env_config.replace(auto_reset=False))
-    controller = act if hasattr(act, "tick") else ActionController(act, env.config)  # a tick controller (the PID) as it is
+    controller = act if hasattr(act, "tick") else ActionController(act, env.config, obs_stack=obs_stack)  # the PID as it is
     if start is None:
         start = jax.vmap(env.reset)(jax.random.split(key, episodes))
 
@@ -101,10 +107,12 @@ def print_table(results: list[dict], names: list[str]) -> None:
         print_bands(r["member"], r)
 
 
-def finish_run(run_dir, act, params, members: list, seed: int, episodes: int, num_quantiles: int, t0: float) -> None:
-    """The end of a QR-DQN run: evaluate (`act(params) -> policy`) and export every member (grid point,
-    seed offset, env config) of the stacked `params`; write results.json, the TensorBoard HParams,
-    the table and the learning curve."""
+def finish_run(
+    run_dir, act, params, members: list, seed: int, episodes: int, num_quantiles: int, t0: float, obs_stack: int = 1
+) -> None:
+    """The end of a QR-DQN run: evaluate (`act(params) -> policy` on inputs of `obs_stack`
+    observations, `blimpjax.memory`) and export every member (grid point, seed offset, env config)
+    of the stacked `params`; write results.json, the TensorBoard HParams, the table and the learning curve."""
     from blimpjax.policy import export_policy
     from train import runs, sweep
     from train.plots import plot_learning_curve
@@ -112,16 +120,15 @@ def finish_run(run_dir, act, params, members: list, seed: int, episodes: int, nu
     results = []
     eval_key = jax.random.PRNGKey(10_000 + seed)
     # One compilation for every member: their configs differ only in array leaves.
-    evaluate = jax.jit(lambda p, c, k: evaluate_policy(act(p), c, k, episodes))
+    evaluate = jax.jit(lambda p, c, k: evaluate_policy(act(p), c, k, episodes, obs_stack=obs_stack))
     for i, (_, s, config) in enumerate(members):
         mine = jax.tree.map(lambda x, i=i: x[i], params)
         point = sweep.point_values(config)
         row = {"member": i, "config": point, "seed": seed + s}
         if episodes:
             row |= result_row(evaluate(mine, config, eval_key))
-        export_policy(
-            run_dir / ("policy.npz" if len(members) == 1 else f"policy-{i}.npz"), mine, config.preset, num_quantiles, point
-        )
+        name = "policy.npz" if len(members) == 1 else f"policy-{i}.npz"
+        export_policy(run_dir / name, mine, config.preset, num_quantiles, point, obs_stack)
         results.append(row)
     runs.write_json(run_dir / "results.json", {"wall_s": time.perf_counter() - t0, "members": results})
     runs.write_hparams(run_dir, results)

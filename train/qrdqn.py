@@ -26,6 +26,7 @@ import optax
 import tyro
 from jax.sharding import PartitionSpec as P
 
+from blimpjax import memory
 from blimpjax.env import OBS_SIZE, BlimpEnv
 from train import explore, launch, replay, runs, sweep
 from train.evaluate import finish_run
@@ -91,6 +92,8 @@ class QRDQNConfig:
     """Gradient-norm clip [0.5]."""
     hidden: int = 64
     """Width of the two hidden layers [64]."""
+    obs_stack: int = 1
+    """Memory: the network reads the last k observations and the k - 1 actions between them (blimpjax.memory), 1-32 [1]."""
 
     def gradient_steps_per_iteration(self) -> int:
         """--gradient-steps, or --replay-ratio turned into steps (at least 1)."""
@@ -147,6 +150,7 @@ def check_args(args: Args) -> None:
     a = explore.with_teacher_share(args.algo, args.env.preset)
     positive = ["num_envs", "total_steps", "log_every", "batch_size", "buffer_size", "num_quantiles", "target_update_interval"]
     check_flags(a, positive + ["hidden", "n_step", "explore_repeat"], lambda v: v >= 1, ">= 1")
+    check_flags(a, ["obs_stack"], lambda v: 1 <= v <= 32, "in [1, 32]")
     check_flags(args.run, ["num_seeds", "checkpoint_every"], lambda v: v >= 1, ">= 1")
     if a.gradient_steps is not None and a.gradient_steps < 1:
         raise UsageError(f"--gradient-steps must be >= 1, got {a.gradient_steps}")
@@ -187,6 +191,7 @@ class RunnerState:
     env_steps: jax.Array  # int32 env steps so far (all envs)
     loss: jax.Array
     exploration: explore.Exploration  # per env: the random action being repeated (ez-greedy), the teacher's PID
+    stack: jax.Array  # (num_envs, input size): what the network reads, each env's observation or its memory (obs_stack)
 
 
 def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
@@ -207,6 +212,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
     n = config.num_envs
     n_local = n // num_devices
     slots = config.buffer_size // n
+    k, size = config.obs_stack, memory.input_size(config.obs_stack, num_actions, OBS_SIZE)
     decay_steps = max(1.0, config.epsilon_fraction * config.total_steps)
 
     def epsilon(env_steps):
@@ -216,26 +222,18 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
     def init(env_config, key) -> RunnerState:
         env = BlimpEnv(env_config)
         key, k_net, k_env = jax.random.split(key, 3)
-        params = network.init(k_net, jnp.zeros((1, OBS_SIZE)))
+        params = network.init(k_net, jnp.zeros((1, size)))
         k_env, k_stagger = jax.random.split(k_env)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, n))
         # Stagger the episode clocks so that episodes do not all end (and reset) in lockstep.
         steps = jax.random.randint(k_stagger, (n,), 0, env_config.episode_steps)
         env_state = env_state.replace(info={**env_state.info, "steps": steps})
-        window = jax.tree.map(lambda x: jnp.zeros((config.n_step,) + x.shape[1:], x.dtype), replay.init(1, n, OBS_SIZE).data)
+        window = jax.tree.map(lambda x: jnp.zeros((config.n_step,) + x.shape[1:], x.dtype), replay.init(1, n, size).data)
         return RunnerState(
-            params=params,
-            target_params=params,
-            opt_state=optimiser.init(params),
-            buffer=replay.init(slots, n, OBS_SIZE),
-            env_state=env_state,
-            window=window,
-            window_done=jnp.zeros((config.n_step, n)),
-            key=key,
-            env_steps=jnp.int32(0),
-            loss=jnp.float32(0.0),
-            exploration=explore.init(n),
-        )
+            params=params, target_params=params, opt_state=optimiser.init(params), buffer=replay.init(slots, n, size),
+            env_state=env_state, window=window, window_done=jnp.zeros((config.n_step, n)), key=key, env_steps=jnp.int32(0),
+            loss=jnp.float32(0.0), exploration=explore.init(n), stack=memory.start(env_state.obs, k, num_actions, jnp),
+        )  # fmt: skip
 
     def loss_fn(params, target_params, batch: replay.Transition, taught: jax.Array):
         quantiles = network.apply(params, batch.obs)  # (B, A, N)
@@ -253,20 +251,20 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         offset = jax.lax.axis_index(AXIS) * n_local  # this device's first env
         mine = lambda x: jax.lax.dynamic_slice_in_dim(x, offset, n_local)  # noqa: E731
         state = runner.env_state
-        q = network.apply(runner.params, state.obs)
+        q = network.apply(runner.params, runner.stack)
         eps, keys = epsilon(runner.env_steps), (k_explore, k_random, jax.random.fold_in(k_random, 1))
         action, exploration, own = explore.act(  # own: 1.0 for the envs the agent flies, 0.0 for the teacher's
             greedy_action(q), runner.exploration, eps, keys, state, env_config.preset, config, (n, num_actions), offset, mine
         )
         next_state = jax.vmap(env.step)(state, action)
         crashed = next_state.done * (1.0 - next_state.info["truncation"])
+        # The input the step ended on, before any reset; a fresh episode starts its memory afresh.
+        final = memory.push(runner.stack, next_state.info["final_obs"], action, k, num_actions, jnp)
+        next_stack = jnp.where(next_state.done[:, None] > 0, memory.start(next_state.obs, k, num_actions, jnp), final)
         one_step = replay.Transition(
-            obs=state.obs,
-            action=action.astype(jnp.int32),
-            reward=next_state.reward,
-            next_obs=next_state.info["final_obs"],  # the observation the step ended on, before any reset
+            obs=runner.stack, action=action.astype(jnp.int32), reward=next_state.reward, next_obs=final,
             discount=config.gamma * (1.0 - crashed),
-        )
+        )  # fmt: skip
         shift = lambda old, new: jnp.concatenate([old[1:], new[None]])  # noqa: E731
         window = jax.tree.map(shift, runner.window, one_step)
         window_done = shift(runner.window_done, next_state.done)
@@ -314,7 +312,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         runner = runner.replace(
             params=params, target_params=target_params, opt_state=opt_state, buffer=buffer, env_state=next_state,
             window=window, window_done=window_done, key=key, env_steps=env_steps, loss=loss,
-            exploration=explore.after_step(exploration, next_state.done),
+            exploration=explore.after_step(exploration, next_state.done), stack=next_stack,
         )  # fmt: skip
         return runner, stats
 
@@ -348,6 +346,7 @@ def partition_specs(abstract: RunnerState) -> RunnerState:
         env_steps=P(),
         loss=P(),
         exploration=on_env_axis(abstract.exploration, 0),
+        stack=on_env_axis(abstract.stack, 0),
     )
 
 
@@ -389,7 +388,7 @@ def train(args: Args, devices: list) -> Path:
     if jax.process_index() == 0:  # process 0 alone writes the results and policies: the target network's averaged weights
         act = lambda p: lambda obs: greedy_action(network.apply(p, obs))  # noqa: E731
         members_, weights = [(g, s, configs[g]) for g, s in members], to_host(runner.target_params)
-        finish_run(run_dir, act, weights, members_, args.run.seed, args.run.eval_episodes, args.algo.num_quantiles, t0)
+        finish_run(run_dir, act, weights, members_, args.run.seed, args.run.eval_episodes, a.num_quantiles, t0, a.obs_stack)
     return run_dir
 
 

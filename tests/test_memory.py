@@ -1,0 +1,170 @@
+"""The policy's memory (`--obs-stack k`, `blimpjax.memory`): its layout, the numpy policy that keeps it
+on the blimp, the JAX controller that keeps it in the eval tasks, and the trainer that keeps it per env.
+
+The numpy policy fed one observation per step must choose exactly the action of the JAX
+controller flying the same weights through the env, so that what flies onboard is what was trained
+and evaluated.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from blimpjax import memory
+from blimpjax.config import paper_config
+from blimpjax.controllers import PolicyController
+from blimpjax.env import OBS_SIZE, BlimpEnv
+from blimpjax.onboard import OnboardController
+from blimpjax.policy import NumpyPolicy, export_policy
+from train.launch import UsageError
+from train.networks import QuantileNetwork
+from train.qrdqn import check_args, compile_train, make_args
+
+K, ACTIONS = 3, 7  # three observations, the paper preset's 7 actions
+SIZE = memory.input_size(K, ACTIONS)  # 3 x 10 + 2 x 7 = 44
+
+
+def _obs(value: float) -> np.ndarray:
+    return np.full(OBS_SIZE, value, np.float32)
+
+
+@pytest.mark.parametrize("xp", [np, jnp], ids=["numpy", "jax"])
+def test_the_stack_holds_the_last_k_observations_and_the_actions_between_them(xp):
+    one_hot = lambda a: np.eye(ACTIONS, dtype=np.float32)[a]  # noqa: E731
+    stack = memory.start(xp.asarray(_obs(1.0)), K, ACTIONS, xp)
+    np.testing.assert_array_equal(stack, np.concatenate([_obs(1.0)] * 3 + [np.zeros(14, np.float32)]))
+    stack = memory.push(stack, xp.asarray(_obs(2.0)), 4, K, ACTIONS, xp)
+    np.testing.assert_array_equal(stack, np.concatenate([_obs(2.0), _obs(1.0), _obs(1.0), one_hot(4), np.zeros(7)]))
+    stack = memory.push(stack, xp.asarray(_obs(3.0)), 6, K, ACTIONS, xp)
+    np.testing.assert_array_equal(stack, np.concatenate([_obs(3.0), _obs(2.0), _obs(1.0), one_hot(6), one_hot(4)]))
+    assert stack.shape == (SIZE,)
+    # k = 1 is the observation alone, whatever the action.
+    assert memory.start(xp.asarray(_obs(5.0)), 1, ACTIONS, xp) is not None
+    np.testing.assert_array_equal(memory.push(stack, xp.asarray(_obs(5.0)), 2, 1, ACTIONS, xp), _obs(5.0))
+    assert memory.input_size(1, ACTIONS) == OBS_SIZE
+
+
+@pytest.fixture(scope="module")
+def memory_policy(tmp_path_factory):
+    network = QuantileNetwork(ACTIONS, 13)
+    params = network.init(jax.random.PRNGKey(7), jnp.zeros((1, SIZE)))
+    path = tmp_path_factory.mktemp("memory") / "policy.npz"
+    return export_policy(path, params, "paper", 13, obs_stack=K)
+
+
+def test_export_records_the_stack_and_refuses_a_network_of_another_input(memory_policy, tmp_path):
+    policy = NumpyPolicy.load(memory_policy)
+    assert (policy.obs_stack, policy.input_size) == (K, SIZE)
+    assert policy.metadata["obs_stack"] == K and policy.metadata["input_size"] == SIZE
+    flat = QuantileNetwork(ACTIONS, 13).init(jax.random.PRNGKey(0), jnp.zeros((1, OBS_SIZE)))
+    with pytest.raises(ValueError, match="44"):
+        export_policy(tmp_path / "bad.npz", flat, "paper", 13, obs_stack=K)
+    with pytest.raises(ValueError, match="10 values .or the 44"):
+        policy.act(np.zeros(11, np.float32))
+
+
+@pytest.fixture(scope="module")
+def flight(memory_policy):
+    """40 steps of the JAX controller flying the memory policy through the env (noise on): each step's
+    observation and the action it chose."""
+    controller = PolicyController(memory_policy, backend="jax")
+    env = BlimpEnv(paper_config(auto_reset=False))
+
+    @jax.jit
+    def step(state, carry):
+        carry = controller.decide(carry, state.obs, state.pipeline_state, state.info["target_ned"])
+        state, carry = env.step_with(state, controller, carry)
+        return state, carry
+
+    state = env.reset(jax.random.PRNGKey(11))
+    carry = controller.init(state.pipeline_state)
+    observations, actions, stacks = [], [], []
+    for _ in range(40):
+        observations.append(np.asarray(state.obs))
+        state, carry = step(state, carry)
+        actions.append(int(carry.action))
+        stacks.append(np.asarray(carry.stack))
+    return np.stack(observations), np.array(actions), np.stack(stacks)
+
+
+def test_numpy_policy_fed_one_observation_per_step_chooses_the_jax_controllers_actions(memory_policy, flight):
+    observations, actions, stacks = flight
+    assert len(set(actions.tolist())) > 1  # a random network, but not a constant one: the comparison can fail
+    policy = NumpyPolicy.load(memory_policy)
+    for _ in range(2):  # twice: reset() starts the second episode's memory afresh
+        policy.reset()
+        chosen = [policy.act(obs) for obs in observations]
+        assert chosen == actions.tolist()
+    # The stacked input, given whole, is stateless and gives the same actions.
+    np.testing.assert_array_equal(policy.act(stacks), actions)
+    # The memory matters: the same observations without it choose otherwise somewhere.
+    alone = [policy.act(memory.start(obs, K, ACTIONS, np)) for obs in observations]
+    assert alone != actions.tolist()
+
+
+def test_numpy_policy_keeps_one_memory_per_row_of_a_batch(memory_policy, flight):
+    observations, actions, _ = flight
+    policy = NumpyPolicy.load(memory_policy)
+    batch = [policy.act(np.stack([obs, obs])) for obs in observations]
+    np.testing.assert_array_equal(np.stack(batch), np.stack([actions, actions], axis=1))
+
+
+def test_onboard_controller_flies_the_memory_and_resets_it(memory_policy, flight):
+    observations, actions, _ = flight
+    onboard = OnboardController.from_npz(memory_policy)
+    onboard.reset()
+    assert [onboard.policy.act(obs) for obs in observations[:5]] == actions[:5].tolist()
+    onboard.reset()
+    assert onboard.policy.act(observations[0]) == actions[0]
+
+
+def test_numpy_backend_flies_the_memory_policy_like_the_jax_one(memory_policy, flight):
+    """The eval tasks' numpy backend calls NumpyPolicy.act on the stacked input the controller keeps."""
+    _, actions, stacks = flight
+    controller = PolicyController(memory_policy, backend="numpy")
+    np.testing.assert_array_equal(np.asarray(jax.jit(controller.policy_action)(jnp.asarray(stacks))), actions)
+
+
+@pytest.mark.parametrize("value", [0, 33])
+def test_obs_stack_out_of_range_is_a_usage_error(value):
+    with pytest.raises(UsageError, match="obs-stack"):
+        check_args(make_args(obs_stack=value))
+
+
+def test_trainer_keeps_each_envs_memory_across_steps_and_resets():
+    args = make_args(
+        num_envs=8, total_steps=8 * 6 * 2, log_every=6, batch_size=8, gradient_steps=1, hidden=8, buffer_size=512,
+        learning_starts=0, obs_stack=K, teacher_share=0.5, episode_steps=4,
+    )  # fmt: skip
+    check_args(args)
+    start, chunk, _ = compile_train(args, jax.devices()[:1], donate=False)
+    configs = _stacked_config(args)
+    runner = start(configs, jax.random.PRNGKey(0)[None])
+    np.testing.assert_array_equal(runner.stack[0], memory.start(runner.env_state.obs[0], K, ACTIONS, jnp))
+    runner, _ = chunk(configs, runner)
+    stack, obs, steps = (
+        np.asarray(runner.stack[0]),
+        np.asarray(runner.env_state.obs[0]),
+        np.asarray(runner.env_state.info["steps"][0]),
+    )
+    np.testing.assert_array_equal(stack[:, :OBS_SIZE], obs)  # the newest frame is the env's observation
+    actions = stack[:, K * OBS_SIZE :].reshape(8, K - 1, ACTIONS)
+    filled = actions.sum(-1)  # 1 per action block since the memory (re)started, 0 before
+    assert set(np.unique(filled).tolist()) <= {0.0, 1.0}
+    # 4-step episodes over 6 iterations: every env has reset within the chunk, so its memory holds
+    # min(steps, k - 1) actions, the rest still the episode's first observation.
+    np.testing.assert_array_equal(filled.sum(-1), np.minimum(steps, K - 1))
+    assert 0 in steps or 1 in steps or 2 in steps
+    for e in np.flatnonzero(steps == 1):
+        np.testing.assert_array_equal(stack[e, OBS_SIZE : 2 * OBS_SIZE], stack[e, 2 * OBS_SIZE : 3 * OBS_SIZE])
+    assert runner.buffer.data.obs.shape[-1] == SIZE
+
+
+def _stacked_config(args):
+    from train.sharding import stack
+    from train.sweep import env_configs
+
+    return stack(env_configs(args.env)[:1])
