@@ -75,6 +75,9 @@ class PIDGains:
     descent_speed_gain: float = 0.5
     speed_max_mps: float = 5.0
     slow_down_radius_m: float = 20.0  # the reference falls linearly to 0 inside this planar distance
+    # ... except while the altitude error exceeds this (m): the elevators need speed to climb or dive,
+    # so the blimp circles at cruise speed until it is near the target's altitude (inf: off, the baseline)
+    cruise_altitude_error_m: float = float("inf")
     thrust_feedforward: float = 0.2  # roughly what holds 2 m/s in calm air
     speed_p: float = 0.3
     speed_i: float = 0.1
@@ -154,7 +157,8 @@ class PIDController:
             cruise_mps = g.speed_mps
         else:
             cruise_mps = jnp.clip(g.speed_mps + g.descent_speed_gain * -altitude_error, g.speed_mps, g.speed_max_mps)
-        speed_ref = cruise_mps * jnp.clip(planar_m / g.slow_down_radius_m, 0.0, 1.0)
+        slow_down = jnp.where(jnp.abs(delta_ned[2]) > g.cruise_altitude_error_m, 1.0, planar_m / g.slow_down_radius_m)
+        speed_ref = cruise_mps * jnp.clip(slow_down, 0.0, 1.0)
         forward_mps = velocity_ned[0] * jnp.cos(yaw) + velocity_ned[1] * jnp.sin(yaw)
         speed_out, speed_i = pi(speed_ref - forward_mps, carry.speed_integral, g.speed_p, g.speed_i, 0.6)
         thrust = g.thrust_feedforward * speed_ref / g.speed_mps + speed_out

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from blimpjax.config import make_config
-from blimpjax.controllers import ActionController, PIDController, PIDState
+from blimpjax.controllers import ActionController, PIDController, PIDGains, PIDState
 from blimpjax.dynamics import F0, F2, M0
 from blimpjax.env import command_delta
 from train.launch import UsageError
@@ -123,6 +123,19 @@ def flown_by_teacher(env: jax.Array, num_envs: int, share: float) -> jax.Array:
     return (env < round(share * num_envs)).astype(jnp.float32)
 
 
+# The teacher's own gains: the baseline PID's, retuned for the random-target task, where a target
+# may lie 95 m below or 100 m above the spawn (the baseline's were tuned on the square and hover
+# tasks). It keeps cruise speed while the altitude error exceeds 5 m, since the elevators need speed
+# to climb or dive and it would otherwise slow down over the target and float there; it asks for up
+# to 3 m/s of climb or sink (1 before) at twice the altitude gain, pitches up to 30 deg (20 before),
+# and turns at 30 % of its rate (55 % before) while far above the target. Measured on the main job's
+# 1000 evaluation episodes: 93.3 % success against the baseline gains' 74.3 %, no band of target
+# altitude under 67 % (26 % before); on 1000 other episodes 93.2 % against 75.6 %
+# (docs/training-notes.md, "A better teacher").
+TEACHER_GAINS = PIDGains(
+    cruise_altitude_error_m=5.0, climb_rate_max_mps=3.0, altitude_p=0.3, pitch_max_rad=0.52, descent_turn_share=0.3
+)
+
 # The teacher's share of the envs where --teacher-share is not given (the teacher flies the paper's actuators only).
 PRESET_TEACHER_SHARE = {"paper": 0.5, "full": 0.0}
 
@@ -186,7 +199,7 @@ def teach(
     if share == 0.0:
         return action, exploration, jnp.ones((local,), jnp.float32)
     with jax.ensure_compile_time_eval():  # a concrete config, also when traced: the PID reads its servo range
-        pid = PIDController(make_config(preset))  # the preset's limits: the teacher flies the paper's actuators
+        pid = PIDController(make_config(preset), TEACHER_GAINS)  # the preset's limits: the paper's actuators
     taught, teacher = jax.vmap(lambda p, b, t: teacher_action(pid, p, b, t))(
         exploration.teacher, state.pipeline_state, state.info["target_ned"]
     )
@@ -207,7 +220,7 @@ class TeacherController(ActionController):
 
     def __init__(self, config: Any) -> None:
         super().__init__(lambda obs: jnp.int32(0), config, name="teacher")
-        self.pid = PIDController(config)
+        self.pid = PIDController(config, TEACHER_GAINS)
 
     def init(self, blimp: Any) -> TeacherState:
         return TeacherState(delta=jnp.zeros(8, jnp.float32), pending=jnp.bool_(False), pid=self.pid.init(blimp))
