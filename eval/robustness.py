@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 from typing import Literal
 
+from blimpjax.files import atomic_write
 from eval.tasks import SQUARE, Condition, check_condition, cli_main, fly_task, make_controllers, task_metrics
 from train.launch import UsageError
 from train.runs import writable_dir
@@ -141,7 +142,7 @@ def markdown(rows: list[dict], time_limit_s: float) -> str:
 
 def write_csv(rows: list[dict], path: Path) -> None:
     fields = ["controller", "condition", "value", "wind_from_deg", "completed", "time_per_square_s", "registrations"]
-    with path.open("w", newline="") as f:
+    with atomic_write(path) as f:  # whole or not at all, like the table and the JSON
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         for row in rows:
@@ -195,8 +196,10 @@ def run(args: Args) -> list[dict]:
         runs[controller.name] = (cells, flights)
     table = markdown(rows, args.time_limit)
     print(table)
-    (args.out / "robustness.md").write_text(table)
-    (args.out / "robustness.json").write_text(json.dumps(rows, indent=2) + "\n")
+    with atomic_write(args.out / "robustness.md") as f:
+        f.write(table)
+    with atomic_write(args.out / "robustness.json") as f:
+        f.write(json.dumps(rows, indent=2) + "\n")
     write_csv(rows, args.out / "robustness.csv")
     written = ["robustness.md", "robustness.json", "robustness.csv"]
     if args.plots:

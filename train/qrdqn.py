@@ -308,7 +308,8 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
             "held_sum": jnp.sum(done * next_state.metrics["episode_held"]),
             "crashes": jnp.sum(next_state.metrics["crashed"] * own),
         }
-        stats = jax.lax.psum(sums, AXIS) | {"reward_mean": jax.lax.pmean(jnp.mean(next_state.reward), AXIS), "loss": loss}
+        own_reward = jax.lax.psum(jnp.sum(next_state.reward * own), AXIS) / jnp.maximum(jax.lax.psum(jnp.sum(own), AXIS), 1.0)
+        stats = jax.lax.psum(sums, AXIS) | {"reward_mean": own_reward, "loss": loss}  # the agent's own envs, as above
         runner = runner.replace(
             params=params, target_params=target_params, opt_state=opt_state, buffer=buffer, env_state=next_state,
             window=window, window_done=window_done, key=key, env_steps=env_steps, loss=loss,
