@@ -154,7 +154,7 @@ class Args:
     """Fly the paper's robustness grid (square task, one condition changed at a time) for each controller."""
 
     controller: tuple[str, ...] = ("pid",)
-    """pid, or a path to a policy.npz; each one flies every cell."""
+    """pid, teacher (the trainer's PID teacher), or a path to a policy.npz; each one flies every cell."""
     out: Path = Path("results/robustness")
     """Directory for robustness.md, .csv, .json and the figures."""
     buoyancy: tuple[float, ...] = (1.0, 0.95, 0.9, 0.85, 0.8)

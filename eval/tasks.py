@@ -168,15 +168,21 @@ def task_metrics(task: Task, run: dict) -> dict:
 
 
 def make_controllers(specs: tuple[str, ...], noise: bool, pid_preset: str = "full", backend: str = "jax") -> list:
-    """`pid` or PATH.npz each; the config carries the noise setting. UsageError for bad input."""
-    from blimpjax.controllers import load_controller
+    """`pid`, `teacher` (the trainer's teacher: the PID with its own gains in the paper preset's 7
+    actions) or PATH.npz each; the config carries the noise setting. UsageError for bad input."""
+    from blimpjax.config import make_config
+    from blimpjax.controllers import load_controller, with_noise
+    from train.explore import TeacherController
 
     if not specs:
-        raise UsageError("give at least one --controller (pid or a path to a policy .npz)")
+        raise UsageError("give at least one --controller (pid, teacher or a path to a policy .npz)")
     controllers = []
     for spec in specs:
+        if spec == "teacher":
+            controllers.append(TeacherController(with_noise(make_config("paper"), noise)))
+            continue
         if spec != "pid" and not Path(spec).is_file():
-            raise UsageError(f"--controller {spec}: not 'pid' and no such file")
+            raise UsageError(f"--controller {spec}: not 'pid' or 'teacher', and no such file")
         # The preset's randomisation ranges do not apply: a task sets its conditions explicitly.
         try:
             controllers.append(load_controller(spec, backend=backend, noise=noise, pid_preset=pid_preset))
@@ -207,7 +213,7 @@ class Args:
     """Fly controllers through one of the paper's tasks and report its metrics."""
 
     controller: tuple[str, ...] = ("pid",)
-    """pid, or a path to a policy.npz from train.qrdqn; several fly the same task side by side."""
+    """pid, teacher (the trainer's PID teacher) or a policy.npz from train.qrdqn / train.ppo; several fly side by side."""
     task: Literal["square", "hover", "far"] = "square"
     """square: 3 laps of the 100 m square at 50 m; hover at (0, 0, 50) for 600 s; far: (0, 0, 100) to (50, 50, 70)."""
     buoyancy: float = 1.0

@@ -413,6 +413,17 @@ def far_cli(tmp_path_factory):
     return status, json.loads(path.read_text())
 
 
+def test_cli_flies_the_trainers_teacher_from_the_far_start(tmp_path):
+    """`--controller teacher` is the PID with the teacher's own gains in the paper preset's 7 actions."""
+    path = tmp_path / "teacher.json"
+    assert tasks.main(["--controller", "teacher", "--task", "far", "--duration", "150", "--json", str(path)]) == 0
+    m = json.loads(path.read_text())
+    assert m["controller"] == "teacher" and m["completed"] is True
+    # Measured at noise seed 0: within 10 m after 115.5 s, 2.7 m of undershoot (the paper-preset PID: 120.5 s, 1.2 m).
+    assert 90.0 < m["time_to_reach_s"] < 140.0
+    assert m["max_altitude_undershoot_m"] < 5.0 and m["crashed"] is False
+
+
 def test_cli_far_start_writes_its_metrics(far_cli):
     status, m = far_cli
     assert status == 0
