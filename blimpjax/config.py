@@ -75,6 +75,10 @@ class EnvConfig:
     w_progress: jax.Array = _f(0.5, "Weight of our progress term, approach speed / 4 m/s (not in the paper, which has 0).")
     success_radius_m: jax.Array = _f(10.0, "eps, success radius in m (3-D distance; paper 10).")
     crash_penalty: jax.Array = _f(0.0, "Paid once on touching the ground, outside the clip (not in the paper, which has 0).")
+    w_altitude_hold: jax.Array = _f(
+        0.0, "Weight of our altitude-hold term exp(-(true altitude error / scale)^2), outside the clip (paper 0)."
+    )
+    altitude_hold_scale_m: jax.Array = _f(2.0, "Width in m of the altitude-hold term.")
 
     # --- noise: std in scaled units, on every observation and actuator command ---
     obs_noise_std: jax.Array = _f(0.05, "Observation noise std (scaled units).")
@@ -126,6 +130,8 @@ _RANGES: dict[str, tuple[float, float]] = {
     "w_progress": (0.0, 100.0),
     "success_radius_m": (0.1, 1000.0),
     "crash_penalty": (0.0, 10000.0),
+    "w_altitude_hold": (0.0, 100.0),
+    "altitude_hold_scale_m": (0.1, 100.0),
     "obs_noise_std": (0.0, 1.0),
     "action_noise_std": (0.0, 1.0),
     "thrust_increment": (0.0, 1.0),
@@ -183,7 +189,7 @@ PRESET_FIELDS: dict[str, dict[str, Any]] = {
 }
 # Where a reward departs from `EnvConfig()`'s: "ours" is the main job's (the paper's eq. (5)-(9)
 # plus the progress term, which the trainer's reward sweep chose), "paper" the paper's exactly.
-REWARDS: dict[str, dict[str, Any]] = {"ours": {}, "paper": {"w_progress": 0.0, "crash_penalty": 0.0}}
+REWARDS: dict[str, dict[str, Any]] = {"ours": {}, "paper": {"w_progress": 0.0, "crash_penalty": 0.0, "w_altitude_hold": 0.0}}
 
 
 def make_config(preset: str = "paper", reward: str = "ours", **overrides: Any) -> EnvConfig:

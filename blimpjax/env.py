@@ -125,6 +125,7 @@ def reward_terms(
     command: jax.Array,
     approach_mps: jax.Array | float = 0.0,
     crashed: jax.Array | bool = False,
+    altitude_error_m: jax.Array | float = 0.0,
 ) -> dict[str, jax.Array]:
     """Paper eq. (5)-(9) from a (scaled) observation, plus our optional progress and crash terms; every term and the total.
 
@@ -140,6 +141,13 @@ def reward_terms(
     full preset's reverse thrust and vectoring an agent finds that dive within minutes. A
     penalty of about 1 / (1 - gamma) (50 at gamma 0.98) costs a crash as much as the worst clipped
     reward for ever after. `crash_penalty = 0` (the default) is the paper's reward.
+
+    `w_altitude_hold * exp(-(altitude_error_m / altitude_hold_scale_m)^2)` is paid on every step,
+    after the clip, from the true altitude error (not the noisy observation). Inside the success
+    radius the paper's reward is nearly flat (5 m of altitude error costs 0.015 of the 1 paid for
+    being there, and the clip often removes even that), so nothing asks a policy to hold the
+    target's altitude rather than a standing offset; this term does. `w_altitude_hold = 0` is
+    the paper's reward.
     """
     z_r, l_r, psi_r = jnp.abs(obs[7]), jnp.abs(obs[5]), jnp.abs(obs[6])
     inside = distance_m <= config.success_radius_m
@@ -153,7 +161,8 @@ def reward_terms(
     if config.reward_clip:
         total = jnp.clip(total, -1.0, 1.0)
     r_crash = -jnp.asarray(crashed, jnp.float32)
-    total = total + config.crash_penalty * r_crash
+    r_altitude_hold = jnp.exp(-((jnp.asarray(altitude_error_m, jnp.float32) / config.altitude_hold_scale_m) ** 2))
+    total = total + config.crash_penalty * r_crash + config.w_altitude_hold * r_altitude_hold
     return {
         "reward": total,
         "reward_success": r_success,
@@ -163,6 +172,7 @@ def reward_terms(
         "reward_act": r_act,
         "reward_progress": r_progress,
         "reward_crash": r_crash,
+        "reward_altitude_hold": r_altitude_hold,
     }
 
 
@@ -284,7 +294,8 @@ class BlimpEnv(Env):
         previous_m = jnp.sqrt(jnp.sum((target_ned - state.pipeline_state.position_ned) ** 2))
         approach_mps = (previous_m - distance_m) / (n * cfg.dt)
         obs_for_reward = noisy_obs if cfg.reward_from_noisy_obs else true_obs
-        terms = reward_terms(cfg, obs_for_reward, distance_m, command, approach_mps, crashed)
+        altitude_error_m = target_ned[2] - blimp.position_ned[2]  # + = above the target
+        terms = reward_terms(cfg, obs_for_reward, distance_m, command, approach_mps, crashed, altitude_error_m)
         reward = terms["reward"]
 
         steps = info["steps"] + 1
@@ -298,7 +309,7 @@ class BlimpEnv(Env):
         metrics = {
             **terms,
             "distance_m": distance_m,
-            "altitude_error_m": blimp.position_ned[2] * -1.0 + target_ned[2],  # + = above the target
+            "altitude_error_m": altitude_error_m,
             "crashed": crashed.astype(jnp.float32),
             # Valid where `done`: the statistics of the episode that just ended.
             "episode_return": episode_return,
@@ -391,6 +402,7 @@ class BlimpEnv(Env):
             "reward_act",
             "reward_progress",
             "reward_crash",
+            "reward_altitude_hold",
             "distance_m",
             "altitude_error_m",
             "crashed",

@@ -293,6 +293,39 @@ def test_crash_penalty_is_paid_once_after_the_clip():
     assert float(paper["reward"]) == float(reward_terms(EnvConfig(), OBS_R, jnp.float32(50.0), COMMAND_R)["reward"])
 
 
+def test_altitude_hold_term_is_paid_after_the_clip_and_peaks_at_the_target_altitude():
+    config = EnvConfig(w_success=jnp.float32(5.0), w_altitude_hold=jnp.float32(0.5))  # inside: clipped to 1
+    on = reward_terms(config, OBS_R, jnp.float32(1.0), COMMAND_R, altitude_error_m=jnp.float32(0.0))
+    off = reward_terms(config, OBS_R, jnp.float32(1.0), COMMAND_R, altitude_error_m=jnp.float32(-2.0))
+    assert float(on["reward"]) == pytest.approx(1.5) and float(on["reward_altitude_hold"]) == pytest.approx(1.0)
+    assert float(off["reward_altitude_hold"]) == pytest.approx(math.exp(-1.0), abs=1e-6)  # one scale (2 m) low
+    wide = config.replace(altitude_hold_scale_m=jnp.float32(4.0))
+    assert float(reward_terms(wide, OBS_R, jnp.float32(1.0), COMMAND_R, altitude_error_m=jnp.float32(2.0))["reward"]) == (
+        pytest.approx(1.0 + 0.5 * math.exp(-0.25), abs=1e-6)
+    )
+    for reward in ("ours", "paper"):  # off unless asked
+        plain = make_config(reward=reward)
+        assert float(plain.w_altitude_hold) == 0.0
+        assert float(reward_terms(plain, OBS_R, jnp.float32(20.0), COMMAND_R, altitude_error_m=jnp.float32(0.0))["reward"]) == (
+            float(reward_terms(plain, OBS_R, jnp.float32(20.0), COMMAND_R)["reward"])
+        )
+
+
+def test_the_env_pays_the_altitude_hold_term_from_the_true_altitude_error():
+    near = dict(target_altitude_range_m=jnp.array([101.0, 101.0]), **NOISE_OFF)  # about 1 m above the 100 m spawn
+    config, plain_config = paper_config(w_altitude_hold=jnp.float32(0.5), **near), paper_config(**near)
+    s, plain = _reset(config, jax.random.PRNGKey(3)), _reset(plain_config, jax.random.PRNGKey(3))
+    for _ in range(3):
+        s, plain = _step(config, s, jnp.int32(1)), _step(plain_config, plain, jnp.int32(1))
+    error_m = float(s.metrics["altitude_error_m"])
+    true_error_m = float(-s.pipeline_state.position_ned[2] + s.info["target_ned"][2])
+    assert error_m == pytest.approx(true_error_m, abs=1e-4)
+    expected = math.exp(-((error_m / 2.0) ** 2))
+    assert 0.2 < expected < 1.0  # a point on the slope, not 0 or the peak
+    assert float(s.metrics["reward_altitude_hold"]) == pytest.approx(expected, abs=1e-5)
+    assert float(s.reward) == pytest.approx(float(plain.reward) + 0.5 * expected, abs=1e-5)
+
+
 def test_reward_weights_can_be_swept_with_vmap():
     weights = jnp.array([0.0, 0.5, 0.95])
     configs = jax.vmap(lambda w: EnvConfig(w_track=w))(weights)
