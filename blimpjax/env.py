@@ -125,7 +125,7 @@ def reward_terms(
     command: jax.Array,
     approach_mps: jax.Array | float = 0.0,
     crashed: jax.Array | bool = False,
-    altitude_error_m: jax.Array | float = 0.0,
+    altitude_error_m: jax.Array | float | None = None,
 ) -> dict[str, jax.Array]:
     """Paper eq. (5)-(9) from a (scaled) observation, plus our optional progress and crash terms; every term and the total.
 
@@ -143,7 +143,8 @@ def reward_terms(
     reward for ever after. `crash_penalty = 0` (the default) is the paper's reward.
 
     `w_altitude_hold * exp(-(altitude_error_m / altitude_hold_scale_m)^2)` is paid on every step,
-    after the clip, from the true altitude error (not the noisy observation). Inside the success
+    after the clip, from the true altitude error `altitude_error_m` (+ = above the target; the
+    env passes the true one, not the noisy observation's; without it, the observation's). Inside the success
     radius the paper's reward is nearly flat (5 m of altitude error costs 0.015 of the 1 paid for
     being there, and the clip often removes even that), so nothing asks a policy to hold the
     target's altitude rather than a standing offset; this term does. `w_altitude_hold = 0` is
@@ -161,6 +162,8 @@ def reward_terms(
     if config.reward_clip:
         total = jnp.clip(total, -1.0, 1.0)
     r_crash = -jnp.asarray(crashed, jnp.float32)
+    if altitude_error_m is None:  # obs[7] is the target's depth below the blimp, scaled: + = above the target
+        altitude_error_m = obs[7] * OBS_SCALE[7]
     r_altitude_hold = jnp.exp(-((jnp.asarray(altitude_error_m, jnp.float32) / config.altitude_hold_scale_m) ** 2))
     total = total + config.crash_penalty * r_crash + config.w_altitude_hold * r_altitude_hold
     return {

@@ -303,6 +303,8 @@ def test_altitude_hold_term_is_paid_after_the_clip_and_peaks_at_the_target_altit
     assert float(reward_terms(wide, OBS_R, jnp.float32(1.0), COMMAND_R, altitude_error_m=jnp.float32(2.0))["reward"]) == (
         pytest.approx(1.0 + 0.5 * math.exp(-0.25), abs=1e-6)
     )
+    observed = reward_terms(config, _obs(altitude=0.01), jnp.float32(1.0), COMMAND_R)  # no error given: the observation's, 1 m
+    assert float(observed["reward_altitude_hold"]) == pytest.approx(math.exp(-0.25), abs=1e-5)
     for reward in ("ours", "paper"):  # off unless asked
         plain = make_config(reward=reward)
         assert float(plain.w_altitude_hold) == 0.0
