@@ -3,6 +3,7 @@ own final evaluation (results.json), for any policy.npz, e.g. a shipped agent.
 
     python -m eval.success checkpoints/main-qrdqn/policy.npz checkpoints/paper-qrdqn/policy.npz --json out.json
     python -m eval.success pid teacher   # the PID on the same episodes, and the PID in the agent's actions
+    python -m eval.success teacher --target-altitude-range-m 5 25 --episode-steps 600   # other episodes
 
 Each policy flies its own preset with the reward settings stored in its file (noise on, as in
 training) on `--episodes` episodes drawn from `PRNGKey(10_000 + --seed)`, the trainer's key, so
@@ -43,6 +44,25 @@ class Args:
     """Write one row per policy here."""
     pid_preset: Literal["paper", "full"] = "paper"
     """The preset `pid` flies (the main job's reward, noise on)."""
+    target_altitude_range_m: tuple[float, float] | None = None
+    """Draw the targets' altitude from this range (m) instead of each preset's."""
+    target_xy_range_m: tuple[float, float] | None = None
+    """Draw the targets' x and y from this range (m) instead of each preset's."""
+    episode_steps: int | None = None
+    """Policy steps per episode (0.5 s each) instead of 400 (200 s)."""
+
+
+def episode_overrides(args: Args) -> dict:
+    """The EnvConfig fields the episode flags set (validated when a config is built from them)."""
+    names = ("target_altitude_range_m", "target_xy_range_m", "episode_steps")
+    return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
+
+
+def with_overrides(config, overrides: dict):
+    try:
+        return config.replace(**overrides)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
 
 
 def run(args: Args) -> list[dict]:
@@ -68,10 +88,11 @@ def run(args: Args) -> list[dict]:
             stored = sweep.from_saved(saved, sweep.env_flags(sweep=False))  # old spellings ("eps") included
             config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
             act, obs_stack = controller.policy_action, controller.obs_stack
+        config = with_overrides(config, episode_overrides(args))
         metrics = jax.jit(lambda k, a=act, cfg=config, m=obs_stack: evaluate_policy(a, cfg, k, args.episodes, obs_stack=m))(
             jax.random.PRNGKey(10_000 + args.seed)
         )
-        row = {"policy": str(path), "preset": config.preset, **result_row(metrics)}
+        row = {"policy": str(path), "preset": config.preset, **episode_overrides(args), **result_row(metrics)}
         print(
             f"{path}: success {row['success_rate']:.1%}  held {row['held_rate']:.1%}  return {row['return_mean']:.2f}  "
             f"|alt err| {row['altitude_error_m']:.1f} m  crashes {row['crash_rate']:.1%}",

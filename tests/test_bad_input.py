@@ -75,6 +75,8 @@ CASES = [
     (success, ["no/such.npz"], "does not exist"),
     (success, [str(ROOT / "checkpoints/main-qrdqn/policy.npz"), "--episodes", "0"], "--episodes must be >= 1"),
     (success, [str(ROOT / "checkpoints/main-qrdqn/policy.npz"), "--json", "/proc/x/o.json"], "cannot write there"),
+    (success, ["pid", "--episode-steps", "0"], "EnvConfig.episode_steps must be >= 1"),
+    (success, ["pid", "--target-altitude-range-m", "30", "10"], "target_altitude_range_m must be [low, high] with low <= high"),
 ]
 
 

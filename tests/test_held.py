@@ -84,3 +84,17 @@ def test_the_pid_is_evaluated_like_a_policy_and_eval_success_reports_it(tmp_path
     assert all(0.0 <= r["held_rate"] <= r["success_rate"] <= 1.0 for r in rows)
     printed = capsys.readouterr().out
     assert "pid: success" in printed and "teacher: success" in printed
+
+
+def test_eval_success_flies_the_episodes_its_flags_ask_for(tmp_path):
+    """--target-altitude-range-m, --target-xy-range-m and --episode-steps replace each preset's
+    episodes: targets at the 100 m spawn point are reached at once, and the row records the flags."""
+    import json
+
+    from eval import success
+
+    out = tmp_path / "here.json"
+    flags = ["--target-altitude-range-m", "100", "100", "--target-xy-range-m", "0", "0", "--episode-steps", "4"]
+    assert success.main(["pid", "--episodes", "3", *flags, "--json", str(out)]) == 0
+    (row,) = json.loads(out.read_text())
+    assert row["success_rate"] == 1.0 and row["episode_steps"] == 4 and row["target_xy_range_m"] == [0.0, 0.0]
