@@ -21,7 +21,7 @@ from typing import Literal
 import jax
 import tyro
 
-from blimpjax.config import make_config
+from blimpjax.config import EnvConfig, make_config
 from blimpjax.controllers import PIDController, load_controller
 from train import explore, sweep
 from train.evaluate import evaluate_policy, print_bands, result_row
@@ -58,7 +58,8 @@ def episode_overrides(args: Args) -> dict:
     return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
 
 
-def with_overrides(config, overrides: dict):
+def with_overrides(config: EnvConfig, overrides: dict) -> EnvConfig:
+    """`config` with the episode flags' fields; a bad value is a UsageError naming the field."""
     try:
         return config.replace(**overrides)
     except ValueError as error:
@@ -70,6 +71,8 @@ def run(args: Args) -> list[dict]:
         raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
     if args.json is not None:
         writable_file(args.json, "--json")
+    overrides = episode_overrides(args)
+    with_overrides(make_config("paper"), overrides)  # a bad value fails before any policy flies
     rows = []
     for path in args.policy:
         obs_stack = 1
@@ -88,11 +91,11 @@ def run(args: Args) -> list[dict]:
             stored = sweep.from_saved(saved, sweep.env_flags(sweep=False))  # old spellings ("eps") included
             config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
             act, obs_stack = controller.policy_action, controller.obs_stack
-        config = with_overrides(config, episode_overrides(args))
+        config = with_overrides(config, overrides)
         metrics = jax.jit(lambda k, a=act, cfg=config, m=obs_stack: evaluate_policy(a, cfg, k, args.episodes, obs_stack=m))(
             jax.random.PRNGKey(10_000 + args.seed)
         )
-        row = {"policy": str(path), "preset": config.preset, **episode_overrides(args), **result_row(metrics)}
+        row = {"policy": str(path), "preset": config.preset, **overrides, **result_row(metrics)}
         print(
             f"{path}: success {row['success_rate']:.1%}  held {row['held_rate']:.1%}  return {row['return_mean']:.2f}  "
             f"|alt err| {row['altitude_error_m']:.1f} m  crashes {row['crash_rate']:.1%}",
