@@ -10,6 +10,8 @@ of `k` observations (10 values each, `env.OBS_NAMES`) and the one-hot `num_actio
 actions taken between them. An episode starts with its first observation repeated k times and
 no action (zeros). `k` = 1 is the observation alone, today's policy, unchanged.
 
+A recurrent core (`--core gru`) reads the same stack as a sequence, oldest first (`sequence`).
+
 Written once for any array module (`xp` is `numpy` or `jax.numpy`): the trainer (`train.qrdqn`),
 the JAX controller (`controllers.ActionController`) and the numpy `NumpyPolicy` build the same
 stack, so a policy sees on the blimp what it was trained on. numpy only: no JAX import here.
@@ -43,3 +45,15 @@ def push(stack: Any, obs: Any, action: Any, obs_stack: int, num_actions: int, xp
     older_obs = stack[..., : size * (obs_stack - 1)]
     older_actions = stack[..., size * obs_stack : size * obs_stack + num_actions * (obs_stack - 2)]
     return xp.concatenate([obs, older_obs, one_hot, older_actions], axis=-1)
+
+
+def sequence(stack: Any, obs_stack: int, num_actions: int, xp: Any, obs_size: int = 10) -> Any:
+    """The stack (..., input_size) as the sequence a recurrent core reads, oldest first: (..., k,
+    obs_size + num_actions), step j the observation o_(t-k+1+j) and the one-hot action that led to it
+    (zeros for the oldest, whose action the stack no longer holds)."""
+    observations = [stack[..., obs_size * i : obs_size * (i + 1)] for i in range(obs_stack)]  # newest first
+    base = obs_size * obs_stack
+    actions = [stack[..., base + num_actions * i : base + num_actions * (i + 1)] for i in range(obs_stack - 1)]
+    actions.append(xp.zeros(stack.shape[:-1] + (num_actions,), stack.dtype))  # before the oldest observation
+    steps = [xp.concatenate([o, a], axis=-1) for o, a in zip(observations, actions, strict=True)]
+    return xp.stack(steps[::-1], axis=-2)

@@ -18,6 +18,9 @@ algorithm, so that a reader that knows only QR-DQN refuses a PPO file instead of
   `dense_2`; the greedy action is the argmax over actions of the mean quantile. Files written
   before PPO existed (no "algorithm" key, e.g. `checkpoints/main-qrdqn/`) are this format.
   "obs_stack" (k, 1 when absent) and "input_size" say what the network reads (`blimpjax.memory`).
+  With "core": "gru" (`train.qrdqn --core gru`) a GRU of "gru_size" units (`gru/input_kernel`,
+  `gru/input_bias`, `gru/hidden_kernel`, `gru/hidden_bias`, gates r, z, n side by side) reads the
+  stack as a sequence, oldest first, from a zero state, in place of `dense_0`; "core" absent is "mlp".
 - format 2, PPO (`train.ppo`, "algorithm": "ppo"): brax's observation normaliser `obs_mean`,
   `obs_std` (when the run normalised observations) and the policy MLP `policy/hidden_i/kernel`,
   `policy/hidden_i/bias`. The MLP gives the mean and the (pre-softplus) scale of a Gaussian per
@@ -38,6 +41,7 @@ from blimpjax.files import atomic_write
 FORMAT_VERSION = 1  # QR-DQN; unchanged since the first export, so old files and old readers keep working
 PPO_FORMAT_VERSION = 2
 FORMATS = {FORMAT_VERSION: "qrdqn", PPO_FORMAT_VERSION: "ppo"}  # format version -> the algorithm it holds
+CORES = ("mlp", "gru")  # what reads a QR-DQN network's input first: dense_0 and a ReLU, or a GRU over the stack
 
 
 # ---------------------------------------------------------------------------------------------
@@ -49,15 +53,25 @@ CONTINUOUS_ACTION_NAMES = ("THRUST", "NOSE_UP", "NOSE_LEFT", "SERVO")
 
 
 def export_policy(
-    path: Path, params: dict, preset: str, num_quantiles: int, reward_config: dict | None = None, obs_stack: int = 1
+    path: Path,
+    params: dict,
+    preset: str,
+    num_quantiles: int,
+    reward_config: dict | None = None,
+    obs_stack: int = 1,
+    core: str = "mlp",
 ) -> Path:
     """Write a QR-DQN network (format 1): the weights of one agent (a Flax params dict) and its metadata;
-    `obs_stack` is the k of its input (`blimpjax.memory`)."""
+    `obs_stack` is the k of its input (`blimpjax.memory`), `core` "mlp" or "gru" what reads it first."""
+    from flax import traverse_util
+
     from blimpjax.config import EnvConfig
     from blimpjax.env import ACTION_NAMES, OBS_SIZE
 
-    layers = params["params"]
-    weights = {f"{layer}/{name}": np.asarray(value) for layer, leaves in layers.items() for name, value in leaves.items()}
+    if core not in CORES:
+        raise ValueError(f"core must be one of {CORES}, got {core!r}")
+    flat = traverse_util.flatten_dict(dict(params["params"]), sep="/")
+    weights = {name: np.asarray(value) for name, value in flat.items()}
     num_actions = EnvConfig(preset=preset).num_actions
     metadata = {
         "format_version": FORMAT_VERSION,
@@ -70,10 +84,16 @@ def export_policy(
         "obs_stack": int(obs_stack),
         "input_size": memory.input_size(int(obs_stack), num_actions, OBS_SIZE),
     }
-    if weights["dense_0/kernel"].shape[0] != metadata["input_size"]:
-        raise ValueError(
-            f"the network reads {weights['dense_0/kernel'].shape[0]} inputs; obs_stack {obs_stack} makes {metadata['input_size']}"
-        )
+    if core == "gru":
+        if "gru/input_kernel" not in weights:
+            raise ValueError("core 'gru': the network has no GRU (gru/input_kernel)")
+        metadata |= {"core": "gru", "gru_size": int(weights["gru/hidden_kernel"].shape[0])}
+        reads, wanted = weights["gru/input_kernel"].shape[0], OBS_SIZE + num_actions
+        if reads != wanted:
+            raise ValueError(f"the GRU reads {reads} inputs per step; an observation and an action make {wanted}")
+    elif weights.get("dense_0/kernel", np.zeros((0, 0))).shape[0] != metadata["input_size"]:
+        reads = weights["dense_0/kernel"].shape[0] if "dense_0/kernel" in weights else "no dense_0"
+        raise ValueError(f"the network reads {reads} inputs; obs_stack {obs_stack} makes {metadata['input_size']}")
     return _write(path, metadata, weights, reward_config)
 
 
@@ -161,6 +181,9 @@ class NumpyPolicy:
             self.num_actions = int(metadata["num_actions"])
             self.num_quantiles = int(metadata["num_quantiles"])
         self.obs_stack = int(metadata.get("obs_stack", 1))  # k: observations (and k - 1 actions) the network reads
+        self.core = metadata.get("core", "mlp")
+        if self.core not in CORES:
+            raise ValueError(f"unknown network core {self.core!r} in the policy file: this reader knows {CORES}")
         self.input_size = memory.input_size(self.obs_stack, 0 if self.continuous else self.num_actions, self.obs_size)
         if self.obs_stack < 1 or (self.continuous and self.obs_stack != 1):
             raise ValueError(f"obs_stack {self.obs_stack}: must be >= 1, and 1 for a PPO policy")
@@ -227,7 +250,11 @@ def quantile_forward(weights: dict, x, metadata: dict, xp):
     `blimpjax.controllers.PolicyController`, which flies the same weights vectorised under `jit`.
     """
     w = weights
-    x = xp.maximum(x @ w["dense_0/kernel"] + w["dense_0/bias"], 0.0)
+    if metadata.get("core", "mlp") == "gru":
+        steps = memory.sequence(x, int(metadata["obs_stack"]), int(metadata["num_actions"]), xp, int(metadata["obs_size"]))
+        x = gru_forward(w, steps, xp)
+    else:
+        x = xp.maximum(x @ w["dense_0/kernel"] + w["dense_0/bias"], 0.0)
     x = x @ w["dense_1/kernel"] + w["dense_1/bias"]
     mean = x.mean(-1, keepdims=True)
     var = ((x - mean) ** 2).mean(-1, keepdims=True)
@@ -235,6 +262,33 @@ def quantile_forward(weights: dict, x, metadata: dict, xp):
     x = xp.maximum(x * w["layer_norm/scale"] + w["layer_norm/bias"], 0.0)
     x = x @ w["dense_2/kernel"] + w["dense_2/bias"]
     return x.reshape(*x.shape[:-1], int(metadata["num_actions"]), int(metadata["num_quantiles"]))
+
+
+def _sigmoid(x, xp):
+    """1 / (1 + e^-x), written through tanh: no overflow for large |x|, and the same in numpy and JAX."""
+    return 0.5 + 0.5 * xp.tanh(0.5 * x)
+
+
+def gru_forward(weights: dict, steps, xp, prefix: str = "gru"):
+    """A GRU over `steps` (..., k, inputs), oldest first, from a zero state: the last state (..., units).
+
+    Gates r, z and the candidate n side by side in one kernel each (PyTorch's convention, with the
+    reset gate on the hidden projection and its bias): r = sig(x Wr + h Ur + br), z = sig(x Wz + h Uz + bz),
+    n = tanh(x Wn + bn + r * (h Un + cn)), h' = (1 - z) * n + z * h. `train.networks.GRUCore` calls
+    this with its own parameters, so the trainer, the JAX controller and numpy compute the same.
+    """
+    kernel_x, bias_x = weights[f"{prefix}/input_kernel"], weights[f"{prefix}/input_bias"]
+    kernel_h, bias_h = weights[f"{prefix}/hidden_kernel"], weights[f"{prefix}/hidden_bias"]
+    units = kernel_h.shape[0]
+    projected = steps @ kernel_x + bias_x  # (..., k, 3 units): every step's input at once
+    h = xp.zeros(steps.shape[:-2] + (units,), projected.dtype)
+    for t in range(steps.shape[-2]):  # k is small and static: unrolled
+        x, hh = projected[..., t, :], h @ kernel_h + bias_h
+        r = _sigmoid(x[..., :units] + hh[..., :units], xp)
+        z = _sigmoid(x[..., units : 2 * units] + hh[..., units : 2 * units], xp)
+        n = xp.tanh(x[..., 2 * units :] + r * hh[..., 2 * units :])
+        h = (1.0 - z) * n + z * h
+    return h
 
 
 def _activation(name: str, x, xp):

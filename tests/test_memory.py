@@ -47,23 +47,68 @@ def test_the_stack_holds_the_last_k_observations_and_the_actions_between_them(xp
     assert memory.input_size(1, ACTIONS) == OBS_SIZE
 
 
-@pytest.fixture(scope="module")
-def memory_policy(tmp_path_factory):
-    network = QuantileNetwork(ACTIONS, 13)
-    params = network.init(jax.random.PRNGKey(7), jnp.zeros((1, SIZE)))
-    path = tmp_path_factory.mktemp("memory") / "policy.npz"
-    return export_policy(path, params, "paper", 13, obs_stack=K)
+@pytest.mark.parametrize("xp", [np, jnp], ids=["numpy", "jax"])
+def test_a_recurrent_core_reads_the_stack_oldest_first_each_observation_with_the_action_that_led_to_it(xp):
+    one_hot = lambda a: np.eye(ACTIONS, dtype=np.float32)[a]  # noqa: E731
+    stack = memory.start(xp.asarray(_obs(1.0)), K, ACTIONS, xp)
+    stack = memory.push(stack, xp.asarray(_obs(2.0)), 4, K, ACTIONS, xp)
+    stack = memory.push(stack, xp.asarray(_obs(3.0)), 6, K, ACTIONS, xp)
+    steps = memory.sequence(xp.stack([stack, stack]), K, ACTIONS, xp)
+    assert steps.shape == (2, K, OBS_SIZE + ACTIONS)
+    expected = [np.concatenate([_obs(1.0), np.zeros(ACTIONS)]), np.concatenate([_obs(2.0), one_hot(4)])]
+    expected.append(np.concatenate([_obs(3.0), one_hot(6)]))
+    np.testing.assert_array_equal(steps[1], np.stack(expected))
+
+
+CORES = {"mlp": {}, "gru": {"core": "gru", "obs_stack": K, "gru_size": 8}}
+
+
+def _network(core: str) -> QuantileNetwork:
+    return QuantileNetwork(ACTIONS, 13, **CORES[core])
+
+
+@pytest.fixture(scope="module", params=list(CORES))
+def memory_policy(request, tmp_path_factory):
+    """The same memory policy file with either core: every test below runs on both."""
+    params = _network(request.param).init(jax.random.PRNGKey(7), jnp.zeros((1, SIZE)))
+    path = tmp_path_factory.mktemp(f"memory-{request.param}") / "policy.npz"
+    return export_policy(path, params, "paper", 13, obs_stack=K, core=request.param)
 
 
 def test_export_records_the_stack_and_refuses_a_network_of_another_input(memory_policy, tmp_path):
     policy = NumpyPolicy.load(memory_policy)
     assert (policy.obs_stack, policy.input_size) == (K, SIZE)
     assert policy.metadata["obs_stack"] == K and policy.metadata["input_size"] == SIZE
-    flat = QuantileNetwork(ACTIONS, 13).init(jax.random.PRNGKey(0), jnp.zeros((1, OBS_SIZE)))
-    with pytest.raises(ValueError, match="44"):
-        export_policy(tmp_path / "bad.npz", flat, "paper", 13, obs_stack=K)
+    if policy.core == "mlp":
+        flat = QuantileNetwork(ACTIONS, 13).init(jax.random.PRNGKey(0), jnp.zeros((1, OBS_SIZE)))
+        with pytest.raises(ValueError, match="44"):
+            export_policy(tmp_path / "bad.npz", flat, "paper", 13, obs_stack=K)
+    else:
+        assert policy.metadata["gru_size"] == 8 and "dense_0/kernel" not in policy.weights
+        gru = _network("gru").init(jax.random.PRNGKey(0), jnp.zeros((1, SIZE)))
+        mlp = QuantileNetwork(ACTIONS, 13).init(jax.random.PRNGKey(0), jnp.zeros((1, SIZE)))
+        with pytest.raises(ValueError, match="no GRU"):  # an MLP's weights said to be a GRU's, and the reverse
+            export_policy(tmp_path / "bad.npz", mlp, "paper", 13, obs_stack=K, core="gru")
+        with pytest.raises(ValueError, match="no dense_0"):
+            export_policy(tmp_path / "bad.npz", gru, "paper", 13, obs_stack=K)
+        nine = QuantileNetwork(9, 13, core="gru", obs_stack=K, gru_size=8)  # the full preset's 9 actions
+        full = nine.init(jax.random.PRNGKey(0), jnp.zeros((1, memory.input_size(K, 9))))
+        with pytest.raises(ValueError, match="reads 19 inputs per step; an observation and an action make 17"):
+            export_policy(tmp_path / "bad.npz", full, "paper", 13, obs_stack=K, core="gru")
     with pytest.raises(ValueError, match="10 values .or the 44"):
         policy.act(np.zeros(11, np.float32))
+
+
+def test_the_trainers_network_and_the_numpy_policy_choose_the_same_actions(memory_policy):
+    """The Flax network the trainer learns and evaluates, and the exported numpy one, on 500 random stacks."""
+    policy = NumpyPolicy.load(memory_policy)
+    core = policy.core
+    params = _network(core).init(jax.random.PRNGKey(7), jnp.zeros((1, SIZE)))  # the fixture's weights
+    stacks = np.random.default_rng(0).normal(size=(500, SIZE)).astype(np.float32)
+    trained = np.asarray(jnp.argmax(_network(core).apply(params, jnp.asarray(stacks)).mean(-1), -1))
+    assert len(set(trained.tolist())) > 1
+    np.testing.assert_array_equal(policy.act(stacks), trained)
+    np.testing.assert_allclose(policy.quantiles(stacks), np.asarray(_network(core).apply(params, jnp.asarray(stacks))), atol=1e-5)
 
 
 @pytest.fixture(scope="module")
@@ -132,6 +177,13 @@ def test_numpy_backend_flies_the_memory_policy_like_the_jax_one(memory_policy, f
 def test_obs_stack_out_of_range_is_a_usage_error(value):
     with pytest.raises(UsageError, match="obs-stack"):
         check_args(make_args(obs_stack=value))
+
+
+def test_a_recurrent_core_without_a_stack_or_units_is_a_usage_error():
+    with pytest.raises(UsageError, match="--core gru .* needs --obs-stack >= 2"):
+        check_args(make_args(core="gru", obs_stack=1))
+    with pytest.raises(UsageError, match="gru-size"):
+        check_args(make_args(core="gru", obs_stack=4, gru_size=0))
 
 
 def test_trainer_keeps_each_envs_memory_across_steps_and_resets():

@@ -108,10 +108,19 @@ def print_table(results: list[dict], names: list[str]) -> None:
 
 
 def finish_run(
-    run_dir, act, params, members: list, seed: int, episodes: int, num_quantiles: int, t0: float, obs_stack: int = 1
+    run_dir,
+    act,
+    params,
+    members: list,
+    seed: int,
+    episodes: int,
+    num_quantiles: int,
+    t0: float,
+    obs_stack: int = 1,
+    core: str = "mlp",
 ) -> None:
     """The end of a QR-DQN run: evaluate (`act(params) -> policy` on inputs of `obs_stack`
-    observations, `blimpjax.memory`) and export every member (grid point, seed offset, env config)
+    observations, `blimpjax.memory`, read by the network's `core`) and export every member (grid point, seed offset, env config)
     of the stacked `params`; write results.json, the TensorBoard HParams, the table and the learning curve."""
     from blimpjax.policy import export_policy
     from train import runs, sweep
@@ -128,7 +137,7 @@ def finish_run(
         if episodes:
             row |= result_row(evaluate(mine, config, eval_key))
         name = "policy.npz" if len(members) == 1 else f"policy-{i}.npz"
-        export_policy(run_dir / name, mine, config.preset, num_quantiles, point, obs_stack)
+        export_policy(run_dir / name, mine, config.preset, num_quantiles, point, obs_stack, core)
         results.append(row)
     runs.write_json(run_dir / "results.json", {"wall_s": time.perf_counter() - t0, "members": results})
     runs.write_hparams(run_dir, results)

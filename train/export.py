@@ -63,7 +63,8 @@ def export(cli: ExportArgs) -> None:
         raise RunError(f"{cli.run_dir}: no intact checkpoint (the damaged ones are in orbax-damaged/)")
     params = jax.tree.map(lambda x: x[cli.member], runner.target_params)  # as train.qrdqn exports: the averaged weights
     config = members[cli.member]
-    export_policy(cli.out, params, config.preset, args.algo.num_quantiles, sweep.point_values(config), args.algo.obs_stack)
+    algo = args.algo
+    export_policy(cli.out, params, config.preset, algo.num_quantiles, sweep.point_values(config), algo.obs_stack, algo.core)
     print(f"wrote {cli.out} (member {cli.member}, checkpoint {step})")
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import flax.struct as struct
 import jax
@@ -94,6 +94,10 @@ class QRDQNConfig:
     """Width of the two hidden layers [64]."""
     obs_stack: int = 1
     """Memory: the network reads the last k observations and the k - 1 actions between them (blimpjax.memory), 1-32 [1]."""
+    core: Literal["mlp", "gru"] = "mlp"
+    """What reads the input first: a Dense layer and a ReLU, or a GRU over the stack, oldest first (--obs-stack >= 2) [mlp]."""
+    gru_size: int = 32
+    """Units of the GRU (--core gru)."""
 
     def gradient_steps_per_iteration(self) -> int:
         """--gradient-steps, or --replay-ratio turned into steps (at least 1)."""
@@ -151,6 +155,9 @@ def check_args(args: Args) -> None:
     positive = ["num_envs", "total_steps", "log_every", "batch_size", "buffer_size", "num_quantiles", "target_update_interval"]
     check_flags(a, positive + ["hidden", "n_step", "explore_repeat"], lambda v: v >= 1, ">= 1")
     check_flags(a, ["obs_stack"], lambda v: 1 <= v <= 32, "in [1, 32]")
+    check_flags(a, ["gru_size"], lambda v: v >= 1, ">= 1")
+    if a.core == "gru" and a.obs_stack < 2:
+        raise UsageError("--core gru reads the memory stack as a sequence: it needs --obs-stack >= 2")
     check_flags(args.run, ["num_seeds", "checkpoint_every"], lambda v: v >= 1, ">= 1")
     if a.gradient_steps is not None and a.gradient_steps < 1:
         raise UsageError(f"--gradient-steps must be >= 1, got {a.gradient_steps}")
@@ -205,7 +212,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
     Random draws that span envs are drawn for all envs from the shared key and sliced, so a run
     does not depend on the number of devices except through the order of float reductions.
     """
-    network = QuantileNetwork(num_actions, config.num_quantiles, config.hidden)
+    network = QuantileNetwork(num_actions, config.num_quantiles, config.hidden, config.core, config.obs_stack, config.gru_size)
     optimiser = optax.chain(
         optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate, eps=config.adam_eps)
     )
@@ -389,7 +396,8 @@ def train(args: Args, devices: list) -> Path:
     if jax.process_index() == 0:  # process 0 alone writes the results and policies: the target network's averaged weights
         act = lambda p: lambda obs: greedy_action(network.apply(p, obs))  # noqa: E731
         members_, weights = [(g, s, configs[g]) for g, s in members], to_host(runner.target_params)
-        finish_run(run_dir, act, weights, members_, args.run.seed, args.run.eval_episodes, a.num_quantiles, t0, a.obs_stack)
+        episodes = args.run.eval_episodes
+        finish_run(run_dir, act, weights, members_, args.run.seed, episodes, a.num_quantiles, t0, a.obs_stack, a.core)
     return run_dir
 
 
