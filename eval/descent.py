@@ -7,6 +7,7 @@
    (-0.49: the flaps at their 22 deg stall, the strongest nose-down).
    The full preset's actuators for comparison: full thrust with full nose-down, and half thrust
    vectored straight down (servo -1), after 60 s.
+   The strongest descent while turning: the steady sink rate per constant rudder command.
 2. The vertical force balance (NED, + = down) after 200 s at thrust 0.5, full nose-down: gas lift
    minus weight, the hull, and the fins with the motors, and the pitch moments.
 3. A hand-written heuristic on the paper's task (noise on, the paper's 7 incremental actions):
@@ -15,6 +16,7 @@
 4. How the PID, the trainer's teacher (the PID in the agent's 7 actions) and each `--policy` fly
    the low targets of the trainer's evaluation episodes (PRNGKey(10000), spawn at 100 m, targets
    below `--low-m`): mean altitude, thrust and elevator command over the episode, success, and
+   the mean planar distance to the target, the sink rate over 60-140 s, and
    the mean return under the main job's reward, with the altitude weights at 1 and with the
    progress term in place of the tracking term, at discounts
    0.98, 0.995 and 1. Where a policy's thrust falls, the buoyant blimp climbs; where a controller
@@ -52,8 +54,9 @@ class Args:
     """Profile the episodes whose target is below this altitude."""
 
 
-def fly(thrust, elevator, servo=None, seconds: float = 200.0):
-    """The nominal blimp after `seconds` of one constant command from rest at 100 m, calm air.
+def fly(thrust, elevator, servo=None, seconds: float = 200.0, rudder=0.0, start=None):
+    """The nominal blimp after `seconds` of one constant command from rest at 100 m (or from the
+    state `start`), calm air. `rudder` drives the rudders f2 = f3 and the tail motor m2 together, as the PID.
 
     `servo` defaults to the paper preset's fixed angle (thrust 10 deg below the x axis)."""
     import jax
@@ -61,13 +64,14 @@ def fly(thrust, elevator, servo=None, seconds: float = 200.0):
 
     from blimpjax import BlimpParams, rest_state, step
     from blimpjax.config import PAPER_SERVO
-    from blimpjax.dynamics import F0, F1, M0, M1, SERVO
+    from blimpjax.dynamics import F0, F1, F2, F3, M0, M1, M2, SERVO
 
     servo = PAPER_SERVO if servo is None else servo
 
     params = BlimpParams()
     command = jnp.zeros(8).at[jnp.array([M0, M1])].set(thrust).at[SERVO].set(servo).at[jnp.array([F0, F1])].set(elevator)
-    state = rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0)
+    command = command.at[jnp.array([M2, F2, F3])].set(rudder)
+    state = rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0) if start is None else start
     return jax.lax.fori_loop(0, round(seconds / 0.1), lambda _, s: step(params, s, command, 0.1), state)
 
 
@@ -82,6 +86,40 @@ def constant_commands(seconds: float) -> list[dict]:
         {"thrust": round(float(t), 3), "elevator": round(float(e), 3), "altitude_m": float(grid[i, j])}
         for i, t in enumerate(thrusts)
         for j, e in enumerate(elevators)
+    ]
+
+
+TURN_RUDDERS = (0.0, 0.02, 0.05, 0.1, 0.2)
+
+
+def turning_descents(settle_s: float = 120.0, measure_s: float = 30.0) -> list[dict]:
+    """The paper preset's strongest descent (thrust 0.5, elevators at the flap stall) while turning:
+    per constant rudder command, the steady sink rate, airspeed, yaw rate and turn radius, measured
+    over `measure_s` after `settle_s` from rest at 250 m (nominal blimp, calm air, no noise). Turning raises
+    the nose, so a descent that circles sinks slower than a straight one."""
+    import jax
+    import jax.numpy as jnp
+
+    from blimpjax import rest_state
+
+    high = rest_state(jnp.array([0.0, 0.0, -250.0]), 0.0)  # high enough to settle and still fly through 100 m
+
+    def measure(rudder):
+        settled = fly(0.5, -FLAP_STALL, seconds=settle_s, rudder=rudder, start=high)
+        end = fly(0.5, -FLAP_STALL, seconds=measure_s, rudder=rudder, start=settled)
+        yaw_rate = jnp.abs(end.angular_velocity_body[2])
+        return (end.position_ned[2] - settled.position_ned[2]) / measure_s, end.velocity_body[0], yaw_rate
+
+    sink, forward, yaw_rate = jax.jit(jax.vmap(measure))(jnp.array(TURN_RUDDERS))
+    return [
+        {
+            "rudder": r,
+            "sink_rate_mps": float(sink[i]),
+            "forward_speed_mps": float(forward[i]),
+            "yaw_rate_rps": float(yaw_rate[i]),
+            "turn_radius_m": float(forward[i] / yaw_rate[i]) if yaw_rate[i] > 1e-4 else None,
+        }
+        for i, r in enumerate(TURN_RUDDERS)
     ]
 
 
@@ -160,6 +198,7 @@ def heuristic_success(episodes: int) -> dict:
 
 
 PROFILE_S = (0, 10, 20, 40, 60, 100, 150, 200)
+SINK_WINDOW_S = (60, 140)
 
 
 # The rewards whose returns the profile reports: the main job's, with the altitude weights at 1,
@@ -195,7 +234,9 @@ def low_target_profile(policies: tuple[Path, ...], episodes: int, low_m: float) 
     def record(state, extra, alive):
         command = state.info["command"]
         altitude = -state.pipeline_state.position_ned[2]
-        return jnp.stack([altitude, command[0], command[4], state.reward * alive, state.metrics["reward_success"] * alive])
+        planar = jnp.linalg.norm(state.pipeline_state.position_ned[:2] - state.info["target_ned"][:2])
+        reached = state.metrics["reward_success"] * alive
+        return jnp.stack([altitude, command[0], command[4], state.reward * alive, reached, planar])
 
     def fly(controller, config_):  # the reward weights change the returns, not the flight
         rollout_ = lambda s: rollout(BlimpEnv(config_.replace(auto_reset=False)), controller, s, config.episode_steps, record)  # noqa: E731
@@ -206,13 +247,14 @@ def low_target_profile(policies: tuple[Path, ...], episodes: int, low_m: float) 
         controllers |= {str(p): load_controller(str(p), backend="jax", noise=True) for p in policies}
     except ValueError as error:
         raise UsageError(str(error)) from None
-    steps = [min(round(t / (config.ticks_per_step * config.dt)), config.episode_steps) - 1 for t in PROFILE_S]
+    step_at = lambda t: min(round(t / (config.ticks_per_step * config.dt)), config.episode_steps) - 1  # noqa: E731
+    steps, sink_steps = [step_at(t) for t in PROFILE_S], [step_at(t) for t in SINK_WINDOW_S]
     result = {"episodes": int(len(low)), "mean_target_altitude_m": float(np.mean(-np.asarray(start.info["target_ned"][:, 2])))}
     for name, controller in controllers.items():
         flown = jax.jit(lambda cfg, c=controller: fly(c, cfg))
         returns = {}
         for label, weights in RETURN_REWARDS.items():
-            full = np.asarray(flown(make_config("paper", **weights)))  # (episodes, steps, 5)
+            full = np.asarray(flown(make_config("paper", **weights)))  # (episodes, steps, 6)
             rewards = full[..., 3]
             returns[label] = {f"{g:g}": float(np.mean(rewards @ g ** np.arange(rewards.shape[1]))) for g in RETURN_GAMMAS}
         trace = full[:, np.maximum(steps, 0)]
@@ -221,6 +263,9 @@ def low_target_profile(policies: tuple[Path, ...], episodes: int, low_m: float) 
             "altitude_m": trace[..., 0].mean(0).round(1).tolist(),
             "thrust": trace[..., 1].mean(0).round(3).tolist(),
             "elevator": trace[..., 2].mean(0).round(3).tolist(),
+            "planar_distance_m": trace[..., 5].mean(0).round(1).tolist(),
+            # the mean sink rate over SINK_WINDOW_S, where every controller here holds its descent
+            "sink_rate_mps": float(np.mean(full[:, sink_steps[0], 0] - full[:, sink_steps[1], 0]) / np.diff(SINK_WINDOW_S)[0]),
             "success_rate": float(np.mean(full[..., 4].max(axis=1))),
             "returns": returns,
         }
@@ -246,6 +291,14 @@ def main(args: Args) -> dict:
             f"full preset: thrust {r['thrust']:.1f}, servo {r['servo']:+.0f}, f0 {r['elevator']:+.0f}: "
             f"{r['altitude_m']:.1f} m after {r['seconds']:g} s"
         )
+    turning = turning_descents()
+    print("\nthe strongest descent (thrust 0.5, f0 at the flap stall) while turning, steady state (nominal, calm air):")
+    for r in turning:
+        radius = "straight" if r["turn_radius_m"] is None else f"radius {r['turn_radius_m']:.0f} m"
+        print(
+            f"  rudder {r['rudder']:.2f}: sinks {r['sink_rate_mps']:.2f} m/s at {r['forward_speed_mps']:.2f} m/s, "
+            f"yaw rate {r['yaw_rate_rps']:.3f} rad/s, {radius}"
+        )
     balance = force_balance(args.seconds)
     print(
         f"\nafter {args.seconds:g} s at thrust 0.5, f0 = -1: pitch {balance['pitch_deg']:.1f} deg, "
@@ -270,6 +323,12 @@ def main(args: Args) -> dict:
         row = profile[name]
         cells = (f"{a:5.1f} {m:.2f} {e:+.2f}" for a, m, e in zip(row["altitude_m"], row["thrust"], row["elevator"], strict=True))
         print(f"{name[-40:]:>40}" + "".join(f"{c:>18}" for c in cells))
+    window = f"{SINK_WINDOW_S[0]}-{SINK_WINDOW_S[1]} s"
+    print(f"mean planar distance to the target (m) at the same times, and the sink rate over {window}:")
+    for name in names:
+        row = profile[name]
+        cells = "".join(f"{d:>18.1f}" for d in row["planar_distance_m"])
+        print(f"{name[-40:]:>40}{cells}   sink {row['sink_rate_mps']:.2f} m/s")
     print("\nsuccess, and mean return (discount " + " / ".join(f"{g:g}" for g in RETURN_GAMMAS) + ") on those episodes:")
     for name in names:
         row = profile[name]
@@ -281,6 +340,7 @@ def main(args: Args) -> dict:
         "seconds": args.seconds,
         "constant_commands": rows,
         "full_preset": full,
+        "turning_descents": turning,
         "force_balance": balance,
         "heuristic": heuristic,
         "low_target_profile": profile,
