@@ -79,6 +79,9 @@ class EnvConfig:
         0.0, "Weight of our altitude-hold term exp(-(true altitude error / scale)^2), outside the clip (paper 0)."
     )
     altitude_hold_scale_m: jax.Array = _f(2.0, "Width in m of the altitude-hold term.")
+    altitude_hold_planar_m: jax.Array = _f(
+        0.0, "The altitude-hold term times exp(-(planar distance / this)^2): paid near the target only (0: everywhere)."
+    )
 
     # --- noise: std in scaled units, on every observation and actuator command ---
     obs_noise_std: jax.Array = _f(0.05, "Observation noise std (scaled units).")
@@ -132,6 +135,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "crash_penalty": (0.0, 10000.0),
     "w_altitude_hold": (0.0, 100.0),
     "altitude_hold_scale_m": (0.1, 100.0),
+    "altitude_hold_planar_m": (0.0, 1000.0),
     "obs_noise_std": (0.0, 1.0),
     "action_noise_std": (0.0, 1.0),
     "thrust_increment": (0.0, 1.0),

@@ -126,6 +126,7 @@ def reward_terms(
     approach_mps: jax.Array | float = 0.0,
     crashed: jax.Array | bool = False,
     altitude_error_m: jax.Array | float | None = None,
+    planar_distance_m: jax.Array | float | None = None,
 ) -> dict[str, jax.Array]:
     """Paper eq. (5)-(9) from a (scaled) observation, plus our optional progress and crash terms; every term and the total.
 
@@ -148,7 +149,9 @@ def reward_terms(
     radius the paper's reward is nearly flat (5 m of altitude error costs 0.015 of the 1 paid for
     being there, and the clip often removes even that), so nothing asks a policy to hold the
     target's altitude rather than a standing offset; this term does. `w_altitude_hold = 0` is
-    the paper's reward.
+    the paper's reward. With `altitude_hold_planar_m` R > 0 the term is also weighted by
+    `exp(-(planar_distance_m / R)^2)` (the true planar distance to the target, as the altitude
+    error), so that holding the altitude pays most at the target and never outbids reaching it.
     """
     z_r, l_r, psi_r = jnp.abs(obs[7]), jnp.abs(obs[5]), jnp.abs(obs[6])
     inside = distance_m <= config.success_radius_m
@@ -165,6 +168,11 @@ def reward_terms(
     if altitude_error_m is None:  # obs[7] is the target's depth below the blimp, scaled: + = above the target
         altitude_error_m = obs[7] * OBS_SCALE[7]
     r_altitude_hold = jnp.exp(-((jnp.asarray(altitude_error_m, jnp.float32) / config.altitude_hold_scale_m) ** 2))
+    if planar_distance_m is None:
+        planar_distance_m = jnp.abs(obs[5]) * OBS_SCALE[5]
+    radius = jnp.maximum(config.altitude_hold_planar_m, 1e-6)
+    near = jnp.exp(-((jnp.asarray(planar_distance_m, jnp.float32) / radius) ** 2))
+    r_altitude_hold = r_altitude_hold * jnp.where(config.altitude_hold_planar_m > 0, near, 1.0)
     total = total + config.crash_penalty * r_crash + config.w_altitude_hold * r_altitude_hold
     return {
         "reward": total,
@@ -298,7 +306,8 @@ class BlimpEnv(Env):
         approach_mps = (previous_m - distance_m) / (n * cfg.dt)
         obs_for_reward = noisy_obs if cfg.reward_from_noisy_obs else true_obs
         altitude_error_m = target_ned[2] - blimp.position_ned[2]  # + = above the target
-        terms = reward_terms(cfg, obs_for_reward, distance_m, command, approach_mps, crashed, altitude_error_m)
+        planar_m = jnp.sqrt(jnp.sum((target_ned[:2] - blimp.position_ned[:2]) ** 2))
+        terms = reward_terms(cfg, obs_for_reward, distance_m, command, approach_mps, crashed, altitude_error_m, planar_m)
         reward = terms["reward"]
 
         steps = info["steps"] + 1

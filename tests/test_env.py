@@ -313,6 +313,20 @@ def test_altitude_hold_term_is_paid_after_the_clip_and_peaks_at_the_target_altit
         )
 
 
+def test_altitude_hold_term_near_the_target_only_falls_with_the_planar_distance():
+    config = EnvConfig(w_altitude_hold=jnp.float32(1.0), altitude_hold_planar_m=jnp.float32(20.0))
+    hold = lambda planar_m, cfg=config: float(  # noqa: E731
+        reward_terms(cfg, OBS_R, jnp.float32(50.0), COMMAND_R, altitude_error_m=jnp.float32(0.0), planar_distance_m=planar_m)[
+            "reward_altitude_hold"
+        ]
+    )
+    assert hold(jnp.float32(0.0)) == pytest.approx(1.0)
+    assert hold(jnp.float32(20.0)) == pytest.approx(math.exp(-1.0), abs=1e-6)  # one radius out
+    assert hold(jnp.float32(40.0)) == pytest.approx(math.exp(-4.0), abs=1e-6)
+    assert hold(jnp.float32(40.0), EnvConfig(w_altitude_hold=jnp.float32(1.0))) == 1.0  # radius 0: everywhere, as before
+    assert float(EnvConfig().altitude_hold_planar_m) == 0.0
+
+
 def test_the_env_pays_the_altitude_hold_term_from_the_true_altitude_error():
     near = dict(target_altitude_range_m=jnp.array([101.0, 101.0]), **NOISE_OFF)  # about 1 m above the 100 m spawn
     config, plain_config = paper_config(w_altitude_hold=jnp.float32(0.5), **near), paper_config(**near)
