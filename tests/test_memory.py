@@ -180,7 +180,7 @@ def test_obs_stack_out_of_range_is_a_usage_error(value):
 
 
 def test_a_recurrent_core_without_a_stack_or_units_is_a_usage_error():
-    with pytest.raises(UsageError, match="--core gru .* needs --obs-stack >= 2"):
+    with pytest.raises(UsageError, match=r"--obs-stack must be in \[2, 32\] with --core gru"):
         check_args(make_args(core="gru", obs_stack=1))
     with pytest.raises(UsageError, match="gru-size"):
         check_args(make_args(core="gru", obs_stack=4, gru_size=0))

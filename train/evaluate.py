@@ -107,21 +107,11 @@ def print_table(results: list[dict], names: list[str]) -> None:
         print_bands(r["member"], r)
 
 
-def finish_run(
-    run_dir,
-    act,
-    params,
-    members: list,
-    seed: int,
-    episodes: int,
-    num_quantiles: int,
-    t0: float,
-    obs_stack: int = 1,
-    core: str = "mlp",
-) -> None:
-    """The end of a QR-DQN run: evaluate (`act(params) -> policy` on inputs of `obs_stack`
-    observations, `blimpjax.memory`, read by the network's `core`) and export every member (grid point, seed offset, env config)
-    of the stacked `params`; write results.json, the TensorBoard HParams, the table and the learning curve."""
+def finish_run(run_dir, act, params, members: list, seed: int, episodes: int, algo: Any, t0: float) -> None:
+    """The end of a QR-DQN run: evaluate (`act(params) -> policy` on inputs of `algo.obs_stack`
+    observations, `blimpjax.memory`, read by the network's `algo.core`; `algo` the run's `QRDQNConfig`)
+    and export every member (grid point, seed offset, env config) of the stacked `params`; write
+    results.json, the TensorBoard HParams, the table and the learning curve."""
     from blimpjax.policy import export_policy
     from train import runs, sweep
     from train.plots import plot_learning_curve
@@ -129,7 +119,7 @@ def finish_run(
     results = []
     eval_key = jax.random.PRNGKey(10_000 + seed)
     # One compilation for every member: their configs differ only in array leaves.
-    evaluate = jax.jit(lambda p, c, k: evaluate_policy(act(p), c, k, episodes, obs_stack=obs_stack))
+    evaluate = jax.jit(lambda p, c, k: evaluate_policy(act(p), c, k, episodes, obs_stack=algo.obs_stack))
     for i, (_, s, config) in enumerate(members):
         mine = jax.tree.map(lambda x, i=i: x[i], params)
         point = sweep.point_values(config)
@@ -137,7 +127,7 @@ def finish_run(
         if episodes:
             row |= result_row(evaluate(mine, config, eval_key))
         name = "policy.npz" if len(members) == 1 else f"policy-{i}.npz"
-        export_policy(run_dir / name, mine, config.preset, num_quantiles, point, obs_stack, core)
+        export_policy(run_dir / name, mine, config.preset, algo.num_quantiles, point, algo.obs_stack, algo.core)
         results.append(row)
     runs.write_json(run_dir / "results.json", {"wall_s": time.perf_counter() - t0, "members": results})
     runs.write_hparams(run_dir, results)

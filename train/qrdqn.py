@@ -5,11 +5,10 @@
     python -m train.qrdqn --reward paper                       # the paper's exact reward
     python -m train.qrdqn --resume checkpoints/runs/NAME       # continue an interrupted run
 
-Read top to bottom: the algorithm's configuration (`QRDQNConfig`), `make_train(config) ->
-(init, update)`, where its state lives on a device mesh, and `main`, which parses the flags,
-trains every (reward configuration, seed) pair of a sweep as one member of a `vmap` (one
-compiled program, each member with its own key stream), checkpoints, evaluates and exports.
-The environment and reward flags come from `blimpjax.config.EnvConfig` (`train.sweep`).
+Read top to bottom: the algorithm's configuration (`QRDQNConfig`), `make_train(config) -> (init, update)`, where its
+state lives on a device mesh, and `main`, which parses the flags, trains every (reward configuration, seed) pair of a
+sweep as one member of a `vmap` (one compiled program, each member with its own key stream), checkpoints, evaluates
+and exports. The environment and reward flags come from `blimpjax.config.EnvConfig` (`train.sweep`).
 """
 
 from __future__ import annotations
@@ -153,11 +152,9 @@ def make_args(**flags: Any) -> Args:
 def check_args(args: Args) -> None:
     a = explore.with_teacher_share(args.algo, args.env.preset)
     positive = ["num_envs", "total_steps", "log_every", "batch_size", "buffer_size", "num_quantiles", "target_update_interval"]
-    check_flags(a, positive + ["hidden", "n_step", "explore_repeat"], lambda v: v >= 1, ">= 1")
-    check_flags(a, ["obs_stack"], lambda v: 1 <= v <= 32, "in [1, 32]")
-    check_flags(a, ["gru_size"], lambda v: v >= 1, ">= 1")
-    if a.core == "gru" and a.obs_stack < 2:
-        raise UsageError("--core gru reads the memory stack as a sequence: it needs --obs-stack >= 2")
+    check_flags(a, positive + ["hidden", "n_step", "explore_repeat", "gru_size"], lambda v: v >= 1, ">= 1")
+    least = 2 if a.core == "gru" else 1  # a GRU reads the stack as a sequence
+    check_flags(a, ["obs_stack"], lambda v: least <= v <= 32, f"in [{least}, 32]" + (" with --core gru" if least > 1 else ""))
     check_flags(args.run, ["num_seeds", "checkpoint_every"], lambda v: v >= 1, ">= 1")
     if a.gradient_steps is not None and a.gradient_steps < 1:
         raise UsageError(f"--gradient-steps must be >= 1, got {a.gradient_steps}")
@@ -379,8 +376,7 @@ def train(args: Args, devices: list) -> Path:
     if jax.process_index() == 0:
         runs.write_json(run_dir / "config.json", runs.flat_fields(args, skip=runs.NOT_SAVED))
 
-    a, grid = args.algo, sweep.sweep_grid(args.env)
-    configs = sweep.env_configs(args.env)
+    a, grid, configs = args.algo, sweep.sweep_grid(args.env), sweep.env_configs(args.env)
     members = [(g, s) for g in range(len(grid)) for s in range(args.run.num_seeds)]
     stacked_config = stack([configs[g] for g, _ in members])
     # Configurations of a grid share a seed's key: the comparison between them is paired.
@@ -396,8 +392,7 @@ def train(args: Args, devices: list) -> Path:
     if jax.process_index() == 0:  # process 0 alone writes the results and policies: the target network's averaged weights
         act = lambda p: lambda obs: greedy_action(network.apply(p, obs))  # noqa: E731
         members_, weights = [(g, s, configs[g]) for g, s in members], to_host(runner.target_params)
-        episodes = args.run.eval_episodes
-        finish_run(run_dir, act, weights, members_, args.run.seed, episodes, a.num_quantiles, t0, a.obs_stack, a.core)
+        finish_run(run_dir, act, weights, members_, args.run.seed, args.run.eval_episodes, a, t0)
     return run_dir
 
 
@@ -424,10 +419,8 @@ def main(argv: list[str] | None = None) -> int:
         if jax.process_count() > 1 and args.run.name is None and args.run.resume is None:
             raise UsageError("--name is required with several processes (they must write one run directory)")
         check_args(args)
-        devices = launch.select_devices(
-            args.placement.devices, {"num-envs": args.algo.num_envs, "batch-size": args.algo.batch_size}
-        )
-        train(args, devices)
+        a = args.algo
+        train(args, launch.select_devices(args.placement.devices, {"num-envs": a.num_envs, "batch-size": a.batch_size}))
 
     return launch.run_cli(body)
 
