@@ -91,7 +91,7 @@ def export_policy(
         reads, wanted = weights["gru/input_kernel"].shape[0], OBS_SIZE + num_actions
         if reads != wanted:
             raise ValueError(f"the GRU reads {reads} inputs per step; an observation and an action make {wanted}")
-    elif weights.get("dense_0/kernel", np.zeros((0, 0))).shape[0] != metadata["input_size"]:
+    elif "dense_0/kernel" not in weights or weights["dense_0/kernel"].shape[0] != metadata["input_size"]:
         reads = weights["dense_0/kernel"].shape[0] if "dense_0/kernel" in weights else "no dense_0"
         raise ValueError(f"the network reads {reads} inputs; obs_stack {obs_stack} makes {metadata['input_size']}")
     return _write(path, metadata, weights, reward_config)
@@ -292,8 +292,8 @@ def gru_forward(weights: dict, steps, xp, prefix: str = "gru"):
 
 
 def _activation(name: str, x, xp):
-    if name in ("swish", "silu"):  # x * sigmoid(x), with sigmoid written through tanh: no overflow for large |x|
-        return x * (0.5 + 0.5 * xp.tanh(0.5 * x))
+    if name in ("swish", "silu"):  # x * sigmoid(x)
+        return x * _sigmoid(x, xp)
     if name == "relu":
         return xp.maximum(x, 0.0)
     if name == "tanh":
