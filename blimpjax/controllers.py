@@ -291,21 +291,37 @@ def policy_name(path: str | Path) -> str:
     return path.parent.name if path.parent.name else path.stem
 
 
-def with_noise(config: EnvConfig, noise: bool) -> EnvConfig:
-    """The preset's observation and actuator noise (as in training), or none."""
-    return config.replace(obs_noise_std=config.obs_noise_std * noise, action_noise_std=config.action_noise_std * noise)
+def with_noise(config: EnvConfig, noise: bool, obs_noise_std: float | None = None) -> EnvConfig:
+    """`config`'s observation and actuator noise (as in training), or none; `obs_noise_std`, if
+    given, replaces the observation noise's std (scaled units) while the noise is on."""
+    obs_std = config.obs_noise_std if obs_noise_std is None else obs_noise_std
+    return config.replace(obs_noise_std=obs_std * noise, action_noise_std=config.action_noise_std * noise)
+
+
+def trained_noise(policy: NumpyPolicy) -> dict[str, float]:
+    """The noise stds a policy was trained with (from its file's `reward_config`); empty for a file
+    that does not record them, which then flies its preset's."""
+    saved = policy.metadata.get("reward_config", {})
+    return {k: float(saved[k]) for k in ("obs_noise_std", "action_noise_std") if k in saved}
 
 
 def load_controller(
-    spec: str, backend: Literal["jax", "numpy"] = "jax", noise: bool = True, pid_preset: str = "full"
+    spec: str,
+    backend: Literal["jax", "numpy"] = "jax",
+    noise: bool = True,
+    pid_preset: str = "full",
+    obs_noise_std: float | None = None,
 ) -> PIDController | PolicyController:
     """`"pid"` (on `pid_preset`) or a path to a `policy.npz` (on the preset it was trained on, with
-    continuous actions for a PPO policy).
+    continuous actions for a PPO policy, and the noise it was trained with).
 
-    Anything else, or a file that is not a readable policy, is one clear ValueError.
+    `obs_noise_std` replaces the observation noise's std when `noise` is on. Anything else, or a
+    file that is not a readable policy, is one clear ValueError.
     """
+    if obs_noise_std is not None and not 0.0 <= obs_noise_std <= 1.0:
+        raise ValueError(f"observation noise std must be in [0, 1] (scaled units), got {obs_noise_std}")
     if spec == "pid":
-        return PIDController(with_noise(make_config(pid_preset), noise))
+        return PIDController(with_noise(make_config(pid_preset), noise, obs_noise_std))
     path = Path(spec)
     if path.suffix != ".npz":
         raise ValueError(f"controller must be 'pid' or a path to a policy .npz file, got {spec!r}")
@@ -315,5 +331,6 @@ def load_controller(
         policy = NumpyPolicy.load(path)
     except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as error:
         raise ValueError(f"{spec} is not a policy file written by train.qrdqn or train.ppo ({error})") from error
-    config = with_noise(make_config(policy.metadata.get("preset", "paper"), continuous=policy.continuous), noise)
+    config = make_config(policy.metadata.get("preset", "paper"), continuous=policy.continuous, **trained_noise(policy))
+    config = with_noise(config, noise, obs_noise_std)
     return PolicyController(policy, config, backend=backend, name=policy_name(path))

@@ -171,6 +171,8 @@ class Args:
     """Noise seed, the same for every cell."""
     noise: bool = True
     """Observation and actuator noise as in training; --no-noise for noise-free runs."""
+    obs_noise: float | None = None
+    """Observation noise std in scaled units, in place of the training one (see eval.tasks)."""
     pid_preset: Literal["paper", "full"] = "full"
     """Actuator set the PID flies with (see eval.tasks)."""
     backend: Literal["jax", "numpy"] = "jax"
@@ -185,7 +187,7 @@ def run(args: Args) -> list[dict]:
     cells, row_index = grid(args.buoyancy, args.trim_mass_g, args.wind, args.wind_from)
     for cell in cells:
         check_condition(cell.flight)
-    controllers = make_controllers(args.controller, args.noise, args.pid_preset, args.backend)
+    controllers = make_controllers(args.controller, args.noise, args.pid_preset, args.backend, args.obs_noise)
     writable_dir(args.out, "--out")  # before the flights, not after them
     rows, runs = [], {}
     for controller in controllers:

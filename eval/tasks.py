@@ -167,25 +167,30 @@ def task_metrics(task: Task, run: dict) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 
-def make_controllers(specs: tuple[str, ...], noise: bool, pid_preset: str = "full", backend: str = "jax") -> list:
+def make_controllers(
+    specs: tuple[str, ...], noise: bool, pid_preset: str = "full", backend: str = "jax", obs_noise: float | None = None
+) -> list:
     """`pid`, `teacher` (the trainer's teacher: the PID with its own gains in the paper preset's 7
-    actions) or PATH.npz each; the config carries the noise setting. UsageError for bad input."""
+    actions) or PATH.npz each; the config carries the noise setting (a policy's: the noise it was
+    trained with; `obs_noise` replaces the observation noise's std). UsageError for bad input."""
     from blimpjax.config import make_config
     from blimpjax.controllers import load_controller, with_noise
     from train.explore import TeacherController
 
     if not specs:
         raise UsageError("give at least one --controller (pid, teacher or a path to a policy .npz)")
+    if obs_noise is not None and not 0.0 <= obs_noise <= 1.0:
+        raise UsageError(f"--obs-noise must be in [0, 1] (scaled units), got {obs_noise}")
     controllers = []
     for spec in specs:
         if spec == "teacher":
-            controllers.append(TeacherController(with_noise(make_config("paper"), noise)))
+            controllers.append(TeacherController(with_noise(make_config("paper"), noise, obs_noise)))
             continue
         if spec != "pid" and not Path(spec).is_file():
             raise UsageError(f"--controller {spec}: not 'pid' or 'teacher', and no such file")
         # The preset's randomisation ranges do not apply: a task sets its conditions explicitly.
         try:
-            controllers.append(load_controller(spec, backend=backend, noise=noise, pid_preset=pid_preset))
+            controllers.append(load_controller(spec, backend, noise, pid_preset, obs_noise))
         except ValueError as error:
             raise UsageError(f"--controller {spec}: {error}") from error
     names = [c.name for c in controllers]
@@ -229,7 +234,9 @@ class Args:
     seed: int = 0
     """Seed of the observation, actuator and gust noise."""
     noise: bool = True
-    """Observation and actuator noise as in training (5 %); --no-noise for a noise-free run."""
+    """Observation and actuator noise as in training (a policy: the stds in its file; the PID: 5 %); --no-noise for none."""
+    obs_noise: float | None = None
+    """Observation noise std in scaled units, in place of the training one (the paper's text: 0.05, its code: 0.02)."""
     duration: float | None = None
     """Simulated seconds (default: the task's, 2400 s for the square = its time limit)."""
     pid_preset: Literal["paper", "full"] = "full"
@@ -252,7 +259,7 @@ def run(args: Args) -> list[dict]:
     for flag, path in (("--json", args.json), ("--plot", args.plot)):
         if path is not None:
             writable_file(path, flag)  # before the flight, not after it
-    controllers = make_controllers(args.controller, args.noise, args.pid_preset, args.backend)
+    controllers = make_controllers(args.controller, args.noise, args.pid_preset, args.backend, args.obs_noise)
     results, runs = [], {}
     for controller in controllers:
         print(f"flying {controller.name} through {task.name} ...", flush=True)

@@ -23,6 +23,7 @@ from blimpjax.frames import enu_to_ned
 from blimpjax.policy import FORMAT_VERSION, NumpyPolicy, export_policy
 from eval import robustness, tasks
 from eval.tasks import FAR, HOVER, SQUARE, Condition, fly_task, make_controllers, stack_params, task_metrics
+from train.launch import UsageError
 from train.networks import QuantileNetwork
 
 SHORT_S = 60.0  # simulated seconds of the short flights: 120 policy steps, 600 physics ticks
@@ -272,6 +273,26 @@ def test_load_controller_rejects_other_files(tmp_path):
     with pytest.raises(ValueError, match="does not exist"):
         load_controller(str(tmp_path / "missing.npz"))
     assert isinstance(load_controller("pid"), PIDController)
+
+
+def test_a_policy_flies_with_the_noise_it_was_trained_with(policy_path, tmp_path):
+    network = QuantileNetwork(7, 13)
+    params = network.init(jax.random.PRNGKey(3), jnp.zeros((1, OBS_SIZE)))
+    trained = {"obs_noise_std": 0.02, "action_noise_std": 0.03}
+    quiet = export_policy(tmp_path / "quiet" / "policy.npz", params, "paper", 13, reward_config=trained)
+    config = load_controller(str(quiet)).config
+    assert (float(config.obs_noise_std), float(config.action_noise_std)) == pytest.approx((0.02, 0.03))
+    # --obs-noise replaces the observation noise only; --no-noise removes both.
+    config = load_controller(str(quiet), obs_noise_std=0.1).config
+    assert (float(config.obs_noise_std), float(config.action_noise_std)) == pytest.approx((0.1, 0.03))
+    config = load_controller(str(quiet), noise=False, obs_noise_std=0.1).config
+    assert (float(config.obs_noise_std), float(config.action_noise_std)) == (0.0, 0.0)
+    # A file that records no noise flies its preset's (5 %).
+    assert float(load_controller(str(policy_path)).config.obs_noise_std) == pytest.approx(0.05)
+    with pytest.raises(ValueError, match="noise"):
+        load_controller("pid", obs_noise_std=2.0)
+    with pytest.raises(UsageError, match="--obs-noise"):
+        make_controllers(("pid",), noise=True, obs_noise=-0.1)
 
 
 def _always(action: int, hidden: int = 4, quantiles: int = 2) -> NumpyPolicy:
