@@ -298,13 +298,6 @@ def with_noise(config: EnvConfig, noise: bool, obs_noise_std: float | None = Non
     return config.replace(obs_noise_std=obs_std * noise, action_noise_std=config.action_noise_std * noise)
 
 
-def trained_noise(policy: NumpyPolicy) -> dict[str, float]:
-    """The noise stds a policy was trained with (from its file's `reward_config`); empty for a file
-    that does not record them, which then flies its preset's."""
-    saved = policy.metadata.get("reward_config", {})
-    return {k: float(saved[k]) for k in ("obs_noise_std", "action_noise_std") if k in saved}
-
-
 def load_controller(
     spec: str,
     backend: Literal["jax", "numpy"] = "jax",
@@ -313,10 +306,12 @@ def load_controller(
     obs_noise_std: float | None = None,
 ) -> PIDController | PolicyController:
     """`"pid"` (on `pid_preset`) or a path to a `policy.npz` (on the preset it was trained on, with
-    continuous actions for a PPO policy, and the noise it was trained with).
+    continuous actions for a PPO policy).
 
-    `obs_noise_std` replaces the observation noise's std when `noise` is on. Anything else, or a
-    file that is not a readable policy, is one clear ValueError.
+    Every controller flies its preset's noise (5 %, the paper's text), whatever a policy was
+    trained with, so that evaluations compare like with like; `obs_noise_std` replaces the
+    observation noise's std when `noise` is on. Anything else, or a file that is not a readable
+    policy, is one clear ValueError.
     """
     if obs_noise_std is not None and not 0.0 <= obs_noise_std <= 1.0:
         raise ValueError(f"observation noise std must be in [0, 1] (scaled units), got {obs_noise_std}")
@@ -331,6 +326,5 @@ def load_controller(
         policy = NumpyPolicy.load(path)
     except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as error:
         raise ValueError(f"{spec} is not a policy file written by train.qrdqn or train.ppo ({error})") from error
-    config = make_config(policy.metadata.get("preset", "paper"), continuous=policy.continuous, **trained_noise(policy))
-    config = with_noise(config, noise, obs_noise_std)
+    config = with_noise(make_config(policy.metadata.get("preset", "paper"), continuous=policy.continuous), noise, obs_noise_std)
     return PolicyController(policy, config, backend=backend, name=policy_name(path))

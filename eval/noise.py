@@ -4,9 +4,10 @@
     python -m eval.noise --controller pid A/policy.npz --task far --seeds 0 1 2 --json far.json --plot far.png
 
 Each controller flies the task (`eval.tasks`, nominal conditions) once per observation-noise std
-(scaled units, the trainer's `--obs-noise`; the actuator noise stays as in training) and noise seed.
-The paper's text injects 0.05; the code it published, 0.02 on the observations (0.05 on the
-actions). The figure plots the task's headline number against the std, one point per seed.
+(scaled units, the trainer's `--obs-noise`; the actuator noise stays the preset's 5 %) and noise
+seed. The paper's text injects 5 % on observations and actions, our default; the code it published
+has none on the observations in its first commit and 0.02 today. The figure plots the task's
+headline number against the std, one point per seed.
 """
 
 from __future__ import annotations
@@ -119,7 +120,7 @@ def noise_figure(rows: list[dict], task_name: str, path: Path) -> None:
         ax.plot([s["obs_noise_std"] for s in means], [s["mean"] for s in means], color=colour[name], label=name)
     ax.axvline(0.02, color="0.5", lw=0.8, ls=":")
     ax.axvline(0.05, color="0.5", lw=0.8, ls="--")
-    ax.set_xlabel("observation noise std (scaled units; dotted: the paper's code, dashed: its text)")
+    ax.set_xlabel("observation noise std (scaled units; dotted: the paper's code today, dashed: its text)")
     ax.set_ylabel(label)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)

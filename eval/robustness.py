@@ -172,7 +172,7 @@ class Args:
     noise: bool = True
     """Observation and actuator noise as in training; --no-noise for noise-free runs."""
     obs_noise: float | None = None
-    """Observation noise std in scaled units, in place of the training one (see eval.tasks)."""
+    """Observation noise std in scaled units in place of the preset's 0.05 (see eval.tasks)."""
     pid_preset: Literal["paper", "full"] = "full"
     """Actuator set the PID flies with (see eval.tasks)."""
     backend: Literal["jax", "numpy"] = "jax"

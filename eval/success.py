@@ -6,9 +6,10 @@ own final evaluation (results.json), for any policy.npz, e.g. a shipped agent.
     python -m eval.success teacher --target-altitude-range-m 5 25 --episode-steps 600   # other episodes
 
 Each policy flies its own preset with the reward settings stored in its file (noise on, as in
-training) on `--episodes` episodes drawn from `PRNGKey(10_000 + --seed)`, the trainer's key, so
-a run's results.json is reproduced. Success: within the success radius at any step of the 200 s;
-held: the share of the last 60 s inside it (docs/training-notes.md).
+training; `--obs-noise` sets the observation noise's std for all) on `--episodes` episodes drawn
+from `PRNGKey(10_000 + --seed)`, the trainer's key, so a run's results.json is reproduced.
+Success: within the success radius at any step of the 200 s; held: the share of the last 60 s
+inside it (docs/training-notes.md).
 """
 
 from __future__ import annotations
@@ -50,12 +51,17 @@ class Args:
     """Draw the targets' x and y from this range (m) instead of each preset's."""
     episode_steps: int | None = None
     """Policy steps per episode (0.5 s each) instead of 400 (200 s)."""
+    obs_noise: float | None = None
+    """Observation noise std (scaled units) instead of the one each policy was trained with."""
 
 
 def episode_overrides(args: Args) -> dict:
     """The EnvConfig fields the episode flags set (validated when a config is built from them)."""
     names = ("target_altitude_range_m", "target_xy_range_m", "episode_steps")
-    return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
+    overrides = {name: getattr(args, name) for name in names if getattr(args, name) is not None}
+    if args.obs_noise is not None:
+        overrides["obs_noise_std"] = args.obs_noise
+    return overrides
 
 
 def with_overrides(config: EnvConfig, overrides: dict) -> EnvConfig:

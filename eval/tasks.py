@@ -171,8 +171,8 @@ def make_controllers(
     specs: tuple[str, ...], noise: bool, pid_preset: str = "full", backend: str = "jax", obs_noise: float | None = None
 ) -> list:
     """`pid`, `teacher` (the trainer's teacher: the PID with its own gains in the paper preset's 7
-    actions) or PATH.npz each; the config carries the noise setting (a policy's: the noise it was
-    trained with; `obs_noise` replaces the observation noise's std). UsageError for bad input."""
+    actions) or PATH.npz each; the config carries the noise setting (the preset's; `obs_noise`
+    replaces the observation noise's std). UsageError for bad input."""
     from blimpjax.config import make_config
     from blimpjax.controllers import load_controller, with_noise
     from train.explore import TeacherController
@@ -234,9 +234,9 @@ class Args:
     seed: int = 0
     """Seed of the observation, actuator and gust noise."""
     noise: bool = True
-    """Observation and actuator noise as in training (a policy: the stds in its file; the PID: 5 %); --no-noise for none."""
+    """Observation and actuator noise, the preset's (5 %, the training default) for every controller; --no-noise for none."""
     obs_noise: float | None = None
-    """Observation noise std in scaled units, in place of the training one (the paper's text: 0.05, its code: 0.02)."""
+    """Observation noise std in scaled units in place of the preset's 0.05 (the actuator noise stays)."""
     duration: float | None = None
     """Simulated seconds (default: the task's, 2400 s for the square = its time limit)."""
     pid_preset: Literal["paper", "full"] = "full"

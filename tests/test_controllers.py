@@ -275,20 +275,22 @@ def test_load_controller_rejects_other_files(tmp_path):
     assert isinstance(load_controller("pid"), PIDController)
 
 
-def test_a_policy_flies_with_the_noise_it_was_trained_with(policy_path, tmp_path):
+def test_every_controller_flies_the_presets_noise_unless_told(tmp_path):
     network = QuantileNetwork(7, 13)
     params = network.init(jax.random.PRNGKey(3), jnp.zeros((1, OBS_SIZE)))
     trained = {"obs_noise_std": 0.02, "action_noise_std": 0.03}
-    quiet = export_policy(tmp_path / "quiet" / "policy.npz", params, "paper", 13, reward_config=trained)
-    config = load_controller(str(quiet)).config
-    assert (float(config.obs_noise_std), float(config.action_noise_std)) == pytest.approx((0.02, 0.03))
+    quiet = str(export_policy(tmp_path / "quiet" / "policy.npz", params, "paper", 13, reward_config=trained))
+    # Trained with less noise, it is still evaluated under the preset's 5 %, like every controller.
+    config = load_controller(quiet).config
+    assert (float(config.obs_noise_std), float(config.action_noise_std)) == pytest.approx((0.05, 0.05))
     # --obs-noise replaces the observation noise only; --no-noise removes both.
-    config = load_controller(str(quiet), obs_noise_std=0.1).config
-    assert (float(config.obs_noise_std), float(config.action_noise_std)) == pytest.approx((0.1, 0.03))
-    config = load_controller(str(quiet), noise=False, obs_noise_std=0.1).config
+    for spec in (quiet, "pid"):
+        config = load_controller(spec, obs_noise_std=0.02).config
+        assert (float(config.obs_noise_std), float(config.action_noise_std)) == pytest.approx((0.02, 0.05))
+    config = load_controller(quiet, noise=False, obs_noise_std=0.1).config
     assert (float(config.obs_noise_std), float(config.action_noise_std)) == (0.0, 0.0)
-    # A file that records no noise flies its preset's (5 %).
-    assert float(load_controller(str(policy_path)).config.obs_noise_std) == pytest.approx(0.05)
+    teacher = make_controllers(("teacher",), noise=True, obs_noise=0.01)[0]
+    assert float(teacher.config.obs_noise_std) == pytest.approx(0.01)
     with pytest.raises(ValueError, match="noise"):
         load_controller("pid", obs_noise_std=2.0)
     with pytest.raises(UsageError, match="--obs-noise"):
