@@ -5,8 +5,9 @@ own final evaluation (results.json), for any policy.npz, e.g. a shipped agent.
     python -m eval.success pid teacher   # the PID on the same episodes, and the PID in the agent's actions
     python -m eval.success teacher --target-altitude-range-m 5 25 --episode-steps 600   # other episodes
 
-Each policy flies its own preset with the reward settings stored in its file (noise on, as in
-training; `--obs-noise` sets the observation noise's std for all) on `--episodes` episodes drawn
+Each policy flies its own preset with the reward settings stored in its file, under the task's
+noise (5 %, as the trainer's own evaluation does, whatever the policy trained with; `--obs-noise`
+sets the observation noise's std for all) on `--episodes` episodes drawn
 from `PRNGKey(10_000 + --seed)`, the trainer's key, so a run's results.json is reproduced.
 Success: within the success radius at any step of the 200 s; held: the share of the last 60 s
 inside it (docs/training-notes.md).
@@ -52,7 +53,7 @@ class Args:
     episode_steps: int | None = None
     """Policy steps per episode (0.5 s each) instead of 400 (200 s)."""
     obs_noise: float | None = None
-    """Observation noise std (scaled units) instead of the one each policy was trained with."""
+    """Observation noise std (scaled units) instead of the task's 0.05 (the trainer's --eval-obs-noise)."""
 
 
 def episode_overrides(args: Args) -> dict:
@@ -95,6 +96,7 @@ def run(args: Args) -> list[dict]:
                 raise UsageError(str(error)) from None
             saved = controller.policy.metadata.get("reward_config", {})
             stored = sweep.from_saved(saved, sweep.env_flags(sweep=False))  # old spellings ("eps") included
+            stored.pop("obs_noise_std", None)  # the task's, as the trainer's evaluation flies (--eval-obs-noise)
             config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
             act, obs_stack = controller.policy_action, controller.obs_stack
         config = with_overrides(config, overrides)

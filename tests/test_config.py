@@ -39,7 +39,10 @@ def _help(main) -> str:
 def test_the_main_jobs_flags_build_envconfig_defaults():
     args = tyro.cli(qrdqn.Args, args=[])
     (config,) = sweep.env_configs(args.env)
-    assert _fields_equal(config, EnvConfig()) == []
+    # The trainer's own training default: less observation noise than the task's, which it evaluates under.
+    assert _fields_equal(config, EnvConfig()) == ["obs_noise_std"]
+    assert float(config.obs_noise_std) == pytest.approx(0.02) and sweep.QRDQN_TRAINING_DEFAULTS == {"obs_noise_std": 0.02}
+    assert args.run.eval_obs_noise == pytest.approx(float(EnvConfig().obs_noise_std)) == pytest.approx(0.05)
     assert float(EnvConfig().w_progress) == 0.5  # the main job's reward: the paper's plus our progress term
 
 
@@ -87,7 +90,7 @@ def test_reward_paper_is_the_papers_reward_and_one_switch_away():
     assert sorted(_fields_equal(ours, paper)) == sorted(k for k, v in REWARDS["paper"].items() if v != getattr(EnvConfig(), k))
     (both,) = sweep.env_configs(tyro.cli(qrdqn.Args, args=["--reward", "paper", "--w-progress", "0.2"]).env)
     assert float(both.w_progress) == pytest.approx(0.2)  # a flag given on the command line wins
-    assert _fields_equal(make_config(reward="paper"), paper) == []
+    assert _fields_equal(make_config(reward="paper", obs_noise_std=0.02), paper) == []
 
 
 def test_old_flag_spellings_still_work():

@@ -303,7 +303,7 @@ def test_sweep_member_does_not_depend_on_the_other_members(sweep_result, seeds_r
         (["--w-track", "-1"], "--w-track must be in"),
         (["--w-track", "0.5", "-1"], "--w-track must be in"),
         (["--w-track"], "--w-track needs at least one value"),
-        (["--total-steps", "10"], "--total-steps 10 is smaller than one chunk"),
+        (["--total-steps", "10"], "--total-steps 10 < one chunk"),
         (["--gamma", "2"], "--gamma must be in [0, 1], got 2.0"),
         (["--learning-rate", "0"], "--learning-rate must be > 0"),
         (["--num-envs", "64", "--buffer-size", "32", "--total-steps", "100000"], "--buffer-size must hold one iteration"),
@@ -311,7 +311,10 @@ def test_sweep_member_does_not_depend_on_the_other_members(sweep_result, seeds_r
             ["--num-envs", "64", "--buffer-size", "128", "--batch-size", "256"],
             "--buffer-size must hold one iteration and one batch",
         ),
-        (["--eval-episodes", "-1"], "--eval-episodes and --learning-starts must be >= 0"),
+        (["--eval-episodes", "-1"], "--eval-episodes must be >= 0"),
+        (["--learning-starts", "-1"], "--learning-starts must be >= 0"),
+        (["--eval-obs-noise", "1.5"], "--eval-obs-noise must be in [0, 1]"),
+        (["--gradient-steps", "0"], "--gradient-steps must be >= 1"),
         (["--buoyancy-range", "1.1", "0.9"], "--buoyancy-range must be [low, high]"),
         (["--spawn-altitude-range", "120", "40"], "--spawn-altitude-range-m must be [low, high]"),
         (["--target-altitude-range-m", "0", "50"], "--target-altitude-range-m must be in"),
@@ -430,6 +433,8 @@ def test_tiny_run_results_and_policy(tiny_run):
     assert member["success_rate"] * 8 == pytest.approx(round(member["success_rate"] * 8))  # 8 evaluation episodes
     assert math.isfinite(member["return_mean"])
     assert results["wall_s"] > 0.0
+    # Trained with the trainer's observation noise, evaluated under the task's.
+    assert member["config"]["obs_noise_std"] == 0.02 and results["eval_obs_noise_std"] == 0.05
     policy = NumpyPolicy.load(tiny_run.run_dir / "policy.npz")
     assert policy.metadata["reward_config"] == member["config"]
     assert policy.metadata["preset"] == "paper" and policy.num_actions == 7
@@ -667,6 +672,21 @@ def test_tensorboard_has_the_scalars_and_hparams_of_a_run(tiny_run, damaged_run)
     resumed = EventAccumulator(str(damaged_run.run_dir / "tensorboard" / "member-0"))
     resumed.Reload()
     assert [e.step for e in resumed.Scalars("train/loss")] == [32, 64, 96, 128, 160, 192]
+
+
+def test_eval_success_reproduces_the_trainers_evaluation(tiny_run, tmp_path):
+    """From the exported file alone, eval.success flies the trainer's final evaluation again: the same
+    episodes under the same (task's) noise, though the policy trained with less."""
+    from eval import success
+
+    (member,) = json.loads((tiny_run.run_dir / "results.json").read_text())["members"]
+    out = tmp_path / "again.json"
+    assert success.main([str(tiny_run.run_dir / "policy.npz"), "--episodes", "8", "--json", str(out)]) == 0
+    (row,) = json.loads(out.read_text())
+    assert row["return_mean"] == pytest.approx(member["return_mean"], rel=1e-5)
+    assert (row["success_rate"], row["held_rate"]) == pytest.approx((member["success_rate"], member["held_rate"]))
+    assert success.main([str(tiny_run.run_dir / "policy.npz"), "--episodes", "8", "--obs-noise", "0.02", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())[0]["return_mean"] != pytest.approx(member["return_mean"], rel=1e-5)
 
 
 def test_a_reused_name_is_refused_and_overwrite_replaces_it(tiny_run, tmp_path, monkeypatch):

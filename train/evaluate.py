@@ -107,16 +107,17 @@ def print_table(results: list[dict], names: list[str]) -> None:
         print_bands(r["member"], r)
 
 
-def finish_run(run_dir, act, params, members: list, seed: int, episodes: int, algo: Any, t0: float) -> None:
+def finish_run(run_dir, act, params, members: list, run: Any, algo: Any, t0: float) -> None:
     """The end of a QR-DQN run: evaluate (`act(params) -> policy` on inputs of `algo.obs_stack`
-    observations, `blimpjax.memory`, read by the network's `algo.core`; `algo` the run's `QRDQNConfig`)
-    and export every member (grid point, seed offset, env config) of the stacked `params`; write
-    results.json, the TensorBoard HParams, the table and the learning curve."""
+    observations, `blimpjax.memory`, read by the network's `algo.core`; `algo` the run's `QRDQNConfig`,
+    `run` its `RunConfig`: seed, eval_episodes, eval_obs_noise) and export every member (grid point,
+    seed offset, env config) of the stacked `params`; write results.json, the TensorBoard HParams,
+    the table and the learning curve."""
     from blimpjax.policy import export_policy
     from train import runs, sweep
     from train.plots import plot_learning_curve
 
-    results = []
+    results, seed, episodes = [], run.seed, run.eval_episodes
     eval_key = jax.random.PRNGKey(10_000 + seed)
     # One compilation for every member: their configs differ only in array leaves.
     evaluate = jax.jit(lambda p, c, k: evaluate_policy(act(p), c, k, episodes, obs_stack=algo.obs_stack))
@@ -124,12 +125,13 @@ def finish_run(run_dir, act, params, members: list, seed: int, episodes: int, al
         mine = jax.tree.map(lambda x, i=i: x[i], params)
         point = sweep.point_values(config)
         row = {"member": i, "config": point, "seed": seed + s}
-        if episodes:
-            row |= result_row(evaluate(mine, config, eval_key))
+        if episodes:  # under the task's observation noise, whatever the member trained with
+            row |= result_row(evaluate(mine, config.replace(obs_noise_std=run.eval_obs_noise), eval_key))
         name = "policy.npz" if len(members) == 1 else f"policy-{i}.npz"
         export_policy(run_dir / name, mine, config.preset, algo.num_quantiles, point, algo.obs_stack, algo.core)
         results.append(row)
-    runs.write_json(run_dir / "results.json", {"wall_s": time.perf_counter() - t0, "members": results})
+    summary = {"wall_s": time.perf_counter() - t0, "eval_obs_noise_std": run.eval_obs_noise, "members": results}
+    runs.write_json(run_dir / "results.json", summary)
     runs.write_hparams(run_dir, results)
     print_table(results, sweep.varying([r["config"] for r in results]))
     print(f"learning curve: {plot_learning_curve(run_dir)}")

@@ -8,7 +8,8 @@
 Read top to bottom: the algorithm's configuration (`QRDQNConfig`), `make_train(config) -> (init, update)`, where its
 state lives on a device mesh, and `main`, which parses the flags, trains every (reward configuration, seed) pair of a
 sweep as one member of a `vmap` (one compiled program, each member with its own key stream), checkpoints, evaluates
-and exports. The environment and reward flags come from `blimpjax.config.EnvConfig` (`train.sweep`).
+and exports. The environment and reward flags come from `blimpjax.config.EnvConfig` (`train.sweep`); the observation
+noise trains at 0.02 and the final evaluation flies the task's 0.05 (`--eval-obs-noise`).
 """
 
 from __future__ import annotations
@@ -126,9 +127,11 @@ class RunConfig:
     """Chunks between orbax checkpoints of the whole training state."""
     eval_episodes: int = 1000
     """Fresh random-target episodes (noise on, greedy) to evaluate the final policy."""
+    eval_obs_noise: float = sweep.task_default("obs_noise_std")
+    """Observation noise std (scaled units) of that evaluation: the task's, whatever --obs-noise trained with."""
 
 
-EnvFlags = sweep.env_flags(sweep=True)
+EnvFlags = sweep.env_flags(sweep=True, trainer_defaults=sweep.QRDQN_TRAINING_DEFAULTS)
 _FLAT = tyro.conf.OmitArgPrefixes
 
 
@@ -156,23 +159,21 @@ def check_args(args: Args) -> None:
     least = 2 if a.core == "gru" else 1  # a GRU reads the stack as a sequence
     check_flags(a, ["obs_stack"], lambda v: least <= v <= 32, f"in [{least}, 32]" + (" with --core gru" if least > 1 else ""))
     check_flags(args.run, ["num_seeds", "checkpoint_every"], lambda v: v >= 1, ">= 1")
-    if a.gradient_steps is not None and a.gradient_steps < 1:
-        raise UsageError(f"--gradient-steps must be >= 1, got {a.gradient_steps}")
+    check_flags(a, ["gradient_steps"], lambda v: v is None or v >= 1, ">= 1")
     if not a.replay_ratio > 0.0:
         raise UsageError(f"--replay-ratio must be > 0, got {a.replay_ratio}")
     if a.total_steps < a.num_envs * a.log_every:
-        too_short = f"--total-steps {a.total_steps} is smaller than one chunk of training"
-        raise UsageError(f"{too_short} (--num-envs x --log-every = {a.num_envs * a.log_every} env steps)")
+        raise UsageError(f"--total-steps {a.total_steps} < one chunk ({a.num_envs * a.log_every} = --num-envs x --log-every)")
     if a.buffer_size < max(a.num_envs, a.batch_size):
-        sizes = f"--num-envs {a.num_envs} and --batch-size {a.batch_size}"
-        raise UsageError(f"--buffer-size must hold one iteration and one batch (>= {sizes})")
+        raise UsageError(f"--buffer-size must hold one iteration and one batch (>= {a.num_envs} envs, {a.batch_size} samples)")
     unit = ("gamma", "target_tau", "epsilon_start", "epsilon_end", "epsilon_fraction", "teacher_share")
     check_flags(a, unit, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
     check_flags(a, ("learning_rate", "adam_eps", "kappa", "max_grad_norm"), lambda v: v > 0.0, "> 0")
     if args.placement.devices < 0:
         raise UsageError(f"--devices must be >= 0 (0: all), got {args.placement.devices}")
-    if args.run.eval_episodes < 0 or a.learning_starts < 0:
-        raise UsageError("--eval-episodes and --learning-starts must be >= 0")
+    check_flags(a, ["learning_starts"], lambda v: v >= 0, ">= 0")
+    check_flags(args.run, ["eval_episodes"], lambda v: v >= 0, ">= 0")
+    check_flags(args.run, ["eval_obs_noise"], lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
     explore.check_teacher(a.teacher_share, a.teacher_margin, args.env.preset)
     sweep.env_configs(args.env)  # every swept flag has a value; EnvConfig validates every weight, radius and range
 
@@ -392,7 +393,7 @@ def train(args: Args, devices: list) -> Path:
     if jax.process_index() == 0:  # process 0 alone writes the results and policies: the target network's averaged weights
         act = lambda p: lambda obs: greedy_action(network.apply(p, obs))  # noqa: E731
         members_, weights = [(g, s, configs[g]) for g, s in members], to_host(runner.target_params)
-        finish_run(run_dir, act, weights, members_, args.run.seed, args.run.eval_episodes, a, t0)
+        finish_run(run_dir, act, weights, members_, args.run, a, t0)
     return run_dir
 
 

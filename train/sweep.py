@@ -35,6 +35,9 @@ ALIASES = {
     "spawn_altitude_range_m": "spawn_altitude_range",
     "target_altitude_range_m": "target_altitude_range",
 }
+# train.qrdqn trains with less observation noise than the task's 0.05 and is evaluated under the
+# task's (docs/training-notes.md, "Observation noise in training").
+QRDQN_TRAINING_DEFAULTS = {"obs_noise_std": 0.02}
 
 
 def _fields() -> list[dataclasses.Field]:
@@ -53,6 +56,11 @@ def _value(config: EnvConfig, name: str) -> Any:
     return float(str(array)) if array.ndim == 0 else tuple(float(str(x)) for x in array)
 
 
+def task_default(name: str) -> Any:
+    """EnvConfig's own value of a field: the task's, what the evaluations fly."""
+    return _value(EnvConfig(), name)
+
+
 def _flag_text(value: Any) -> str:
     return " ".join(f"{x:g}" for x in value) if isinstance(value, tuple) else f"{value:g}"
 
@@ -65,8 +73,12 @@ def varying_defaults(name: str) -> dict[str, Any] | None:
     return values or None
 
 
-def env_flags(sweep: bool) -> type:
-    """A dataclass of the env flags for tyro: preset, reward and one field per numeric EnvConfig field."""
+def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None) -> type:
+    """A dataclass of the env flags for tyro: preset, reward and one field per numeric EnvConfig field.
+
+    `trainer_defaults` gives a scalar field a training default of the trainer's own in place of
+    EnvConfig's (which stays the task's, what the evaluations fly); its help names both."""
+    trainer_defaults = trainer_defaults or {}
     default = EnvConfig()
     paper_reward = ", ".join(f"{k} {v:g}" for k, v in REWARDS["paper"].items())
     preset_help = tyro.conf.arg(help=EnvConfig.__dataclass_fields__["preset"].metadata["help"])
@@ -94,6 +106,10 @@ def env_flags(sweep: bool) -> type:
             kind = kind | None
             value = None
             hint = "(default: " + "; ".join(f"{k} {_flag_text(v)}" for k, v in depends.items()) + ")"
+        if name in trainer_defaults:
+            task = _value(default, name)
+            help_text += f" Training default {trainer_defaults[name]:g}; the task's (EnvConfig, the evaluations'): {task:g}."
+            value = (trainer_defaults[name],) if sweep else trainer_defaults[name]
         if sweep and not _is_static(field) and not isinstance(_value(default, name), tuple):
             help_text += " Several values: a sweep."
         metavar = None
