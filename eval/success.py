@@ -103,7 +103,8 @@ def run(args: Args) -> list[dict]:
         metrics = jax.jit(lambda k, a=act, cfg=config, m=obs_stack: evaluate_policy(a, cfg, k, args.episodes, obs_stack=m))(
             jax.random.PRNGKey(10_000 + args.seed)
         )
-        row = {"policy": str(path), "preset": config.preset, **overrides, **result_row(metrics)}
+        row = {"policy": str(path), "preset": config.preset, **overrides, "obs_noise_std": float(config.obs_noise_std)}
+        row |= result_row(metrics)
         print(
             f"{path}: success {row['success_rate']:.1%}  held {row['held_rate']:.1%}  return {row['return_mean']:.2f}  "
             f"|alt err| {row['altitude_error_m']:.1f} m  crashes {row['crash_rate']:.1%}",
