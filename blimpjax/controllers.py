@@ -286,9 +286,12 @@ class PolicyController(ActionController):
 
 
 def policy_name(path: str | Path) -> str:
-    """A policy's display name: the directory holding its policy.npz (the run's name)."""
+    """A policy's display name: the directory holding its policy.npz (the run's name), or the
+    file's own name when it has one (`robust-trained-at-005.npz`)."""
     path = Path(path)
-    return path.parent.name if path.parent.name else path.stem
+    if path.stem.startswith("policy") and path.parent.name:
+        return path.parent.name
+    return path.stem
 
 
 def with_noise(config: EnvConfig, noise: bool, obs_noise_std: float | None = None) -> EnvConfig:
