@@ -120,7 +120,7 @@ def noise_figure(rows: list[dict], task_name: str, path: Path) -> None:
         ax.plot([s["obs_noise_std"] for s in means], [s["mean"] for s in means], color=colour[name], label=name)
     ax.axvline(0.02, color="0.5", lw=0.8, ls=":")
     ax.axvline(0.05, color="0.5", lw=0.8, ls="--")
-    ax.set_xlabel("observation noise std (scaled units; dotted: the paper's code today, dashed: its text)")
+    ax.set_xlabel("observation noise std (scaled; dotted: the paper's code today, dashed: its text)")
     ax.set_ylabel(label)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
