@@ -295,7 +295,7 @@ def policy_name(path: str | Path) -> str:
 
 
 def with_noise(config: EnvConfig, noise: bool, obs_noise_std: float | None = None) -> EnvConfig:
-    """`config`'s observation and actuator noise (as in training), or none; `obs_noise_std`, if
+    """`config`'s observation and actuator noise, or none; `obs_noise_std`, if
     given, replaces the observation noise's std (scaled units) while the noise is on."""
     obs_std = config.obs_noise_std if obs_noise_std is None else obs_noise_std
     return config.replace(obs_noise_std=obs_std * noise, action_noise_std=config.action_noise_std * noise)

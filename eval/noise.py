@@ -38,7 +38,7 @@ class Args:
     task: Literal["hover", "far"] = "hover"
     """hover at (0, 0, 50) for 600 s, or the far start (0, 0, 100) -> (50, 50, 70)."""
     obs_noise: tuple[float, ...] = (0.0, 0.01, 0.02, 0.03, 0.05)
-    """Observation noise stds in scaled units (0.05: the paper's text and our training default)."""
+    """Observation noise stds in scaled units (0.05: the paper's text and the task's; train.qrdqn trains at 0.02)."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Noise seeds flown at each level."""
     pid_preset: Literal["paper", "full"] = "full"
