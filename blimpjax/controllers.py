@@ -297,8 +297,9 @@ def policy_name(path: str | Path) -> str:
 def with_noise(config: EnvConfig, noise: bool, obs_noise_std: float | None = None) -> EnvConfig:
     """`config`'s observation and actuator noise, or none; `obs_noise_std`, if
     given, replaces the observation noise's std (scaled units) while the noise is on."""
-    obs_std = config.obs_noise_std if obs_noise_std is None else obs_noise_std
-    return config.replace(obs_noise_std=obs_std * noise, action_noise_std=config.action_noise_std * noise)
+    if obs_noise_std is not None:
+        config = config.replace(obs_noise_std=obs_noise_std)  # EnvConfig checks its range, noise on or off
+    return config.replace(obs_noise_std=config.obs_noise_std * noise, action_noise_std=config.action_noise_std * noise)
 
 
 def load_controller(
@@ -316,8 +317,6 @@ def load_controller(
     observation noise's std when `noise` is on. Anything else, or a file that is not a readable
     policy, is one clear ValueError.
     """
-    if obs_noise_std is not None and not 0.0 <= obs_noise_std <= 1.0:
-        raise ValueError(f"observation noise std must be in [0, 1] (scaled units), got {obs_noise_std}")
     if spec == "pid":
         return PIDController(with_noise(make_config(pid_preset), noise, obs_noise_std))
     path = Path(spec)

@@ -179,8 +179,10 @@ def make_controllers(
 
     if not specs:
         raise UsageError("give at least one --controller (pid, teacher or a path to a policy .npz)")
-    if obs_noise is not None and not 0.0 <= obs_noise <= 1.0:
-        raise UsageError(f"--obs-noise must be in [0, 1] (scaled units), got {obs_noise}")
+    try:  # EnvConfig's own range for the std, before anything is loaded
+        with_noise(make_config("paper"), noise, obs_noise)
+    except ValueError as error:
+        raise UsageError(str(error).replace("EnvConfig.obs_noise_std", "--obs-noise")) from None
     controllers = []
     for spec in specs:
         if spec == "teacher":
