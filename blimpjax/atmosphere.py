@@ -13,7 +13,9 @@ GAS_CONSTANT_AIR = 287.05  # J / (kg K)
 GAS_CONSTANT_HELIUM = 2077.1  # J / (kg K)
 
 
-def isa(altitude_m: jax.Array | float, temperature_offset_k: jax.Array | float = 0.0) -> tuple[jax.Array, jax.Array]:
+def isa(
+    altitude_m: jax.Array | float, temperature_offset_k: jax.Array | float = 0.0
+) -> tuple[jax.Array, jax.Array]:
     """Air and helium densities (kg/m^3) at `altitude_m` above sea level.
 
     Pressure follows the standard atmosphere; the offset warms or cools the air (and the gas,
@@ -22,7 +24,9 @@ def isa(altitude_m: jax.Array | float, temperature_offset_k: jax.Array | float =
     # Clip keeps the power's base positive for any state the integrator may visit.
     h = jnp.clip(altitude_m, -500.0, 11000.0)
     temperature_k = SEA_LEVEL_TEMPERATURE_K + temperature_offset_k - LAPSE_RATE_K_PER_M * h
-    pressure_pa = SEA_LEVEL_PRESSURE_PA * (1.0 - LAPSE_RATE_K_PER_M * h / SEA_LEVEL_TEMPERATURE_K) ** PRESSURE_EXPONENT
+    pressure_pa = (
+        SEA_LEVEL_PRESSURE_PA * (1.0 - LAPSE_RATE_K_PER_M * h / SEA_LEVEL_TEMPERATURE_K) ** PRESSURE_EXPONENT
+    )
     rho_air = pressure_pa / (GAS_CONSTANT_AIR * temperature_k)
     rho_helium = pressure_pa / (GAS_CONSTANT_HELIUM * temperature_k)
     return rho_air, rho_helium

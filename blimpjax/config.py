@@ -47,11 +47,17 @@ class EnvConfig:
     (`train.sweep.env_flags`)."""
 
     # --- shape of the problem (static) ---
-    preset: str = _static("paper", "paper: 7 actions, thrust [0, 0.5], servo fixed; full: servo and reverse thrust, randomised.")
-    continuous: bool = _static(False, "Continuous actions: a rate in [-1, 1] per channel instead of 7 / 9 discrete actions.")
+    preset: str = _static(
+        "paper", "paper: 7 actions, thrust [0, 0.5], servo fixed; full: servo and reverse thrust, randomised."
+    )
+    continuous: bool = _static(
+        False, "Continuous actions: a rate in [-1, 1] per channel instead of 7 / 9 discrete actions."
+    )
     episode_steps: int = _static(400, "Policy steps per episode (400 x 0.5 s = 200 s).")
     held_window_s: float = _static(
-        60.0, "'Held': the share of an episode's last this-many seconds spent inside the success radius (after a crash: outside)."
+        60.0,
+        "'Held': the share of an episode's last this-many seconds spent inside the success radius "
+        "(after a crash: outside).",
     )
     ticks_per_step: int = _static(5, "Physics ticks per policy step.")
     dt: float = _static(0.1, "Physics tick in s.")
@@ -59,7 +65,9 @@ class EnvConfig:
         True, "Apply the action's command change on every tick (the reference code) or once per step."
     )
     reward_clip: bool = _static(True, "Clip the reward to [-1, 1] (the reference code).")
-    reward_from_noisy_obs: bool = _static(True, "Compute the reward from the noisy observation (the reference code).")
+    reward_from_noisy_obs: bool = _static(
+        True, "Compute the reward from the noisy observation (the reference code)."
+    )
     auto_reset: bool = _static(True, "Start a fresh episode in the step an episode ends.")
 
     # --- reward, paper eq. (5)-(9) ---
@@ -72,15 +80,22 @@ class EnvConfig:
     hover_z: jax.Array = _f(0.3, "j0, altitude weight of the hover reward (paper 0.3).")
     hover_l: jax.Array = _f(0.7, "j1, planar-distance weight of the hover reward (paper 0.7).")
     action_weight: jax.Array = _f(1.0, "k0, weight on ||(m0, m1, m2)|| inside the action penalty (paper 1).")
-    w_progress: jax.Array = _f(0.5, "Weight of our progress term, approach speed / 4 m/s (not in the paper, which has 0).")
+    w_progress: jax.Array = _f(
+        0.5, "Weight of our progress term, approach speed / 4 m/s (not in the paper, which has 0)."
+    )
     success_radius_m: jax.Array = _f(10.0, "eps, success radius in m (3-D distance; paper 10).")
-    crash_penalty: jax.Array = _f(0.0, "Paid once on touching the ground, outside the clip (not in the paper, which has 0).")
+    crash_penalty: jax.Array = _f(
+        0.0, "Paid once on touching the ground, outside the clip (not in the paper, which has 0)."
+    )
     w_altitude_hold: jax.Array = _f(
-        0.0, "Weight of our altitude-hold term exp(-(true altitude error / scale)^2), outside the clip (paper 0)."
+        0.0,
+        "Weight of our altitude-hold term exp(-(true altitude error / scale)^2), outside the clip (paper 0).",
     )
     altitude_hold_scale_m: jax.Array = _f(2.0, "Width in m of the altitude-hold term.")
     altitude_hold_planar_m: jax.Array = _f(
-        0.0, "The altitude-hold term times exp(-(planar distance / this)^2): paid near the target only (0: everywhere)."
+        0.0,
+        "The altitude-hold term times exp(-(planar distance / this)^2): paid near the target only "
+        "(0: everywhere).",
     )
 
     # --- noise: std in scaled units, on every observation and actuator command ---
@@ -91,11 +106,17 @@ class EnvConfig:
     thrust_increment: jax.Array = _f(0.01, "Thrust command change per tick of a THRUST action.")
     fin_increment: jax.Array = _f(0.025, "Fin command change per tick of a NOSE action.")
     servo_increment: jax.Array = _f(0.025, "Servo command change per tick of a SERVO action.")
-    thrust_range: jax.Array = _pair(0.0, 0.5, "Thrust command range [low high] (paper: no reverse thrust, 50 % cap).")
-    servo_range: jax.Array = _pair(PAPER_SERVO, PAPER_SERVO, "Servo command range [low high] (paper: fixed, thrust 10 deg down).")
+    thrust_range: jax.Array = _pair(
+        0.0, 0.5, "Thrust command range [low high] (paper: no reverse thrust, 50 % cap)."
+    )
+    servo_range: jax.Array = _pair(
+        PAPER_SERVO, PAPER_SERVO, "Servo command range [low high] (paper: fixed, thrust 10 deg down)."
+    )
 
     # --- episodes: spawn at rest at (0, 0, spawn altitude), random heading; all drawn per episode ---
-    spawn_altitude_range_m: jax.Array = _pair(100.0, 100.0, "Spawn altitude in m drawn per episode (paper: always 100).")
+    spawn_altitude_range_m: jax.Array = _pair(
+        100.0, 100.0, "Spawn altitude in m drawn per episode (paper: always 100)."
+    )
     target_xy_range_m: jax.Array = _pair(-100.0, 100.0, "Target x and y in m drawn per episode.")
     target_altitude_range_m: jax.Array = _pair(5.0, 200.0, "Target altitude in m drawn per episode.")
 
@@ -103,9 +124,13 @@ class EnvConfig:
     buoyancy_range: jax.Array = _pair(1.0, 1.0, "Buoyancy fraction drawn per episode.")
     trim_mass_range_kg: jax.Array = _pair(0.0, 0.0, "Trim mass in kg drawn per episode (+ = nose heavy).")
     temperature_offset_range_k: jax.Array = _pair(0.0, 0.0, "ISA temperature offset in K drawn per episode.")
-    wind_speed_range_mps: jax.Array = _pair(0.0, 0.0, "Horizontal wind speed in m/s drawn per episode, any direction.")
+    wind_speed_range_mps: jax.Array = _pair(
+        0.0, 0.0, "Horizontal wind speed in m/s drawn per episode, any direction."
+    )
     turbulence_range_mps: jax.Array = _pair(0.0, 0.0, "Gust standard deviation in m/s drawn per episode.")
-    motor_constant_range: jax.Array = _pair(1.0, 1.0, "Scale on the motors' thrust constants drawn per episode.")
+    motor_constant_range: jax.Array = _pair(
+        1.0, 1.0, "Scale on the motors' thrust constants drawn per episode."
+    )
 
     def __post_init__(self) -> None:
         coerce_sequences(self)
@@ -193,7 +218,10 @@ PRESET_FIELDS: dict[str, dict[str, Any]] = {
 }
 # Where a reward departs from `EnvConfig()`'s: "ours" is the main job's (the paper's eq. (5)-(9)
 # plus the progress term, which the trainer's reward sweep chose), "paper" the paper's exactly.
-REWARDS: dict[str, dict[str, Any]] = {"ours": {}, "paper": {"w_progress": 0.0, "crash_penalty": 0.0, "w_altitude_hold": 0.0}}
+REWARDS: dict[str, dict[str, Any]] = {
+    "ours": {},
+    "paper": {"w_progress": 0.0, "crash_penalty": 0.0, "w_altitude_hold": 0.0},
+}
 
 
 def make_config(preset: str = "paper", reward: str = "ours", **overrides: Any) -> EnvConfig:
@@ -206,7 +234,8 @@ def make_config(preset: str = "paper", reward: str = "ours", **overrides: Any) -
 
 
 def paper_config(**overrides: Any) -> EnvConfig:
-    """The paper's actuators: 7 actions, thrust in [0, 0.5], servo fixed 10 deg down, noise on, no randomisation."""
+    """The paper's actuators: 7 actions, thrust in [0, 0.5], servo fixed 10 deg down, noise on, no
+    randomisation."""
     return make_config("paper", **overrides)
 
 

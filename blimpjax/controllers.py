@@ -71,7 +71,8 @@ class PIDGains:
     # paper preset (hover +0.7 m against +2.4 m) and both presets fly the square faster.
     speed_mps: float = 3.0
     # Above the target the reference rises by this much per metre, to speed_max_mps: in this model the
-    # elevators only hold the nose down at speed, and the 0.1 kg light blimp climbs otherwise (docs/results.md).
+    # elevators only hold the nose down at speed, and the 0.1 kg light blimp climbs otherwise
+    # (docs/results.md).
     descent_speed_gain: float = 0.5
     speed_max_mps: float = 5.0
     slow_down_radius_m: float = 20.0  # the reference falls linearly to 0 inside this planar distance
@@ -118,7 +119,9 @@ class PIDController:
     def decide(self, carry: PIDState, obs: jax.Array, blimp: BlimpState, target_ned: jax.Array) -> PIDState:
         return carry
 
-    def tick(self, carry: PIDState, blimp: BlimpState, target_ned: jax.Array, command: jax.Array) -> tuple[PIDState, jax.Array]:
+    def tick(
+        self, carry: PIDState, blimp: BlimpState, target_ned: jax.Array, command: jax.Array
+    ) -> tuple[PIDState, jax.Array]:
         g, dt = self.gains, self.config.dt
         _, pitch, yaw = euler_from_quat(blimp.quaternion)
         velocity_ned = rotation_matrix(blimp.quaternion) @ blimp.velocity_body
@@ -137,8 +140,11 @@ class PIDController:
         if self.vectoring:  # the servo descends without help from the turn rate or the speed
             yaw_rate_max = g.yaw_rate_max_rps
         else:
-            above_m = delta_ned[2] - g.descent_turn_margin_m  # how far above the target, beyond the margin
-            yaw_rate_max = g.yaw_rate_max_rps * jnp.clip(1.0 - above_m / g.descent_turn_span_m, g.descent_turn_share, 1.0)
+            # how far above the target, beyond the margin
+            above_m = delta_ned[2] - g.descent_turn_margin_m
+            yaw_rate_max = g.yaw_rate_max_rps * jnp.clip(
+                1.0 - above_m / g.descent_turn_span_m, g.descent_turn_share, 1.0
+            )
         heading_error = wrap_angle(jnp.arctan2(delta_ned[1], delta_ned[0]) - yaw)
         yaw_rate_ref = jnp.clip(g.heading_p * heading_error, -yaw_rate_max, yaw_rate_max)
         yaw_out, yaw_i = pi(yaw_rate_ref - r_rps, carry.yaw_rate_integral, g.yaw_rate_p, g.yaw_rate_i, 0.5)
@@ -148,16 +154,24 @@ class PIDController:
         altitude_error = -delta_ned[2]  # m, + = the target is above (NED z is down)
         climb_ref = jnp.clip(g.altitude_p * altitude_error, -g.climb_rate_max_mps, g.climb_rate_max_mps)
         climb_error = climb_ref + velocity_ned[2]  # reference minus the climb rate (NED: climb = -w)
-        climb_out, climb_i = pi(climb_error, carry.climb_rate_integral, g.climb_rate_p, g.climb_rate_i, g.pitch_max_rad)
+        climb_out, climb_i = pi(
+            climb_error, carry.climb_rate_integral, g.climb_rate_p, g.climb_rate_i, g.pitch_max_rad
+        )
         pitch_ref = jnp.clip(climb_out, -g.pitch_max_rad, g.pitch_max_rad)
-        elevator = jnp.clip(g.pitch_p * (pitch_ref - pitch) - g.pitch_rate_d * q_rps, -g.elevator_max, g.elevator_max)
+        elevator = jnp.clip(
+            g.pitch_p * (pitch_ref - pitch) - g.pitch_rate_d * q_rps, -g.elevator_max, g.elevator_max
+        )
 
         # Speed: ground speed along the heading, reference slowing near the target.
         if self.vectoring:
             cruise_mps = g.speed_mps
         else:
-            cruise_mps = jnp.clip(g.speed_mps + g.descent_speed_gain * -altitude_error, g.speed_mps, g.speed_max_mps)
-        slow_down = jnp.where(jnp.abs(delta_ned[2]) > g.cruise_altitude_error_m, 1.0, planar_m / g.slow_down_radius_m)
+            cruise_mps = jnp.clip(
+                g.speed_mps + g.descent_speed_gain * -altitude_error, g.speed_mps, g.speed_max_mps
+            )
+        slow_down = jnp.where(
+            jnp.abs(delta_ned[2]) > g.cruise_altitude_error_m, 1.0, planar_m / g.slow_down_radius_m
+        )
         speed_ref = cruise_mps * jnp.clip(slow_down, 0.0, 1.0)
         forward_mps = velocity_ned[0] * jnp.cos(yaw) + velocity_ned[1] * jnp.sin(yaw)
         speed_out, speed_i = pi(speed_ref - forward_mps, carry.speed_integral, g.speed_p, g.speed_i, 0.6)
@@ -186,8 +200,10 @@ class PIDController:
 @struct.dataclass
 class PolicyState:
     delta: jax.Array  # (8,) the current action's command change per tick
-    pending: jax.Array  # bool: the change is still to be made this step (one increment per step, increment_per_tick off)
-    stack: jax.Array  # the policy's input at its last decision (`blimpjax.memory`); unused when obs_stack is 1
+    # bool: the change is still to be made this step (one increment per step, increment_per_tick off)
+    pending: jax.Array
+    # the policy's input at its last decision (`blimpjax.memory`); unused when obs_stack is 1
+    stack: jax.Array
     action: jax.Array  # int32: its last discrete action, -1 before the first
 
 
@@ -198,7 +214,13 @@ class ActionController:
     With `obs_stack` k > 1 (a discrete policy with memory) `act` reads the stack of the last k
     observations and actions instead (`blimpjax.memory`), which the carry keeps per episode."""
 
-    def __init__(self, act: Callable[[jax.Array], jax.Array], config: EnvConfig, name: str = "policy", obs_stack: int = 1):
+    def __init__(
+        self,
+        act: Callable[[jax.Array], jax.Array],
+        config: EnvConfig,
+        name: str = "policy",
+        obs_stack: int = 1,
+    ):
         if obs_stack < 1 or (config.continuous and obs_stack != 1):
             raise ValueError(f"obs_stack must be >= 1 (and 1 for continuous actions), got {obs_stack}")
         self.act = act
@@ -209,19 +231,28 @@ class ActionController:
     def init(self, blimp: BlimpState) -> PolicyState:
         size = memory.input_size(self.obs_stack, self.config.num_actions, OBS_SIZE)
         return PolicyState(
-            delta=jnp.zeros(NUM_ACTUATORS, jnp.float32), pending=jnp.bool_(False), stack=jnp.zeros(size), action=jnp.int32(-1)
+            delta=jnp.zeros(NUM_ACTUATORS, jnp.float32),
+            pending=jnp.bool_(False),
+            stack=jnp.zeros(size),
+            action=jnp.int32(-1),
         )
 
-    def decide(self, carry: PolicyState, obs: jax.Array, blimp: BlimpState, target_ned: jax.Array) -> PolicyState:
+    def decide(
+        self, carry: PolicyState, obs: jax.Array, blimp: BlimpState, target_ned: jax.Array
+    ) -> PolicyState:
         k, n = self.obs_stack, self.config.num_actions
         stack = obs
         if k > 1:  # the first decision of an episode starts the memory
             stack = jnp.where(
-                carry.action < 0, memory.start(obs, k, n, jnp), memory.push(carry.stack, obs, carry.action, k, n, jnp)
+                carry.action < 0,
+                memory.start(obs, k, n, jnp),
+                memory.push(carry.stack, obs, carry.action, k, n, jnp),
             )
         action = self.act(stack)
         remembered = action.astype(jnp.int32) if k > 1 else carry.action
-        return PolicyState(delta=command_delta(self.config, action), pending=jnp.bool_(True), stack=stack, action=remembered)
+        return PolicyState(
+            delta=command_delta(self.config, action), pending=jnp.bool_(True), stack=stack, action=remembered
+        )
 
     def tick(
         self, carry: PolicyState, blimp: BlimpState, target_ned: jax.Array, command: jax.Array
@@ -257,12 +288,16 @@ class PolicyController(ActionController):
         preset = policy.metadata.get("preset", "paper")
         config = config if config is not None else make_config(preset, continuous=policy.continuous)
         if config.preset != preset:
-            raise ValueError(f"the policy was trained on the {preset!r} preset; the task config is {config.preset!r}")
+            raise ValueError(
+                f"the policy was trained on the {preset!r} preset; the task config is {config.preset!r}"
+            )
         if config.continuous != policy.continuous:
             kind = "continuous-action (PPO)" if policy.continuous else "discrete-action (QR-DQN)"
             raise ValueError(f"the policy is {kind}; the task config has continuous={config.continuous}")
         if policy.num_actions != config.num_actions:
-            raise ValueError(f"the policy has {policy.num_actions} actions; the {preset!r} config has {config.num_actions}")
+            raise ValueError(
+                f"the policy has {policy.num_actions} actions; the {preset!r} config has {config.num_actions}"
+            )
         self.policy = policy
         self.backend = backend
         self._weights = {k: jnp.asarray(v) for k, v in policy.weights.items()}
@@ -298,8 +333,11 @@ def with_noise(config: EnvConfig, noise: bool, obs_noise_std: float | None = Non
     """`config`'s observation and actuator noise, or none; `obs_noise_std`, if
     given, replaces the observation noise's std (scaled units) while the noise is on."""
     if obs_noise_std is not None:
-        config = config.replace(obs_noise_std=obs_noise_std)  # EnvConfig checks its range, noise on or off
-    return config.replace(obs_noise_std=config.obs_noise_std * noise, action_noise_std=config.action_noise_std * noise)
+        # EnvConfig checks its range, noise on or off
+        config = config.replace(obs_noise_std=obs_noise_std)
+    return config.replace(
+        obs_noise_std=config.obs_noise_std * noise, action_noise_std=config.action_noise_std * noise
+    )
 
 
 def load_controller(
@@ -327,6 +365,12 @@ def load_controller(
     try:
         policy = NumpyPolicy.load(path)
     except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as error:
-        raise ValueError(f"{spec} is not a policy file written by train.qrdqn or train.ppo ({error})") from error
-    config = with_noise(make_config(policy.metadata.get("preset", "paper"), continuous=policy.continuous), noise, obs_noise_std)
+        raise ValueError(
+            f"{spec} is not a policy file written by train.qrdqn or train.ppo ({error})"
+        ) from error
+    config = with_noise(
+        make_config(policy.metadata.get("preset", "paper"), continuous=policy.continuous),
+        noise,
+        obs_noise_std,
+    )
     return PolicyController(policy, config, backend=backend, name=policy_name(path))

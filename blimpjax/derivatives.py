@@ -38,7 +38,10 @@ def _hull_and_fins(params: BlimpParams, rho_air, airspeed_mps: float, alpha_rad:
 
 
 def static_derivatives(
-    params: BlimpParams | None = None, airspeed_mps: float = 6.0, altitude_m: float = 50.0, alpha_rad: float = 0.0174533
+    params: BlimpParams | None = None,
+    airspeed_mps: float = 6.0,
+    altitude_m: float = 50.0,
+    alpha_rad: float = 0.0174533,
 ) -> dict[str, float]:
     """Hull and fin slopes per unit dynamic pressure, drag area and pendulum stiffness (see module doc)."""
     params = BlimpParams() if params is None else params
@@ -53,7 +56,9 @@ def static_derivatives(
     fin_moment_slope = (fins_m_up[1] - fins_m_dn[1]) / (2.0 * alpha_rad) / q
     drag_area = -(hull_0[0] + fins_0[0]) / q
     weighed_kg = params.structure_mass_kg + params.trim_mass
-    z_g = (params.structure_mass_kg * params.cg_body_m[2] + params.trim_mass * params.trim_position_m[2]) / weighed_kg
+    z_g = (
+        params.structure_mass_kg * params.cg_body_m[2] + params.trim_mass * params.trim_position_m[2]
+    ) / weighed_kg
     return {
         "normal_force_slope_m2": float(normal_slope),
         "pitch_moment_slope_m3": float(moment_slope),

@@ -112,7 +112,9 @@ def _blocks(params: BlimpParams, rho_air):
     )
     # The trim point mass adds dm (|r|^2 I - r r^T).
     eye = jnp.eye(3).reshape((3, 3) + (1,) * jnp.ndim(mass))  # over any trailing batch axes
-    inertia = rigid + params.trim_mass * (jnp.sum(trim_r * trim_r, 0) * eye - trim_r[:, None] * trim_r[None, :])
+    inertia = rigid + params.trim_mass * (
+        jnp.sum(trim_r * trim_r, 0) * eye - trim_r[:, None] * trim_r[None, :]
+    )
 
     a, b = 0.5 * params.hull_length_m, 0.5 * params.hull_diameter_m
     m_a = rho_air * params.hull_volume_m3
@@ -202,7 +204,12 @@ def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x):
     qw, qx, qy, qz = q[0], q[1], q[2], q[3]
     p, qq, r = w[0], w[1], w[2]
     q_dot = 0.5 * jnp.stack(  # q * [0, w]
-        [-qx * p - qy * qq - qz * r, qw * p + qy * r - qz * qq, qw * qq - qx * r + qz * p, qw * r + qx * qq - qy * p]
+        [
+            -qx * p - qy * qq - qz * r,
+            qw * p + qy * r - qz * qq,
+            qw * qq - qx * r + qz * p,
+            qw * r + qx * qq - qy * p,
+        ]
     )
     return matvec(rot, v), q_dot, v_dot, w_dot
 
@@ -230,7 +237,9 @@ def advance_gust(params: BlimpParams, state: BlimpState, dt: float, noise: jax.A
     return decay * state.gust_ned + params.turbulence * jnp.sqrt(1.0 - decay * decay) * noise
 
 
-def _step(params: BlimpParams, state: BlimpState, command: jax.Array, gust_noise: jax.Array, dt: float) -> BlimpState:
+def _step(
+    params: BlimpParams, state: BlimpState, command: jax.Array, gust_noise: jax.Array, dt: float
+) -> BlimpState:
     """`step` for one blimp, or for a batch laid out components first (batch on the trailing axes)."""
     actuators = advance_actuators(params, state.actuators, command, dt)
     gust = advance_gust(params, state, dt, gust_noise)
@@ -279,7 +288,11 @@ def _components_first(plain):
     @one.def_vmap
     def batched(axis_size, in_batched, params, state, command, gust_noise):
         def trailing(x, is_batched):
-            return jnp.moveaxis(x, 0, -1) if is_batched else jnp.broadcast_to(x[..., None], (*jnp.shape(x), axis_size))
+            return (
+                jnp.moveaxis(x, 0, -1)
+                if is_batched
+                else jnp.broadcast_to(x[..., None], (*jnp.shape(x), axis_size))
+            )
 
         args = jax.tree.map(trailing, (params, state, command, gust_noise), tuple(in_batched))
         out = jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), plain(*args))
@@ -298,7 +311,8 @@ def _batchable_step(dt: float):
 
 
 def _advance(params: BlimpParams, state: BlimpState, commands: jax.Array, gust_noise: jax.Array, dt: float):
-    """`_step` once per row of `commands` (ticks first, in either layout), and whether any tick ended on the ground."""
+    """`_step` once per row of `commands` (ticks first, in either layout), and whether any tick ended on the
+    ground."""
 
     def tick(carry, xs):
         state, touched = carry
@@ -311,7 +325,8 @@ def _advance(params: BlimpParams, state: BlimpState, commands: jax.Array, gust_n
 
 @functools.cache
 def _batchable_advance(dt: float):
-    """`_advance` at a fixed dt, components first under `jax.vmap`: one transpose in and out for all its ticks."""
+    """`_advance` at a fixed dt, components first under `jax.vmap`: one transpose in and out for all its
+    ticks."""
     return _components_first(functools.partial(_advance, dt=dt))
 
 

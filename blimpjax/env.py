@@ -39,7 +39,17 @@ OBS_NAMES = (
 )
 # Scales of the reference code: distances / 100 m (planar also / sqrt 2), angle / pi, speeds / 8 and / 2 m/s.
 OBS_SCALE = (1.0, 1.0, 1.0, 1.0, 1.0, 100.0 * 2.0**0.5, jnp.pi, 100.0, 8.0, 2.0)
-ACTION_NAMES = ("IDLE", "THRUST+", "THRUST-", "NOSE_UP", "NOSE_DOWN", "NOSE_LEFT", "NOSE_RIGHT", "SERVO+", "SERVO-")
+ACTION_NAMES = (
+    "IDLE",
+    "THRUST+",
+    "THRUST-",
+    "NOSE_UP",
+    "NOSE_DOWN",
+    "NOSE_LEFT",
+    "NOSE_RIGHT",
+    "SERVO+",
+    "SERVO-",
+)
 
 
 def action_table(config: EnvConfig) -> jax.Array:
@@ -74,7 +84,8 @@ def continuous_basis(config: EnvConfig) -> jax.Array:
 
 
 def command_delta(config: EnvConfig, action: jax.Array) -> jax.Array:
-    """(8,) command change per tick for an action: a row of the action table, or continuous rates times the basis."""
+    """(8,) command change per tick for an action: a row of the action table, or continuous rates times the
+    basis."""
     if config.continuous:
         return jnp.clip(action, -1.0, 1.0) @ continuous_basis(config)
     return action_table(config)[action]
@@ -83,13 +94,28 @@ def command_delta(config: EnvConfig, action: jax.Array) -> jax.Array:
 def command_limits(config: EnvConfig) -> tuple[jax.Array, jax.Array]:
     """Lower and upper bound of each of the 8 actuator commands under the preset."""
     one = jnp.ones(8)
-    low = -one.at[M0].set(-config.thrust_range[0]).at[M1].set(-config.thrust_range[0]).at[SERVO].set(-config.servo_range[0])
-    high = one.at[M0].set(config.thrust_range[1]).at[M1].set(config.thrust_range[1]).at[SERVO].set(config.servo_range[1])
+    low = (
+        -one.at[M0]
+        .set(-config.thrust_range[0])
+        .at[M1]
+        .set(-config.thrust_range[0])
+        .at[SERVO]
+        .set(-config.servo_range[0])
+    )
+    high = (
+        one.at[M0]
+        .set(config.thrust_range[1])
+        .at[M1]
+        .set(config.thrust_range[1])
+        .at[SERVO]
+        .set(config.servo_range[1])
+    )
     return low, high
 
 
 def idle_command(config: EnvConfig) -> jax.Array:
-    """The command an episode starts from: zero, clipped to the preset (the paper's servo at its fixed angle)."""
+    """The command an episode starts from: zero, clipped to the preset (the paper's servo at its fixed
+    angle)."""
     low, high = command_limits(config)
     return jnp.clip(jnp.zeros(dynamics.NUM_ACTUATORS, jnp.float32), low, high)
 
@@ -128,7 +154,8 @@ def reward_terms(
     altitude_error_m: jax.Array | float | None = None,
     planar_distance_m: jax.Array | float | None = None,
 ) -> dict[str, jax.Array]:
-    """Paper eq. (5)-(9) from a (scaled) observation, plus our optional progress and crash terms; every term and the total.
+    """Paper eq. (5)-(9) from a (scaled) observation, plus our optional progress and crash terms; every term
+    and the total.
 
     `approach_mps` is the rate the 3-D distance to the target fell over the step. The progress
     term `w_progress * approach_mps / PROGRESS_SPEED_MPS` is a difference of potentials
@@ -161,13 +188,21 @@ def reward_terms(
     r_track = jnp.where(inside, r_hover, r_navigate)
     r_act = -config.action_weight * jnp.sqrt(jnp.sum(command[:3] ** 2) + 1e-12)
     r_progress = jnp.asarray(approach_mps, jnp.float32) / PROGRESS_SPEED_MPS
-    total = config.w_success * r_success + config.w_track * r_track + config.w_act * r_act + config.w_progress * r_progress
+    total = (
+        config.w_success * r_success
+        + config.w_track * r_track
+        + config.w_act * r_act
+        + config.w_progress * r_progress
+    )
     if config.reward_clip:
         total = jnp.clip(total, -1.0, 1.0)
     r_crash = -jnp.asarray(crashed, jnp.float32)
-    if altitude_error_m is None:  # obs[7] is the target's depth below the blimp, scaled: + = above the target
+    # obs[7] is the target's depth below the blimp, scaled: + = above the target
+    if altitude_error_m is None:
         altitude_error_m = obs[7] * OBS_SCALE[7]
-    r_altitude_hold = jnp.exp(-((jnp.asarray(altitude_error_m, jnp.float32) / config.altitude_hold_scale_m) ** 2))
+    r_altitude_hold = jnp.exp(
+        -((jnp.asarray(altitude_error_m, jnp.float32) / config.altitude_hold_scale_m) ** 2)
+    )
     if planar_distance_m is None:
         planar_distance_m = jnp.abs(obs[5]) * OBS_SCALE[5]
     radius = jnp.maximum(config.altitude_hold_planar_m, 1e-6)
@@ -193,7 +228,9 @@ class Increment:
 
     delta: jax.Array
 
-    def tick(self, carry: Any, blimp: BlimpState, target_ned: jax.Array, command: jax.Array) -> tuple[Any, jax.Array]:
+    def tick(
+        self, carry: Any, blimp: BlimpState, target_ned: jax.Array, command: jax.Array
+    ) -> tuple[Any, jax.Array]:
         return carry, command + self.delta
 
 
@@ -228,7 +265,8 @@ class BlimpEnv(Env):
         return self.start(key, blimp, params, target_ned)
 
     def start(self, key: jax.Array, blimp: BlimpState, params: BlimpParams, target_ned: jax.Array) -> State:
-        """The first state of a given episode (a task's spawn, target and conditions); `key` drives its noise."""
+        """The first state of a given episode (a task's spawn, target and conditions); `key` drives its
+        noise."""
         command = idle_command(self.config)
         obs = observe(blimp, target_ned)
         zero = jnp.float32(0.0)
@@ -255,7 +293,9 @@ class BlimpEnv(Env):
             state, _ = self.step_with(state, Increment(delta), ())
             return state
         low, high = command_limits(cfg)  # the paper's text: one increment per policy step
-        state = state.replace(info={**state.info, "command": jnp.clip(state.info["command"] + delta, low, high)})
+        state = state.replace(
+            info={**state.info, "command": jnp.clip(state.info["command"] + delta, low, high)}
+        )
         state, _ = self.step_with(state, Increment(jnp.zeros_like(delta)), ())
         return state
 
@@ -285,7 +325,9 @@ class BlimpEnv(Env):
                 return command, jnp.clip(command + noise, low, high)
 
             command, sent = jax.lax.scan(command_tick, info["command"], act_noise)
-            blimp, crashed = dynamics.advance(params, state.pipeline_state, sent, cfg.dt, gust_noise=gust_noise)
+            blimp, crashed = dynamics.advance(
+                params, state.pipeline_state, sent, cfg.dt, gust_noise=gust_noise
+            )
         else:
 
             def tick(tick_carry, noise):
@@ -307,7 +349,9 @@ class BlimpEnv(Env):
         obs_for_reward = noisy_obs if cfg.reward_from_noisy_obs else true_obs
         altitude_error_m = target_ned[2] - blimp.position_ned[2]  # + = above the target
         planar_m = jnp.sqrt(jnp.sum((target_ned[:2] - blimp.position_ned[:2]) ** 2))
-        terms = reward_terms(cfg, obs_for_reward, distance_m, command, approach_mps, crashed, altitude_error_m, planar_m)
+        terms = reward_terms(
+            cfg, obs_for_reward, distance_m, command, approach_mps, crashed, altitude_error_m, planar_m
+        )
         reward = terms["reward"]
 
         steps = info["steps"] + 1
@@ -315,8 +359,10 @@ class BlimpEnv(Env):
         done = crashed | truncated
         episode_return = info["episode_return"] + reward
         reached = jnp.maximum(info["episode_reached"], terms["reward_success"])
-        hold_steps = held_window_steps(cfg)  # the episode's last steps, counted even if a crash ends it before
-        inside = terms["reward_success"] * (1.0 - crashed)  # touching the ground inside the radius is not holding
+        # the episode's last steps, counted even if a crash ends it before
+        hold_steps = held_window_steps(cfg)
+        # touching the ground inside the radius is not holding
+        inside = terms["reward_success"] * (1.0 - crashed)
         held = info["episode_held"] + (steps > cfg.episode_steps - hold_steps) * inside / hold_steps
         metrics = {
             **terms,
@@ -359,7 +405,9 @@ class BlimpEnv(Env):
         noise = cfg.obs_noise_std * jax.random.normal(jax.random.fold_in(state.info["key"], 1), (OBS_SIZE,))
         obs = jnp.clip(observe(state.pipeline_state, target_ned) + noise, -1.0, 1.0)
         moved = jnp.any(target_ned != state.info["target_ned"])
-        return state.replace(obs=jnp.where(moved, obs, state.obs), info={**state.info, "target_ned": target_ned})
+        return state.replace(
+            obs=jnp.where(moved, obs, state.obs), info={**state.info, "target_ned": target_ned}
+        )
 
     # ----- pieces -----
     def sample_episode(self, key: jax.Array) -> tuple[BlimpState, BlimpParams, jax.Array]:
@@ -378,7 +426,9 @@ class BlimpEnv(Env):
             buoyancy=uniform(cfg.buoyancy_range),
             trim_mass=uniform(cfg.trim_mass_range_kg),
             temperature_offset=uniform(cfg.temperature_offset_range_k),
-            wind=jnp.stack([wind_speed * jnp.cos(wind_dir), wind_speed * jnp.sin(wind_dir), jnp.float32(0.0)]),
+            wind=jnp.stack(
+                [wind_speed * jnp.cos(wind_dir), wind_speed * jnp.sin(wind_dir), jnp.float32(0.0)]
+            ),
             turbulence=uniform(cfg.turbulence_range_mps),
             motor_constant=uniform(cfg.motor_constant_range),
         )
@@ -387,14 +437,17 @@ class BlimpEnv(Env):
         target_ned = jnp.concatenate([target_xy, -target_alt[None]])
         yaw = uniform((-jnp.pi, jnp.pi))
         spawn_alt = uniform(cfg.spawn_altitude_range_m)
-        blimp = dynamics.rest_state(jnp.stack([0.0, 0.0, -spawn_alt]), yaw).replace(actuators=idle_command(cfg))
+        blimp = dynamics.rest_state(jnp.stack([0.0, 0.0, -spawn_alt]), yaw).replace(
+            actuators=idle_command(cfg)
+        )
         return blimp, params, target_ned
 
     def _reset_where_done(self, state: State, done: jax.Array, key: jax.Array) -> State:
         fresh = self.reset(key)
         keep = ("final_obs", "truncation", "key")  # the ending step's view survives the reset
         info = {
-            name: (state.info[name] if name in keep else _where(done, fresh.info[name], state.info[name])) for name in state.info
+            name: (state.info[name] if name in keep else _where(done, fresh.info[name], state.info[name]))
+            for name in state.info
         }
         info["key"] = state.info["key"]
         return state.replace(

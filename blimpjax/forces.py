@@ -52,7 +52,9 @@ def atan2(y: jax.Array, x: jax.Array) -> jax.Array:
     shifted = t > 0.41421356237309503  # tan(pi/8): atan t = pi/4 + atan((t - 1) / (t + 1))
     t = jnp.where(shifted, (t - 1.0) / (t + 1.0), t)
     z = t * t
-    r = (((8.05374449538e-2 * z - 1.38776856032e-1) * z + 1.99777106478e-1) * z - 3.33329491539e-1) * z * t + t
+    r = (
+        ((8.05374449538e-2 * z - 1.38776856032e-1) * z + 1.99777106478e-1) * z - 3.33329491539e-1
+    ) * z * t + t
     r = jnp.where(shifted, r + 0.25 * np.pi, r)
     r = jnp.where(ay > ax, 0.5 * np.pi - r, r)
     r = jnp.where(x < 0.0, np.pi - r, r)
@@ -64,7 +66,9 @@ def restoring_forces(params: BlimpParams, rho_air, rho_helium, down_body):
     g = params.gravity_mps2
     lift_n = params.buoyancy * (rho_air - rho_helium) * params.hull_volume_m3 * g
     weight_n = (params.structure_mass_kg + params.trim_mass) * g
-    weighed_moment = g * (params.structure_mass_kg * params.cg_body_m + params.trim_mass * params.trim_position_m)
+    weighed_moment = g * (
+        params.structure_mass_kg * params.cg_body_m + params.trim_mass * params.trim_position_m
+    )
     return (weight_n - lift_n) * down_body, cross(weighed_moment, down_body)
 
 
@@ -77,7 +81,9 @@ def lift_coefficient(alpha: jax.Array, slope: jax.Array, stall_rad: jax.Array) -
     return jnp.sign(alpha) * jnp.where(a <= stall_rad, slope * a, post_stall)
 
 
-def drag_coefficient(alpha: jax.Array, cd0: jax.Array, cd_stall: jax.Array, cd90: jax.Array, stall_rad: jax.Array) -> jax.Array:
+def drag_coefficient(
+    alpha: jax.Array, cd0: jax.Array, cd_stall: jax.Array, cd90: jax.Array, stall_rad: jax.Array
+) -> jax.Array:
     """c_D of a lift segment (ref sim cw0, cw1, cw2): linear in |alpha| from cd0 at 0 to cd_stall at
     the stall, then to cd90 at 90 deg (and held there)."""
     a = jnp.minimum(jnp.abs(alpha), 0.5 * np.pi)
@@ -123,13 +129,22 @@ def hull_forces(params: BlimpParams, rho_air, v_r, w):
     alpha = atan2(jnp.sqrt(cross_sq), jnp.sqrt(u_r * u_r + _EPS))
     c_n = lift_coefficient(alpha, params.hull_lift_slope, params.hull_lift_stall_rad)
     # -1/2 rho S c_n |V|^2 along -(ly, lz) / |cross|, with |V|^2 / |cross| = sqrt(u^2 + cross^2) / sin(alpha).
-    per_velocity = -0.5 * rho_air * params.hull_lift_area_m2 * c_n * (u_r * u_r + cross_sq) / jnp.sqrt(cross_sq)
+    per_velocity = (
+        -0.5 * rho_air * params.hull_lift_area_m2 * c_n * (u_r * u_r + cross_sq) / jnp.sqrt(cross_sq)
+    )
     lift_y, lift_z = per_velocity * ly, per_velocity * lz
 
     a = 0.5 * params.hull_length_m
     b = 0.5 * params.hull_diameter_m
     # Force per metre -1/2 rho eta C_DC 2R(x) |v_perp| v_perp at station x, times the weight a w_k.
-    coeff = -rho_air * params.hull_crossflow_efficiency * params.hull_crossflow_cd * a * b * _col(_RADIUS_WEIGHTS, a)
+    coeff = (
+        -rho_air
+        * params.hull_crossflow_efficiency
+        * params.hull_crossflow_cd
+        * a
+        * b
+        * _col(_RADIUS_WEIGHTS, a)
+    )
     x = a * _col(_NODES, a)
     vy = v_r[1] + w[2] * x
     vz = v_r[2] - w[1] * x
@@ -193,7 +208,8 @@ def actuator_forces(params: BlimpParams, rho_air, actuators, v_r, w):
     fin_f = jnp.stack([fx, fn * (1.0 - horizontal), fn * horizontal])
 
     speed = actuators[:2] * params.motor_max_speed_rad_s
-    thrust = params.motor_constant * params.motor_thrust_coeff * speed * jnp.abs(speed)  # m0 left, m1 right
+    # m0 left, m1 right
+    thrust = params.motor_constant * params.motor_thrust_coeff * speed * jnp.abs(speed)
     mu = actuators[3] * params.servo_max_rad
     direction = jnp.stack([jnp.cos(mu), 0.0 * mu, -jnp.sin(mu)])  # s = 0 forward, s = +1 straight up
     motor_f = direction[:, None] * thrust[None]
@@ -204,5 +220,9 @@ def actuator_forces(params: BlimpParams, rho_air, actuators, v_r, w):
     tail_f = jnp.stack([0.0 * tail, tail, 0.0 * tail])
 
     force = jnp.sum(fin_f, 1) + jnp.sum(motor_f, 1) + tail_f
-    moment = jnp.sum(cross(fin_r, fin_f), 1) + jnp.sum(cross(motor_r, motor_f), 1) + cross(params.tail_motor_position_m, tail_f)
+    moment = (
+        jnp.sum(cross(fin_r, fin_f), 1)
+        + jnp.sum(cross(motor_r, motor_f), 1)
+        + cross(params.tail_motor_position_m, tail_f)
+    )
     return force, moment

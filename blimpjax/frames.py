@@ -66,7 +66,8 @@ def quat_multiply(a: jax.Array, b: jax.Array) -> jax.Array:
 
 
 # World ENU (x east, y north, z up) is only for tasks and plots; NED lives inside.
-_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], dtype=np.float32)  # numpy: safe to import under jit
+# numpy: safe to import under jit
+_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], dtype=np.float32)
 
 
 def ned_to_enu(v_ned: jax.Array) -> jax.Array:

@@ -118,7 +118,8 @@ class _Layout:
 
 
 class _Compiled:
-    """`BlimpEnv(config)` with jitted unbatched and vmapped reset/step on packed states, with packed host outputs."""
+    """`BlimpEnv(config)` with jitted unbatched and vmapped reset/step on packed states, with packed host
+    outputs."""
 
     def __init__(self, config: EnvConfig):
         import jax
@@ -163,7 +164,9 @@ class _Compiled:
         def vstep(packed, action):
             state = jax.vmap(env.step)(layout.unpack(packed), action)
             # The ending step's observation rides along, for the done envs' final_obs.
-            out = jnp.concatenate([jax.vmap(host)(state), state.info["final_obs"], state.done[:, None]], axis=1)
+            out = jnp.concatenate(
+                [jax.vmap(host)(state), state.info["final_obs"], state.done[:, None]], axis=1
+            )
             return layout.pack(state, 1), out
 
         self.reset = jax.jit(reset)
@@ -198,7 +201,10 @@ def _compiled(config: EnvConfig) -> _Compiled:
 
 
 def resolve_config(
-    preset: str | None = None, config: EnvConfig | None = None, continuous: bool = False, **config_overrides: Any
+    preset: str | None = None,
+    config: EnvConfig | None = None,
+    continuous: bool = False,
+    **config_overrides: Any,
 ) -> EnvConfig:
     """The `EnvConfig` a gym env runs: `config` (or the preset's, default "paper") with the overrides applied.
 
@@ -213,7 +219,9 @@ def resolve_config(
         if not isinstance(config, EnvConfig):
             raise TypeError(f"config must be a blimpjax EnvConfig, got {type(config).__name__}")
         if preset is not None and preset != config.preset:
-            raise ValueError(f"preset {preset!r} contradicts config.preset {config.preset!r}: give one of them")
+            raise ValueError(
+                f"preset {preset!r} contradicts config.preset {config.preset!r}: give one of them"
+            )
         cfg = config.replace(**config_overrides) if config_overrides else config
     if continuous and not cfg.continuous:
         cfg = cfg.replace(continuous=True)
@@ -271,7 +279,9 @@ class BlimpGymEnv(gymnasium.Env):
         **config_overrides: Any,
     ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+            raise ValueError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}"
+            )
         cfg = resolve_config(preset, config, continuous, **config_overrides)
         self.config: EnvConfig = cfg.replace(auto_reset=False) if cfg.auto_reset else cfg
         self.render_mode = render_mode
@@ -289,11 +299,13 @@ class BlimpGymEnv(gymnasium.Env):
 
     @property
     def state(self):
-        """The brax `State` of the episode (on the device; None before the first reset). Built on each access."""
+        """The brax `State` of the episode (on the device; None before the first reset). Built on each
+        access."""
         return None if self._packed is None else self._fns.unpack(self._packed)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Start an episode: a key drawn from `self.np_random` (seeded by `seed`) samples target and conditions.
+        """Start an episode: a key drawn from `self.np_random` (seeded by `seed`) samples target and
+        conditions.
 
         `options` may give `{"key": jax key}` to start from that key instead (the same episode as
         `BlimpEnv.reset(key)`).
@@ -321,7 +333,11 @@ class BlimpGymEnv(gymnasium.Env):
             a = np.asarray(action, np.float32).reshape(self.action_space.shape)
         else:
             a = np.asarray(action)
-            if a.shape != () or not np.issubdtype(a.dtype, np.integer) or not 0 <= int(a) < self.action_space.n:
+            if (
+                a.shape != ()
+                or not np.issubdtype(a.dtype, np.integer)
+                or not 0 <= int(a) < self.action_space.n
+            ):
                 raise ValueError(f"action must be an integer in [0, {self.action_space.n}), got {action!r}")
             a = a.astype(np.int32)
         self._packed, packed = self._fns.step(self._packed, a)
@@ -340,7 +356,8 @@ class BlimpGymEnv(gymnasium.Env):
         tn, te, td = out[_TARGET]
         return (
             f"step {int(out[_STEPS])}: position N {n:.1f} E {e:.1f} alt {-d:.1f} m, "
-            f"target N {tn:.1f} E {te:.1f} alt {-td:.1f} m, distance {out[_INFO0]:.1f} m, reward {out[_REWARD]:+.3f}"
+            f"target N {tn:.1f} E {te:.1f} alt {-td:.1f} m, distance {out[_INFO0]:.1f} m, reward "
+            f"{out[_REWARD]:+.3f}"
         )
 
 

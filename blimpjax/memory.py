@@ -51,9 +51,13 @@ def sequence(stack: Any, obs_stack: int, num_actions: int, xp: Any, obs_size: in
     """The stack (..., input_size) as the sequence a recurrent core reads, oldest first: (..., k,
     obs_size + num_actions), step j the observation o_(t-k+1+j) and the one-hot action that led to it
     (zeros for the oldest, whose action the stack no longer holds)."""
-    observations = [stack[..., obs_size * i : obs_size * (i + 1)] for i in range(obs_stack)]  # newest first
+    # newest first
+    observations = [stack[..., obs_size * i : obs_size * (i + 1)] for i in range(obs_stack)]
     base = obs_size * obs_stack
-    actions = [stack[..., base + num_actions * i : base + num_actions * (i + 1)] for i in range(obs_stack - 1)]
-    actions.append(xp.zeros(stack.shape[:-1] + (num_actions,), stack.dtype))  # before the oldest observation
+    actions = [
+        stack[..., base + num_actions * i : base + num_actions * (i + 1)] for i in range(obs_stack - 1)
+    ]
+    # before the oldest observation
+    actions.append(xp.zeros(stack.shape[:-1] + (num_actions,), stack.dtype))
     steps = [xp.concatenate([o, a], axis=-1) for o, a in zip(observations, actions, strict=True)]
     return xp.stack(steps[::-1], axis=-2)

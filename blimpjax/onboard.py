@@ -1,4 +1,5 @@
-"""The whole onboard decision loop with numpy alone: measurements -> observation -> action -> actuator commands.
+"""The whole onboard decision loop with numpy alone: measurements -> observation -> action -> actuator
+commands.
 
     from blimpjax.onboard import OnboardController
     controller = OnboardController.from_npz("policy.npz")
@@ -38,7 +39,18 @@ M0, M1, M2, SERVO, F0, F1, F2, F3 = range(8)
 NUM_ACTUATORS = 8
 
 # env.OBS_NAMES and env.OBS_SCALE: paper eq. (4), scaled by the reference code's divisors.
-OBS_NAMES = ("m0", "m2", "servo", "f0", "f2", "planar_distance", "bearing", "altitude_difference", "speed", "vertical_speed")
+OBS_NAMES = (
+    "m0",
+    "m2",
+    "servo",
+    "f0",
+    "f2",
+    "planar_distance",
+    "bearing",
+    "altitude_difference",
+    "speed",
+    "vertical_speed",
+)
 OBS_SCALE = (1.0, 1.0, 1.0, 1.0, 1.0, 100.0 * math.sqrt(2.0), math.pi, 100.0, 8.0, 2.0)
 _OBSERVED_ACTUATORS = [M0, M2, SERVO, F0, F2]
 
@@ -62,7 +74,8 @@ _DISCRETE: dict[str, tuple[str, float] | None] = {
     "SERVO-": ("SERVO", -1.0),
 }
 ACTION_NAMES = tuple(_DISCRETE)  # env.ACTION_NAMES; the paper preset has the first 7
-CONTINUOUS_ACTION_NAMES = tuple(_CHANNELS)  # policy.CONTINUOUS_ACTION_NAMES; the paper preset has the first 3
+# policy.CONTINUOUS_ACTION_NAMES; the paper preset has the first 3
+CONTINUOUS_ACTION_NAMES = tuple(_CHANNELS)
 
 PAPER_SERVO = -10.0 / 90.0  # config.PAPER_SERVO: the paper's servo, fixed with the thrust 10 deg down
 # The preset's command ranges (config.PRESET_FIELDS); every other actuation number is EnvConfig's default.
@@ -79,7 +92,10 @@ def yaw_from_attitude(attitude: Vector) -> float:
     if a.shape == (3,):
         return float(a[2])
     if a.shape != (4,):
-        raise ValueError(f"attitude must be a quaternion [w, x, y, z] or Euler angles (roll, pitch, yaw), got shape {a.shape}")
+        raise ValueError(
+            f"attitude must be a quaternion [w, x, y, z] or Euler angles (roll, pitch, yaw), got "
+            f"shape {a.shape}"
+        )
     w, x, y, z = a / np.linalg.norm(a)
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
@@ -95,8 +111,10 @@ def observation(
     """The env's 10-value observation (`env.observe`, without its noise), float32 in [-1, 1].
 
     position_ned_m, target_ned_m: (3,) NED, m (the blimp's centre of volume in the env).
-    velocity_ned_mps: (3,) ground-relative velocity, NED, m/s (the env rotates its body-frame velocity to NED).
-    attitude: quaternion [w, x, y, z] body FRD -> NED, or Euler (roll, pitch, yaw) in rad; only the yaw is used.
+    velocity_ned_mps: (3,) ground-relative velocity, NED, m/s (the env rotates its body-frame velocity to
+    NED).
+    attitude: quaternion [w, x, y, z] body FRD -> NED, or Euler (roll, pitch, yaw) in rad; only the yaw is
+    used.
     actuators: (8,) normalised actuator positions [m0, m1, m2, s, f0, f1, f2, f3]. The env observes the
         actual positions (motors lag the command, `ActuatorModel`), not the commands.
 
@@ -106,7 +124,9 @@ def observation(
     delta = np.asarray(target_ned_m, np.float64) - np.asarray(position_ned_m, np.float64)
     velocity = np.asarray(velocity_ned_mps, np.float64)
     planar = math.sqrt(delta[0] ** 2 + delta[1] ** 2 + 1e-12)
-    bearing = (math.atan2(delta[1], delta[0]) - yaw_from_attitude(attitude) + math.pi) % (2.0 * math.pi) - math.pi
+    bearing = (math.atan2(delta[1], delta[0]) - yaw_from_attitude(attitude) + math.pi) % (
+        2.0 * math.pi
+    ) - math.pi
     speed = math.sqrt(float(velocity @ velocity) + 1e-12)
     act = np.asarray(actuators, np.float64)[_OBSERVED_ACTUATORS]
     raw = np.concatenate([act, [planar, bearing, delta[2], speed, velocity[2]]])
@@ -155,7 +175,9 @@ class Actuation:
     def channel(self, name: str) -> np.ndarray:
         """(8,) float32 command change per tick of a +1 on a channel (THRUST, NOSE_UP, NOSE_LEFT, SERVO)."""
         if name not in _CHANNELS:
-            raise ValueError(f"unknown action channel {name!r}: this controller knows {CONTINUOUS_ACTION_NAMES}")
+            raise ValueError(
+                f"unknown action channel {name!r}: this controller knows {CONTINUOUS_ACTION_NAMES}"
+            )
         actuators, increment = _CHANNELS[name]
         row = np.zeros(NUM_ACTUATORS, np.float32)
         row[list(actuators)] = np.float32(getattr(self, increment))
@@ -163,17 +185,25 @@ class Actuation:
 
     def action_table(self, action_names: Sequence[str] | None = None) -> np.ndarray:
         """(num_actions, 8) float32 command change per tick of each discrete action (env.action_table)."""
-        names = action_names if action_names is not None else ACTION_NAMES[: 7 if self.preset == "paper" else 9]
+        names = (
+            action_names if action_names is not None else ACTION_NAMES[: 7 if self.preset == "paper" else 9]
+        )
         unknown = [name for name in names if name not in _DISCRETE]
         if unknown:
             raise ValueError(f"unknown actions {unknown}: this controller knows {ACTION_NAMES}")
         zero = np.zeros(NUM_ACTUATORS, np.float32)
         moves = [_DISCRETE[name] for name in names]
-        return np.stack([zero if move is None else np.float32(move[1]) * self.channel(move[0]) for move in moves])
+        return np.stack(
+            [zero if move is None else np.float32(move[1]) * self.channel(move[0]) for move in moves]
+        )
 
     def continuous_basis(self, channel_names: Sequence[str] | None = None) -> np.ndarray:
         """(k, 8) float32 command change per tick of a rate of +1 on each channel (env.continuous_basis)."""
-        names = channel_names if channel_names is not None else CONTINUOUS_ACTION_NAMES[: 3 if self.preset == "paper" else 4]
+        names = (
+            channel_names
+            if channel_names is not None
+            else CONTINUOUS_ACTION_NAMES[: 3 if self.preset == "paper" else 4]
+        )
         return np.stack([self.channel(name) for name in names])
 
     def command_ticks(self, command: Vector, delta: np.ndarray, ticks: int | None = None) -> np.ndarray:
@@ -211,7 +241,8 @@ class ActuatorModel(NamedTuple):
     fin_max_deflection_rad: float = math.radians(45.0)
 
     def advance(self, actuators: Vector, command: Vector, dt: float) -> np.ndarray:
-        """(8,) float32 actuator positions after holding `command` (normalised, clipped to [-1, 1]) for dt s."""
+        """(8,) float32 actuator positions after holding `command` (normalised, clipped to [-1, 1]) for dt
+        s."""
         actuators = np.asarray(actuators, np.float32)
         target = np.clip(np.asarray(command, np.float32), -1.0, 1.0)
         alpha = 1.0 - math.exp(-dt / self.motor_time_constant_s)
@@ -248,7 +279,9 @@ class OnboardController:
         if names != OBS_NAMES:
             raise ValueError(f"the policy observes {names}, this controller builds {OBS_NAMES}")
         self.policy = policy
-        self.actuation = actuation if actuation is not None else Actuation.for_preset(metadata.get("preset", "paper"))
+        self.actuation = (
+            actuation if actuation is not None else Actuation.for_preset(metadata.get("preset", "paper"))
+        )
         self.obs_scale = tuple(float(s) for s in metadata.get("obs_scale", OBS_SCALE))
         self.continuous = policy.continuous
         default_names = CONTINUOUS_ACTION_NAMES if self.continuous else ACTION_NAMES
@@ -269,10 +302,13 @@ class OnboardController:
         recorded = policy.metadata.get("reward_config", {})
         fields = {f.name for f in dataclasses.fields(Actuation)} - {"preset"}
         values = {name: recorded[name] for name in fields if name in recorded}
-        return cls(policy, Actuation.for_preset(policy.metadata.get("preset", "paper"), **(values | overrides)))
+        return cls(
+            policy, Actuation.for_preset(policy.metadata.get("preset", "paper"), **(values | overrides))
+        )
 
     def reset(self) -> None:
-        """Call at the start of every flight or episode: a policy with memory (`obs_stack` > 1) forgets the last."""
+        """Call at the start of every flight or episode: a policy with memory (`obs_stack` > 1) forgets the
+        last."""
         self.policy.reset()
 
     @property
@@ -293,7 +329,9 @@ class OnboardController:
         target_ned_m: Vector,
     ) -> np.ndarray:
         """`observation` with the policy file's scales: (10,) float32."""
-        return observation(position_ned_m, velocity_ned_mps, attitude, actuators, target_ned_m, self.obs_scale)
+        return observation(
+            position_ned_m, velocity_ned_mps, attitude, actuators, target_ned_m, self.obs_scale
+        )
 
     def command_delta(self, action: Action) -> np.ndarray:
         """(8,) float32 command change per tick of an action: a row of the action table, or (PPO)
@@ -304,7 +342,8 @@ class OnboardController:
         return self._deltas[int(action)]
 
     def command_ticks(self, command: Vector, action: Action, ticks: int | None = None) -> np.ndarray:
-        """(ticks, 8) float32 commands of each tick of the step that applies `action` (`Actuation.command_ticks`)."""
+        """(ticks, 8) float32 commands of each tick of the step that applies `action`
+        (`Actuation.command_ticks`)."""
         return self.actuation.command_ticks(command, self.command_delta(action), ticks)
 
     def command_after(self, command: Vector, action: Action, ticks: int | None = None) -> np.ndarray:
@@ -320,7 +359,8 @@ class OnboardController:
         target_ned_m: Vector,
         actuators: Vector | None = None,
     ) -> Decision:
-        """One decision: observation -> the policy's action -> the commands of the next `ticks_per_step` ticks.
+        """One decision: observation -> the policy's action -> the commands of the next `ticks_per_step`
+        ticks.
 
         `command` (8,) is the command held so far (the last `Decision.command`, or `idle_command()`).
         `actuators` (8,) are the measured or estimated (`ActuatorModel`) actuator positions the
@@ -328,7 +368,11 @@ class OnboardController:
         differ from what the policy was trained on.
         """
         obs = self.observation(
-            position_ned_m, velocity_ned_mps, attitude, command if actuators is None else actuators, target_ned_m
+            position_ned_m,
+            velocity_ned_mps,
+            attitude,
+            command if actuators is None else actuators,
+            target_ned_m,
         )
         action = self.policy.act(obs)
         ticks = self.command_ticks(command, action)

@@ -125,7 +125,8 @@ class BlimpParams:
     fin_flap_lift_slope: jax.Array = _f(2.0 / math.radians(22.0))
     # Flap deflection adds to the flap's angle of attack 1:1 (it is the flap's own geometry).
     flap_effectiveness: jax.Array = _f(1.0)
-    fin_stall_rad: jax.Array = _f(math.radians(22.0))  # (ref sim); c_L then falls linearly to 0 at 90 deg
+    # (ref sim); c_L then falls linearly to 0 at 90 deg
+    fin_stall_rad: jax.Array = _f(math.radians(22.0))
     # Drag coefficients at 0 deg, at the stall and at 90 deg, linear in between (ref sim cw0, cw1,
     # cw2): fixed part 1.2 x area_fin_front / area_fin = 0.075, (0.075 + 1.2) / 2, 1.2; flap 0, 0.6, 1.2.
     fin_fixed_cd0: jax.Array = _f(0.075)
@@ -248,12 +249,17 @@ def _validate(params: BlimpParams) -> None:
     for name, (low, high) in FIELD_RANGES.items():
         value = getattr(params, name)
         if name in _VECTOR_FIELDS and is_concrete(value) and np.shape(value)[-1:] != (3,):
-            raise ValueError(f"BlimpParams.{name} must have 3 components (x, y, z), got shape {np.shape(value)}")
+            raise ValueError(
+                f"BlimpParams.{name} must have 3 components (x, y, z), got shape {np.shape(value)}"
+            )
         check_range("BlimpParams", name, value, low, high)
     for name in ("cg_body_m", "trim_position_m"):
         value = getattr(params, name)
         if is_concrete(value) and np.any(np.asarray(value)[..., 1] != 0.0):
-            raise ValueError(f"BlimpParams.{name}[1] (y) must be 0: the model assumes a blimp symmetric about its x-z plane")
+            raise ValueError(
+                f"BlimpParams.{name}[1] (y) must be 0: the model assumes a blimp symmetric about "
+                f"its x-z plane"
+            )
 
 
 def neutral_structure_mass(params: BlimpParams, altitude_m: float | jax.Array) -> jax.Array:

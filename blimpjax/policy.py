@@ -38,10 +38,13 @@ import numpy as np
 from blimpjax import memory
 from blimpjax.files import atomic_write
 
-FORMAT_VERSION = 1  # QR-DQN; unchanged since the first export, so old files and old readers keep working
+# QR-DQN; unchanged since the first export, so old files and old readers keep working
+FORMAT_VERSION = 1
 PPO_FORMAT_VERSION = 2
-FORMATS = {FORMAT_VERSION: "qrdqn", PPO_FORMAT_VERSION: "ppo"}  # format version -> the algorithm it holds
-CORES = ("mlp", "gru")  # what reads a QR-DQN network's input first: dense_0 and a ReLU, or a GRU over the stack
+# format version -> the algorithm it holds
+FORMATS = {FORMAT_VERSION: "qrdqn", PPO_FORMAT_VERSION: "ppo"}
+# what reads a QR-DQN network's input first: dense_0 and a ReLU, or a GRU over the stack
+CORES = ("mlp", "gru")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -90,10 +93,14 @@ def export_policy(
         metadata |= {"core": "gru", "gru_size": int(weights["gru/hidden_kernel"].shape[0])}
         reads, wanted = weights["gru/input_kernel"].shape[0], OBS_SIZE + num_actions
         if reads != wanted:
-            raise ValueError(f"the GRU reads {reads} inputs per step; an observation and an action make {wanted}")
+            raise ValueError(
+                f"the GRU reads {reads} inputs per step; an observation and an action make {wanted}"
+            )
     elif "dense_0/kernel" not in weights or weights["dense_0/kernel"].shape[0] != metadata["input_size"]:
         reads = weights["dense_0/kernel"].shape[0] if "dense_0/kernel" in weights else "no dense_0"
-        raise ValueError(f"the network reads {reads} inputs; obs_stack {obs_stack} makes {metadata['input_size']}")
+        raise ValueError(
+            f"the network reads {reads} inputs; obs_stack {obs_stack} makes {metadata['input_size']}"
+        )
     return _write(path, metadata, weights, reward_config)
 
 
@@ -118,14 +125,21 @@ def export_ppo_policy(
     names = sorted(layers, key=lambda n: int(n.split("_")[-1]))
     if names != [f"hidden_{i}" for i in range(len(names))]:
         raise ValueError(f"unexpected policy layers {names}: expected brax's MLP hidden_0 .. hidden_L")
-    weights = {f"policy/{layer}/{name}": np.asarray(v, np.float32) for layer in names for name, v in layers[layer].items()}
+    weights = {
+        f"policy/{layer}/{name}": np.asarray(v, np.float32)
+        for layer in names
+        for name, v in layers[layer].items()
+    }
     if normalize_observations:
         weights["obs_mean"] = np.asarray(normalizer.mean, np.float32)
         weights["obs_std"] = np.asarray(normalizer.std, np.float32)
     action_size = make_config(preset, continuous=True).num_actions
     out_size = weights[f"policy/{names[-1]}/kernel"].shape[-1]
     if out_size != 2 * action_size:
-        raise ValueError(f"the policy's last layer has {out_size} outputs; a tanh-normal over {action_size} actions needs 2x")
+        raise ValueError(
+            f"the policy's last layer has {out_size} outputs; a tanh-normal over {action_size} "
+            f"actions needs 2x"
+        )
     metadata = {
         "format_version": PPO_FORMAT_VERSION,
         "algorithm": "ppo",
@@ -144,7 +158,8 @@ def export_ppo_policy(
 
 
 def _write(path: Path, metadata: dict, weights: dict, reward_config: dict | None) -> Path:
-    """policy.npz: the weights, and the metadata with the env's observation layout and the reward trained on."""
+    """policy.npz: the weights, and the metadata with the env's observation layout and the reward trained
+    on."""
     from blimpjax.env import OBS_NAMES, OBS_SCALE, OBS_SIZE
 
     layout = {"obs_size": OBS_SIZE, "obs_names": list(OBS_NAMES), "obs_scale": [float(s) for s in OBS_SCALE]}
@@ -171,7 +186,9 @@ class NumpyPolicy:
         self.metadata = metadata
         self.algorithm = metadata.get("algorithm", "qrdqn")
         if self.algorithm not in FORMATS.values():
-            raise ValueError(f"unknown policy algorithm {self.algorithm!r}: this reader knows {sorted(FORMATS.values())}")
+            raise ValueError(
+                f"unknown policy algorithm {self.algorithm!r}: this reader knows {sorted(FORMATS.values())}"
+            )
         self.continuous = self.algorithm == "ppo"
         self.obs_size = int(metadata["obs_size"])
         if self.continuous:
@@ -180,14 +197,20 @@ class NumpyPolicy:
         else:
             self.num_actions = int(metadata["num_actions"])
             self.num_quantiles = int(metadata["num_quantiles"])
-        self.obs_stack = int(metadata.get("obs_stack", 1))  # k: observations (and k - 1 actions) the network reads
+        # k: observations (and k - 1 actions) the network reads
+        self.obs_stack = int(metadata.get("obs_stack", 1))
         self.core = metadata.get("core", "mlp")
         if self.core not in CORES:
-            raise ValueError(f"unknown network core {self.core!r} in the policy file: this reader knows {CORES}")
-        self.input_size = memory.input_size(self.obs_stack, 0 if self.continuous else self.num_actions, self.obs_size)
+            raise ValueError(
+                f"unknown network core {self.core!r} in the policy file: this reader knows {CORES}"
+            )
+        self.input_size = memory.input_size(
+            self.obs_stack, 0 if self.continuous else self.num_actions, self.obs_size
+        )
         if self.obs_stack < 1 or (self.continuous and self.obs_stack != 1):
             raise ValueError(f"obs_stack {self.obs_stack}: must be >= 1, and 1 for a PPO policy")
-        self._stack: np.ndarray | None = None  # the memory of the episode so far, when fed one observation per step
+        # the memory of the episode so far, when fed one observation per step
+        self._stack: np.ndarray | None = None
         self._last_action: np.ndarray | None = None
 
     @classmethod
@@ -197,15 +220,21 @@ class NumpyPolicy:
             weights = {k: data[k] for k in data.files if k != "metadata"}
         version = metadata.get("format_version")
         if version not in FORMATS:
-            raise ValueError(f"{path}: policy format {version} is not one this reader knows ({sorted(FORMATS)})")
+            raise ValueError(
+                f"{path}: policy format {version} is not one this reader knows ({sorted(FORMATS)})"
+            )
         algorithm = metadata.get("algorithm", "qrdqn")
         if algorithm != FORMATS[version]:
-            raise ValueError(f"{path}: policy format {version} holds {FORMATS[version]!r} policies, not {algorithm!r}")
+            raise ValueError(
+                f"{path}: policy format {version} holds {FORMATS[version]!r} policies, not {algorithm!r}"
+            )
         return cls(weights, metadata)
 
     def quantiles(self, obs: np.ndarray) -> np.ndarray:
-        """QR-DQN: input (..., input_size) -> quantiles (..., num_actions, num_quantiles), float32 like the JAX
-        network; the input is the observation (10 values) itself unless the policy has memory (`obs_stack` > 1)."""
+        """QR-DQN: input (..., input_size) -> quantiles (..., num_actions, num_quantiles), float32 like the
+        JAX
+        network; the input is the observation (10 values) itself unless the policy has memory (`obs_stack` >
+        1)."""
         if self.continuous:
             raise ValueError("a PPO policy has no quantiles; use act()")
         return quantile_forward(self.weights, np.asarray(obs, np.float32), self.metadata, np)
@@ -235,7 +264,11 @@ class NumpyPolicy:
         if remembering:
             k, n = self.obs_stack, self.num_actions
             fresh = self._stack is None or self._stack.shape[:-1] != obs.shape[:-1]
-            obs = memory.start(obs, k, n, np) if fresh else memory.push(self._stack, obs, self._last_action, k, n, np)
+            obs = (
+                memory.start(obs, k, n, np)
+                if fresh
+                else memory.push(self._stack, obs, self._last_action, k, n, np)
+            )
             self._stack = obs
         action = np.argmax(self.quantiles(obs).mean(-1), axis=-1)
         if remembering:
@@ -244,14 +277,17 @@ class NumpyPolicy:
 
 
 def quantile_forward(weights: dict, x, metadata: dict, xp):
-    """The quantile network on inputs `x` (..., input_size: the observation, or its stack with memory), for any array module.
+    """The quantile network on inputs `x` (..., input_size: the observation, or its stack with memory), for
+    any array module.
 
     `xp` is `numpy` here, on the onboard computer, and `jax.numpy` in
     `blimpjax.controllers.PolicyController`, which flies the same weights vectorised under `jit`.
     """
     w = weights
     if metadata.get("core", "mlp") == "gru":
-        steps = memory.sequence(x, int(metadata["obs_stack"]), int(metadata["num_actions"]), xp, int(metadata["obs_size"]))
+        steps = memory.sequence(
+            x, int(metadata["obs_stack"]), int(metadata["num_actions"]), xp, int(metadata["obs_size"])
+        )
         x = gru_forward(w, steps, xp)
     else:
         x = xp.maximum(x @ w["dense_0/kernel"] + w["dense_0/bias"], 0.0)

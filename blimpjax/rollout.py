@@ -7,7 +7,8 @@ A controller has three pure functions (`blimpjax.controllers`: the PID, a policy
 `act(obs) -> action` such as a Q-network or a brax policy):
 
     carry = controller.init(blimp)
-    carry = controller.decide(carry, obs, blimp, target_ned)             # once per policy step, on the env's noisy obs
+    carry = controller.decide(carry, obs, blimp, target_ned)             # once per policy step, on the env's
+    noisy obs
     carry, command = controller.tick(carry, blimp, target_ned, command)  # every physics tick
 
 The env adds the actuator noise, steps the physics, observes, pays the reward and ends episodes,
@@ -54,7 +55,8 @@ def rollout(
         new, ctrl = env.step_with(state, controller, ctrl)
         if hook is not None:
             new, extra = hook(new, extra)
-        new = jax.tree.map(lambda a, b: jnp.where(alive, a, b), new, state)  # an ended episode stays as it ended
+        # an ended episode stays as it ended
+        new = jax.tree.map(lambda a, b: jnp.where(alive, a, b), new, state)
         sample = record(new, extra, alive.astype(jnp.float32))
         return (new, ctrl, extra, alive & (new.done == 0.0)), sample
 

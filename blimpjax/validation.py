@@ -15,7 +15,9 @@ def is_concrete(value: Any) -> bool:
     nor an array of a multi-host run that spans other processes' devices)."""
     if isinstance(value, jax.Array) and not isinstance(value, jax.core.Tracer):
         return value.is_fully_addressable
-    return not isinstance(value, jax.core.Tracer) and isinstance(value, (bool, int, float, np.ndarray, np.generic))
+    return not isinstance(value, jax.core.Tracer) and isinstance(
+        value, (bool, int, float, np.ndarray, np.generic)
+    )
 
 
 def check_range(owner: str, name: str, value: Any, low: float, high: float) -> None:

@@ -52,7 +52,8 @@ class Args:
     train_iterations: int = 20
     """Training iterations per timed chunk."""
     train_devices: tuple[int, ...] = (0,)
-    """Device counts for the training benchmark (0: all JAX sees, which on CPU is one; N > 1: N host devices)."""
+    """Device counts for the training benchmark (0: all JAX sees, which on CPU is one; N > 1: N host
+    devices)."""
     gym_steps: int = 2000
     """Policy steps of the one-at-a-time gymnasium env benchmark (0 skips it)."""
     peers_budget: float = 600.0
@@ -77,7 +78,9 @@ def _check(args: Args) -> None:
     if args.gym_steps < 0 or args.peers_budget < 0 or args.peers_eval_episodes < 1:
         raise SystemExit("error: --gym-steps and --peers-budget must be >= 0, --peers-eval-episodes >= 1")
     if args.peers_budget and args.ours_steps < 4096 * 50:
-        raise SystemExit("error: --ours-steps must be at least one chunk of the main job (4096 envs x 50 = 204800)")
+        raise SystemExit(
+            "error: --ours-steps must be at least one chunk of the main job (4096 envs x 50 = 204800)"
+        )
 
 
 def _python(command: list[str], what: str, cwd: Path | None = None) -> str:
@@ -95,11 +98,15 @@ def _python_json(command: list[str], what: str) -> dict:
     return json.loads(_python(command, what).strip().splitlines()[-1])
 
 
-def training_throughput(sizes: tuple[int, ...], iterations: int, devices: tuple[int, ...] = (0,)) -> list[dict]:
+def training_throughput(
+    sizes: tuple[int, ...], iterations: int, devices: tuple[int, ...] = (0,)
+) -> list[dict]:
     """`train.qrdqn` env steps/s per (devices, num_envs), each in a fresh process."""
     if not sizes:
         return []
-    header = f"{'devices':>7} {'num_envs':>8} {'train steps/s':>14} {'grad steps/iter':>16} {'replay ratio':>13}"
+    header = (
+        f"{'devices':>7} {'num_envs':>8} {'train steps/s':>14} {'grad steps/iter':>16} {'replay ratio':>13}"
+    )
     header += f" {'first chunk s':>14}"
     print("\ntraining throughput (train.qrdqn defaults, learning included)")
     print(header)
@@ -123,18 +130,31 @@ def gym_comparison(steps: int, vectorised: list[dict]) -> dict | None:
     if not steps:
         return None
     # In a fresh process, as a single-env trainer runs it: not beside this one's host devices.
-    one_at_a_time = _python_json(["-m", "eval.bench_sb3", "gym", str(steps)], "the gymnasium env benchmark")["gym_ticks_per_s"]
+    one_at_a_time = _python_json(["-m", "eval.bench_sb3", "gym", str(steps)], "the gymnasium env benchmark")[
+        "gym_ticks_per_s"
+    ]
     best = max(vectorised, key=lambda r: r.get("env_ticks_per_s", 0.0))
     vectorised_ticks = best.get("env_ticks_per_s", float("nan"))
     ratio = vectorised_ticks / one_at_a_time
-    print(f"\ngymnasium env, one step at a time from Python: {one_at_a_time:,.0f} ticks/s ({one_at_a_time / 5:,.0f} env steps/s)")
-    print(f"  vectorised BlimpEnv at {best['num_blimps']} blimps: {vectorised_ticks:,.0f} ticks/s, {ratio:,.0f}x")
-    out = {"gym_ticks_per_s": one_at_a_time, "vectorised_ticks_per_s": vectorised_ticks, "vectorised_blimps": best["num_blimps"]}
+    print(
+        f"\ngymnasium env, one step at a time from Python: {one_at_a_time:,.0f} ticks/s "
+        f"({one_at_a_time / 5:,.0f} env steps/s)"
+    )
+    print(
+        f"  vectorised BlimpEnv at {best['num_blimps']} blimps: {vectorised_ticks:,.0f} ticks/s, "
+        f"{ratio:,.0f}x"
+    )
+    out = {
+        "gym_ticks_per_s": one_at_a_time,
+        "vectorised_ticks_per_s": vectorised_ticks,
+        "vectorised_blimps": best["num_blimps"],
+    }
     return out | {"ratio": ratio}
 
 
 def _first_time_reaching(rows: list[dict], success: float) -> float | None:
-    """Wall time of the first metrics.csv row (chunk) whose training episodes' success rate reached `success`."""
+    """Wall time of the first metrics.csv row (chunk) whose training episodes' success rate reached
+    `success`."""
     return next((float(row["wall_s"]) for row in rows if float(row["success_rate"]) >= success), None)
 
 
@@ -146,25 +166,44 @@ def side_by_side(budget_s: float, eval_episodes: int, ours_steps: int) -> dict |
     import tempfile
 
     if importlib.util.find_spec("sb3_contrib") is None:
-        print('\nside by side with SB3: skipped, sb3-contrib is not installed (pip install -e ".[peers]" "torch==2.13.0")')
+        print(
+            "\nside by side with SB3: skipped, sb3-contrib is not installed (pip install -e "
+            '".[peers]" "torch==2.13.0")'
+        )
         return None
-    print(f"\nside by side: sb3-contrib QR-DQN, the paper's hyperparameters, 1 env, {budget_s:.0f} s budget ...", flush=True)
+    print(
+        f"\nside by side: sb3-contrib QR-DQN, the paper's hyperparameters, 1 env, {budget_s:.0f} s "
+        f"budget ...",
+        flush=True,
+    )
     sb3 = _python_json(["-m", "eval.bench_sb3", str(budget_s), str(eval_episodes)], "the SB3 benchmark")
     print(f"  and train.qrdqn, main-job defaults, 4096 envs, {ours_steps:,} env steps ...", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
-        flags = ["--num-envs", "4096", "--total-steps", str(ours_steps), "--eval-episodes", str(eval_episodes), "--name", "bench"]
+        flags = [
+            "--num-envs",
+            "4096",
+            "--total-steps",
+            str(ours_steps),
+            "--eval-episodes",
+            str(eval_episodes),
+            "--name",
+            "bench",
+        ]
         _python(["-m", "train.qrdqn", *flags], "the train.qrdqn run", cwd=Path(tmp))
         run_dir = Path(tmp) / "checkpoints" / "runs" / "bench"
         results = json.loads((run_dir / "results.json").read_text())
         with (run_dir / "metrics.csv").open() as f:
             rows = list(csv.DictReader(f))
     reach_s = _first_time_reaching(rows, sb3["success_rate"])
-    train_s = float(rows[-1]["wall_s"])  # training alone (compilation included), before the final evaluation
-    rates = sorted(float(r["steps_per_s"]) for r in rows[1:])  # the first chunk's includes compilation
+    # training alone (compilation included), before the final evaluation
+    train_s = float(rows[-1]["wall_s"])
+    # the first chunk's includes compilation
+    rates = sorted(float(r["steps_per_s"]) for r in rows[1:])
     ours = {
         "env_steps": ours_steps,
         "train_wall_s": train_s,
-        "env_steps_per_s": rates[len(rates) // 2] if rates else ours_steps / train_s,  # median over chunks
+        # median over chunks
+        "env_steps_per_s": rates[len(rates) // 2] if rates else ours_steps / train_s,
         "success_rate": results["members"][0].get("success_rate"),
         "seconds_to_reach_sb3_success": reach_s,
     }
@@ -181,12 +220,20 @@ def side_by_side(budget_s: float, eval_episodes: int, ours_steps: int) -> dict |
         f"{ours['env_steps_per_s']:>12,.0f} {ours['success_rate']:>15.1%}"
     )
     print(f"  training env steps/s, ours / SB3: {ratio:,.0f}x")
-    print(f"  SB3 did {sb3['env_steps'] / 1_209_600:.0%} of the paper's 1,209,600 steps in its budget", end="")
+    print(
+        f"  SB3 did {sb3['env_steps'] / 1_209_600:.0%} of the paper's 1,209,600 steps in its budget", end=""
+    )
     if sb3["success_rate"] > 0.0:
         reached = f"after {reach_s:.0f} s" if reach_s is not None else "never"
-        print(f" and ended at {sb3['success_rate']:.1%}; train.qrdqn's training episodes first reached that rate {reached}")
+        print(
+            f" and ended at {sb3['success_rate']:.1%}; train.qrdqn's training episodes first "
+            f"reached that rate {reached}"
+        )
     else:
-        print(f" and reached no target; train.qrdqn reached {ours['success_rate']:.1%} after {train_s:.0f} s of training")
+        print(
+            f" and reached no target; train.qrdqn reached {ours['success_rate']:.1%} after "
+            f"{train_s:.0f} s of training"
+        )
     return {"sb3": sb3, "ours": ours, "train_steps_per_s_ratio": ratio}
 
 
@@ -200,12 +247,20 @@ def main(args: Args) -> dict:
 
     backend = jax.default_backend()
     used = jax.devices()[: (devices if backend == "cpu" else 1)]
-    print(f"blimpjax simulator benchmark: {backend}, {len(used)} device(s), {platform.processor() or platform.machine()}")
+    print(
+        f"blimpjax simulator benchmark: {backend}, {len(used)} device(s), "
+        f"{platform.processor() or platform.machine()}"
+    )
     flops = flops_per_tick()
     print(f"cost of one tick per blimp (XLA cost analysis): {flops['flops']:.0f} FLOPs,")
-    print(f"  {flops['transcendentals']:.0f} transcendentals, {flops['bytes']:.0f} bytes of fusion inputs/outputs")
+    print(
+        f"  {flops['transcendentals']:.0f} transcendentals, {flops['bytes']:.0f} bytes of fusion "
+        f"inputs/outputs"
+    )
     rows = []
-    header = f"{'blimps':>8} {'physics ticks/s':>16} {'x real time':>12} {'env ticks/s':>14} {'env steps/s':>12}"
+    header = (
+        f"{'blimps':>8} {'physics ticks/s':>16} {'x real time':>12} {'env ticks/s':>14} {'env steps/s':>12}"
+    )
     print(header)
     print("-" * len(header))
     for n in args.sizes:

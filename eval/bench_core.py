@@ -43,7 +43,9 @@ def physics_ticks_per_second(n: int, ticks: int, repeats: int, devices) -> float
 
     @jax.jit
     def run(params, states, commands):
-        return jax.lax.scan(lambda s, _: (vstep(params, s, commands, 0.1), None), states, None, length=ticks)[0]
+        return jax.lax.scan(lambda s, _: (vstep(params, s, commands, 0.1), None), states, None, length=ticks)[
+            0
+        ]
 
     seconds = _best_time(run, _shard(_batch(n), devices), repeats)
     return n * ticks / seconds
@@ -68,7 +70,9 @@ def env_ticks_per_second(n: int, steps: int, repeats: int, devices, config: EnvC
 
 def flops_per_tick(n: int = 256) -> dict[str, float]:
     """XLA's cost analysis of one vmapped tick, per blimp."""
-    compiled = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None)), static_argnums=3).lower(*_batch(n), 0.1).compile()
+    compiled = (
+        jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None)), static_argnums=3).lower(*_batch(n), 0.1).compile()
+    )
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     return {

@@ -40,7 +40,8 @@ PAPER_QRDQN = dict(
     exploration_initial_eps=1.0,
     exploration_final_eps=0.01,
     max_grad_norm=0.5,
-    policy_kwargs=dict(net_arch=[64, 64], n_quantiles=13, optimizer_kwargs=dict(eps=3.9e-5)),  # Adam (SB3's default)
+    # Adam (SB3's default)
+    policy_kwargs=dict(net_arch=[64, 64], n_quantiles=13, optimizer_kwargs=dict(eps=3.9e-5)),
 )
 
 
@@ -96,8 +97,11 @@ def _greedy_success_rate(model, episodes: int, seed: int) -> dict:
     }
 
 
-def sb3_qrdqn_throughput(budget_s: float, eval_episodes: int = 100, seed: int = 0, torch_threads: int | None = None) -> dict:
-    """Train sb3-contrib QR-DQN (the paper's hyperparameters) on `BlimpGymEnv("paper")` for `budget_s` seconds.
+def sb3_qrdqn_throughput(
+    budget_s: float, eval_episodes: int = 100, seed: int = 0, torch_threads: int | None = None
+) -> dict:
+    """Train sb3-contrib QR-DQN (the paper's hyperparameters) on `BlimpGymEnv("paper")` for `budget_s`
+    seconds.
 
     `total_timesteps` is the paper's 1,209,600, so the schedules (epsilon over its first 10 %) are
     the paper's; a callback stops training when the budget is spent. Reports the env steps done,
@@ -106,7 +110,8 @@ def sb3_qrdqn_throughput(budget_s: float, eval_episodes: int = 100, seed: int = 
     and after them; the gradient steps (batch 256, one per 4 env steps); and the greedy success
     rate on `eval_episodes` fresh episodes. Torch uses `torch_threads` threads (default 1: on the
     2-core machine one gradient step of batch 256 took 3.4 ms on 1 thread and 7.7 ms on 2, the
-    env's XLA calls competing for the other core); env compilation is done before the clock starts and reported as `compile_s`.
+    env's XLA calls competing for the other core); env compilation is done before the clock starts and
+    reported as `compile_s`.
     """
     import sb3_contrib
     import stable_baselines3
@@ -142,7 +147,9 @@ def sb3_qrdqn_throughput(budget_s: float, eval_episodes: int = 100, seed: int = 
     compile_s = time.perf_counter() - t0
 
     # A deep copy: SB3 writes into policy_kwargs.
-    model = sb3_contrib.QRDQN("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **copy.deepcopy(PAPER_QRDQN))
+    model = sb3_contrib.QRDQN(
+        "MlpPolicy", env, seed=seed, device="cpu", verbose=0, **copy.deepcopy(PAPER_QRDQN)
+    )
     budget = Budget()
     model.learn(total_timesteps=PAPER_TOTAL_TIMESTEPS, callback=budget)
     steps = int(model.num_timesteps)
@@ -165,7 +172,9 @@ def sb3_qrdqn_throughput(budget_s: float, eval_episodes: int = 100, seed: int = 
     if budget.learning_at is not None:
         result["warmup_env_steps_per_s"] = budget.learning_steps_at / (budget.learning_at - budget.start)
         if steps > budget.learning_steps_at:
-            result["learning_env_steps_per_s"] = (steps - budget.learning_steps_at) / (budget.end - budget.learning_at)
+            result["learning_env_steps_per_s"] = (steps - budget.learning_steps_at) / (
+                budget.end - budget.learning_at
+            )
     else:
         result["warmup_env_steps_per_s"] = steps / train_s
     t_eval = time.perf_counter()
@@ -174,7 +183,8 @@ def sb3_qrdqn_throughput(budget_s: float, eval_episodes: int = 100, seed: int = 
     result.update(
         {
             "torch_threads": threads,
-            "network": "SB3 QRDQN MlpPolicy: Linear-ReLU-Linear-ReLU-Linear, [64, 64], no LayerNorm (the paper's had one)",
+            "network": "SB3 QRDQN MlpPolicy: Linear-ReLU-Linear-ReLU-Linear, [64, 64], no LayerNorm "
+            "(the paper's had one)",
             "hyperparameters": {**PAPER_QRDQN, "total_timesteps": PAPER_TOTAL_TIMESTEPS},
             "versions": {
                 "stable_baselines3": stable_baselines3.__version__,
@@ -189,8 +199,11 @@ def sb3_qrdqn_throughput(budget_s: float, eval_episodes: int = 100, seed: int = 
 
 if __name__ == "__main__":
     usage = "usage: python -m eval.bench_sb3 BUDGET_S [EVAL_EPISODES] [SEED] [TORCH_THREADS] | gym STEPS"
-    if len(sys.argv) == 3 and sys.argv[1] == "gym":  # the gymnasium env alone, in a process of its own
-        print(json.dumps({"gym_ticks_per_s": gym_env_ticks_per_second("paper", int(sys.argv[2]))}), flush=True)
+    # the gymnasium env alone, in a process of its own
+    if len(sys.argv) == 3 and sys.argv[1] == "gym":
+        print(
+            json.dumps({"gym_ticks_per_s": gym_env_ticks_per_second("paper", int(sys.argv[2]))}), flush=True
+        )
         sys.exit(0)
     if not 2 <= len(sys.argv) <= 5:
         raise SystemExit(usage)

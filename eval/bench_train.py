@@ -23,7 +23,12 @@ def training_steps_per_second(num_envs: int, iterations: int, devices: int = 0, 
     from train.sharding import stack
 
     args = make_args(
-        num_envs=num_envs, log_every=iterations, learning_starts=0, total_steps=num_envs * iterations, devices=devices, **flags
+        num_envs=num_envs,
+        log_every=iterations,
+        learning_starts=0,
+        total_steps=num_envs * iterations,
+        devices=devices,
+        **flags,
     )
     used = launch.select_devices(devices, {"num-envs": num_envs, "batch-size": args.batch_size})
     init, update, _ = compile_train(args, used)

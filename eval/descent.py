@@ -69,7 +69,15 @@ def fly(thrust, elevator, servo=None, seconds: float = 200.0, rudder=0.0, start=
     servo = PAPER_SERVO if servo is None else servo
 
     params = BlimpParams()
-    command = jnp.zeros(8).at[jnp.array([M0, M1])].set(thrust).at[SERVO].set(servo).at[jnp.array([F0, F1])].set(elevator)
+    command = (
+        jnp.zeros(8)
+        .at[jnp.array([M0, M1])]
+        .set(thrust)
+        .at[SERVO]
+        .set(servo)
+        .at[jnp.array([F0, F1])]
+        .set(elevator)
+    )
     command = command.at[jnp.array([M2, F2, F3])].set(rudder)
     state = rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0) if start is None else start
     return jax.lax.fori_loop(0, round(seconds / 0.1), lambda _, s: step(params, s, command, 0.1), state)
@@ -102,7 +110,8 @@ def turning_descents(settle_s: float = 120.0, measure_s: float = 30.0) -> list[d
 
     from blimpjax import rest_state
 
-    high = rest_state(jnp.array([0.0, 0.0, -250.0]), 0.0)  # high enough to settle and still fly through 100 m
+    # high enough to settle and still fly through 100 m
+    high = rest_state(jnp.array([0.0, 0.0, -250.0]), 0.0)
 
     def measure(rudder):
         settled = fly(0.5, -FLAP_STALL, seconds=settle_s, rudder=rudder, start=high)
@@ -130,7 +139,13 @@ def full_preset_descents(seconds: float = 60.0) -> list[dict]:
     cases = [(1.0, 0.0, -1.0), (0.5, -1.0, 0.0)]  # (thrust, servo, elevator)
     altitude_after = jax.jit(lambda t, sv, e: -fly(t, e, servo=sv, seconds=seconds).position_ned[2])
     return [
-        {"thrust": t, "servo": sv, "elevator": e, "seconds": seconds, "altitude_m": float(altitude_after(t, sv, e))}
+        {
+            "thrust": t,
+            "servo": sv,
+            "elevator": e,
+            "seconds": seconds,
+            "altitude_m": float(altitude_after(t, sv, e)),
+        }
         for t, sv, e in cases
     ]
 
@@ -174,13 +189,16 @@ def heuristic_action(obs):
 
     thrust, elevator, rudder = obs[0], obs[3], obs[4]
     bearing, altitude_difference = obs[6], obs[7]  # + = target to the right / below
-    elevator = jnp.clip(-5.0 * altitude_difference, -FLAP_STALL, FLAP_STALL)  # past it the flaps lose lift
+    # past it the flaps lose lift
+    elevator = jnp.clip(-5.0 * altitude_difference, -FLAP_STALL, FLAP_STALL)
     want = jnp.array([0.5, elevator, jnp.clip(-4.0 * bearing, -1, 1)])
     error = want - jnp.array([thrust, elevator, rudder])
     scaled = jnp.abs(error) / jnp.array([0.05, 0.125, 0.125])  # in increments per 0.5 s step
     channel = jnp.argmax(scaled)
     up = error[channel] > 0
-    action = jnp.where(channel == 0, jnp.where(up, 1, 2), jnp.where(channel == 1, jnp.where(up, 3, 4), jnp.where(up, 5, 6)))
+    action = jnp.where(
+        channel == 0, jnp.where(up, 1, 2), jnp.where(channel == 1, jnp.where(up, 3, 4), jnp.where(up, 5, 6))
+    )
     return jnp.where(scaled[channel] < 0.5, 0, action)
 
 
@@ -194,7 +212,10 @@ def heuristic_success(episodes: int) -> dict:
     run = jax.jit(lambda key: evaluate_policy(heuristic_action, EnvConfig(), key, episodes))
     out = run(jax.random.PRNGKey(10_000))
     reached, altitude = np.asarray(out["reached"]), np.asarray(out["target_altitude_m"])
-    return {"success_rate": float(reached.mean()), "success_by_target_altitude": success_by_altitude(reached, altitude)}
+    return {
+        "success_rate": float(reached.mean()),
+        "success_by_target_altitude": success_by_altitude(reached, altitude),
+    }
 
 
 PROFILE_S = (0, 10, 20, 40, 60, 100, 150, 200)
@@ -239,8 +260,8 @@ def low_target_profile(policies: tuple[Path, ...], episodes: int, low_m: float) 
         return jnp.stack([altitude, command[0], command[4], state.reward * alive, reached, planar])
 
     def fly(controller, config_):  # the reward weights change the returns, not the flight
-        rollout_ = lambda s: rollout(BlimpEnv(config_.replace(auto_reset=False)), controller, s, config.episode_steps, record)  # noqa: E731
-        return jax.vmap(lambda s: rollout_(s)[1])(start)
+        env = BlimpEnv(config_.replace(auto_reset=False))
+        return jax.vmap(lambda s: rollout(env, controller, s, config.episode_steps, record)[1])(start)
 
     controllers = {"pid": PIDController(env.config), "teacher": TeacherController(env.config)}
     try:
@@ -249,14 +270,19 @@ def low_target_profile(policies: tuple[Path, ...], episodes: int, low_m: float) 
         raise UsageError(str(error)) from None
     step_at = lambda t: min(round(t / (config.ticks_per_step * config.dt)), config.episode_steps) - 1  # noqa: E731
     steps, sink_steps = [step_at(t) for t in PROFILE_S], [step_at(t) for t in SINK_WINDOW_S]
-    result = {"episodes": int(len(low)), "mean_target_altitude_m": float(np.mean(-np.asarray(start.info["target_ned"][:, 2])))}
+    result = {
+        "episodes": int(len(low)),
+        "mean_target_altitude_m": float(np.mean(-np.asarray(start.info["target_ned"][:, 2]))),
+    }
     for name, controller in controllers.items():
         flown = jax.jit(lambda cfg, c=controller: fly(c, cfg))
         returns = {}
         for label, weights in RETURN_REWARDS.items():
             full = np.asarray(flown(make_config("paper", **weights)))  # (episodes, steps, 6)
             rewards = full[..., 3]
-            returns[label] = {f"{g:g}": float(np.mean(rewards @ g ** np.arange(rewards.shape[1]))) for g in RETURN_GAMMAS}
+            returns[label] = {
+                f"{g:g}": float(np.mean(rewards @ g ** np.arange(rewards.shape[1]))) for g in RETURN_GAMMAS
+            }
         trace = full[:, np.maximum(steps, 0)]
         result[name] = {
             "time_s": list(PROFILE_S),
@@ -265,7 +291,9 @@ def low_target_profile(policies: tuple[Path, ...], episodes: int, low_m: float) 
             "elevator": trace[..., 2].mean(0).round(3).tolist(),
             "planar_distance_m": trace[..., 5].mean(0).round(1).tolist(),
             # the mean sink rate over SINK_WINDOW_S, where every controller here holds its descent
-            "sink_rate_mps": float(np.mean(full[:, sink_steps[0], 0] - full[:, sink_steps[1], 0]) / np.diff(SINK_WINDOW_S)[0]),
+            "sink_rate_mps": float(
+                np.mean(full[:, sink_steps[0], 0] - full[:, sink_steps[1], 0]) / np.diff(SINK_WINDOW_S)[0]
+            ),
             "success_rate": float(np.mean(full[..., 4].max(axis=1))),
             "returns": returns,
         }
@@ -281,7 +309,10 @@ def main(args: Args) -> dict:
         if not path.is_file():
             raise UsageError(f"--policy {path} does not exist")
     rows = constant_commands(args.seconds)
-    print(f"altitude (m) after {args.seconds:g} s of a constant command, from rest at 100 m (nominal, calm air):")
+    print(
+        f"altitude (m) after {args.seconds:g} s of a constant command, from rest at 100 m (nominal, "
+        f"calm air):"
+    )
     print(f"{'thrust':>8}" + "".join(f"{f'f0 = {e:+.2f}':>12}" for e in ELEVATORS))
     for t in (0.0, 0.2, 0.5):
         print(f"{t:>8.1f}" + "".join(f"{r['altitude_m']:>12.1f}" for r in rows if r["thrust"] == t))
@@ -292,11 +323,15 @@ def main(args: Args) -> dict:
             f"{r['altitude_m']:.1f} m after {r['seconds']:g} s"
         )
     turning = turning_descents()
-    print("\nthe strongest descent (thrust 0.5, f0 at the flap stall) while turning, steady state (nominal, calm air):")
+    print(
+        "\nthe strongest descent (thrust 0.5, f0 at the flap stall) while turning, steady state "
+        "(nominal, calm air):"
+    )
     for r in turning:
         radius = "straight" if r["turn_radius_m"] is None else f"radius {r['turn_radius_m']:.0f} m"
         print(
-            f"  rudder {r['rudder']:.2f}: sinks {r['sink_rate_mps']:.2f} m/s at {r['forward_speed_mps']:.2f} m/s, "
+            f"  rudder {r['rudder']:.2f}: sinks {r['sink_rate_mps']:.2f} m/s at "
+            f"{r['forward_speed_mps']:.2f} m/s, "
             f"yaw rate {r['yaw_rate_rps']:.3f} rad/s, {radius}"
         )
     balance = force_balance(args.seconds)
@@ -310,18 +345,28 @@ def main(args: Args) -> dict:
             f"pitch moment {balance[f'{name}_pitch_moment_nm']:+6.2f} N m (+ = nose up)"
         )
     heuristic = heuristic_success(args.episodes)
-    print(f"\nheuristic on the paper task ({args.episodes} episodes, noise on): success {heuristic['success_rate']:.1%}")
-    print("  by target altitude: " + "  ".join(f"{k} m {v:.0%}" for k, v in heuristic["success_by_target_altitude"].items()))
+    print(
+        f"\nheuristic on the paper task ({args.episodes} episodes, noise on): success "
+        f"{heuristic['success_rate']:.1%}"
+    )
+    print(
+        "  by target altitude: "
+        + "  ".join(f"{k} m {v:.0%}" for k, v in heuristic["success_by_target_altitude"].items())
+    )
     profile = low_target_profile(args.policy, args.episodes, args.low_m)
     print(
-        f"\nflying the {profile['episodes']} targets below {args.low_m:g} m (mean {profile['mean_target_altitude_m']:.1f} m) "
+        f"\nflying the {profile['episodes']} targets below {args.low_m:g} m (mean "
+        f"{profile['mean_target_altitude_m']:.1f} m) "
         "from 100 m: mean altitude / thrust / elevator at"
     )
     print(f"{'':>40}" + "".join(f"{f'{t} s':>18}" for t in PROFILE_S))
     names = ["pid", "teacher", *map(str, args.policy)]
     for name in names:
         row = profile[name]
-        cells = (f"{a:5.1f} {m:.2f} {e:+.2f}" for a, m, e in zip(row["altitude_m"], row["thrust"], row["elevator"], strict=True))
+        cells = (
+            f"{a:5.1f} {m:.2f} {e:+.2f}"
+            for a, m, e in zip(row["altitude_m"], row["thrust"], row["elevator"], strict=True)
+        )
         print(f"{name[-40:]:>40}" + "".join(f"{c:>18}" for c in cells))
     window = f"{SINK_WINDOW_S[0]}-{SINK_WINDOW_S[1]} s"
     print(f"mean planar distance to the target (m) at the same times, and the sink rate over {window}:")
@@ -329,11 +374,16 @@ def main(args: Args) -> dict:
         row = profile[name]
         cells = "".join(f"{d:>18.1f}" for d in row["planar_distance_m"])
         print(f"{name[-40:]:>40}{cells}   sink {row['sink_rate_mps']:.2f} m/s")
-    print("\nsuccess, and mean return (discount " + " / ".join(f"{g:g}" for g in RETURN_GAMMAS) + ") on those episodes:")
+    print(
+        "\nsuccess, and mean return (discount "
+        + " / ".join(f"{g:g}" for g in RETURN_GAMMAS)
+        + ") on those episodes:"
+    )
     for name in names:
         row = profile[name]
         cells = "".join(
-            f"  {label}: " + " / ".join(f"{v:7.1f}" for v in row["returns"][label].values()) for label in RETURN_REWARDS
+            f"  {label}: " + " / ".join(f"{v:7.1f}" for v in row["returns"][label].values())
+            for label in RETURN_REWARDS
         )
         print(f"{name[-40:]:>40}  success {row['success_rate']:5.1%}{cells}")
     result = {

@@ -31,7 +31,8 @@ def colours(names: list[str]) -> dict[str, str]:
 
 
 def _flown(run: dict, result: dict | None) -> slice:
-    """Samples up to the square's completion, so a finished run does not trail its hover after the last lap."""
+    """Samples up to the square's completion, so a finished run does not trail its hover after the last
+    lap."""
     from eval.metrics import end_sample
 
     if result and result.get("completed") and result.get("lap_times_s"):
@@ -62,7 +63,9 @@ def task_figure(task, runs: dict[str, dict], results: list[dict], path: Path) ->
         ax_xy.plot(p[:, 0], p[:, 1], color=palette[name], lw=1, label=name)
         ax_alt.plot(run["time_s"][s], p[:, 2], color=palette[name], lw=1, label=name)
     ax_xy.plot(*task.spawn_enu[:2], "ko", mfc="none", label="spawn")
-    ax_xy.set(xlabel="x east (m)", ylabel="y north (m)", title=f"{task.name}: planar trajectory", aspect="equal")
+    ax_xy.set(
+        xlabel="x east (m)", ylabel="y north (m)", title=f"{task.name}: planar trajectory", aspect="equal"
+    )
     ax_alt.set(xlabel="time (s)", ylabel="altitude (m)", title=f"{task.name}: altitude")
     ax_xy.legend(fontsize=8)
     ax_alt.legend(fontsize=8)
@@ -81,7 +84,9 @@ def task_figure(task, runs: dict[str, dict], results: list[dict], path: Path) ->
     plt.close(fig)
 
 
-def wind_figure(controller: str, winds: list[tuple[float, dict]], path: Path, task, wind_from_deg: float | None = None) -> None:
+def wind_figure(
+    controller: str, winds: list[tuple[float, dict]], path: Path, task, wind_from_deg: float | None = None
+) -> None:
     """The wind study for one controller on `task` (the square): trajectories per wind speed, motor
     command and distance to the target."""
 
@@ -105,9 +110,16 @@ def wind_figure(controller: str, winds: list[tuple[float, dict]], path: Path, ta
     if wind_from_deg is not None:  # the dark arrow of the paper's figure: the direction the air moves
         to = np.radians(wind_from_deg + 180.0)
         tip = np.array([0.85, 0.85]) + 0.08 * np.array([np.sin(to), np.cos(to)])
-        ax_xy.annotate("", xy=tip, xytext=(0.85, 0.85), xycoords="axes fraction", arrowprops=dict(color="black", width=2))
+        ax_xy.annotate(
+            "", xy=tip, xytext=(0.85, 0.85), xycoords="axes fraction", arrowprops=dict(color="black", width=2)
+        )
         ax_xy.text(0.85, 0.97, "wind", transform=ax_xy.transAxes, ha="center")
-    ax_xy.set(xlabel="x east (m)", ylabel="y north (m)", title=f"{controller}: square in a constant wind", aspect="equal")
+    ax_xy.set(
+        xlabel="x east (m)",
+        ylabel="y north (m)",
+        title=f"{controller}: square in a constant wind",
+        aspect="equal",
+    )
     ax_xy.legend(fontsize=8)
     ax_m.set(ylabel="motor m0 (%)", title="motor command and distance to the current waypoint")
     ax_d.axhline(task.switch_radius_m, color="grey", lw=0.8, ls="--", label="15 m switch")
@@ -119,7 +131,9 @@ def wind_figure(controller: str, winds: list[tuple[float, dict]], path: Path, ta
     plt.close(fig)
 
 
-def robustness_chart(rows: list[dict], path: Path, time_limit_s: float, paper_agent: dict, units: dict[str, str]) -> None:
+def robustness_chart(
+    rows: list[dict], path: Path, time_limit_s: float, paper_agent: dict, units: dict[str, str]
+) -> None:
     """Time per square for each condition and controller, the paper's agent (`paper_agent`, its
     Table I) included; NA as a hatched bar. `units` labels each condition's axis."""
 
@@ -130,7 +144,9 @@ def robustness_chart(rows: list[dict], path: Path, time_limit_s: float, paper_ag
     cap = time_limit_s / 3.0  # the height of an NA bar: the time limit per square
     fig, axes = plt.subplots(1, len(groups), figsize=(5 * len(groups), 4.5), squeeze=False)
     for ax, group in zip(axes[0], groups, strict=True):
-        keys = list(dict.fromkeys((r["value"], r.get("wind_from_deg")) for r in rows if r["condition"] == group))
+        keys = list(
+            dict.fromkeys((r["value"], r.get("wind_from_deg")) for r in rows if r["condition"] == group)
+        )
         width = 0.8 / len(controllers)
         for j, name in enumerate(controllers):
             for i, (value, direction) in enumerate(keys):
@@ -146,9 +162,19 @@ def robustness_chart(rows: list[dict], path: Path, time_limit_s: float, paper_ag
                 if completed:
                     ax.bar(x, seconds, width, color=palette[name], label=name if i == 0 else None)
                 else:
-                    ax.bar(x, cap, width, color="white", edgecolor=palette[name], hatch="//", label=name if i == 0 else None)
+                    ax.bar(
+                        x,
+                        cap,
+                        width,
+                        color="white",
+                        edgecolor=palette[name],
+                        hatch="//",
+                        label=name if i == 0 else None,
+                    )
                     ax.text(x, cap, "NA", ha="center", va="bottom", fontsize=7)
-        ax.set_xticks(range(len(keys)), [f"{v:g}" + (f"\n{d:g} deg" if d is not None and v else "") for v, d in keys])
+        ax.set_xticks(
+            range(len(keys)), [f"{v:g}" + (f"\n{d:g} deg" if d is not None and v else "") for v, d in keys]
+        )
         ax.set(xlabel=units[group], ylabel="time per square (s)", ylim=(0, cap * 1.12))
         ax.axhline(cap, color="grey", lw=0.6, ls=":")
     axes[0][0].legend(fontsize=8, loc="upper left")

@@ -13,7 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def advance_waypoint(index: jax.Array, position: jax.Array, waypoints: jax.Array, radius_m: float, total: int) -> jax.Array:
+def advance_waypoint(
+    index: jax.Array, position: jax.Array, waypoints: jax.Array, radius_m: float, total: int
+) -> jax.Array:
     """The next waypoint registration: `index` counts registrations, the current target is
     `waypoints[index % k]`; it is registered (index + 1) once the blimp is within `radius_m`
     (3-D) of it, until `total` registrations (laps x k) are done. Any frame, as long as both
@@ -30,7 +32,9 @@ def target_index(index: jax.Array, num_waypoints: int, total: int) -> jax.Array:
     return jnp.minimum(index, max(total - 1, 0)) % num_waypoints
 
 
-def waypoint_indices(position_enu: np.ndarray, waypoints_enu: np.ndarray, radius_m: float, total: int) -> np.ndarray:
+def waypoint_indices(
+    position_enu: np.ndarray, waypoints_enu: np.ndarray, radius_m: float, total: int
+) -> np.ndarray:
     """Registrations done after each sample of a path (T, 3): the rule the simulation applies."""
 
     def body(index, position):
@@ -56,7 +60,9 @@ def lap_times(time_s: np.ndarray, index: np.ndarray, waypoints_per_lap: int, lap
     """Duration of each completed lap; lap k ends at registration k x waypoints_per_lap, the first
     lap starts at t = 0 (so it includes the leg from the spawn point to the first waypoint)."""
     times = registration_times(time_s, index, waypoints_per_lap * laps)
-    ends = [times[k * waypoints_per_lap - 1] for k in range(1, laps + 1) if k * waypoints_per_lap <= len(times)]
+    ends = [
+        times[k * waypoints_per_lap - 1] for k in range(1, laps + 1) if k * waypoints_per_lap <= len(times)
+    ]
     return [float(d) for d in np.diff([0.0, *ends])]
 
 
@@ -117,7 +123,8 @@ def hover_metrics(run: dict, target_enu: np.ndarray) -> dict:
 
 
 def far_start_metrics(run: dict, target_enu: np.ndarray, reach_radius_m: float = 10.0) -> dict:
-    """Time to first come within `reach_radius_m` (3-D) and the largest undershoot below the target altitude."""
+    """Time to first come within `reach_radius_m` (3-D) and the largest undershoot below the target
+    altitude."""
     position = run["position_enu"]
     distance = np.linalg.norm(position - target_enu, axis=-1)
     hit = np.flatnonzero(distance <= reach_radius_m)

@@ -38,7 +38,8 @@ class Args:
     task: Literal["hover", "far"] = "hover"
     """hover at (0, 0, 50) for 600 s, or the far start (0, 0, 100) -> (50, 50, 70)."""
     obs_noise: tuple[float, ...] = (0.0, 0.01, 0.02, 0.03, 0.05)
-    """Observation noise stds in scaled units (0.05: the paper's text and the task's; train.qrdqn trains at 0.02)."""
+    """Observation noise stds in scaled units (0.05: the paper's text and the task's; train.qrdqn trains at
+    0.02)."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Noise seeds flown at each level."""
     pid_preset: Literal["paper", "full"] = "full"
@@ -81,7 +82,11 @@ def summary(rows: list[dict], key: str) -> list[dict]:
     out = []
     for name in dict.fromkeys(r["controller"] for r in rows):
         for std in dict.fromkeys(r["obs_noise_std"] for r in rows):
-            values = [r[key] for r in rows if r["controller"] == name and r["obs_noise_std"] == std and r[key] is not None]
+            values = [
+                r[key]
+                for r in rows
+                if r["controller"] == name and r["obs_noise_std"] == std and r[key] is not None
+            ]
             if values:
                 out.append(
                     {
@@ -99,7 +104,10 @@ def summary(rows: list[dict], key: str) -> list[dict]:
 def print_summary(rows: list[dict], key: str) -> None:
     print(f"\n{key} over the seeds (mean [min, max]):")
     for s in summary(rows, key):
-        print(f"  {s['controller']:>16}  obs noise {s['obs_noise_std']:.3f}: {s['mean']:+.2f} [{s['min']:+.2f}, {s['max']:+.2f}]")
+        print(
+            f"  {s['controller']:>16}  obs noise {s['obs_noise_std']:.3f}: {s['mean']:+.2f} "
+            f"[{s['min']:+.2f}, {s['max']:+.2f}]"
+        )
 
 
 def noise_figure(rows: list[dict], task_name: str, path: Path) -> None:
@@ -112,12 +120,16 @@ def noise_figure(rows: list[dict], task_name: str, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     ax.axhspan(low, high, color="0.9", label=f"goal [{low:g}, {high:g}] m")
     for name in names:
-        points = [(r["obs_noise_std"], r[key]) for r in rows if r["controller"] == name and r[key] is not None]
+        points = [
+            (r["obs_noise_std"], r[key]) for r in rows if r["controller"] == name and r[key] is not None
+        ]
         if points:
             x, y = np.asarray(points).T
             ax.scatter(x, y, s=14, color=colour[name], alpha=0.6)
         means = [s for s in summary(rows, key) if s["controller"] == name]
-        ax.plot([s["obs_noise_std"] for s in means], [s["mean"] for s in means], color=colour[name], label=name)
+        ax.plot(
+            [s["obs_noise_std"] for s in means], [s["mean"] for s in means], color=colour[name], label=name
+        )
     ax.axvline(0.02, color="0.5", lw=0.8, ls=":")
     ax.axvline(0.05, color="0.5", lw=0.8, ls="--")
     ax.set_xlabel("observation noise std (scaled; dotted: the paper's code today, dashed: its text)")

@@ -25,7 +25,8 @@ DT = 0.1
 TICKS = 3000  # 300 s
 # [m0, m1, m2, s, f0, f1, f2, f3]
 IDLE = np.zeros(8, np.float32)
-CRUISE = np.array([0.5, 0.5, 0, PAPER_SERVO, 0, 0, 0, 0], np.float32)  # the paper preset at its 50 % cap
+# the paper preset at its 50 % cap
+CRUISE = np.array([0.5, 0.5, 0, PAPER_SERVO, 0, 0, 0, 0], np.float32)
 FULL_THROTTLE = np.array([1.0, 1.0, 0, 0, 0, 0, 0, 0], np.float32)  # full preset, servo forward
 NOSE_DOWN = np.array([0, 0, 0, 0, -1, -1, 0, 0], np.float32)
 NOSE_UP = -NOSE_DOWN
@@ -33,7 +34,8 @@ NOSE_LEFT = np.array([0, 0, 1, 0, 0, 0, 1, 1], np.float32)
 ELEVATOR = np.array([0, 0, 0, 0, 1, 1, 0, 0], np.float32)
 # Level-trim search at cruise: every elevator setting on this grid is flown.
 TRIM_GRID = np.round(np.arange(-0.40, 0.4001, 0.005), 3).astype(np.float32)
-# Target 7 (full preset, buoyancy 0.9): 85 % thrust vectored 72 deg up, elevator half nose-down (found on a grid).
+# Target 7 (full preset, buoyancy 0.9): 85 % thrust vectored 72 deg up, elevator half nose-down (found on a
+# grid).
 LOW_BUOYANCY_HOLD = np.array([0.85, 0.85, 0, 0.8, -0.5, -0.5, 0, 0], np.float32)
 WIND_DIRECTIONS_DEG = (0.0, 90.0, 135.0, 225.0)  # where the wind blows towards, from north
 WIND_SPEED_MPS = 3.0
@@ -87,7 +89,9 @@ def parse_overrides(items: tuple[str, ...]) -> dict:
         try:
             numbers = [float(v) for v in value.split(",")]
         except ValueError:
-            raise SystemExit(f"error: --set {item}: {value!r} is not a number or a comma list of numbers") from None
+            raise SystemExit(
+                f"error: --set {item}: {value!r} is not a number or a comma list of numbers"
+            ) from None
         out[name] = numbers[0] if len(numbers) == 1 else numbers
     try:
         BlimpParams(**{k: np.asarray(v, np.float32) for k, v in out.items()})
@@ -113,7 +117,9 @@ def fly(named: dict[str, Scenario]) -> dict[str, dict[str, np.ndarray]]:
 
     names = list(named)
     params = jax.tree.map(lambda *x: jnp.stack(x), *[make_params(named[n]) for n in names])
-    states = jax.tree.map(lambda *x: jnp.stack(x), *[rest_state(jnp.array([0.0, 0.0, -named[n].altitude_m])) for n in names])
+    states = jax.tree.map(
+        lambda *x: jnp.stack(x), *[rest_state(jnp.array([0.0, 0.0, -named[n].altitude_m])) for n in names]
+    )
     commands = jnp.asarray(np.stack([np.broadcast_to(named[n].command, (8,)) for n in names]), jnp.float32)
 
     def rollout(p, s, command):
@@ -126,7 +132,9 @@ def fly(named: dict[str, Scenario]) -> dict[str, dict[str, np.ndarray]]:
 
     position, velocity, euler = jax.jit(jax.vmap(rollout))(params, states, commands)
     position, velocity, euler = np.asarray(position), np.asarray(velocity), np.asarray(euler)
-    return {n: {"position": position[i], "velocity": velocity[i], "euler": euler[i]} for i, n in enumerate(names)}
+    return {
+        n: {"position": position[i], "velocity": velocity[i], "euler": euler[i]} for i, n in enumerate(names)
+    }
 
 
 def at(seconds: float) -> int:
@@ -154,7 +162,10 @@ def level_trim(runs: dict) -> tuple[float, dict]:
         if key < best_key:
             best, best_key = float(e), key
     h = altitude(runs[f"level_{best:+.3f}"])[: at(120) + 1]
-    return best, {"max_excursion_m": float(np.abs(h - 50.0).max()), "drift_60_120_m": float(abs(h[at(120)] - h[at(60)]))}
+    return best, {
+        "max_excursion_m": float(np.abs(h - 50.0).max()),
+        "drift_60_120_m": float(abs(h[at(120)] - h[at(60)])),
+    }
 
 
 def measure(runs: dict) -> dict:
@@ -223,7 +234,11 @@ def plot(runs: dict, results: dict, path: Path) -> None:
     for name, label in named:
         ax.plot(t, altitude(runs[name]), label=label)
     ax.plot(t, altitude(runs[f"level_{trim:+.3f}"]), label=f"level trim (elevator {trim:+.3f})")
-    ax.set(title="Paper preset at cruise (50 % thrust, servo 10 deg down)", xlabel="time (s)", ylabel="altitude (m)")
+    ax.set(
+        title="Paper preset at cruise (50 % thrust, servo 10 deg down)",
+        xlabel="time (s)",
+        ylabel="altitude (m)",
+    )
     ax.legend(fontsize=8)
     ax = axes[1, 0]
     for name, label in named:
@@ -247,7 +262,11 @@ def plot(runs: dict, results: dict, path: Path) -> None:
     ax.plot(turn["position"][:, 1], turn["position"][:, 0], label="full nose-left at level trim")
     for heading in WIND_DIRECTIONS_DEG:
         run = runs[f"wind_{heading:g}"]
-        ax.plot(run["position"][:, 1], run["position"][:, 0], label=f"neutral, idle, 3 m/s wind to {heading:g} deg")
+        ax.plot(
+            run["position"][:, 1],
+            run["position"][:, 0],
+            label=f"neutral, idle, 3 m/s wind to {heading:g} deg",
+        )
     ax.set(title="Ground track (300 s)", xlabel="east (m)", ylabel="north (m)", aspect="equal")
     ax.legend(fontsize=7)
     ax = axes[1, 2]

@@ -63,9 +63,13 @@ def wind_enu(speed_mps: float, from_deg: float) -> tuple[float, float, float]:
 
 
 def grid(
-    buoyancy: tuple[float, ...], trim_mass_g: tuple[float, ...], wind_mps: tuple[float, ...], wind_from_deg: tuple[float, ...]
+    buoyancy: tuple[float, ...],
+    trim_mass_g: tuple[float, ...],
+    wind_mps: tuple[float, ...],
+    wind_from_deg: tuple[float, ...],
 ) -> tuple[list[Cell], list[tuple[str, float, int, float | None]]]:
-    """The distinct flights (nominal once) and, per table row (condition, value, wind from), the flight it reads."""
+    """The distinct flights (nominal once) and, per table row (condition, value, wind from), the flight it
+    reads."""
     cells = [Cell("nominal", 0.0, Condition())]
     rows: list[tuple[str, float, int, float | None]] = []
     for b in buoyancy:
@@ -86,7 +90,9 @@ def grid(
     return cells, rows
 
 
-def table_rows(controller: str, metrics: list[dict], rows: list[tuple[str, float, int, float | None]]) -> list[dict]:
+def table_rows(
+    controller: str, metrics: list[dict], rows: list[tuple[str, float, int, float | None]]
+) -> list[dict]:
     """robustness.json rows: {controller, condition, value, completed, time_per_square_s (None = NA)}."""
     out = []
     for condition, value, cell, direction in rows:
@@ -133,7 +139,9 @@ def markdown(rows: list[dict], time_limit_s: float) -> str:
         "|---|---:|" + "---:|" * len(controllers),
     ]
     for condition, value, direction in keys:
-        label = f"{UNITS[condition]} {value:g}" + (f" from {direction:g} deg" if direction is not None and value else "")
+        label = f"{UNITS[condition]} {value:g}" + (
+            f" from {direction:g} deg" if direction is not None and value else ""
+        )
         found = [lookup[(c, condition, value, direction)] for c in controllers]
         cells = [format_cell(r["completed"], r["time_per_square_s"]) for r in found]
         lines.append(f"| {label} | {_paper_cell(condition, value, direction)} | " + " | ".join(cells) + " |")
@@ -141,12 +149,22 @@ def markdown(rows: list[dict], time_limit_s: float) -> str:
 
 
 def write_csv(rows: list[dict], path: Path) -> None:
-    fields = ["controller", "condition", "value", "wind_from_deg", "completed", "time_per_square_s", "registrations"]
+    fields = [
+        "controller",
+        "condition",
+        "value",
+        "wind_from_deg",
+        "completed",
+        "time_per_square_s",
+        "registrations",
+    ]
     with atomic_write(path) as f:  # whole or not at all, like the table and the JSON
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: ("NA" if k == "time_per_square_s" and row[k] is None else row.get(k, "")) for k in fields})
+            writer.writerow(
+                {k: ("NA" if k == "time_per_square_s" and row[k] is None else row.get(k, "")) for k in fields}
+            )
 
 
 @dataclasses.dataclass
@@ -191,8 +209,13 @@ def run(args: Args) -> list[dict]:
     writable_dir(args.out, "--out")  # before the flights, not after them
     rows, runs = [], {}
     for controller in controllers:
-        print(f"{controller.name}: {len(cells)} cells x {args.time_limit:.0f} s in one vectorised run ...", flush=True)
-        flights = fly_task(controller, SQUARE, [c.flight for c in cells], seed=args.seed, duration_s=args.time_limit)
+        print(
+            f"{controller.name}: {len(cells)} cells x {args.time_limit:.0f} s in one vectorised run ...",
+            flush=True,
+        )
+        flights = fly_task(
+            controller, SQUARE, [c.flight for c in cells], seed=args.seed, duration_s=args.time_limit
+        )
         metrics = [task_metrics(SQUARE, f) for f in flights]
         rows += table_rows(controller.name, metrics, row_index)
         runs[controller.name] = (cells, flights)

@@ -1,7 +1,8 @@
 """Greedy success and held rate of exported policies on fresh random-target episodes: the trainer's
 own final evaluation (results.json), for any policy.npz, e.g. a shipped agent.
 
-    python -m eval.success checkpoints/main-qrdqn/policy.npz checkpoints/paper-qrdqn/policy.npz --json out.json
+    python -m eval.success checkpoints/main-qrdqn/policy.npz checkpoints/paper-qrdqn/policy.npz --json
+    out.json
     python -m eval.success pid teacher   # the PID on the same episodes, and the PID in the agent's actions
     python -m eval.success teacher --target-altitude-range-m 5 25 --episode-steps 600   # other episodes
 
@@ -95,18 +96,26 @@ def run(args: Args) -> list[dict]:
             except ValueError as error:
                 raise UsageError(str(error)) from None
             saved = controller.policy.metadata.get("reward_config", {})
-            stored = sweep.from_saved(saved, sweep.env_flags(sweep=False))  # old spellings ("eps") included
-            stored.pop("obs_noise_std", None)  # the task's, as the trainer's evaluation flies (--eval-obs-noise)
+            # old spellings ("eps") included
+            stored = sweep.from_saved(saved, sweep.env_flags(sweep=False))
+            # the task's, as the trainer's evaluation flies (--eval-obs-noise)
+            stored.pop("obs_noise_std", None)
             config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
             act, obs_stack = controller.policy_action, controller.obs_stack
         config = with_overrides(config, overrides)
-        metrics = jax.jit(lambda k, a=act, cfg=config, m=obs_stack: evaluate_policy(a, cfg, k, args.episodes, obs_stack=m))(
-            jax.random.PRNGKey(10_000 + args.seed)
-        )
-        row = {"policy": str(path), "preset": config.preset, **overrides, "obs_noise_std": float(config.obs_noise_std)}
+        metrics = jax.jit(
+            lambda k, a=act, cfg=config, m=obs_stack: evaluate_policy(a, cfg, k, args.episodes, obs_stack=m)
+        )(jax.random.PRNGKey(10_000 + args.seed))
+        row = {
+            "policy": str(path),
+            "preset": config.preset,
+            **overrides,
+            "obs_noise_std": float(config.obs_noise_std),
+        }
         row |= result_row(metrics)
         print(
-            f"{path}: success {row['success_rate']:.1%}  held {row['held_rate']:.1%}  return {row['return_mean']:.2f}  "
+            f"{path}: success {row['success_rate']:.1%}  held {row['held_rate']:.1%}  return "
+            f"{row['return_mean']:.2f}  "
             f"|alt err| {row['altitude_error_m']:.1f} m  crashes {row['crash_rate']:.1%}",
             flush=True,
         )

@@ -47,7 +47,8 @@ SQUARE = Task(
     "square",
     ((50.0, 50.0, 50.0), (-50.0, 50.0, 50.0), (-50.0, -50.0, 50.0), (50.0, -50.0, 50.0)),
     spawn_enu=(0.0, 0.0, 50.0),
-    duration_s=2400.0,  # the time limit for 3 laps: 800 s per square, above the paper agent's 545 s at 95 %
+    # the time limit for 3 laps: 800 s per square, above the paper agent's 545 s at 95 %
+    duration_s=2400.0,
     laps=3,
 )
 HOVER = Task("hover", ((0.0, 0.0, 50.0),), spawn_enu=(0.0, 0.0, 50.0), duration_s=600.0)
@@ -77,7 +78,8 @@ def stack_params(conditions: list[Condition]):
         BlimpParams(
             buoyancy=c.buoyancy,
             trim_mass=c.trim_mass_kg,
-            wind=np.array([c.wind_enu_mps[1], c.wind_enu_mps[0], -c.wind_enu_mps[2]], np.float32),  # ENU -> NED
+            # ENU -> NED
+            wind=np.array([c.wind_enu_mps[1], c.wind_enu_mps[0], -c.wind_enu_mps[2]], np.float32),
             turbulence=c.turbulence_mps,
             temperature_offset=c.temperature_offset_k,
         )
@@ -86,7 +88,9 @@ def stack_params(conditions: list[Condition]):
     return jax.tree.map(lambda *x: jnp.stack(x), *rows)
 
 
-def fly_task(controller, task: Task, conditions: list[Condition], seed: int = 0, duration_s: float | None = None) -> list[dict]:
+def fly_task(
+    controller, task: Task, conditions: list[Condition], seed: int = 0, duration_s: float | None = None
+) -> list[dict]:
     """Fly `controller` through `task` once per condition, all conditions in one vmapped program.
 
     The flight is `blimpjax.rollout.rollout` through the controller's env (its preset and noise,
@@ -121,7 +125,9 @@ def fly_task(controller, task: Task, conditions: list[Condition], seed: int = 0,
         env = BlimpEnv(cfg)
 
         def next_waypoint(state, index):
-            index = advance_waypoint(index, state.pipeline_state.position_ned, waypoints_ned, task.switch_radius_m, total)
+            index = advance_waypoint(
+                index, state.pipeline_state.position_ned, waypoints_ned, task.switch_radius_m, total
+            )
             return env.retarget(state, waypoints_ned[target_index(index, k, total)]), index
 
         def record(state, index, alive):
@@ -135,10 +141,15 @@ def fly_task(controller, task: Task, conditions: list[Condition], seed: int = 0,
                 "target_enu": ned_to_enu(state.info["target_ned"]),
                 "waypoint_index": index,
                 "crashed": state.metrics["crashed"] > 0.0,
-                **{name: state.metrics[name] for name in ("reward", "reward_success", "reward_track", "reward_act")},
+                **{
+                    name: state.metrics[name]
+                    for name in ("reward", "reward_success", "reward_track", "reward_act")
+                },
             }
 
-        blimp = dynamics.rest_state(spawn_ned, jnp.deg2rad(task.spawn_heading_deg)).replace(actuators=idle_command(cfg))
+        blimp = dynamics.rest_state(spawn_ned, jnp.deg2rad(task.spawn_heading_deg)).replace(
+            actuators=idle_command(cfg)
+        )
         state = env.start(key, blimp, params, waypoints_ned[0])
         _, samples = rollout(env, controller, state, steps, record, next_waypoint, jnp.int32(0))
         return samples
@@ -147,7 +158,9 @@ def fly_task(controller, task: Task, conditions: list[Condition], seed: int = 0,
     fly = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
     out = jax.tree.map(np.asarray, fly(stack_params(conditions), jax.random.PRNGKey(seed), cfg))
     time_s = (np.arange(steps) + 1) * cfg.ticks_per_step * cfg.dt
-    return [{"time_s": time_s, **{name: value[i] for name, value in out.items()}} for i in range(len(conditions))]
+    return [
+        {"time_s": time_s, **{name: value[i] for name, value in out.items()}} for i in range(len(conditions))
+    ]
 
 
 def task_metrics(task: Task, run: dict) -> dict:
@@ -168,7 +181,11 @@ def task_metrics(task: Task, run: dict) -> dict:
 
 
 def make_controllers(
-    specs: tuple[str, ...], noise: bool, pid_preset: str = "full", backend: str = "jax", obs_noise: float | None = None
+    specs: tuple[str, ...],
+    noise: bool,
+    pid_preset: str = "full",
+    backend: str = "jax",
+    obs_noise: float | None = None,
 ) -> list:
     """`pid`, `teacher` (the trainer's teacher: the PID with its own gains in the paper preset's 7
     actions) or PATH.npz each; the config carries the noise setting (the preset's; `obs_noise`
@@ -220,9 +237,11 @@ class Args:
     """Fly controllers through one of the paper's tasks and report its metrics."""
 
     controller: tuple[str, ...] = ("pid",)
-    """pid, teacher (the trainer's PID teacher) or a policy.npz from train.qrdqn / train.ppo; several fly side by side."""
+    """pid, teacher (the trainer's PID teacher) or a policy.npz from train.qrdqn / train.ppo; several fly
+    side by side."""
     task: Literal["square", "hover", "far"] = "square"
-    """square: 3 laps of the 100 m square at 50 m; hover at (0, 0, 50) for 600 s; far: (0, 0, 100) to (50, 50, 70)."""
+    """square: 3 laps of the 100 m square at 50 m; hover at (0, 0, 50) for 600 s; far: (0, 0, 100) to (50,
+    50, 70)."""
     buoyancy: float = 1.0
     """Fraction of the nominal gas lift (0.8 = 80 %)."""
     trim_mass: float = 0.0
@@ -236,7 +255,8 @@ class Args:
     seed: int = 0
     """Seed of the observation, actuator and gust noise."""
     noise: bool = True
-    """Observation and actuator noise, the preset's (5 %, the training default) for every controller; --no-noise for none."""
+    """Observation and actuator noise, the preset's (5 %, the training default) for every controller;
+    --no-noise for none."""
     obs_noise: float | None = None
     """Observation noise std in scaled units in place of the preset's 0.05 (the actuator noise stays)."""
     duration: float | None = None
@@ -256,7 +276,9 @@ def run(args: Args) -> list[dict]:
     task = TASKS[args.task]
     if args.duration is not None and not 1.0 <= args.duration <= 36000.0:
         raise UsageError(f"--duration must be in [1, 36000] s, got {args.duration}")
-    condition = Condition(args.buoyancy, args.trim_mass, tuple(args.wind), args.turbulence, args.temperature_offset)
+    condition = Condition(
+        args.buoyancy, args.trim_mass, tuple(args.wind), args.turbulence, args.temperature_offset
+    )
     check_condition(condition)
     for flag, path in (("--json", args.json), ("--plot", args.plot)):
         if path is not None:

@@ -17,14 +17,23 @@ from train.launch import UsageError, select_devices
 from train.qrdqn import compile_train, make_args
 from train.sweep import env_configs
 
-TINY = dict(num_envs=16, log_every=3, batch_size=32, buffer_size=256, learning_starts=0, total_steps=16 * 3 * 2, eval_episodes=0)
+TINY = dict(
+    num_envs=16,
+    log_every=3,
+    batch_size=32,
+    buffer_size=256,
+    learning_starts=0,
+    total_steps=16 * 3 * 2,
+    eval_episodes=0,
+)
 TINY |= dict(n_step=2, target_update_interval=32, gradient_steps=2, w_track=(0.5, 0.95))
 
 
 def train(devices: list, chunks: int):
     args = make_args(**TINY)
     init, update, _ = compile_train(args, devices, donate=False)
-    stacked = jax.tree.map(lambda *x: jnp.stack(x), *env_configs(args.env))  # two members: a w_track sweep
+    # two members: a w_track sweep
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *env_configs(args.env))
     runner = init(stacked, jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(0)]))
     summaries = []
     for _ in range(chunks):
@@ -34,7 +43,10 @@ def train(devices: list, chunks: int):
 
 
 def max_difference(a, b) -> float:
-    diffs = [float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)))) for x, y in zip(a, b, strict=True)]
+    diffs = [
+        float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
+        for x, y in zip(a, b, strict=True)
+    ]
     return max(diffs, default=0.0)
 
 
@@ -55,7 +67,10 @@ def main() -> None:
         "target_params_max_diff": max_difference(leaves(one.target_params), leaves(four.target_params)),
         "opt_state_max_diff": max_difference(leaves(one.opt_state), leaves(four.opt_state)),
         "keys_equal": bool(np.array_equal(np.asarray(one.key), np.asarray(four.key))),
-        "episodes": [[s["episodes"].tolist() for s in one_summaries], [s["episodes"].tolist() for s in four_summaries]],
+        "episodes": [
+            [s["episodes"].tolist() for s in one_summaries],
+            [s["episodes"].tolist() for s in four_summaries],
+        ],
         "loss": [[s["loss"].tolist() for s in one_summaries], [s["loss"].tolist() for s in four_summaries]],
         "params_changed": max_difference(leaves(one.params), leaves(train(devices[:1], 0)[0].params)),
         "buffer_obs_shards": shard_shapes(four.buffer.data.obs),

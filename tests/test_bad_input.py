@@ -18,7 +18,8 @@ from eval import robustness, success, tasks
 from train import export, ppo, qrdqn, runs
 
 ROOT = Path(__file__).resolve().parents[1]
-OLD = "checkpoints/runs/old"  # a run directory with a config.json and no checkpoint (made by the fixture)
+# a run directory with a config.json and no checkpoint (made by the fixture)
+OLD = "checkpoints/runs/old"
 
 CASES = [
     (qrdqn, ["--num-envs", "abc"], "Error parsing --num-envs"),
@@ -35,7 +36,11 @@ CASES = [
     (qrdqn, ["--name", "old"], "exists: --resume"),
     (qrdqn, ["--runs-dir", "/proc/x"], "cannot write there"),
     (qrdqn, ["--resume", "no/such/run"], "no config.json there"),
-    (qrdqn, ["--resume", OLD, "--hidden", "128"], "--hidden cannot change on --resume (the run has 64, given 128)"),
+    (
+        qrdqn,
+        ["--resume", OLD, "--hidden", "128"],
+        "--hidden cannot change on --resume (the run has 64, given 128)",
+    ),
     (qrdqn, ["--resume", OLD, "--total-steps", "10"], "--total-steps on --resume extends a run"),
     (qrdqn, ["--resume", OLD, "--name", "other"], "--name cannot change on --resume"),
     (qrdqn, ["--resume", OLD, "--overwrite"], "--overwrite cannot be given with --resume"),
@@ -46,7 +51,11 @@ CASES = [
     (qrdqn, ["--devices", "-1"], "--devices must be >= 0"),
     (qrdqn, ["--explore-repeat", "0"], "--explore-repeat must be >= 1"),
     (qrdqn, ["--teacher-share", "2"], "--teacher-share must be in [0, 1]"),
-    (qrdqn, ["--teacher-share", "0.3", "--preset", "full"], "--teacher-share (the PID in the paper's 7 actions) needs"),
+    (
+        qrdqn,
+        ["--teacher-share", "0.3", "--preset", "full"],
+        "--teacher-share (the PID in the paper's 7 actions) needs",
+    ),
     (qrdqn, ["--teacher-share", "1"], "and a share < 1"),
     (qrdqn, ["--teacher-margin", "-1"], "--teacher-margin must be >= 0"),
     (ppo, ["--num-envs", "abc"], "Error parsing --num-envs"),
@@ -73,10 +82,22 @@ CASES = [
     (robustness, ["--wind", "abc"], "Error parsing --wind"),
     (robustness, ["--buoyancy", "-0.5"], "buoyancy must be in"),
     (success, ["no/such.npz"], "does not exist"),
-    (success, [str(ROOT / "checkpoints/main-qrdqn/policy.npz"), "--episodes", "0"], "--episodes must be >= 1"),
-    (success, [str(ROOT / "checkpoints/main-qrdqn/policy.npz"), "--json", "/proc/x/o.json"], "cannot write there"),
+    (
+        success,
+        [str(ROOT / "checkpoints/main-qrdqn/policy.npz"), "--episodes", "0"],
+        "--episodes must be >= 1",
+    ),
+    (
+        success,
+        [str(ROOT / "checkpoints/main-qrdqn/policy.npz"), "--json", "/proc/x/o.json"],
+        "cannot write there",
+    ),
     (success, ["pid", "--episode-steps", "0"], "EnvConfig.episode_steps must be >= 1"),
-    (success, ["pid", "--target-altitude-range-m", "30", "10"], "target_altitude_range_m must be [low, high] with low <= high"),
+    (
+        success,
+        ["pid", "--target-altitude-range-m", "30", "10"],
+        "target_altitude_range_m must be [low, high] with low <= high",
+    ),
 ]
 
 
@@ -85,11 +106,15 @@ def workdir(tmp_path_factory):
     root = tmp_path_factory.mktemp("bad-input")
     old = root / OLD
     old.mkdir(parents=True)
-    (old / "config.json").write_text(json.dumps(runs.flat_fields(qrdqn.make_args(), skip=runs.NOT_SAVED), default=str))
+    (old / "config.json").write_text(
+        json.dumps(runs.flat_fields(qrdqn.make_args(), skip=runs.NOT_SAVED), default=str)
+    )
     return root
 
 
-@pytest.mark.parametrize("module, argv, message", CASES, ids=[f"{m.__name__}:{' '.join(a)}" for m, a, _ in CASES])
+@pytest.mark.parametrize(
+    "module, argv, message", CASES, ids=[f"{m.__name__}:{' '.join(a)}" for m, a, _ in CASES]
+)
 def test_bad_input_is_one_error_line_and_exit_2(module, argv, message, workdir, monkeypatch):
     monkeypatch.chdir(workdir)
     before = sorted(p.relative_to(workdir) for p in workdir.rglob("*"))

@@ -98,7 +98,8 @@ def test_9_level_flight_can_be_trimmed(measured):
 
 @pytest.mark.parametrize(
     "ticks",
-    [300, pytest.param(10_000, marks=pytest.mark.slow)],  # target 8 asks 10,000 (4 min here): slow set
+    # target 8 asks 10,000 (4 min here): slow set
+    [300, pytest.param(10_000, marks=pytest.mark.slow)],
 )
 def test_8_random_commands_on_randomised_blimps_stay_finite(ticks):
     n, hold = 4096, 50

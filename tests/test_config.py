@@ -1,4 +1,5 @@
-"""One source of truth: EnvConfig's defaults are the trainers' flag defaults, and EnvConfig() is the main job's env."""
+"""One source of truth: EnvConfig's defaults are the trainers' flag defaults, and EnvConfig() is the main
+job's env."""
 
 from __future__ import annotations
 
@@ -23,7 +24,8 @@ def _fields_equal(a: EnvConfig, b: EnvConfig, skip: tuple[str, ...] = ()) -> lis
             continue
         x, y = getattr(a, field.name), getattr(b, field.name)
         if not np.array_equal(
-            np.asarray(x, np.float32) if not isinstance(x, str) else x, np.asarray(y, np.float32) if not isinstance(y, str) else y
+            np.asarray(x, np.float32) if not isinstance(x, str) else x,
+            np.asarray(y, np.float32) if not isinstance(y, str) else y,
         ):
             differ.append(field.name)
     return differ
@@ -41,9 +43,12 @@ def test_the_main_jobs_flags_build_envconfig_defaults():
     (config,) = sweep.env_configs(args.env)
     # The trainer's own training default: less observation noise than the task's, which it evaluates under.
     assert _fields_equal(config, EnvConfig()) == ["obs_noise_std"]
-    assert float(config.obs_noise_std) == pytest.approx(0.02) and sweep.QRDQN_TRAINING_DEFAULTS == {"obs_noise_std": 0.02}
+    assert float(config.obs_noise_std) == pytest.approx(0.02) and sweep.QRDQN_TRAINING_DEFAULTS == {
+        "obs_noise_std": 0.02
+    }
     assert args.run.eval_obs_noise == pytest.approx(float(EnvConfig().obs_noise_std)) == pytest.approx(0.05)
-    assert float(EnvConfig().w_progress) == 0.5  # the main job's reward: the paper's plus our progress term
+    # the main job's reward: the paper's plus our progress term
+    assert float(EnvConfig().w_progress) == 0.5
 
 
 def test_ppo_flags_build_envconfig_defaults_with_continuous_actions():
@@ -87,17 +92,32 @@ def test_reward_paper_is_the_papers_reward_and_one_switch_away():
     (ours,) = sweep.env_configs(tyro.cli(qrdqn.Args, args=[]).env)
     (paper,) = sweep.env_configs(tyro.cli(qrdqn.Args, args=["--reward", "paper"]).env)
     assert float(paper.w_progress) == 0.0 and float(paper.crash_penalty) == 0.0
-    assert sorted(_fields_equal(ours, paper)) == sorted(k for k, v in REWARDS["paper"].items() if v != getattr(EnvConfig(), k))
+    assert sorted(_fields_equal(ours, paper)) == sorted(
+        k for k, v in REWARDS["paper"].items() if v != getattr(EnvConfig(), k)
+    )
     (both,) = sweep.env_configs(tyro.cli(qrdqn.Args, args=["--reward", "paper", "--w-progress", "0.2"]).env)
     assert float(both.w_progress) == pytest.approx(0.2)  # a flag given on the command line wins
     assert _fields_equal(make_config(reward="paper", obs_noise_std=0.02), paper) == []
 
 
 def test_old_flag_spellings_still_work():
-    old = tyro.cli(qrdqn.Args, args=["--eps", "5", "--obs-noise", "0.1", "--trim-mass-range", "-0.1", "0.1", "--preset", "full"])
+    old = tyro.cli(
+        qrdqn.Args,
+        args=["--eps", "5", "--obs-noise", "0.1", "--trim-mass-range", "-0.1", "0.1", "--preset", "full"],
+    )
     new = tyro.cli(
         qrdqn.Args,
-        args=["--success-radius-m", "5", "--obs-noise-std", "0.1", "--trim-mass-range-kg", "-0.1", "0.1", "--preset", "full"],
+        args=[
+            "--success-radius-m",
+            "5",
+            "--obs-noise-std",
+            "0.1",
+            "--trim-mass-range-kg",
+            "-0.1",
+            "0.1",
+            "--preset",
+            "full",
+        ],
     )
     assert old == new
     (config,) = sweep.env_configs(old.env)
@@ -115,6 +135,11 @@ def test_a_saved_config_with_old_names_loads():
 def test_any_reward_field_sweeps_by_its_own_name():
     args = tyro.cli(qrdqn.Args, args=["--hover-l", "0.5", "0.7", "--action-weight", "1", "2"])
     grid = sweep.sweep_grid(args.env)
-    assert [(p["hover_l"], p["action_weight"]) for p in grid] == [(0.5, 1.0), (0.5, 2.0), (0.7, 1.0), (0.7, 2.0)]
+    assert [(p["hover_l"], p["action_weight"]) for p in grid] == [
+        (0.5, 1.0),
+        (0.5, 2.0),
+        (0.7, 1.0),
+        (0.7, 2.0),
+    ]
     configs = sweep.env_configs(args.env)
     assert [float(c.action_weight) for c in configs] == [1.0, 2.0, 1.0, 2.0]

@@ -147,9 +147,17 @@ def test_paper_preset_pid_reaches_the_far_start_target(paper_pid_runs):
 def short_runs(pid):
     """Short square flights: seed 0 twice, seed 1, and noise-free with seeds 0 and 1."""
     (quiet,) = make_controllers(("pid",), noise=False, pid_preset="full")
-    fly = lambda controller, seed: fly_task(controller, SQUARE, [Condition()], seed=seed, duration_s=SHORT_S)[0]  # noqa: E731
+
+    def fly(controller, seed):
+        return fly_task(controller, SQUARE, [Condition()], seed=seed, duration_s=SHORT_S)[0]
+
     return SimpleNamespace(
-        a=fly(pid, 0), b=fly(pid, 0), other_seed=fly(pid, 1), quiet_0=fly(quiet, 0), quiet_1=fly(quiet, 1), quiet=quiet
+        a=fly(pid, 0),
+        b=fly(pid, 0),
+        other_seed=fly(pid, 1),
+        quiet_0=fly(quiet, 0),
+        quiet_1=fly(quiet, 1),
+        quiet=quiet,
     )
 
 
@@ -260,7 +268,9 @@ def test_policies_from_directories_of_the_same_name_stay_apart(policy_path, tmp_
 
 
 def test_conditions_become_ned_physics_params():
-    params = stack_params([Condition(), Condition(buoyancy=0.9, trim_mass_kg=0.1, wind_enu_mps=(1.0, 2.0, 3.0))])
+    params = stack_params(
+        [Condition(), Condition(buoyancy=0.9, trim_mass_kg=0.1, wind_enu_mps=(1.0, 2.0, 3.0))]
+    )
     np.testing.assert_allclose(np.asarray(params.buoyancy), [1.0, 0.9], rtol=1e-7)
     np.testing.assert_allclose(np.asarray(params.trim_mass), [0.0, 0.1], rtol=1e-7)
     # ENU (east 1, north 2, up 3) -> NED (north 2, east 1, down -3).
@@ -333,7 +343,11 @@ def _one_step(controller, ticks: int, command=None):
     blimp = dynamics.rest_state(enu_to_ned(jnp.array([0.0, 0.0, 50.0])))
     target = enu_to_ned(jnp.array([30.0, 40.0, 50.0]))
     low, high = command_limits(controller.config)
-    command = idle_command(controller.config) if command is None else jnp.clip(jnp.asarray(command, jnp.float32), low, high)
+    command = (
+        idle_command(controller.config)
+        if command is None
+        else jnp.clip(jnp.asarray(command, jnp.float32), low, high)
+    )
     carry = controller.decide(controller.init(blimp), observe(blimp, target), blimp, target)
     commands = []
     for _ in range(ticks):
@@ -361,7 +375,8 @@ def test_thrust_up_raises_m0_by_0_01_per_tick(backend):
     commands = _one_step(controller, ticks=5)
     np.testing.assert_allclose(commands[:, dynamics.M0], [0.01, 0.02, 0.03, 0.04, 0.05], rtol=0, atol=1e-7)
     np.testing.assert_array_equal(commands[:, dynamics.M0], commands[:, dynamics.M1])
-    assert np.all(commands[:, dynamics.M2] == 0.0) and np.all(commands[:, dynamics.F0 :] == 0.0)  # tail motor, fins untouched
+    # tail motor, fins untouched
+    assert np.all(commands[:, dynamics.M2] == 0.0) and np.all(commands[:, dynamics.F0 :] == 0.0)
     np.testing.assert_allclose(commands[:, dynamics.SERVO], PAPER_SERVO)  # the paper's fixed servo
 
 
@@ -407,7 +422,8 @@ def test_cli_negative_buoyancy_names_the_condition(capsys):
 
 @pytest.mark.parametrize("kept", [0.0, 0.5], ids=["empty", "truncated"])
 def test_cli_cut_off_policy_file_is_one_error_line(kept, policy_path, capsys, tmp_path):
-    # An interrupted copy of policy.npz (nothing, or its first half) is "not a policy file", like any other bad file.
+    # An interrupted copy of policy.npz (nothing, or its first half) is "not a policy file", like any other
+    # bad file.
     data = policy_path.read_bytes()
     path = tmp_path / "policy.npz"
     path.write_bytes(data[: int(kept * len(data))])
@@ -439,10 +455,14 @@ def far_cli(tmp_path_factory):
 def test_cli_flies_the_trainers_teacher_from_the_far_start(tmp_path):
     """`--controller teacher` is the PID with the teacher's own gains in the paper preset's 7 actions."""
     path = tmp_path / "teacher.json"
-    assert tasks.main(["--controller", "teacher", "--task", "far", "--duration", "150", "--json", str(path)]) == 0
+    assert (
+        tasks.main(["--controller", "teacher", "--task", "far", "--duration", "150", "--json", str(path)])
+        == 0
+    )
     m = json.loads(path.read_text())
     assert m["controller"] == "teacher" and m["completed"] is True
-    # Measured at noise seed 0: within 10 m after 115.5 s, 2.7 m of undershoot (the paper-preset PID: 120.5 s, 1.2 m).
+    # Measured at noise seed 0: within 10 m after 115.5 s, 2.7 m of undershoot (the paper-preset PID: 120.5 s,
+    # 1.2 m).
     assert 90.0 < m["time_to_reach_s"] < 140.0
     assert m["max_altitude_undershoot_m"] < 5.0 and m["crashed"] is False
 

@@ -50,14 +50,18 @@ def _step(config: EnvConfig, state, action: jax.Array):
 def _batched(config: EnvConfig) -> SimpleNamespace:
     """An env with `jax.jit(jax.vmap(env.reset))` and `jax.jit(jax.vmap(env.step))`, as a trainer uses it."""
     env = BlimpEnv(config)
-    return SimpleNamespace(env=env, config=config, vreset=jax.jit(jax.vmap(env.reset)), vstep=jax.jit(jax.vmap(env.step)))
+    return SimpleNamespace(
+        env=env, config=config, vreset=jax.jit(jax.vmap(env.reset)), vstep=jax.jit(jax.vmap(env.step))
+    )
 
 
 BATCH = 64
 PAPER_QUIET = paper_config(**NOISE_OFF)
 FULL_SHORT = full_config(episode_steps=3, **NOISE_OFF)  # 3-step episodes, auto-reset on
 # Spawned 1 m above the ground with half the lift: it touches the ground within a few steps.
-CRASH = paper_config(spawn_altitude_range_m=jnp.array([1.0, 1.0]), buoyancy_range=jnp.array([0.5, 0.5]), **NOISE_OFF)
+CRASH = paper_config(
+    spawn_altitude_range_m=jnp.array([1.0, 1.0]), buoyancy_range=jnp.array([0.5, 0.5]), **NOISE_OFF
+)
 
 
 @pytest.fixture(scope="module")
@@ -136,8 +140,12 @@ def test_reset_observation_is_at_rest_with_idle_actuators(paper_batch):
     idle[2] = PAPER_SERVO  # (m0, m2, servo, f0, f2): idle, the servo at the paper's fixed angle
     np.testing.assert_array_equal(obs[:, :5], np.tile(idle, (BATCH, 1)))
     np.testing.assert_allclose(obs[:, 8:], 0.0, atol=1e-6)  # at rest
-    np.testing.assert_array_equal(np.asarray(s.info["command"]), np.tile(np.asarray(idle_command(paper_config())), (BATCH, 1)))
-    np.testing.assert_allclose(np.asarray(s.pipeline_state.position_ned), np.tile([0.0, 0.0, -100.0], (BATCH, 1)))
+    np.testing.assert_array_equal(
+        np.asarray(s.info["command"]), np.tile(np.asarray(idle_command(paper_config())), (BATCH, 1))
+    )
+    np.testing.assert_allclose(
+        np.asarray(s.pipeline_state.position_ned), np.tile([0.0, 0.0, -100.0], (BATCH, 1))
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -186,7 +194,8 @@ def test_one_step_of_each_action_changes_exactly_its_actuators(preset):
     config = PAPER_QUIET if preset == "paper" else FULL_SHORT
     s0 = _reset(config, jax.random.PRNGKey(11))
     before = np.asarray(s0.info["command"])
-    np.testing.assert_array_equal(before, np.asarray(idle_command(config)))  # zero; the paper's servo at its angle
+    # zero; the paper's servo at its angle
+    np.testing.assert_array_equal(before, np.asarray(idle_command(config)))
     np.testing.assert_array_equal(np.asarray(s0.pipeline_state.actuators), before)
     for a in range(config.num_actions):
         name = ACTION_NAMES[a]
@@ -200,7 +209,9 @@ def test_one_step_of_each_action_changes_exactly_its_actuators(preset):
         np.testing.assert_allclose(change, expected, atol=1e-6, err_msg=name)
         # Actuators not commanded stay exactly idle.
         untouched = expected == 0.0
-        np.testing.assert_array_equal(np.asarray(s1.pipeline_state.actuators)[untouched], before[untouched], err_msg=name)
+        np.testing.assert_array_equal(
+            np.asarray(s1.pipeline_state.actuators)[untouched], before[untouched], err_msg=name
+        )
         # The actuator positions are fed back in the observation (m0, m2, servo, f0, f2).
         actuators = np.asarray(s1.pipeline_state.actuators)
         np.testing.assert_allclose(np.asarray(s1.obs)[:5], actuators[[M0, M2, SERVO, F0, F2]], atol=1e-6)
@@ -275,7 +286,9 @@ def test_reward_total_is_clipped_to_unit_interval_unless_switched_off():
     unclipped_inside = 5.0 + 0.95 * -0.34 - 0.05 * 0.5  # 4.652
     assert float(reward_terms(big_success, OBS_R, jnp.float32(1.0), COMMAND_R)["reward"]) == 1.0
     no_clip = big_success.replace(reward_clip=False)
-    assert float(reward_terms(no_clip, OBS_R, jnp.float32(1.0), COMMAND_R)["reward"]) == pytest.approx(unclipped_inside, abs=1e-5)
+    assert float(reward_terms(no_clip, OBS_R, jnp.float32(1.0), COMMAND_R)["reward"]) == pytest.approx(
+        unclipped_inside, abs=1e-5
+    )
     big_track = EnvConfig(w_track=jnp.float32(10.0))
     assert float(reward_terms(big_track, OBS_R, jnp.float32(50.0), COMMAND_R)["reward"]) == -1.0
     assert float(
@@ -290,45 +303,61 @@ def test_crash_penalty_is_paid_once_after_the_clip():
     assert float(flying["reward"]) == -1.0 and float(flying["reward_crash"]) == 0.0
     assert float(crashed["reward"]) == pytest.approx(-51.0) and float(crashed["reward_crash"]) == -1.0
     paper = reward_terms(EnvConfig(), OBS_R, jnp.float32(50.0), COMMAND_R, crashed=jnp.bool_(True))
-    assert float(paper["reward"]) == float(reward_terms(EnvConfig(), OBS_R, jnp.float32(50.0), COMMAND_R)["reward"])
+    assert float(paper["reward"]) == float(
+        reward_terms(EnvConfig(), OBS_R, jnp.float32(50.0), COMMAND_R)["reward"]
+    )
 
 
 def test_altitude_hold_term_is_paid_after_the_clip_and_peaks_at_the_target_altitude():
-    config = EnvConfig(w_success=jnp.float32(5.0), w_altitude_hold=jnp.float32(0.5))  # inside: clipped to 1
+    # inside: clipped to 1
+    config = EnvConfig(w_success=jnp.float32(5.0), w_altitude_hold=jnp.float32(0.5))
     on = reward_terms(config, OBS_R, jnp.float32(1.0), COMMAND_R, altitude_error_m=jnp.float32(0.0))
     off = reward_terms(config, OBS_R, jnp.float32(1.0), COMMAND_R, altitude_error_m=jnp.float32(-2.0))
-    assert float(on["reward"]) == pytest.approx(1.5) and float(on["reward_altitude_hold"]) == pytest.approx(1.0)
-    assert float(off["reward_altitude_hold"]) == pytest.approx(math.exp(-1.0), abs=1e-6)  # one scale (2 m) low
-    wide = config.replace(altitude_hold_scale_m=jnp.float32(4.0))
-    assert float(reward_terms(wide, OBS_R, jnp.float32(1.0), COMMAND_R, altitude_error_m=jnp.float32(2.0))["reward"]) == (
-        pytest.approx(1.0 + 0.5 * math.exp(-0.25), abs=1e-6)
+    assert float(on["reward"]) == pytest.approx(1.5) and float(on["reward_altitude_hold"]) == pytest.approx(
+        1.0
     )
-    observed = reward_terms(config, _obs(altitude=0.01), jnp.float32(1.0), COMMAND_R)  # no error given: the observation's, 1 m
+    # one scale (2 m) low
+    assert float(off["reward_altitude_hold"]) == pytest.approx(math.exp(-1.0), abs=1e-6)
+    wide = config.replace(altitude_hold_scale_m=jnp.float32(4.0))
+    assert float(
+        reward_terms(wide, OBS_R, jnp.float32(1.0), COMMAND_R, altitude_error_m=jnp.float32(2.0))["reward"]
+    ) == (pytest.approx(1.0 + 0.5 * math.exp(-0.25), abs=1e-6))
+    # no error given: the observation's, 1 m
+    observed = reward_terms(config, _obs(altitude=0.01), jnp.float32(1.0), COMMAND_R)
     assert float(observed["reward_altitude_hold"]) == pytest.approx(math.exp(-0.25), abs=1e-5)
     for reward in ("ours", "paper"):  # off unless asked
         plain = make_config(reward=reward)
         assert float(plain.w_altitude_hold) == 0.0
-        assert float(reward_terms(plain, OBS_R, jnp.float32(20.0), COMMAND_R, altitude_error_m=jnp.float32(0.0))["reward"]) == (
-            float(reward_terms(plain, OBS_R, jnp.float32(20.0), COMMAND_R)["reward"])
-        )
+        assert float(
+            reward_terms(plain, OBS_R, jnp.float32(20.0), COMMAND_R, altitude_error_m=jnp.float32(0.0))[
+                "reward"
+            ]
+        ) == (float(reward_terms(plain, OBS_R, jnp.float32(20.0), COMMAND_R)["reward"]))
 
 
 def test_altitude_hold_term_near_the_target_only_falls_with_the_planar_distance():
     config = EnvConfig(w_altitude_hold=jnp.float32(1.0), altitude_hold_planar_m=jnp.float32(20.0))
     hold = lambda planar_m, cfg=config: float(  # noqa: E731
-        reward_terms(cfg, OBS_R, jnp.float32(50.0), COMMAND_R, altitude_error_m=jnp.float32(0.0), planar_distance_m=planar_m)[
-            "reward_altitude_hold"
-        ]
+        reward_terms(
+            cfg,
+            OBS_R,
+            jnp.float32(50.0),
+            COMMAND_R,
+            altitude_error_m=jnp.float32(0.0),
+            planar_distance_m=planar_m,
+        )["reward_altitude_hold"]
     )
     assert hold(jnp.float32(0.0)) == pytest.approx(1.0)
     assert hold(jnp.float32(20.0)) == pytest.approx(math.exp(-1.0), abs=1e-6)  # one radius out
     assert hold(jnp.float32(40.0)) == pytest.approx(math.exp(-4.0), abs=1e-6)
-    assert hold(jnp.float32(40.0), EnvConfig(w_altitude_hold=jnp.float32(1.0))) == 1.0  # radius 0: everywhere, as before
+    # radius 0: everywhere, as before
+    assert hold(jnp.float32(40.0), EnvConfig(w_altitude_hold=jnp.float32(1.0))) == 1.0
     assert float(EnvConfig().altitude_hold_planar_m) == 0.0
 
 
 def test_the_env_pays_the_altitude_hold_term_from_the_true_altitude_error():
-    near = dict(target_altitude_range_m=jnp.array([101.0, 101.0]), **NOISE_OFF)  # about 1 m above the 100 m spawn
+    # about 1 m above the 100 m spawn
+    near = dict(target_altitude_range_m=jnp.array([101.0, 101.0]), **NOISE_OFF)
     config, plain_config = paper_config(w_altitude_hold=jnp.float32(0.5), **near), paper_config(**near)
     s, plain = _reset(config, jax.random.PRNGKey(3)), _reset(plain_config, jax.random.PRNGKey(3))
     for _ in range(3):
@@ -395,7 +424,9 @@ def test_observe_clips_far_targets_and_scales_speeds_and_actuators():
     assert obs[7] == -1.0  # 350 m above, clipped
     assert obs[8] == pytest.approx(math.sqrt(17.0) / 8.0, abs=1e-5)  # |V| / 8
     assert obs[9] == pytest.approx(0.5, abs=1e-5)  # level, 1 m/s down (sinking) / 2
-    np.testing.assert_allclose(np.asarray(OBS_SCALE, np.float64)[5:8], [100 * math.sqrt(2), math.pi, 100], rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(OBS_SCALE, np.float64)[5:8], [100 * math.sqrt(2), math.pi, 100], rtol=1e-6
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -447,7 +478,9 @@ def test_auto_reset_draws_new_episode_and_keeps_final_observation(short_rollouts
     assert not np.allclose(after.info["params"].wind, before.info["params"].wind)
     # final_obs: the observation the episode ended on (= the same step without the episode end).
     np.testing.assert_allclose(after.info["final_obs"], not_ended.obs, atol=1e-6)
-    np.testing.assert_allclose(after.info["final_obs"], observe(not_ended.pipeline_state, before.info["target_ned"]), atol=1e-6)
+    np.testing.assert_allclose(
+        after.info["final_obs"], observe(not_ended.pipeline_state, before.info["target_ned"]), atol=1e-6
+    )
     # obs: the new episode's first observation, at rest at a fresh spawn point, idle actuators.
     # The full preset draws the spawn altitude in [30, 130] m per episode.
     np.testing.assert_allclose(after.pipeline_state.position_ned[:2], 0.0, atol=1e-6)
@@ -486,7 +519,9 @@ def test_time_limit_truncates_without_crash(short_rollouts):
     target = np.asarray(not_ended.info["target_ned"])
     assert end_position[2] < -25.0  # far from the ground (the full preset spawns at 30-130 m)
     assert float(last.metrics["altitude_error_m"]) == pytest.approx(-end_position[2] + target[2], abs=1e-3)
-    assert float(last.metrics["distance_m"]) == pytest.approx(float(np.linalg.norm(target - end_position)), abs=1e-3)
+    assert float(last.metrics["distance_m"]) == pytest.approx(
+        float(np.linalg.norm(target - end_position)), abs=1e-3
+    )
 
 
 def test_touching_ground_terminates_without_truncation():
@@ -536,7 +571,9 @@ def test_crash_on_the_last_step_is_a_termination():
 def test_ground_strike_during_a_step_terminates():
     s = _reset(PAPER_QUIET, jax.random.PRNGKey(6))
     # 0.2 m above the ground, sinking at 3 m/s: it reaches the ground in the first tick of the step.
-    blimp = s.pipeline_state.replace(position_ned=jnp.array([0.0, 0.0, -0.2]), velocity_body=jnp.array([0.0, 0.0, 3.0]))
+    blimp = s.pipeline_state.replace(
+        position_ned=jnp.array([0.0, 0.0, -0.2]), velocity_body=jnp.array([0.0, 0.0, 3.0])
+    )
     s = _step(PAPER_QUIET, s.replace(pipeline_state=blimp), jnp.int32(0))
     assert float(s.metrics["crashed"]) == 1.0
     assert float(s.done) == 1.0

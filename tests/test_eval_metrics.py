@@ -93,7 +93,21 @@ def test_registrations_stop_at_the_total():
 
 
 def test_target_wraps_to_the_first_corner_after_a_lap():
-    assert [int(target_index(jnp.int32(i), 4, 12)) for i in range(13)] == [0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3, 3]
+    assert [int(target_index(jnp.int32(i), 4, 12)) for i in range(13)] == [
+        0,
+        1,
+        2,
+        3,
+        0,
+        1,
+        2,
+        3,
+        0,
+        1,
+        2,
+        3,
+        3,
+    ]
     # After four registrations the target is corner 0 again: returning there registers the fifth.
     assert _indices([C0, C1, C2, C3, C1, C0], total=12) == [1, 2, 3, 4, 4, 5]
 
@@ -176,7 +190,8 @@ def _actuators(n, m0=0.0, m1=0.0, m2=0.0, rest=0.0):
 
 def test_energy_of_half_thrust_on_both_main_motors_for_100_s():
     time_s = 0.5 * (np.arange(200) + 1)  # 0.5 .. 100 s, the first sample covers [0, 0.5]
-    got = energy(time_s, _actuators(200, m0=0.5, m1=0.5, rest=0.9))  # servo and fins at 0.9 do not count
+    # servo and fins at 0.9 do not count
+    got = energy(time_s, _actuators(200, m0=0.5, m1=0.5, rest=0.9))
     assert got == pytest.approx(100.0 * math.sqrt(0.5), rel=1e-12)
     assert got == pytest.approx(70.7107, abs=1e-4)
 
@@ -184,8 +199,10 @@ def test_energy_of_half_thrust_on_both_main_motors_for_100_s():
 def test_energy_counts_motors_only():
     time_s = 0.5 * (np.arange(200) + 1)
     assert energy(time_s, _actuators(200, rest=1.0)) == 0.0
-    assert energy(time_s, _actuators(200, m2=-1.0)) == pytest.approx(100.0, rel=1e-12)  # the tail motor, reversed
-    assert energy(time_s[:20], _actuators(20, m0=0.3, m1=0.0, m2=0.4)) == pytest.approx(10.0 * 0.5, rel=1e-12)  # 3-4-5
+    # the tail motor, reversed
+    assert energy(time_s, _actuators(200, m2=-1.0)) == pytest.approx(100.0, rel=1e-12)
+    # 3-4-5
+    assert energy(time_s[:20], _actuators(20, m0=0.3, m1=0.0, m2=0.4)) == pytest.approx(10.0 * 0.5, rel=1e-12)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -231,7 +248,8 @@ def test_square_metrics_of_a_completed_run():
     # Up to completion (15 samples): 12 at +2 m, 3 at -3 m -> mean (24 - 9) / 15 = +1, max |.| = 3.
     assert m["mean_altitude_error_m"] == pytest.approx(1.0, abs=1e-12)
     assert m["max_altitude_error_m"] == 3.0
-    assert m["mean_cross_track_m"] == pytest.approx(50.0 / 15.0, abs=1e-12)  # one sample at the centre
+    # one sample at the centre
+    assert m["mean_cross_track_m"] == pytest.approx(50.0 / 15.0, abs=1e-12)
     assert m["energy"] == pytest.approx(15 * 10.0 * math.sqrt(0.5), rel=1e-12)
 
 
@@ -297,7 +315,12 @@ def _far_run(crashed_at_end=False):
     n = len(position)
     crashed = np.zeros(n, bool)
     crashed[-1] = crashed_at_end
-    run = {"time_s": np.arange(1, n + 1) * 5.0, "position_enu": position, "actuators": _actuators(n), "crashed": crashed}
+    run = {
+        "time_s": np.arange(1, n + 1) * 5.0,
+        "position_enu": position,
+        "actuators": _actuators(n),
+        "crashed": crashed,
+    }
     return run, target
 
 
@@ -350,8 +373,10 @@ def test_format_cell():
 
 
 def test_wind_enu_is_where_the_air_goes():
-    assert wind_enu(4.0, 90.0) == pytest.approx((-4.0, 0.0, 0.0), abs=1e-12)  # from the east, blowing west
-    assert wind_enu(2.0, 0.0) == pytest.approx((0.0, -2.0, 0.0), abs=1e-12)  # from the north, blowing south
+    # from the east, blowing west
+    assert wind_enu(4.0, 90.0) == pytest.approx((-4.0, 0.0, 0.0), abs=1e-12)
+    # from the north, blowing south
+    assert wind_enu(2.0, 0.0) == pytest.approx((0.0, -2.0, 0.0), abs=1e-12)
     assert wind_enu(3.0, 180.0) == pytest.approx((0.0, 3.0, 0.0), abs=1e-12)
     assert wind_enu(1.0, 270.0) == pytest.approx((1.0, 0.0, 0.0), abs=1e-12)
 
@@ -430,9 +455,15 @@ def test_table_rows_copy_completion_and_time():
 
 def _hand_rows():
     _, rows = grid((1.0, 0.95, 0.9), (), (2.0,), (90.0,))
-    pid = table_rows("pid", [_metric(True, 237.4), _metric(True, 301.6), _metric(False, None, 5), _metric(True, 250.0)], rows)
+    pid = table_rows(
+        "pid",
+        [_metric(True, 237.4), _metric(True, 301.6), _metric(False, None, 5), _metric(True, 250.0)],
+        rows,
+    )
     policy = table_rows(
-        "policy", [_metric(True, 260.0), _metric(False, None, 9), _metric(False, None, 2), _metric(False, None, 10)], rows
+        "policy",
+        [_metric(True, 260.0), _metric(False, None, 9), _metric(False, None, 2), _metric(False, None, 10)],
+        rows,
     )
     return pid + policy
 
@@ -461,7 +492,9 @@ def test_papers_numbers_are_table_one():
 
 def test_markdown_other_wind_direction_has_no_paper_value():
     _, rows = grid((), (), (2.0,), (0.0,))
-    lines = markdown(table_rows("pid", [_metric(True, 250.0), _metric(True, 250.0)], rows), 2400.0).splitlines()
+    lines = markdown(
+        table_rows("pid", [_metric(True, 250.0), _metric(True, 250.0)], rows), 2400.0
+    ).splitlines()
     assert lines[-1] == "| wind (m/s) 2 from 0 deg | - | 250 |"
 
 

@@ -1,4 +1,5 @@
-"""Exploration (train/explore.py): epsilon-greedy unchanged at repeat 1, ez-greedy's repeats and their lengths."""
+"""Exploration (train/explore.py): epsilon-greedy unchanged at repeat 1, ez-greedy's repeats and their
+lengths."""
 
 import jax
 import jax.numpy as jnp
@@ -18,9 +19,13 @@ def _keys(seed):
 def test_repeat_one_is_plain_epsilon_greedy():
     greedy = jnp.full((N,), 3, jnp.int32)
     k_explore, k_random, k_length = _keys(0)
-    action, repeat = explore.choose(greedy, explore.init(N), 0.25, (k_explore, k_random, k_length), N, A, 1, 2.0)
+    action, repeat = explore.choose(
+        greedy, explore.init(N), 0.25, (k_explore, k_random, k_length), N, A, 1, 2.0
+    )
     # The trainer's formula before ez-greedy existed: the same draws, the same actions.
-    was = jnp.where(jax.random.uniform(k_explore, (N,)) < 0.25, jax.random.randint(k_random, (N,), 0, A), greedy)
+    was = jnp.where(
+        jax.random.uniform(k_explore, (N,)) < 0.25, jax.random.randint(k_random, (N,), 0, A), greedy
+    )
     np.testing.assert_array_equal(action, was)
     assert int(jnp.sum(repeat.left)) == 0
 
@@ -38,7 +43,11 @@ def test_a_random_action_is_repeated_for_its_drawn_length_then_greedy_returns():
     taken = np.stack(taken)  # (9, N)
     for env in range(64):
         k = lengths[env]
-        assert np.all(taken[:k, env] == taken[0, env]) and np.all(taken[k:, env] == A), (env, k, taken[:, env])
+        assert np.all(taken[:k, env] == taken[0, env]) and np.all(taken[k:, env] == A), (
+            env,
+            k,
+            taken[:, env],
+        )
     # zeta(2) on 1..8: P(n) = n^-2 / sum(m^-2); 4096 draws, 5 standard errors
     p = np.arange(1, 9) ** -2.0
     p /= p.sum()
@@ -87,15 +96,20 @@ def test_the_teachers_action_moves_the_channel_furthest_from_the_pids_command():
     assert float(want[F0]) < -0.4 and int(action) == 4  # NOSE_DOWN
     there = full.at[jnp.array([F0, F1])].set(want[F0])
     action, _ = explore.teacher_action(pid, pid.init(blimp), blimp.replace(actuators=there), target)
-    assert int(action) == 0  # IDLE: every channel within half a step of the PID's command (rudder: straight ahead)
+    # IDLE: every channel within half a step of the PID's command (rudder: straight ahead)
+    assert int(action) == 0
 
 
 def test_in_the_trainer_the_teacher_acts_for_its_envs_and_its_episodes_stay_out_of_the_statistics():
     from train.qrdqn import check_args, compile_train, make_args
     from train.sweep import env_configs
 
-    tiny = dict(num_envs=16, log_every=4, batch_size=32, buffer_size=256, learning_starts=0, total_steps=16 * 4 * 2)
-    tiny |= dict(n_step=1, eval_episodes=0, gradient_steps=1, epsilon_start=1.0, epsilon_end=1.0, episode_steps=3)
+    tiny = dict(
+        num_envs=16, log_every=4, batch_size=32, buffer_size=256, learning_starts=0, total_steps=16 * 4 * 2
+    )
+    tiny |= dict(
+        n_step=1, eval_episodes=0, gradient_steps=1, epsilon_start=1.0, epsilon_end=1.0, episode_steps=3
+    )
     args = make_args(**tiny, teacher_share=0.5)
     check_args(args)
     init, update, _ = compile_train(args, jax.devices()[:1], donate=False)
@@ -104,7 +118,8 @@ def test_in_the_trainer_the_teacher_acts_for_its_envs_and_its_episodes_stay_out_
     runner, summary = update(stacked, init(stacked, jnp.stack([jax.random.PRNGKey(0)])))
     filled = int(runner.buffer.size[0])
     assert filled == 4
-    actions = np.asarray(runner.buffer.data.action[0])[:filled]  # (iterations, envs): every transition of the chunk
+    # (iterations, envs): every transition of the chunk
+    actions = np.asarray(runner.buffer.data.action[0])[:filled]
     # Episodes of 3 steps from idle, targets mostly far: the PID's first wish is thrust, THRUST+.
     assert np.mean(actions[:, :8] == 1) > 0.8, actions[:, :8]
     assert np.mean(actions[:, 8:] == 1) < 0.4, actions[:, 8:]  # the agent's envs: epsilon 1, uniform
@@ -119,12 +134,14 @@ def test_the_large_margin_loss_is_zero_only_where_the_teachers_action_wins_by_th
     action = jnp.array([1, 0, 0])
     # Row 0: a_E = 1 beats the others by 1.0 >= 0.8: 0. Row 1: by 3.0: 0. Row 2: max(0, 5.8, 0.8) - 0 = 5.8.
     assert float(large_margin_loss(q, action, jnp.ones(3))) == pytest.approx(5.8 / 3)
-    assert float(large_margin_loss(q, action, jnp.array([1.0, 1.0, 0.0]))) == 0.0  # not a demonstration: no loss
+    # not a demonstration: no loss
+    assert float(large_margin_loss(q, action, jnp.array([1.0, 1.0, 0.0]))) == 0.0
     # Row 0 with a_E = 1 winning by only 0.5: max(1 + 0.8, 1.5, 0 + 0.8) - 1.5 = 0.3.
     close = jnp.array([[1.0, 1.5, 0.0]])
     assert float(large_margin_loss(close, jnp.array([1]), jnp.ones(1))) == pytest.approx(0.3)
     grad = jax.grad(lambda v: large_margin_loss(v, jnp.array([1]), jnp.ones(1)))(close)
-    np.testing.assert_allclose(grad, [[1.0, -1.0, 0.0]])  # the best other action down, the teacher's up
+    # the best other action down, the teacher's up
+    np.testing.assert_allclose(grad, [[1.0, -1.0, 0.0]])
 
 
 def test_with_the_margin_loss_the_agent_takes_the_teachers_actions_on_the_teachers_states():
@@ -134,8 +151,12 @@ def test_with_the_margin_loss_the_agent_takes_the_teachers_actions_on_the_teache
     from train.qrdqn import check_args, compile_train, make_args
     from train.sweep import env_configs
 
-    tiny = dict(num_envs=16, log_every=10, batch_size=64, buffer_size=1024, learning_starts=0, total_steps=16 * 10 * 8)
-    tiny |= dict(n_step=1, eval_episodes=0, gradient_steps=8, epsilon_start=1.0, epsilon_end=1.0, episode_steps=20)
+    tiny = dict(
+        num_envs=16, log_every=10, batch_size=64, buffer_size=1024, learning_starts=0, total_steps=16 * 10 * 8
+    )
+    tiny |= dict(
+        n_step=1, eval_episodes=0, gradient_steps=8, epsilon_start=1.0, epsilon_end=1.0, episode_steps=20
+    )
     args = make_args(**tiny, teacher_share=0.5, teacher_margin=5.0, learning_rate=1e-3)
     check_args(args)
     init, update, network = compile_train(args, jax.devices()[:1], donate=False)
@@ -144,7 +165,8 @@ def test_with_the_margin_loss_the_agent_takes_the_teachers_actions_on_the_teache
     for _ in range(8):
         runner, summary = update(stacked, runner)
     filled = int(runner.buffer.size[0])
-    obs = np.asarray(runner.buffer.data.obs[0])[:filled, :8].reshape(-1, 10)  # the teacher's envs are the first 8
+    # the teacher's envs are the first 8
+    obs = np.asarray(runner.buffer.data.obs[0])[:filled, :8].reshape(-1, 10)
     taught = np.asarray(runner.buffer.data.action[0])[:filled, :8].reshape(-1)
     params = jax.tree.map(lambda x: x[0], runner.params)
     greedy = np.asarray(greedy_action(network.apply(params, jnp.asarray(obs))))

@@ -16,7 +16,14 @@ import pytest
 from blimpjax import BlimpParams
 from blimpjax.config import PAPER_SERVO, paper_config
 from blimpjax.derivatives import static_derivatives
-from blimpjax.forces import actuator_forces, atan2, drag_coefficient, hull_forces, lift_coefficient, surface_force
+from blimpjax.forces import (
+    actuator_forces,
+    atan2,
+    drag_coefficient,
+    hull_forces,
+    lift_coefficient,
+    surface_force,
+)
 
 RHO = 1.2
 STALL = math.radians(22.0)
@@ -73,7 +80,9 @@ def test_hull_lift_segments_at_a_known_incidence(alpha_deg, c_n):
     force, moment = hull_forces(params, RHO, v_r, jnp.zeros(3))
     per_segment = c_n * 0.5 * RHO * speed**2 * 1.57
     np.testing.assert_allclose(np.asarray(force), [0.0, 0.0, -2 * per_segment], rtol=2e-4, atol=1e-4)
-    np.testing.assert_allclose(np.asarray(moment), [0.0, (2.0 - 0.3) * per_segment, 0.0], rtol=2e-4, atol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(moment), [0.0, (2.0 - 0.3) * per_segment, 0.0], rtol=2e-4, atol=1e-4
+    )
 
 
 def test_hull_lift_is_radially_symmetric():
@@ -82,7 +91,8 @@ def test_hull_lift_is_radially_symmetric():
     pitch_f, pitch_m = hull_forces(params, RHO, jnp.array([5.0, 0.0, 1.0]), jnp.zeros(3))
     yaw_f, yaw_m = hull_forces(params, RHO, jnp.array([5.0, 1.0, 0.0]), jnp.zeros(3))
     np.testing.assert_allclose(float(yaw_f[1]), float(pitch_f[2]), rtol=1e-5)
-    np.testing.assert_allclose(float(yaw_m[2]), -float(pitch_m[1]), rtol=1e-5)  # FRD: nose right for air from the right
+    # FRD: nose right for air from the right
+    np.testing.assert_allclose(float(yaw_m[2]), -float(pitch_m[1]), rtol=1e-5)
 
 
 def test_a_flap_past_stall_keeps_part_of_its_lift():
@@ -96,7 +106,8 @@ def test_a_flap_past_stall_keeps_part_of_its_lift():
     q_s = 0.5 * RHO * speed**2 * 0.16
     c_l = 2.0 * 45.0 / 68.0
     c_d = 0.6 + 0.6 * 23.0 / 68.0
-    np.testing.assert_allclose(float(normal), c_l * q_s, rtol=1e-4)  # a positive deflection pushes along +normal
+    # a positive deflection pushes along +normal
+    np.testing.assert_allclose(float(normal), c_l * q_s, rtol=1e-4)
     np.testing.assert_allclose(float(axial), -c_d * q_s, rtol=1e-4)
 
 
@@ -109,7 +120,8 @@ def test_full_elevator_moment_from_the_flaps_at_their_hinge():
     force, moment = actuator_forces(params, RHO, command, jnp.array([speed, 0.0, 0.0]), jnp.zeros(3))
     q_s = 0.5 * RHO * speed**2 * 0.16
     flap_normal = 2.0 * 45.0 / 68.0 * q_s
-    drag = 2 * (0.6 + 0.6 * 23.0 / 68.0) * q_s + 4 * 0.075 * q_s  # two deflected flaps, four fixed parts
+    # two deflected flaps, four fixed parts
+    drag = 2 * (0.6 + 0.6 * 23.0 / 68.0) * q_s + 4 * 0.075 * q_s
     np.testing.assert_allclose(float(force[2]), 2 * flap_normal, rtol=1e-4)
     np.testing.assert_allclose(float(force[0]), -drag, rtol=1e-4)
     np.testing.assert_allclose(float(moment[1]), 2 * 1.78 * flap_normal, rtol=1e-4)

@@ -106,7 +106,9 @@ def test_trajectory_equals_blimpenv_step_exactly(paper_env):
         np.testing.assert_array_max_ulp(np.float32(reward), np.asarray(state.reward), maxulp=ULPS)
         assert terminated == bool(state.metrics["crashed"]) and truncated == bool(state.info["truncation"])
         for name in STEP_INFO:
-            np.testing.assert_array_max_ulp(np.float32(info[name]), np.asarray(state.metrics[name]), maxulp=ULPS)
+            np.testing.assert_array_max_ulp(
+                np.float32(info[name]), np.asarray(state.metrics[name]), maxulp=ULPS
+            )
         assert info["steps"] == int(state.info["steps"])
     # The brax state the env holds is the same state.
     held = paper_env.state
@@ -131,7 +133,8 @@ def test_episode_truncates_at_episode_steps(paper_env):
 
 
 def test_ground_contact_terminates(full_env):
-    """A heavy blimp of the full preset (buoyancy < 0.85) sinks to the ground at idle: terminated, not truncated."""
+    """A heavy blimp of the full preset (buoyancy < 0.85) sinks to the ground at idle: terminated, not
+    truncated."""
     seed = next(s for s in range(100) if full_env.reset(seed=s)[1]["conditions"]["buoyancy"] < 0.85)
     obs, info = full_env.reset(seed=seed)
     assert info["conditions"]["buoyancy"] < 0.85 and info["conditions"]["wind"].shape == (3,)
@@ -172,8 +175,10 @@ def test_registered_ids_make_the_right_envs(paper_env):
     for env_id, action_space in expected.items():
         env = gymnasium.make(env_id)
         assert isinstance(env.unwrapped, BlimpGymEnv) and env.action_space == action_space
-        assert env.spec.max_episode_steps is None  # the env truncates itself at EnvConfig.episode_steps
-    env = gymnasium.make("blimpjax/Blimp-full-v0", w_progress=0.5, obs_noise_std=0.0)  # EnvConfig overrides
+        # the env truncates itself at EnvConfig.episode_steps
+        assert env.spec.max_episode_steps is None
+    # EnvConfig overrides
+    env = gymnasium.make("blimpjax/Blimp-full-v0", w_progress=0.5, obs_noise_std=0.0)
     assert float(env.unwrapped.config.w_progress) == 0.5 and float(env.unwrapped.config.obs_noise_std) == 0.0
     env = gymnasium.make("blimpjax/Blimp-paper-v0", render_mode="ansi")
     obs, _ = env.reset(seed=0)  # paper_env's config: its compiled functions, no compilation here

@@ -13,7 +13,9 @@ from blimpjax.env import BlimpEnv, held_window_steps, idle_command
 from train.evaluate import evaluate_policy
 
 # 8 steps of 0.5 s, the last 2 s (4 steps) counted; no noise, so the blimp at rest stays put.
-CONFIG = EnvConfig(episode_steps=8, held_window_s=2.0, obs_noise_std=0.0, action_noise_std=0.0, auto_reset=False)
+CONFIG = EnvConfig(
+    episode_steps=8, held_window_s=2.0, obs_noise_std=0.0, action_noise_std=0.0, auto_reset=False
+)
 # Targets: at the blimp (held all along), 50 m away (never), 10.5 m above a blimp that climbs
 # into the 10 m radius during the episode (held for part of the window).
 TARGETS = jnp.array([[0.0, 0.0, -50.0], [50.0, 0.0, -50.0], [0.0, 0.0, -60.5]])
@@ -22,7 +24,8 @@ TARGETS = jnp.array([[0.0, 0.0, -50.0], [50.0, 0.0, -50.0], [0.0, 0.0, -60.5]])
 def test_the_window_in_steps():
     assert held_window_steps(EnvConfig()) == 120  # 60 s of 0.5 s steps
     assert held_window_steps(CONFIG) == 4
-    assert held_window_steps(CONFIG.replace(held_window_s=1000.0)) == 8  # never longer than the episode
+    # never longer than the episode
+    assert held_window_steps(CONFIG.replace(held_window_s=1000.0)) == 8
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +56,12 @@ def test_held_counts_the_last_window_of_the_episode(episodes):
 
 def test_the_trainers_evaluation_reports_the_same_held_rate(episodes):
     state, _, evaluation = episodes
-    assert float(evaluation["held_rate"]) == pytest.approx(float(np.mean(state.metrics["episode_held"])), abs=1e-6)
-    assert float(evaluation["success_rate"]) == pytest.approx(np.mean(np.asarray(state.metrics["episode_reached"])))
+    assert float(evaluation["held_rate"]) == pytest.approx(
+        float(np.mean(state.metrics["episode_held"])), abs=1e-6
+    )
+    assert float(evaluation["success_rate"]) == pytest.approx(
+        np.mean(np.asarray(state.metrics["episode_reached"]))
+    )
 
 
 def test_the_pid_is_evaluated_like_a_policy_and_eval_success_reports_it(tmp_path, capsys):
@@ -72,8 +79,12 @@ def test_the_pid_is_evaluated_like_a_policy_and_eval_success_reports_it(tmp_path
     start = jax.vmap(lambda t: env.start(jax.random.PRNGKey(0), blimp, BlimpParams(), t))(TARGETS)
     pid = PIDController(CONFIG)
     evaluation = jax.jit(lambda s: evaluate_policy(pid, CONFIG, None, len(TARGETS), s))(start)
-    flown = jax.jit(jax.vmap(lambda s: rollout(env, pid, s, CONFIG.episode_steps)[1]["reward_success"]))(start)
-    assert float(evaluation["success_rate"]) == pytest.approx(float(np.mean(np.max(np.asarray(flown), axis=1))))
+    flown = jax.jit(jax.vmap(lambda s: rollout(env, pid, s, CONFIG.episode_steps)[1]["reward_success"]))(
+        start
+    )
+    assert float(evaluation["success_rate"]) == pytest.approx(
+        float(np.mean(np.max(np.asarray(flown), axis=1)))
+    )
     assert float(evaluation["held_rate"]) == pytest.approx(float(np.mean(np.asarray(flown)[:, -4:])))
     assert float(evaluation["success_rate"]) >= 1 / 3  # the target at the blimp is reached at once
 
@@ -94,7 +105,16 @@ def test_eval_success_flies_the_episodes_its_flags_ask_for(tmp_path):
     from eval import success
 
     out = tmp_path / "here.json"
-    flags = ["--target-altitude-range-m", "100", "100", "--target-xy-range-m", "0", "0", "--episode-steps", "4"]
+    flags = [
+        "--target-altitude-range-m",
+        "100",
+        "100",
+        "--target-xy-range-m",
+        "0",
+        "0",
+        "--episode-steps",
+        "4",
+    ]
     assert success.main(["pid", "--episodes", "3", *flags, "--json", str(out)]) == 0
     (row,) = json.loads(out.read_text())
     assert row["success_rate"] == 1.0 and row["episode_steps"] == 4 and row["target_xy_range_m"] == [0.0, 0.0]

@@ -5,7 +5,8 @@ It trains ~160 k env steps (about a minute on the 2-core machine).
 The easy task: targets up to 60 m away in x and y at the spawn altitude, 60 s episodes, the
 paper's actions, the tracking and success reward with a strong progress term and no action
 penalty, noise off. Doing nothing (always IDLE) almost never reaches them; a policy that has
-learned to point the nose at the target and open the throttle does. The return is the robust signal at this budget
+learned to point the nose at the target and open the throttle does. The return is the robust signal at this
+budget
 (measured: IDLE -38, the untrained network -44, the trained policy -16 to -22 in two settings);
 the success rate rises more slowly (IDLE 3 %, trained 10-13 %). If learning breaks anywhere
 (loss, targets, replay, n-step returns, exploration, the env's reward), the return stays near
@@ -89,7 +90,10 @@ def test_learned_policy_beats_idle_and_the_untrained_network(trained):
     idle["params"]["dense_2"]["bias"] = bias.at[0].set(1.0).reshape(-1)
     idle_success, idle_ret = greedy_eval(idle, key)
     init_success, init_ret = greedy_eval(untrained, key)
-    print(f"easy task (success / return): trained {success:.3f} / {ret:.1f}, idle {idle_success:.3f} / {idle_ret:.1f}")
+    print(
+        f"easy task (success / return): trained {success:.3f} / {ret:.1f}, idle {idle_success:.3f} "
+        f"/ {idle_ret:.1f}"
+    )
     print(f"  untrained {init_success:.3f} / {init_ret:.1f}")
     assert ret >= max(idle_ret, init_ret) + 10.0
     assert success > idle_success

@@ -37,9 +37,13 @@ def test_the_stack_holds_the_last_k_observations_and_the_actions_between_them(xp
     stack = memory.start(xp.asarray(_obs(1.0)), K, ACTIONS, xp)
     np.testing.assert_array_equal(stack, np.concatenate([_obs(1.0)] * 3 + [np.zeros(14, np.float32)]))
     stack = memory.push(stack, xp.asarray(_obs(2.0)), 4, K, ACTIONS, xp)
-    np.testing.assert_array_equal(stack, np.concatenate([_obs(2.0), _obs(1.0), _obs(1.0), one_hot(4), np.zeros(7)]))
+    np.testing.assert_array_equal(
+        stack, np.concatenate([_obs(2.0), _obs(1.0), _obs(1.0), one_hot(4), np.zeros(7)])
+    )
     stack = memory.push(stack, xp.asarray(_obs(3.0)), 6, K, ACTIONS, xp)
-    np.testing.assert_array_equal(stack, np.concatenate([_obs(3.0), _obs(2.0), _obs(1.0), one_hot(6), one_hot(4)]))
+    np.testing.assert_array_equal(
+        stack, np.concatenate([_obs(3.0), _obs(2.0), _obs(1.0), one_hot(6), one_hot(4)])
+    )
     assert stack.shape == (SIZE,)
     # k = 1 is the observation alone, whatever the action.
     assert memory.start(xp.asarray(_obs(5.0)), 1, ACTIONS, xp) is not None
@@ -87,13 +91,17 @@ def test_export_records_the_stack_and_refuses_a_network_of_another_input(memory_
         assert policy.metadata["gru_size"] == 8 and "dense_0/kernel" not in policy.weights
         gru = _network("gru").init(jax.random.PRNGKey(0), jnp.zeros((1, SIZE)))
         mlp = QuantileNetwork(ACTIONS, 13).init(jax.random.PRNGKey(0), jnp.zeros((1, SIZE)))
-        with pytest.raises(ValueError, match="no GRU"):  # an MLP's weights said to be a GRU's, and the reverse
+        # an MLP's weights said to be a GRU's, and the reverse
+        with pytest.raises(ValueError, match="no GRU"):
             export_policy(tmp_path / "bad.npz", mlp, "paper", 13, obs_stack=K, core="gru")
         with pytest.raises(ValueError, match="no dense_0"):
             export_policy(tmp_path / "bad.npz", gru, "paper", 13, obs_stack=K)
-        nine = QuantileNetwork(9, 13, core="gru", obs_stack=K, gru_size=8)  # the full preset's 9 actions
+        # the full preset's 9 actions
+        nine = QuantileNetwork(9, 13, core="gru", obs_stack=K, gru_size=8)
         full = nine.init(jax.random.PRNGKey(0), jnp.zeros((1, memory.input_size(K, 9))))
-        with pytest.raises(ValueError, match="reads 19 inputs per step; an observation and an action make 17"):
+        with pytest.raises(
+            ValueError, match="reads 19 inputs per step; an observation and an action make 17"
+        ):
             export_policy(tmp_path / "bad.npz", full, "paper", 13, obs_stack=K, core="gru")
     with pytest.raises(ValueError, match="10 values .or the 44"):
         policy.act(np.zeros(11, np.float32))
@@ -108,7 +116,9 @@ def test_the_trainers_network_and_the_numpy_policy_choose_the_same_actions(memor
     trained = np.asarray(jnp.argmax(_network(core).apply(params, jnp.asarray(stacks)).mean(-1), -1))
     assert len(set(trained.tolist())) > 1
     np.testing.assert_array_equal(policy.act(stacks), trained)
-    np.testing.assert_allclose(policy.quantiles(stacks), np.asarray(_network(core).apply(params, jnp.asarray(stacks))), atol=1e-5)
+    np.testing.assert_allclose(
+        policy.quantiles(stacks), np.asarray(_network(core).apply(params, jnp.asarray(stacks))), atol=1e-5
+    )
 
 
 @pytest.fixture(scope="module")
@@ -137,7 +147,8 @@ def flight(memory_policy):
 
 def test_numpy_policy_fed_one_observation_per_step_chooses_the_jax_controllers_actions(memory_policy, flight):
     observations, actions, stacks = flight
-    assert len(set(actions.tolist())) > 1  # a random network, but not a constant one: the comparison can fail
+    # a random network, but not a constant one: the comparison can fail
+    assert len(set(actions.tolist())) > 1
     policy = NumpyPolicy.load(memory_policy)
     for _ in range(2):  # twice: reset() starts the second episode's memory afresh
         policy.reset()
@@ -188,9 +199,18 @@ def test_a_recurrent_core_without_a_stack_or_units_is_a_usage_error():
 
 def test_trainer_keeps_each_envs_memory_across_steps_and_resets():
     args = make_args(
-        num_envs=8, total_steps=8 * 6 * 2, log_every=6, batch_size=8, gradient_steps=1, hidden=8, buffer_size=512,
-        learning_starts=0, obs_stack=K, teacher_share=0.5, episode_steps=4,
-    )  # fmt: skip
+        num_envs=8,
+        total_steps=8 * 6 * 2,
+        log_every=6,
+        batch_size=8,
+        gradient_steps=1,
+        hidden=8,
+        buffer_size=512,
+        learning_starts=0,
+        obs_stack=K,
+        teacher_share=0.5,
+        episode_steps=4,
+    )
     check_args(args)
     start, chunk, _ = compile_train(args, jax.devices()[:1], donate=False)
     configs = _stacked_config(args)
@@ -202,7 +222,8 @@ def test_trainer_keeps_each_envs_memory_across_steps_and_resets():
         np.asarray(runner.env_state.obs[0]),
         np.asarray(runner.env_state.info["steps"][0]),
     )
-    np.testing.assert_array_equal(stack[:, :OBS_SIZE], obs)  # the newest frame is the env's observation
+    # the newest frame is the env's observation
+    np.testing.assert_array_equal(stack[:, :OBS_SIZE], obs)
     actions = stack[:, K * OBS_SIZE :].reshape(8, K - 1, ACTIONS)
     filled = actions.sum(-1)  # 1 per action block since the memory (re)started, 0 before
     assert set(np.unique(filled).tolist()) <= {0.0, 1.0}
@@ -211,7 +232,9 @@ def test_trainer_keeps_each_envs_memory_across_steps_and_resets():
     np.testing.assert_array_equal(filled.sum(-1), np.minimum(steps, K - 1))
     assert 0 in steps or 1 in steps or 2 in steps
     for e in np.flatnonzero(steps == 1):
-        np.testing.assert_array_equal(stack[e, OBS_SIZE : 2 * OBS_SIZE], stack[e, 2 * OBS_SIZE : 3 * OBS_SIZE])
+        np.testing.assert_array_equal(
+            stack[e, OBS_SIZE : 2 * OBS_SIZE], stack[e, 2 * OBS_SIZE : 3 * OBS_SIZE]
+        )
     assert runner.buffer.data.obs.shape[-1] == SIZE
 
 

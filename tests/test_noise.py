@@ -13,14 +13,19 @@ def _rows():
         {"controller": "a", "obs_noise_std": 0.0, "seed": 0, key: 0.2},
         {"controller": "a", "obs_noise_std": 0.0, "seed": 1, key: 0.6},
         {"controller": "a", "obs_noise_std": 0.05, "seed": 0, key: 1.5},
-        {"controller": "a", "obs_noise_std": 0.05, "seed": 1, key: None},  # e.g. a far start never reached
+        # e.g. a far start never reached
+        {"controller": "a", "obs_noise_std": 0.05, "seed": 1, key: None},
         {"controller": "pid", "obs_noise_std": 0.0, "seed": 0, key: 0.0},
     ]
 
 
 def test_summary_is_per_controller_and_level_over_the_seeds():
     out = noise.summary(_rows(), "mean_altitude_error_m")
-    assert [(s["controller"], s["obs_noise_std"], s["seeds"]) for s in out] == [("a", 0.0, 2), ("a", 0.05, 1), ("pid", 0.0, 1)]
+    assert [(s["controller"], s["obs_noise_std"], s["seeds"]) for s in out] == [
+        ("a", 0.0, 2),
+        ("a", 0.05, 1),
+        ("pid", 0.0, 1),
+    ]
     assert out[0]["mean"] == pytest.approx(0.4)
     assert (out[0]["min"], out[0]["max"]) == (0.2, 0.6)
 

@@ -54,7 +54,8 @@ def random_states(rng: np.random.Generator, n: int, low: np.ndarray, high: np.nd
         gust_ned=jnp.zeros((n, 3), jnp.float32),
     )
     target = rng.uniform(-250.0, 250.0, (n, 3)).astype(np.float32)
-    target[:10, :2] = np.asarray(blimp.position_ned)[:10, :2]  # straight above or below: planar distance 0
+    # straight above or below: planar distance 0
+    target[:10, :2] = np.asarray(blimp.position_ned)[:10, :2]
     return blimp, jnp.asarray(target)
 
 
@@ -104,12 +105,17 @@ def test_observation_equals_env_observe(preset, jax_observe):
     blimp, target = random_states(np.random.default_rng(PRESETS.index(preset)), 1000, low, high)
     expected = np.asarray(jax_observe(blimp, target))
     velocity = velocity_ned(blimp)
-    position, quaternion, actuators = (np.asarray(a) for a in (blimp.position_ned, blimp.quaternion, blimp.actuators))
+    position, quaternion, actuators = (
+        np.asarray(a) for a in (blimp.position_ned, blimp.quaternion, blimp.actuators)
+    )
     target = np.asarray(target)
-    got = np.stack([observation(position[i], velocity[i], quaternion[i], actuators[i], target[i]) for i in range(1000)])
+    got = np.stack(
+        [observation(position[i], velocity[i], quaternion[i], actuators[i], target[i]) for i in range(1000)]
+    )
     assert got.dtype == np.float32 and got.shape == (1000, 10)
     np.testing.assert_allclose(got, expected, rtol=0.0, atol=1e-5)
-    # Meaningful: distances and speeds are clipped at +-1 in some states and not in others; bearings span (-1, 1).
+    # Meaningful: distances and speeds are clipped at +-1 in some states and not in others; bearings span (-1,
+    # 1).
     for column in (5, 7, 8, 9):
         assert 0 < np.sum(np.abs(expected[:, column]) == 1.0) < 900, OBS_NAMES[column]
     assert expected[:, 6].min() < -0.99 and expected[:, 6].max() > 0.99
@@ -146,7 +152,8 @@ def _random_commands(rng: np.random.Generator, n: int, low: np.ndarray, high: np
     commands = rng.uniform(low, high, (n, 8))
     at_bound = rng.random((n, 8)) < 0.3
     commands = np.where(at_bound, np.where(rng.random((n, 8)) < 0.5, low, high), commands)
-    beyond = rng.random((n, 8)) < 0.1  # a command out of range (not one the env makes): clipped tick by tick
+    # a command out of range (not one the env makes): clipped tick by tick
+    beyond = rng.random((n, 8)) < 0.1
     return np.where(beyond, rng.uniform(-1.5, 1.5, (n, 8)), commands).astype(np.float32)
 
 
@@ -162,7 +169,8 @@ def env_command_updates():
     results = {}
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(dynamics, "step", lambda params, blimp, sent, dt, gust_noise=None: blimp)
-        # One batch of starts for every config (a blimp at rest at 100 m; the info of any preset has the same structure).
+        # One batch of starts for every config (a blimp at rest at 100 m; the info of any preset has the same
+        # structure).
         blimp = dynamics.rest_state(jnp.array([0.0, 0.0, -100.0]), 0.3)
         begin = env.BlimpEnv(make_config("paper")).start
         keys = jax.random.split(jax.random.PRNGKey(0), 9 * COMMANDS_PER_ACTION)
@@ -184,7 +192,9 @@ def env_command_updates():
             before = _random_commands(rng, n, low, high)
             states = states.replace(info={**states.info, "command": jnp.asarray(before)})
             # Only the command comes out of the compiled step: XLA leaves out what does not lead to it.
-            after = jax.jit(lambda s, a, e=blimp_env: jax.vmap(e.step)(s, a).info["command"])(states, jnp.asarray(actions))
+            after = jax.jit(lambda s, a, e=blimp_env: jax.vmap(e.step)(s, a).info["command"])(
+                states, jnp.asarray(actions)
+            )
             results[name] = (config, before, actions, np.asarray(after))
     return results
 
@@ -193,7 +203,11 @@ class _NoNetwork:
     """Stands in for a NumpyPolicy where only the command update is tested: the config's action set."""
 
     def __init__(self, config):
-        self.continuous, self.num_actions, self.metadata = config.continuous, config.num_actions, {"preset": config.preset}
+        self.continuous, self.num_actions, self.metadata = (
+            config.continuous,
+            config.num_actions,
+            {"preset": config.preset},
+        )
 
 
 def _as_python(value):
@@ -205,7 +219,9 @@ def _as_python(value):
 
 def _controller(config) -> OnboardController:
     """A controller whose actuation is the config's (every Actuation field read from it)."""
-    actuation = Actuation(**{f.name: _as_python(getattr(config, f.name)) for f in dataclasses.fields(Actuation)})
+    actuation = Actuation(
+        **{f.name: _as_python(getattr(config, f.name)) for f in dataclasses.fields(Actuation)}
+    )
     return OnboardController(_NoNetwork(config), actuation)
 
 
@@ -253,7 +269,10 @@ def test_actuator_model_equals_dynamics():
     got = np.stack([model.advance(a, c, 0.1) for a, c in zip(actuators, commands, strict=True)])
     np.testing.assert_allclose(got, expected, rtol=0.0, atol=1e-6)
     # Meaningful: the motors lag (m0 moves less than its command asks), the rate limit bites on fins.
-    assert np.all(np.abs(expected[:, 0] - actuators[:, 0]) < np.abs(np.clip(commands[:, 0], -1, 1) - actuators[:, 0]) + 1e-7)
+    assert np.all(
+        np.abs(expected[:, 0] - actuators[:, 0])
+        < np.abs(np.clip(commands[:, 0], -1, 1) - actuators[:, 0]) + 1e-7
+    )
     assert np.any(np.abs(expected[:, 4:] - np.clip(commands[:, 4:], -1, 1)) > 0.1)
 
 
@@ -279,14 +298,20 @@ def test_controller_step_matches_jax_network(qrdqn_policy, jax_observe):
     low, high = (np.asarray(b) for b in env.command_limits(config))
     rng = np.random.default_rng(11)
     blimp, target = random_states(rng, 300, low, high)
-    blimp = blimp.replace(position_ned=blimp.position_ned * 0.2, velocity_body=blimp.velocity_body * 0.3)  # fewer clipped
+    # fewer clipped
+    blimp = blimp.replace(position_ned=blimp.position_ned * 0.2, velocity_body=blimp.velocity_body * 0.3)
     expected = np.asarray(greedy_action(jax.jit(network.apply)(params, jax_observe(blimp, target))))
     assert len(np.unique(expected)) >= 3  # the random network does not answer one action everywhere
     velocity = velocity_ned(blimp)
     commands = _random_commands(rng, 300, low, high)
     for i in range(300):
         decision = controller.step(
-            blimp.position_ned[i], velocity[i], blimp.quaternion[i], commands[i], target[i], actuators=blimp.actuators[i]
+            blimp.position_ned[i],
+            velocity[i],
+            blimp.quaternion[i],
+            commands[i],
+            target[i],
+            actuators=blimp.actuators[i],
         )
         assert decision.action == expected[i], i
         np.testing.assert_array_equal(decision.command, controller.command_after(commands[i], expected[i]))
@@ -327,7 +352,9 @@ def test_onboard_imports_no_jax(tmp_path, qrdqn_policy):
     _, _, _, path = qrdqn_policy
     script = tmp_path / "no_jax.py"
     script.write_text(_NO_JAX_SCRIPT)
-    result = subprocess.run([sys.executable, str(script), str(path)], capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, str(script), str(path)], capture_output=True, text=True, timeout=120
+    )
     assert result.returncode == 0, result.stdout + result.stderr
     line = [line for line in result.stdout.splitlines() if line.startswith("ACTION")]
     assert len(line) == 1, result.stdout

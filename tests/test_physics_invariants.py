@@ -26,7 +26,8 @@ def test_neutral_mass_blimp_released_at_rest_stays_at_rest():
 
 
 def test_neutral_mass_matches_the_spec_gas_lift():
-    assert float(neutral_structure_mass(BlimpParams(), 50.0)) == pytest.approx(11.00, abs=0.01)  # kg at 50 m ISA
+    # kg at 50 m ISA
+    assert float(neutral_structure_mass(BlimpParams(), 50.0)) == pytest.approx(11.00, abs=0.01)
     rho_air, rho_he = isa(50.0)
     assert float(rho_air) == pytest.approx(1.2191, abs=1e-4)
     assert float(rho_he) == pytest.approx(0.1685, abs=1e-4)
@@ -83,7 +84,9 @@ def test_jitted_vmapped_step_equals_unbatched_step_per_blimp():
         gust_ned=jnp.zeros((n, 3)),
     )
     commands = jax.random.uniform(k[2], (n, 8), minval=-1.0, maxval=1.0)
-    batched = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None)), static_argnums=3)(params, states, commands, 0.1)
+    batched = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None)), static_argnums=3)(
+        params, states, commands, 0.1
+    )
     for i in range(n):
         pick = lambda tree, i=i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
         one = jit_step(pick(params), pick(states), commands[i], 0.1)
@@ -164,9 +167,10 @@ def test_vmap_with_shared_params_and_nested_vmap_match_one_blimp():
     """The batching rule of `step` (batch components first) for the cases the env meets:
     one set of params for a batch, and a sweep's vmap over members around the vmap over envs."""
     params, states, command = _batch_of_three()
-    nested = jax.jit(jax.vmap(jax.vmap(step, in_axes=(None, 0, None, None)), in_axes=(None, 0, None, None)), static_argnums=3)(
-        params, jax.tree.map(lambda x: jnp.stack([x, 0.5 * x]), states), command, 0.1
-    )
+    nested = jax.jit(
+        jax.vmap(jax.vmap(step, in_axes=(None, 0, None, None)), in_axes=(None, 0, None, None)),
+        static_argnums=3,
+    )(params, jax.tree.map(lambda x: jnp.stack([x, 0.5 * x]), states), command, 0.1)
     for member, scale in ((0, 1.0), (1, 0.5)):
         for i in range(3):
             state = jax.tree.map(lambda x, i=i, s=scale: s * x[i], states)
@@ -185,5 +189,7 @@ def test_gradients_of_a_vmapped_step_match_one_blimps():
     grads = jax.jit(jax.vmap(jax.grad(altitude_after), in_axes=(None, 0)))(command, states)
     one = jax.jit(jax.grad(altitude_after))
     for i in range(3):
-        np.testing.assert_allclose(grads[i], one(command, jax.tree.map(lambda x, i=i: x[i], states)), rtol=1e-5, atol=1e-9)
+        np.testing.assert_allclose(
+            grads[i], one(command, jax.tree.map(lambda x, i=i: x[i], states)), rtol=1e-5, atol=1e-9
+        )
     assert float(jnp.abs(grads[0][0])) > 0.0  # thrust moves the blimp within a tick

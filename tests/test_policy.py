@@ -63,7 +63,11 @@ def test_export_writes_weights_and_metadata(policy_path, params):
     assert metadata["obs_names"] == list(OBS_NAMES)
     assert metadata["action_names"] == list(ACTION_NAMES[:NUM_ACTIONS])
     assert metadata["reward_config"] == {"w_track": 0.95}
-    expected = {f"{layer}/{name}": np.asarray(v) for layer, leaves in params["params"].items() for name, v in leaves.items()}
+    expected = {
+        f"{layer}/{name}": np.asarray(v)
+        for layer, leaves in params["params"].items()
+        for name, v in leaves.items()
+    }
     assert sorted(weights) == sorted(expected)
     for key, value in expected.items():
         np.testing.assert_array_equal(weights[key], value, err_msg=key)
@@ -168,7 +172,10 @@ def test_numpy_policy_works_without_jax(tmp_path, policy_path, policy, observati
     script = tmp_path / "no_jax.py"
     script.write_text(_NO_JAX_SCRIPT)
     result = subprocess.run(
-        [sys.executable, str(script), str(policy_path), str(obs_path)], capture_output=True, text=True, timeout=120
+        [sys.executable, str(script), str(policy_path), str(obs_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert result.returncode == 0, result.stdout + result.stderr
     lines = [line for line in result.stdout.splitlines() if line.startswith("ACTIONS")]

@@ -23,7 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import blimpjax.env  # noqa: F401  (imported here so that import-time messages are not captured by the CLI tests)
+# Imported here so that import-time messages are not captured by the CLI tests
+import blimpjax.env  # noqa: F401
 from blimpjax import dynamics
 from blimpjax.config import make_config
 from blimpjax.controllers import PolicyController, load_controller
@@ -36,7 +37,18 @@ from train.ppo import Args, UsageError, check_args
 
 pytestmark = pytest.mark.usefixtures("compilation_cache")
 
-TINY = ["--num-envs", "16", "--batch-size", "8", "--num-minibatches", "2", "--unroll-length", "4", "--total-steps", "64"]
+TINY = [
+    "--num-envs",
+    "16",
+    "--batch-size",
+    "8",
+    "--num-minibatches",
+    "2",
+    "--unroll-length",
+    "4",
+    "--total-steps",
+    "64",
+]
 TINY += ["--num-evals", "1", "--curve-episodes", "8", "--eval-episodes", "8", "--policy-hidden", "16", "16"]
 TINY += ["--value-hidden", "16", "--name", "t"]
 CSV_HEADER = (
@@ -80,7 +92,8 @@ def test_tiny_run_metrics_csv(tiny_run):
     path = tiny_run.run_dir / "metrics.csv"
     assert path.read_text().splitlines()[0] == CSV_HEADER
     rows = list(csv.DictReader(path.open()))
-    # The evaluation of the initial policy, then one after the single training epoch of 8 x 2 x 4 = 64 env steps.
+    # The evaluation of the initial policy, then one after the single training epoch of 8 x 2 x 4 = 64 env
+    # steps.
     assert [(r["evaluation"], r["env_steps"]) for r in rows] == [("0", "0"), ("1", "64")]
     for r in rows:
         assert 0.0 <= float(r["success_rate"]) <= 1.0
@@ -109,7 +122,13 @@ def test_tiny_run_results(tiny_run):
     (member,) = results["members"]
     assert member["env_steps"] == 64 and member["episodes"] == 8
     config = member["config"]
-    assert (config["w_success"], config["w_track"], config["w_act"], config["w_progress"], config["success_radius_m"]) == (
+    assert (
+        config["w_success"],
+        config["w_track"],
+        config["w_act"],
+        config["w_progress"],
+        config["success_radius_m"],
+    ) == (
         1.0,
         0.95,
         0.05,
@@ -117,7 +136,8 @@ def test_tiny_run_results(tiny_run):
         10.0,
     )
     assert 0.0 <= member["success_rate"] <= 1.0
-    assert member["success_rate"] * 8 == pytest.approx(round(member["success_rate"] * 8))  # 8 episodes
+    # 8 episodes
+    assert member["success_rate"] * 8 == pytest.approx(round(member["success_rate"] * 8))
     assert math.isfinite(member["return_mean"]) and member["success_by_target_altitude"]
     # --eval-episodes = --curve-episodes: the final evaluation is the last row of the curve.
     last = list(csv.DictReader((tiny_run.run_dir / "metrics.csv").open()))[-1]
@@ -157,7 +177,10 @@ def test_export_cli_points_a_ppo_run_to_its_policy(tiny_run, tmp_path, capsys):
     "argv, message",
     [
         (["--num-envs", "0"], "--num-envs must be >= 1, got 0"),
-        (["--num-envs", "48", "--batch-size", "10", "--num-minibatches", "4"], "must be a multiple of --num-envs 48"),
+        (
+            ["--num-envs", "48", "--batch-size", "10", "--num-minibatches", "4"],
+            "must be a multiple of --num-envs 48",
+        ),
         (["--w-progress", "-1"], "--w-progress must be in"),
         (["--eps", "0"], "--success-radius-m must be in"),
         (["--discounting", "1.5"], "--discounting must be in [0, 1], got 1.5"),
@@ -193,7 +216,8 @@ def test_check_args_raises_usage_error():
 def test_planned_steps_round_up_to_whole_iterations():
     args = Args(num_envs=16, batch_size=8, num_minibatches=2, unroll_length=4, total_steps=100, num_evals=3)
     assert ppo.iteration_steps(args) == 64
-    assert ppo.planned_steps(args) == 2 * 64  # two epochs (after the step-0 evaluation) of one iteration each
+    # two epochs (after the step-0 evaluation) of one iteration each
+    assert ppo.planned_steps(args) == 2 * 64
     assert ppo.planned_steps(Args(total_steps=20_000_000)) == 19 * 103 * 10_240  # 20,039,680
 
 
@@ -211,23 +235,31 @@ def _brax_params(args: Args, seed: int = 0):
     k_policy, k_value, k_mean, k_std = jax.random.split(jax.random.PRNGKey(seed), 4)
     normalizer = running_statistics.init_state(specs.Array((OBS_SIZE,), jnp.dtype("float32")))
     normalizer = normalizer.replace(
-        mean=0.3 * jax.random.normal(k_mean, (OBS_SIZE,)), std=jax.random.uniform(k_std, (OBS_SIZE,), minval=0.2, maxval=2.0)
+        mean=0.3 * jax.random.normal(k_mean, (OBS_SIZE,)),
+        std=jax.random.uniform(k_std, (OBS_SIZE,), minval=0.2, maxval=2.0),
     )
     params = (normalizer, network.policy_network.init(k_policy), network.value_network.init(k_value))
     return make_policy, params
 
 
 @pytest.mark.parametrize(
-    "preset, activation, normalize", [("paper", "swish", True), ("full", "relu", False), ("paper", "tanh", True)]
+    "preset, activation, normalize",
+    [("paper", "swish", True), ("full", "relu", False), ("paper", "tanh", True)],
 )
 def test_numpy_policy_matches_brax_deterministic_inference(tmp_path, preset, activation, normalize):
-    args = ppo.make_args(preset=preset, activation=activation, normalize_observations=normalize, policy_hidden=(32, 24, 16))
+    args = ppo.make_args(
+        preset=preset, activation=activation, normalize_observations=normalize, policy_hidden=(32, 24, 16)
+    )
     make_policy, params = _brax_params(args)
-    path = export_ppo_policy(tmp_path / "policy.npz", params, preset, activation, normalize, ppo.reward_config(args))
+    path = export_ppo_policy(
+        tmp_path / "policy.npz", params, preset, activation, normalize, ppo.reward_config(args)
+    )
     policy = NumpyPolicy.load(path)
     k = 3 if preset == "paper" else 4
     assert policy.num_actions == k and policy.metadata["policy_layers"] == 4
-    assert policy.metadata["normalize_observations"] is normalize and ("obs_mean" in policy.weights) is normalize
+    assert (
+        policy.metadata["normalize_observations"] is normalize and ("obs_mean" in policy.weights) is normalize
+    )
 
     obs = np.random.default_rng(1).uniform(-1.0, 1.0, size=(4000, OBS_SIZE)).astype(np.float32)
     expected, extras = make_policy(params, deterministic=True)(jnp.asarray(obs), jax.random.PRNGKey(5))
@@ -250,12 +282,19 @@ def test_numpy_policy_matches_brax_deterministic_inference(tmp_path, preset, act
 def test_ppo_and_qrdqn_formats_are_told_apart(tmp_path):
     # The shipped QR-DQN policy (format 1, written before PPO existed) loads as before.
     shipped = NumpyPolicy.load(tasks.__file__.replace("eval/tasks.py", "checkpoints/main-qrdqn/policy.npz"))
-    assert shipped.algorithm == "qrdqn" and not shipped.continuous and shipped.metadata["format_version"] == FORMAT_VERSION
+    assert (
+        shipped.algorithm == "qrdqn"
+        and not shipped.continuous
+        and shipped.metadata["format_version"] == FORMAT_VERSION
+    )
     assert type(shipped.act(np.zeros(OBS_SIZE, np.float32))) is int
-    # A PPO file is format 2: a format-1 (QR-DQN-only) reader refuses it; one labelled format 1 is refused here.
+    # A PPO file is format 2: a format-1 (QR-DQN-only) reader refuses it; one labelled format 1 is refused
+    # here.
     args = Args()
     _, params = _brax_params(args)
-    path = export_ppo_policy(tmp_path / "ppo.npz", params, args.preset, args.activation, args.normalize_observations)
+    path = export_ppo_policy(
+        tmp_path / "ppo.npz", params, args.preset, args.activation, args.normalize_observations
+    )
     with np.load(path, allow_pickle=False) as data:
         contents = {k: data[k] for k in data.files}
     metadata = json.loads(str(contents.pop("metadata")))
@@ -288,7 +327,9 @@ def flying_policy(tmp_path_factory):
     last = policy["params"]["hidden_2"]
     policy = {"params": {**policy["params"], "hidden_2": {**last, "bias": last["bias"].at[0].set(2.0)}}}
     path = tmp_path_factory.mktemp("flying") / "run" / "policy.npz"
-    return export_ppo_policy(path, (normalizer, policy, value), args.preset, args.activation, args.normalize_observations)
+    return export_ppo_policy(
+        path, (normalizer, policy, value), args.preset, args.activation, args.normalize_observations
+    )
 
 
 def test_continuous_action_moves_the_command_at_its_rate_each_tick(flying_policy):
@@ -296,7 +337,8 @@ def test_continuous_action_moves_the_command_at_its_rate_each_tick(flying_policy
     blimp = dynamics.rest_state(jnp.array([0.0, 0.0, -50.0]), 0.0)
     target = jnp.array([40.0, 30.0, -50.0])
     key = jax.random.PRNGKey(0)
-    obs = jnp.clip(observe(blimp, target) + 0.05 * jax.random.normal(key, (OBS_SIZE,)), -1.0, 1.0)  # a noisy observation
+    # a noisy observation
+    obs = jnp.clip(observe(blimp, target) + 0.05 * jax.random.normal(key, (OBS_SIZE,)), -1.0, 1.0)
     carry = controller.decide(controller.init(blimp), obs, blimp, target)
     action = np.asarray(controller.act(obs))
     delta = np.clip(action, -1, 1) @ np.asarray(continuous_basis(controller.config))
@@ -306,7 +348,8 @@ def test_continuous_action_moves_the_command_at_its_rate_each_tick(flying_policy
     sent = jnp.zeros(8)
     for _ in range(5):
         carry, sent = controller.tick(carry, blimp, target, sent)
-        sent = jnp.clip(sent, *command_limits(controller.config))  # as BlimpEnv.step_with clips every tick
+        # as BlimpEnv.step_with clips every tick
+        sent = jnp.clip(sent, *command_limits(controller.config))
         command = np.clip(command + delta, *map(np.asarray, command_limits(controller.config)))
         np.testing.assert_allclose(np.asarray(sent), command, rtol=0, atol=1e-6)
     assert np.asarray(sent)[dynamics.M0] > 0.04
@@ -315,7 +358,17 @@ def test_continuous_action_moves_the_command_at_its_rate_each_tick(flying_policy
 @pytest.fixture(scope="module")
 def cli_far(flying_policy, tmp_path_factory):
     out = tmp_path_factory.mktemp("far") / "far.json"
-    argv = ["--controller", str(flying_policy), "--task", "far", "--no-noise", "--duration", str(FLIGHT_S), "--json", str(out)]
+    argv = [
+        "--controller",
+        str(flying_policy),
+        "--task",
+        "far",
+        "--no-noise",
+        "--duration",
+        str(FLIGHT_S),
+        "--json",
+        str(out),
+    ]
     with contextlib.redirect_stdout(io.StringIO()):
         status = tasks.main(argv)
     return status, json.loads(out.read_text())
@@ -337,7 +390,9 @@ def test_ppo_policy_in_a_task_follows_the_env_step_for_step(flying_policy, cli_f
 
     env = BlimpEnv(controller.config.replace(auto_reset=False))
     target_ned = jnp.array([50.0, 50.0, -70.0])  # ENU (50, 50, 70)
-    blimp = dynamics.rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0).replace(actuators=idle_command(controller.config))
+    blimp = dynamics.rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0).replace(
+        actuators=idle_command(controller.config)
+    )
     state = env.reset(jax.random.PRNGKey(0))
     info = {**state.info, "target_ned": target_ned, "params": state.info["params"].replace(buoyancy=1.0)}
     state = state.replace(pipeline_state=blimp, obs=observe(blimp, target_ned), info=info)
@@ -370,8 +425,13 @@ def test_ppo_learns_to_approach_the_target(tmp_path):
     2-device runs, then oscillating between -120 and -190. The onset depends on the random
     stream: in this test's own process (1 device) the same flags were still at -231 after 3 M.
     """
-    argv = "--total-steps 3000000 --num-evals 4 --eval-episodes 256 --name learn".split() + ["--out-dir", str(tmp_path)]
-    done = subprocess.run([sys.executable, "-m", "train.ppo", *argv], capture_output=True, text=True, timeout=900)
+    argv = "--total-steps 3000000 --num-evals 4 --eval-episodes 256 --name learn".split() + [
+        "--out-dir",
+        str(tmp_path),
+    ]
+    done = subprocess.run(
+        [sys.executable, "-m", "train.ppo", *argv], capture_output=True, text=True, timeout=900
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     rows = list(csv.DictReader((tmp_path / "learn" / "metrics.csv").open()))
     returns = [float(r["return_mean"]) for r in rows]

@@ -37,7 +37,8 @@ def test_n_step_without_episode_end():
 
 
 def test_n_step_stops_at_truncation_and_bootstraps_from_its_final_obs():
-    w, done = window([1.0, 2.0, 4.0], [0, 1, 0], [0, 0, 0])  # step 1 truncated; step 2 is a new episode
+    # step 1 truncated; step 2 is a new episode
+    w, done = window([1.0, 2.0, 4.0], [0, 1, 0], [0, 0, 0])
     t = replay.n_step(w, done, GAMMA)
     assert float(t.reward[0]) == pytest.approx(1.0 + GAMMA * 2.0)
     assert float(t.discount[0]) == pytest.approx(GAMMA**2)

@@ -22,7 +22,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _python(args: list[str], devices: int, cwd: Path = ROOT) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    env = dict(
+        os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}"
+    )
     pipe = subprocess.PIPE
     return subprocess.Popen([sys.executable, *args], cwd=cwd, env=env, stdout=pipe, stderr=pipe, text=True)
 
@@ -68,7 +70,10 @@ def test_sizes_must_divide_by_the_device_count(report):
 
 @pytest.mark.parametrize(
     "flags, message",
-    [(["--devices", "9"], "--devices 9: process 0 has only 1 cpu device(s)"), (["--devices", "-1"], "--devices must be >= 0")],
+    [
+        (["--devices", "9"], "--devices 9: process 0 has only 1 cpu device(s)"),
+        (["--devices", "-1"], "--devices must be >= 0"),
+    ],
 )
 def test_bad_device_flags_are_one_line_errors(flags, message, capsys):
     assert main(["--num-envs", "16", "--total-steps", "10000", *flags]) == 2
@@ -76,7 +81,18 @@ def test_bad_device_flags_are_one_line_errors(flags, message, capsys):
     assert message in err and err.startswith("error: ") and len(err.strip().splitlines()) == 1
 
 
-TINY_FLAGS = ["--num-envs", "16", "--log-every", "3", "--batch-size", "32", "--buffer-size", "256", "--learning-starts", "0"]
+TINY_FLAGS = [
+    "--num-envs",
+    "16",
+    "--log-every",
+    "3",
+    "--batch-size",
+    "32",
+    "--buffer-size",
+    "256",
+    "--learning-starts",
+    "0",
+]
 TINY_FLAGS += ["--total-steps", "96", "--eval-episodes", "20", "--checkpoint-every", "1"]
 
 
@@ -91,7 +107,9 @@ def test_two_processes_train_like_one_with_all_devices(tmp_path):
     """`jax.distributed` across 2 processes of 2 CPU devices each equals 1 process of 4 devices."""
     coordinator = ["--coordinator-address", f"127.0.0.1:{_free_port()}", "--num-processes", "2"]
     host_flags = [*TINY_FLAGS, "--name", "mh", "--devices", "2", *coordinator]
-    hosts = [_python(["-m", "train.qrdqn", *host_flags, "--process-id", str(i)], 2, tmp_path) for i in range(2)]
+    hosts = [
+        _python(["-m", "train.qrdqn", *host_flags, "--process-id", str(i)], 2, tmp_path) for i in range(2)
+    ]
     single = _python(["-m", "train.qrdqn", *TINY_FLAGS, "--name", "one", "--devices", "4"], 4, tmp_path)
     for process in [*hosts, single]:
         _, err = process.communicate(timeout=600)

@@ -1,4 +1,5 @@
-"""The layout shows the architecture: no import cycles, no private names across modules, the library on its own."""
+"""The layout shows the architecture: no import cycles, no private names across modules, the library on its
+own."""
 
 from __future__ import annotations
 
@@ -57,23 +58,39 @@ def test_no_import_cycles():
 
 def test_no_private_name_is_imported_from_another_module():
     imports = _imports(_modules())
-    private = [(m, t, n) for m, edges in imports.items() for t, n in edges if n is not None and n.startswith("_")]
+    private = [
+        (m, t, n) for m, edges in imports.items() for t, n in edges if n is not None and n.startswith("_")
+    ]
     assert private == []
-    hidden_modules = [(m, t) for m, edges in imports.items() for t, _ in edges if t.rsplit(".", 1)[-1].startswith("_")]
+    hidden_modules = [
+        (m, t) for m, edges in imports.items() for t, _ in edges if t.rsplit(".", 1)[-1].startswith("_")
+    ]
     assert [(m, t) for m, t in hidden_modules if not t.endswith("__init__")] == []
 
 
 def test_the_library_imports_nothing_from_the_trainers_or_the_evaluation():
     imports = _imports(_modules())
     assert [
-        (m, t) for m, edges in imports.items() if m.startswith("blimpjax") for t, _ in edges if not t.startswith("blimpjax")
+        (m, t)
+        for m, edges in imports.items()
+        if m.startswith("blimpjax")
+        for t, _ in edges
+        if not t.startswith("blimpjax")
     ] == []
 
 
-def test_the_algorithm_file_reads_in_one_sitting():
-    assert len((ROOT / "train" / "qrdqn.py").read_text().splitlines()) <= 430
+def test_every_module_reads_in_one_sitting():
+    """A generous bound on any module, so that one that grows past it is split by idea."""
+    long = {name: n for name, path in _modules().items() if (n := len(path.read_text().splitlines())) > 500}
+    assert long == {}
 
 
 def test_arrows_point_down_eval_to_train_to_the_library():
     imports = _imports(_modules())
-    assert [(m, t) for m, edges in imports.items() if m.startswith("train") for t, _ in edges if t.startswith("eval")] == []
+    assert [
+        (m, t)
+        for m, edges in imports.items()
+        if m.startswith("train")
+        for t, _ in edges
+        if t.startswith("eval")
+    ] == []

@@ -39,9 +39,12 @@ def _flax_params(policy: NumpyPolicy) -> dict:
 
 @pytest.fixture(scope="module")
 def flights():
-    jax_controller, numpy_controller = (make_controllers((str(POLICY),), noise=True, backend=b)[0] for b in ("jax", "numpy"))
+    jax_controller, numpy_controller = (
+        make_controllers((str(POLICY),), noise=True, backend=b)[0] for b in ("jax", "numpy")
+    )
     by_task = {
-        b: fly_task(c, PROBE, [Condition()], seed=SEED)[0] for b, c in (("jax", jax_controller), ("numpy", numpy_controller))
+        b: fly_task(c, PROBE, [Condition()], seed=SEED)[0]
+        for b, c in (("jax", jax_controller), ("numpy", numpy_controller))
     }
 
     # The trainer's path: its network and its greedy action, from the task's start state.
@@ -60,7 +63,9 @@ def flights():
         return state.pipeline_state.position_ned
 
     _, trainer_ned = jax.jit(lambda s: rollout(env, ActionController(act, cfg), s, STEPS, position))(start)
-    evaluation = jax.jit(lambda s: evaluate_policy(act, cfg, None, 1, s))(jax.tree.map(lambda x: x[None], start))
+    evaluation = jax.jit(lambda s: evaluate_policy(act, cfg, None, 1, s))(
+        jax.tree.map(lambda x: x[None], start)
+    )
     return by_task, np.asarray(trainer_ned), evaluation
 
 
@@ -82,5 +87,7 @@ def test_the_numpy_policy_flies_the_same_trajectory(flights):
 
 def test_the_trainer_evaluation_pays_the_tasks_rewards(flights):
     by_task, _, evaluation = flights
-    assert float(evaluation["return_mean"]) == pytest.approx(float(np.sum(by_task["jax"]["reward"])), abs=1e-3)
+    assert float(evaluation["return_mean"]) == pytest.approx(
+        float(np.sum(by_task["jax"]["reward"])), abs=1e-3
+    )
     assert float(evaluation["success_rate"]) == float(np.max(by_task["jax"]["reward_success"]))

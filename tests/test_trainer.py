@@ -31,7 +31,8 @@ import orbax.checkpoint as ocp
 import pytest
 import tyro
 
-import blimpjax.env  # noqa: F401  (imported here so that import-time messages are not captured by the CLI tests)
+# Imported here so that import-time messages are not captured by the CLI tests
+import blimpjax.env  # noqa: F401
 from blimpjax.policy import NumpyPolicy
 from train import export, qrdqn, sweep
 from train.launch import UsageError
@@ -56,7 +57,9 @@ pytestmark = pytest.mark.usefixtures("compilation_cache")
 
 def _tree_equal(a, b) -> bool:
     la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
-    return jax.tree.structure(a) == jax.tree.structure(b) and all(np.array_equal(x, y) for x, y in zip(la, lb, strict=True))
+    return jax.tree.structure(a) == jax.tree.structure(b) and all(
+        np.array_equal(x, y) for x, y in zip(la, lb, strict=True)
+    )
 
 
 def _member(tree, i):
@@ -97,7 +100,8 @@ HAND_TARGET = [[0.5, 3.0]]
 
 
 def test_quantile_huber_loss_hand_computed_kappa_1():
-    # kappa = 1: Huber(u) = u^2 / 2 if |u| <= 1 else |u| - 1/2; weight |tau_i - 1{u < 0}|; divided by kappa = 1.
+    # kappa = 1: Huber(u) = u^2 / 2 if |u| <= 1 else |u| - 1/2; weight |tau_i - 1{u < 0}|; divided by kappa =
+    # 1.
     # i = 0 (predicted 0, tau 0.25): u = 0.5 -> 0.25 * 0.125 = 0.03125
     #                                u = 3.0 -> 0.25 * (3 - 0.5) = 0.625        mean over j: 0.328125
     # i = 1 (predicted 1, tau 0.75): u = -0.5 -> |0.75 - 1| * 0.125 = 0.03125
@@ -168,10 +172,20 @@ def test_minimising_the_loss_recovers_the_target_quantiles():
 # Seeds and sweeps of the vmapped update (one compiled program, four members)
 # ----------------------------------------------------------------------------------------------
 
-TINY = dict(num_envs=16, log_every=2, batch_size=32, buffer_size=256, learning_starts=0, total_steps=16 * 2 * 4, eval_episodes=0)
+TINY = dict(
+    num_envs=16,
+    log_every=2,
+    batch_size=32,
+    buffer_size=256,
+    learning_starts=0,
+    total_steps=16 * 2 * 4,
+    eval_episodes=0,
+)
 # Pinned (not the defaults): one-step returns fill the buffer from the first iteration, and the
 # target network and epsilon follow the schedules the assertions below are written for.
-TINY |= dict(n_step=1, target_update_interval=100_000, epsilon_end=0.02, epsilon_fraction=0.2, gradient_steps=1)
+TINY |= dict(
+    n_step=1, target_update_interval=100_000, epsilon_end=0.02, epsilon_fraction=0.2, gradient_steps=1
+)
 
 
 def _stack(configs):
@@ -209,7 +223,8 @@ def seeds_result(program):
 def test_update_runs_log_every_iterations_and_learns(seeds_result):
     r0, r1, summary = seeds_result.runner0, seeds_result.runner1, seeds_result.summary
     np.testing.assert_array_equal(np.asarray(r0.env_steps), [0, 0, 0, 0])
-    np.testing.assert_array_equal(np.asarray(r1.env_steps), [32, 32, 32, 32])  # 16 envs x 2 iterations
+    # 16 envs x 2 iterations
+    np.testing.assert_array_equal(np.asarray(r1.env_steps), [32, 32, 32, 32])
     np.testing.assert_array_equal(np.asarray(r1.buffer.size), [2, 2, 2, 2])  # slots of 16 transitions
     np.testing.assert_array_equal(np.asarray(r1.buffer.position), [2, 2, 2, 2])
     for k in ("loss", "epsilon", "episodes", "reward_mean"):
@@ -219,7 +234,10 @@ def test_update_runs_log_every_iterations_and_learns(seeds_result):
     np.testing.assert_allclose(np.asarray(summary["epsilon"]), 0.02, atol=1e-6)
     for i in range(4):  # learning_starts = 0: both iterations took a gradient step
         before, after = _member(r0.params, i), _member(r1.params, i)
-        assert all(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after), strict=True))
+        assert all(
+            not np.array_equal(a, b)
+            for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after), strict=True)
+        )
     # The target network has not been updated yet (target_update_interval 100,000 env steps).
     assert _tree_equal(jax.tree.map(np.asarray, r1.target_params), jax.tree.map(np.asarray, r0.params))
 
@@ -245,13 +263,19 @@ def test_sweep_grid_is_the_cartesian_product():
     args = make_args(**TINY, w_track=(0.5, 0.95), num_seeds=2)
     grid = sweep_grid(args)
     assert [p["w_track"] for p in grid] == [0.5, 0.95]
-    assert all(p["w_success"] == 1.0 and "w_progress" not in p for p in grid)  # w_progress: the reward's default
-    args = make_args(**TINY, w_track=(0.5, 0.95), eps=(5.0, 10.0, 20.0))  # --eps: the old spelling of --success-radius-m
+    # w_progress: the reward's default
+    assert all(p["w_success"] == 1.0 and "w_progress" not in p for p in grid)
+    # --eps: the old spelling of --success-radius-m
+    args = make_args(**TINY, w_track=(0.5, 0.95), eps=(5.0, 10.0, 20.0))
     grid = sweep_grid(args)
-    assert [(p["w_track"], p["success_radius_m"]) for p in grid] == [(w, e) for w in (0.5, 0.95) for e in (5.0, 10.0, 20.0)]
+    assert [(p["w_track"], p["success_radius_m"]) for p in grid] == [
+        (w, e) for w in (0.5, 0.95) for e in (5.0, 10.0, 20.0)
+    ]
     configs = env_configs(args)
     np.testing.assert_allclose([float(c.w_track) for c in configs], [p["w_track"] for p in grid], rtol=1e-6)
-    np.testing.assert_allclose([float(c.success_radius_m) for c in configs], [p["success_radius_m"] for p in grid], rtol=1e-6)
+    np.testing.assert_allclose(
+        [float(c.success_radius_m) for c in configs], [p["success_radius_m"] for p in grid], rtol=1e-6
+    )
     assert sweep.labels(grid)[1] == "w_track 0.5, success_radius_m 10, "
 
 
@@ -263,7 +287,9 @@ def sweep_result(program):
     np.testing.assert_allclose(np.asarray(stacked.w_track), [0.5, 0.5, 0.95, 0.95])
     runner0 = program.init(stacked, _keys(KEYS))
     runner1, summary = program.update(stacked, runner0)
-    return SimpleNamespace(runner0=jax.tree.map(np.asarray, runner0), runner1=jax.tree.map(np.asarray, runner1), summary=summary)
+    return SimpleNamespace(
+        runner0=jax.tree.map(np.asarray, runner0), runner1=jax.tree.map(np.asarray, runner1), summary=summary
+    )
 
 
 def test_sweep_trains_four_members(sweep_result):
@@ -279,8 +305,11 @@ def test_sweep_configs_with_the_same_seed_start_paired_and_then_differ(sweep_res
     r0, r1 = sweep_result.runner0, sweep_result.runner1
     for same_seed in ((0, 2), (1, 3)):
         i, j = same_seed
-        assert _tree_equal(_member(r0.params, i), _member(r0.params, j))  # same seed: same initial network
-        for a, b in zip(jax.tree.leaves(_member(r1.params, i)), jax.tree.leaves(_member(r1.params, j)), strict=True):
+        # same seed: same initial network
+        assert _tree_equal(_member(r0.params, i), _member(r0.params, j))
+        for a, b in zip(
+            jax.tree.leaves(_member(r1.params, i)), jax.tree.leaves(_member(r1.params, j)), strict=True
+        ):
             assert not np.array_equal(a, b)  # different w_track: different training
 
 
@@ -306,7 +335,10 @@ def test_sweep_member_does_not_depend_on_the_other_members(sweep_result, seeds_r
         (["--total-steps", "10"], "--total-steps 10 < one chunk"),
         (["--gamma", "2"], "--gamma must be in [0, 1], got 2.0"),
         (["--learning-rate", "0"], "--learning-rate must be > 0"),
-        (["--num-envs", "64", "--buffer-size", "32", "--total-steps", "100000"], "--buffer-size must hold one iteration"),
+        (
+            ["--num-envs", "64", "--buffer-size", "32", "--total-steps", "100000"],
+            "--buffer-size must hold one iteration",
+        ),
         (
             ["--num-envs", "64", "--buffer-size", "128", "--batch-size", "256"],
             "--buffer-size must hold one iteration and one batch",
@@ -337,7 +369,8 @@ def test_cli_usage_error_is_one_line_and_exit_2(argv, message, capsys, tmp_path,
 def test_spawn_and_target_altitude_flags_reach_the_env_config():
     (config,) = env_configs(make_args(**TINY, preset="full", spawn_altitude_range=(40.0, 60.0)))
     np.testing.assert_array_equal(np.asarray(config.spawn_altitude_range_m), [40.0, 60.0])
-    np.testing.assert_array_equal(np.asarray(config.target_altitude_range_m), [20.0, 150.0])  # the full preset's
+    # the full preset's
+    np.testing.assert_array_equal(np.asarray(config.target_altitude_range_m), [20.0, 150.0])
     (paper,) = env_configs(make_args(**TINY, target_altitude_range=(50.0, 50.0)))
     assert float(paper.crash_penalty) == 0.0  # the paper's reward unless asked
     np.testing.assert_array_equal(np.asarray(paper.spawn_altitude_range_m), [100.0, 100.0])
@@ -354,18 +387,50 @@ def test_check_args_raises_usage_error():
 def test_cli_unknown_preset_is_one_line_and_exit_2(capsys):
     assert qrdqn.main(["--preset", "bogus"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("error: invalid choice 'bogus' for argument '--preset'"), err
+    assert err.count("\n") == 1 and err.startswith("error: invalid choice 'bogus' for argument '--preset'"), (
+        err
+    )
 
 
 # ----------------------------------------------------------------------------------------------
 # An end-to-end run through main(), then export
 # ----------------------------------------------------------------------------------------------
 
-BASE_FLAGS = ["--num-envs", "16", "--log-every", "2", "--batch-size", "32", "--buffer-size", "256", "--learning-starts", "0"]
-BASE_FLAGS += ["--checkpoint-every", "1", "--target-update-interval", "48", "--n-step", "2", "--epsilon-end", "0.02"]
-E2E_FLAGS = BASE_FLAGS + ["--total-steps", str(16 * 2 * 2), "--epsilon-fraction", "0.2", "--eval-episodes", "8", "--name", "t"]
+BASE_FLAGS = [
+    "--num-envs",
+    "16",
+    "--log-every",
+    "2",
+    "--batch-size",
+    "32",
+    "--buffer-size",
+    "256",
+    "--learning-starts",
+    "0",
+]
+BASE_FLAGS += [
+    "--checkpoint-every",
+    "1",
+    "--target-update-interval",
+    "48",
+    "--n-step",
+    "2",
+    "--epsilon-end",
+    "0.02",
+]
+E2E_FLAGS = BASE_FLAGS + [
+    "--total-steps",
+    str(16 * 2 * 2),
+    "--epsilon-fraction",
+    "0.2",
+    "--eval-episodes",
+    "8",
+    "--name",
+    "t",
+]
 CSV_HEADER = (
-    "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,held_rate,return_mean,crashes,loss,epsilon"
+    "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,held_rate,return_mean,"
+    "crashes,loss,epsilon"
 )
 
 
@@ -396,7 +461,12 @@ def test_tiny_run_writes_the_run_directory(tiny_run):
         assert (tiny_run.run_dir / name).exists(), name
     # The saved config is the CLI's Args, and it loads back to the same Args.
     config = json.loads((tiny_run.run_dir / "config.json").read_text())
-    assert config["total_steps"] == 64 and config["num_envs"] == 16 and config["name"] == "t" and config["resume"] is None
+    assert (
+        config["total_steps"] == 64
+        and config["num_envs"] == 16
+        and config["name"] == "t"
+        and config["resume"] is None
+    )
     cli_args = tyro.cli(Args, args=E2E_FLAGS)
     loaded = qrdqn.load_args(tiny_run.run_dir)
     assert loaded.run.resume == tiny_run.run_dir
@@ -430,7 +500,8 @@ def test_tiny_run_results_and_policy(tiny_run):
     assert member["config"] == point_values(env_configs(args)[0])
     assert member["config"]["w_progress"] == 0.5 and member["config"]["success_radius_m"] == 10.0
     assert 0.0 <= member["success_rate"] <= 1.0
-    assert member["success_rate"] * 8 == pytest.approx(round(member["success_rate"] * 8))  # 8 evaluation episodes
+    # 8 evaluation episodes
+    assert member["success_rate"] * 8 == pytest.approx(round(member["success_rate"] * 8))
     assert math.isfinite(member["return_mean"])
     assert results["wall_s"] > 0.0
     # Trained with the trainer's observation noise, evaluated under the task's.
@@ -461,11 +532,19 @@ def test_export_errors(tiny_run, tmp_path, capsys):
 # ----------------------------------------------------------------------------------------------
 
 # Four chunks; epsilon_fraction 0.1 keeps the compiled program that of the end-to-end run.
-RESUME_FLAGS = BASE_FLAGS + ["--total-steps", str(16 * 2 * 4), "--epsilon-fraction", "0.1", "--eval-episodes", "0"]
+RESUME_FLAGS = BASE_FLAGS + [
+    "--total-steps",
+    str(16 * 2 * 4),
+    "--epsilon-fraction",
+    "0.1",
+    "--eval-episodes",
+    "0",
+]
 
 
 @pytest.fixture(scope="module")
-def resume_runs(tmp_path_factory, tiny_run):  # after tiny_run: reuses its compilation through the cache
+# after tiny_run: reuses its compilation through the cache
+def resume_runs(tmp_path_factory, tiny_run):
     root = tmp_path_factory.mktemp("resume")
     runs = root / "checkpoints" / "runs"
     with pytest.MonkeyPatch.context() as mp:
@@ -493,7 +572,9 @@ def resume_runs(tmp_path_factory, tiny_run):  # after tiny_run: reuses its compi
             chunks=[r["chunk"] for r in _rows(runs / "b" / "metrics.csv")],
         )
         rc_b, stdout_b = _main_quietly(["--resume", "checkpoints/runs/b"])
-    return SimpleNamespace(a=runs / "a", b=(runs / "b").resolve(), rc_b=rc_b, stdout_b=stdout_b, interrupted=interrupted)
+    return SimpleNamespace(
+        a=runs / "a", b=(runs / "b").resolve(), rc_b=rc_b, stdout_b=stdout_b, interrupted=interrupted
+    )
 
 
 def test_interrupted_run_left_checkpoint_2(resume_runs):
@@ -522,8 +603,14 @@ def test_resume_is_bit_exact(resume_runs):
 
 def test_resumed_log_rows_match_the_uninterrupted_run(resume_runs):
     timing = ("wall_s", "steps_per_s")
-    rows_a = {r["chunk"]: {k: v for k, v in r.items() if k not in timing} for r in _rows(resume_runs.a / "metrics.csv")}
-    rows_b = {r["chunk"]: {k: v for k, v in r.items() if k not in timing} for r in _rows(resume_runs.b / "metrics.csv")}
+    rows_a = {
+        r["chunk"]: {k: v for k, v in r.items() if k not in timing}
+        for r in _rows(resume_runs.a / "metrics.csv")
+    }
+    rows_b = {
+        r["chunk"]: {k: v for k, v in r.items() if k not in timing}
+        for r in _rows(resume_runs.b / "metrics.csv")
+    }
     assert list(rows_a) == ["1", "2", "3", "4"]
     assert rows_b == rows_a  # the last row written for each chunk
 
@@ -546,7 +633,9 @@ def _main_captured(argv) -> tuple[int, str, str]:
 
 
 def _all_finite(tree) -> bool:
-    return all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(tree) if np.asarray(x).dtype.kind == "f")
+    return all(
+        np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(tree) if np.asarray(x).dtype.kind == "f"
+    )
 
 
 @pytest.fixture(scope="module")
@@ -565,7 +654,10 @@ def test_a_diverging_run_stops_with_one_line_and_keeps_its_finite_checkpoints(di
     (line,) = diverged_run.err.strip().splitlines()
     chunk = int(re.search(r"training diverged in chunk (\d+)", line).group(1))
     assert "Traceback" not in diverged_run.out + diverged_run.err
-    assert not (diverged_run.run_dir / "policy.npz").exists() and not (diverged_run.run_dir / "results.json").exists()
+    assert (
+        not (diverged_run.run_dir / "policy.npz").exists()
+        and not (diverged_run.run_dir / "results.json").exists()
+    )
     manager = ocp.CheckpointManager(diverged_run.run_dir / "orbax")
     steps = manager.all_steps()
     assert steps and max(steps) == chunk - 1 and f"checkpoint {chunk - 1} in" in line
@@ -584,7 +676,8 @@ def _damage_latest(run_dir) -> int:
 
 @pytest.fixture(scope="module")
 def damaged_run(tmp_path_factory, resume_runs):
-    """Run A (4 chunks, finished) with its checkpoint 4 cut short, exported, then resumed and extended to 6 chunks."""
+    """Run A (4 chunks, finished) with its checkpoint 4 cut short, exported, then resumed and extended to 6
+    chunks."""
     import shutil
 
     root = tmp_path_factory.mktemp("damaged")
@@ -624,7 +717,8 @@ def test_resume_extends_a_run_from_its_newest_intact_checkpoint(damaged_run, res
     assert ocp.CheckpointManager(damaged_run.run_dir / "orbax").all_steps() == [5, 6]
     rows = _rows(damaged_run.run_dir / "metrics.csv")
     assert [r["chunk"] for r in rows] == ["1", "2", "3", "4", "5", "6"]
-    # Chunk 4 trained again from checkpoint 3 is the uninterrupted run's chunk 4 (epsilon has decayed in both).
+    # Chunk 4 trained again from checkpoint 3 is the uninterrupted run's chunk 4 (epsilon has decayed in
+    # both).
     timing = ("wall_s", "steps_per_s")
     again = {k: v for k, v in rows[3].items() if k not in timing}
     assert again == {k: v for k, v in _rows(resume_runs.a / "metrics.csv")[3].items() if k not in timing}
@@ -647,7 +741,9 @@ def test_after_a_failed_restore_asyncio_drops_only_the_abandoned_reads_reports(d
 
     assert damaged_run.rc_export == 0  # the failed restore of checkpoint 4 happened in this process
     with caplog.at_level(logging.ERROR, logger="asyncio"):
-        collected_future('OUT_OF_RANGE: Error reading "window.next_obs/0.0.0.0" in OCDBT database at local file')
+        collected_future(
+            'OUT_OF_RANGE: Error reading "window.next_obs/0.0.0.0" in OCDBT database at local file'
+        )
         assert not [r for r in caplog.records if r.name == "asyncio"]
         collected_future("an error of someone else's")
         assert [r for r in caplog.records if r.name == "asyncio" and "never retrieved" in r.getMessage()]
@@ -658,7 +754,9 @@ def test_tensorboard_has_the_scalars_and_hparams_of_a_run(tiny_run, damaged_run)
 
     board = EventAccumulator(str(tiny_run.run_dir / "tensorboard" / "member-0"))
     board.Reload()
-    assert {"train/success_rate", "train/loss", "train/return_mean", "train/epsilon"} <= set(board.Tags()["scalars"])
+    assert {"train/success_rate", "train/loss", "train/return_mean", "train/epsilon"} <= set(
+        board.Tags()["scalars"]
+    )
     losses = [(e.step, e.value) for e in board.Scalars("train/loss")]
     csv_losses = [(int(r["env_steps"]), float(r["loss"])) for r in _rows(tiny_run.run_dir / "metrics.csv")]
     assert [s for s, _ in losses] == [s for s, _ in csv_losses]
@@ -684,8 +782,23 @@ def test_eval_success_reproduces_the_trainers_evaluation(tiny_run, tmp_path):
     assert success.main([str(tiny_run.run_dir / "policy.npz"), "--episodes", "8", "--json", str(out)]) == 0
     (row,) = json.loads(out.read_text())
     assert row["return_mean"] == pytest.approx(member["return_mean"], rel=1e-5)
-    assert (row["success_rate"], row["held_rate"]) == pytest.approx((member["success_rate"], member["held_rate"]))
-    assert success.main([str(tiny_run.run_dir / "policy.npz"), "--episodes", "8", "--obs-noise", "0.02", "--json", str(out)]) == 0
+    assert (row["success_rate"], row["held_rate"]) == pytest.approx(
+        (member["success_rate"], member["held_rate"])
+    )
+    assert (
+        success.main(
+            [
+                str(tiny_run.run_dir / "policy.npz"),
+                "--episodes",
+                "8",
+                "--obs-noise",
+                "0.02",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert json.loads(out.read_text())[0]["return_mean"] != pytest.approx(member["return_mean"], rel=1e-5)
 
 
@@ -710,12 +823,16 @@ def test_resume_refuses_a_checkpoint_of_another_network_size(resume_runs, tmp_pa
     run_dir = tmp_path / "checkpoints" / "runs" / "a"
     shutil.copytree(resume_runs.a, run_dir)
     config = json.loads((run_dir / "config.json").read_text())
-    (run_dir / "config.json").write_text(json.dumps({**config, "hidden": 8}))  # the checkpoints hold 64
+    # the checkpoints hold 64
+    (run_dir / "config.json").write_text(json.dumps({**config, "hidden": 8}))
     monkeypatch.chdir(tmp_path)
     rc, out, err = _main_captured(["--resume", "checkpoints/runs/a"])
     assert rc == 2 and "Traceback" not in out + err
     (line,) = err.strip().splitlines()
-    assert "does not fit this run's settings: params/params/dense_0/bias is (1, 64) there and (1, 8) here" in line
+    assert (
+        "does not fit this run's settings: params/params/dense_0/bias is (1, 64) there and (1, 8) here"
+        in line
+    )
 
 
 def test_a_damaged_checkpoint_costs_one_note_and_no_noise(resume_runs, tmp_path):

@@ -17,7 +17,9 @@ import numpy as np
 
 from blimpjax.config import EnvConfig
 from blimpjax.controllers import ActionController
-from blimpjax.env import BlimpEnv, State, held_window_steps  # brax's State, imported without its start-up noise
+
+# brax's State, imported without its start-up noise
+from blimpjax.env import BlimpEnv, State, held_window_steps
 from blimpjax.rollout import rollout
 
 
@@ -39,7 +41,8 @@ def evaluate_policy(
     the target and the target's altitude.
     """
     env = BlimpEnv(env_config.replace(auto_reset=False))
-    controller = act if hasattr(act, "tick") else ActionController(act, env.config, obs_stack=obs_stack)  # the PID as it is
+    # the PID as it is
+    controller = act if hasattr(act, "tick") else ActionController(act, env.config, obs_stack=obs_stack)
     if start is None:
         start = jax.vmap(env.reset)(jax.random.split(key, episodes))
 
@@ -47,25 +50,35 @@ def evaluate_policy(
         crashed = alive * state.metrics["crashed"]
         flown = alive - crashed
         m = state.metrics
-        return m["reward_success"] * flown, state.reward * alive, jnp.abs(m["altitude_error_m"]) * flown, flown, crashed
+        return (
+            m["reward_success"] * flown,
+            state.reward * alive,
+            jnp.abs(m["altitude_error_m"]) * flown,
+            flown,
+            crashed,
+        )
 
     fly = jax.vmap(lambda state: rollout(env, controller, state, env_config.episode_steps, record)[1])
     inside, reward, altitude_error, flown, crashed = fly(start)  # each (episodes, steps)
     reached = jnp.max(inside, axis=1)
     hold_steps = held_window_steps(env.config)
-    held = jnp.sum(inside[:, -hold_steps:], axis=1) / hold_steps  # as the env's metrics["episode_held"]
+    # as the env's metrics["episode_held"]
+    held = jnp.sum(inside[:, -hold_steps:], axis=1) / hold_steps
     return {
         "success_rate": jnp.mean(reached),
         "held_rate": jnp.mean(held),
         "return_mean": jnp.mean(jnp.sum(reward, axis=1)),
-        "altitude_error_m": jnp.sum(altitude_error) / jnp.maximum(jnp.sum(flown), 1.0),  # mean |error| while flying
+        # mean |error| while flying
+        "altitude_error_m": jnp.sum(altitude_error) / jnp.maximum(jnp.sum(flown), 1.0),
         "crash_rate": jnp.mean(jnp.sum(crashed, axis=1)),
         "reached": reached,  # per episode, with the target's altitude: where the policy fails
         "target_altitude_m": -start.info["target_ned"][:, 2],
     }
 
 
-def success_by_altitude(reached: np.ndarray, altitude_m: np.ndarray, band_m: float = 25.0) -> dict[str, float]:
+def success_by_altitude(
+    reached: np.ndarray, altitude_m: np.ndarray, band_m: float = 25.0
+) -> dict[str, float]:
     """Success rate per band of target altitude ("0-25": ...)."""
     bands = {}
     for low in np.arange(0.0, float(np.max(altitude_m)) + band_m, band_m):
@@ -101,7 +114,8 @@ def print_table(results: list[dict], names: list[str]) -> None:
         cells = "".join(f"{r['config'][f]:>13g}" for f in names)
         print(
             f"{cells}{r['seed']:>6}{r.get('success_rate', nan):>9.3f}{r.get('held_rate', nan):>7.3f}"
-            f"{r.get('return_mean', nan):>10.2f}{r.get('altitude_error_m', nan):>13.1f}{r.get('crash_rate', nan):>9.3f}"
+            f"{r.get('return_mean', nan):>10.2f}{r.get('altitude_error_m', nan):>13.1f}"
+            f"{r.get('crash_rate', nan):>9.3f}"
         )
     for r in results:
         print_bands(r["member"], r)
@@ -128,9 +142,15 @@ def finish_run(run_dir, act, params, members: list, run: Any, algo: Any, t0: flo
         if episodes:  # under the task's observation noise, whatever the member trained with
             row |= result_row(evaluate(mine, config.replace(obs_noise_std=run.eval_obs_noise), eval_key))
         name = "policy.npz" if len(members) == 1 else f"policy-{i}.npz"
-        export_policy(run_dir / name, mine, config.preset, algo.num_quantiles, point, algo.obs_stack, algo.core)
+        export_policy(
+            run_dir / name, mine, config.preset, algo.num_quantiles, point, algo.obs_stack, algo.core
+        )
         results.append(row)
-    summary = {"wall_s": time.perf_counter() - t0, "eval_obs_noise_std": run.eval_obs_noise, "members": results}
+    summary = {
+        "wall_s": time.perf_counter() - t0,
+        "eval_obs_noise_std": run.eval_obs_noise,
+        "members": results,
+    }
     runs.write_json(run_dir / "results.json", summary)
     runs.write_hparams(run_dir, results)
     print_table(results, sweep.varying([r["config"] for r in results]))

@@ -44,7 +44,9 @@ class Exploration:
 def init(num_envs: int) -> Exploration:
     zeros = jnp.zeros((num_envs,), jnp.float32)
     return Exploration(
-        action=jnp.zeros((num_envs,), jnp.int32), left=jnp.zeros((num_envs,), jnp.int32), teacher=PIDState(*[zeros] * 4)
+        action=jnp.zeros((num_envs,), jnp.int32),
+        left=jnp.zeros((num_envs,), jnp.int32),
+        teacher=PIDState(*[zeros] * 4),
     )
 
 
@@ -78,7 +80,9 @@ def choose(
     going = exploration.left > 0
     start = start & ~going
     length = mine(repeat_lengths(k_length, (num_envs,), max_repeat, mu))
-    action = jnp.where(going, exploration.action.astype(greedy.dtype), jnp.where(start, random_action, greedy))
+    action = jnp.where(
+        going, exploration.action.astype(greedy.dtype), jnp.where(start, random_action, greedy)
+    )
     left = jnp.where(going, exploration.left - 1, jnp.where(start, length - 1, 0))
     return action, exploration.replace(action=action.astype(jnp.int32), left=left.astype(jnp.int32))
 
@@ -96,7 +100,9 @@ def after_step(exploration: Exploration, done: jax.Array) -> Exploration:
 # ----------------------------------------------------------------------------------------------
 
 
-def teacher_action(pid: PIDController, pid_state: PIDState, blimp: Any, target_ned: jax.Array) -> tuple[jax.Array, PIDState]:
+def teacher_action(
+    pid: PIDController, pid_state: PIDState, blimp: Any, target_ned: jax.Array
+) -> tuple[jax.Array, PIDState]:
     """One env's discrete action toward the PID's command (IDLE 0, THRUST+- 1/2, NOSE_UP/DOWN 3/4,
     NOSE_LEFT/RIGHT 5/6, as `env.action_table`), and the PID's new state: the channel furthest
     from the PID's command, in units of one step's change of its action (`pid.config`'s increments
@@ -119,7 +125,8 @@ def teacher_envs(num_envs: int, share: float, offset: jax.Array, local: int) -> 
 
 
 def flown_by_teacher(env: jax.Array, num_envs: int, share: float) -> jax.Array:
-    """1.0 where the global env index `env` is one of the teacher's envs (the first round(share * num_envs))."""
+    """1.0 where the global env index `env` is one of the teacher's envs (the first round(share *
+    num_envs))."""
     return (env < round(share * num_envs)).astype(jnp.float32)
 
 
@@ -133,15 +140,21 @@ def flown_by_teacher(env: jax.Array, num_envs: int, share: float) -> jax.Array:
 # altitude under 67 % (26 % before); on 1000 other episodes 93.2 % against 75.6 %
 # (docs/training-notes.md, "A better teacher").
 TEACHER_GAINS = PIDGains(
-    cruise_altitude_error_m=5.0, climb_rate_max_mps=3.0, altitude_p=0.3, pitch_max_rad=0.52, descent_turn_share=0.3
+    cruise_altitude_error_m=5.0,
+    climb_rate_max_mps=3.0,
+    altitude_p=0.3,
+    pitch_max_rad=0.52,
+    descent_turn_share=0.3,
 )
 
-# The teacher's share of the envs where --teacher-share is not given (the teacher flies the paper's actuators only).
+# The teacher's share of the envs where --teacher-share is not given (the teacher flies the paper's actuators
+# only).
 PRESET_TEACHER_SHARE = {"paper": 0.5, "full": 0.0}
 
 
 def with_teacher_share(algo: Any, preset: str) -> Any:
-    """The trainer's config (`QRDQNConfig`) with the preset's teacher share where --teacher-share was not given."""
+    """The trainer's config (`QRDQNConfig`) with the preset's teacher share where --teacher-share was not
+    given."""
     if algo.teacher_share is not None:
         return algo
     return dataclasses.replace(algo, teacher_share=PRESET_TEACHER_SHARE[preset])
@@ -150,7 +163,9 @@ def with_teacher_share(algo: Any, preset: str) -> Any:
 def check_teacher(share: float, margin: float, preset: str) -> None:
     """A clear error for a teacher the preset cannot have, or a negative margin weight."""
     if share > 0 and (preset != "paper" or share == 1.0):
-        raise UsageError("--teacher-share (the PID in the paper's 7 actions) needs --preset paper and a share < 1")
+        raise UsageError(
+            "--teacher-share (the PID in the paper's 7 actions) needs --preset paper and a share < 1"
+        )
     if margin < 0:
         raise UsageError(f"--teacher-margin must be >= 0, got {margin}")
 
@@ -184,22 +199,33 @@ def act(
     mine=lambda x: x,
 ) -> tuple[jax.Array, Exploration, jax.Array]:
     """The trainer's behaviour policy: `choose` (epsilon- or ez-greedy, `algo.explore_repeat`), then
-    `teach` (the teacher's actions for its `algo.teacher_share` of the envs). `sizes`: (num_envs, num_actions)."""
+    `teach` (the teacher's actions for its `algo.teacher_share` of the envs). `sizes`: (num_envs,
+    num_actions)."""
     num_envs, num_actions = sizes
-    action, exploration = choose(greedy, exploration, epsilon, keys, num_envs, num_actions, algo.explore_repeat, 2.0, mine)
+    action, exploration = choose(
+        greedy, exploration, epsilon, keys, num_envs, num_actions, algo.explore_repeat, 2.0, mine
+    )
     return teach(preset, state, action, exploration, algo.teacher_share, num_envs, offset)
 
 
 def teach(
-    preset: str, state: Any, action: jax.Array, exploration: Exploration, share: float, num_envs: int, offset: jax.Array
+    preset: str,
+    state: Any,
+    action: jax.Array,
+    exploration: Exploration,
+    share: float,
+    num_envs: int,
+    offset: jax.Array,
 ) -> tuple[jax.Array, Exploration, jax.Array]:
     """The actions with the teacher's in place for its envs, the new exploration state, and the
     0/1 mask of the envs the agent itself flies (for the training statistics). `share` 0: unchanged."""
     local = action.shape[0]
     if share == 0.0:
         return action, exploration, jnp.ones((local,), jnp.float32)
-    with jax.ensure_compile_time_eval():  # a concrete config, also when traced: the PID reads its servo range
-        pid = PIDController(make_config(preset), TEACHER_GAINS)  # the preset's limits: the paper's actuators
+    # a concrete config, also when traced: the PID reads its servo range
+    with jax.ensure_compile_time_eval():
+        # the preset's limits: the paper's actuators
+        pid = PIDController(make_config(preset), TEACHER_GAINS)
     taught, teacher = jax.vmap(lambda p, b, t: teacher_action(pid, p, b, t))(
         exploration.teacher, state.pipeline_state, state.info["target_ned"]
     )
@@ -223,7 +249,9 @@ class TeacherController(ActionController):
         self.pid = PIDController(config, TEACHER_GAINS)
 
     def init(self, blimp: Any) -> TeacherState:
-        return TeacherState(delta=jnp.zeros(8, jnp.float32), pending=jnp.bool_(False), pid=self.pid.init(blimp))
+        return TeacherState(
+            delta=jnp.zeros(8, jnp.float32), pending=jnp.bool_(False), pid=self.pid.init(blimp)
+        )
 
     def decide(self, carry: TeacherState, obs: jax.Array, blimp: Any, target_ned: jax.Array) -> TeacherState:
         action, pid = teacher_action(self.pid, carry.pid, blimp, target_ned)

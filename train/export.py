@@ -44,7 +44,9 @@ def export(cli: ExportArgs) -> None:
     if not config_path.exists():
         raise UsageError(f"{cli.run_dir} is not a training run (no config.json)")
     if json.loads(config_path.read_text()).get("algorithm") == "ppo":
-        raise UsageError(f"{cli.run_dir} is a train.ppo run: it writes its policy.npz itself, at every evaluation")
+        raise UsageError(
+            f"{cli.run_dir} is a train.ppo run: it writes its policy.npz itself, at every evaluation"
+        )
     args = qrdqn.load_args(cli.run_dir)
     configs = sweep.env_configs(args.env)
     members = [c for c in configs for _ in range(args.run.num_seeds)]
@@ -55,16 +57,27 @@ def export(cli: ExportArgs) -> None:
     manager = ocp.CheckpointManager(orbax_dir) if orbax_dir.is_dir() else None
     if manager is None or manager.latest_step() is None:
         raise UsageError(f"{cli.run_dir} has no checkpoint yet")
-    init, _, _ = qrdqn.make_train(explore.with_teacher_share(args.algo, args.env.preset), configs[0].num_actions)
+    init, _, _ = qrdqn.make_train(
+        explore.with_teacher_share(args.algo, args.env.preset), configs[0].num_actions
+    )
     keys = jax.numpy.stack([jax.random.PRNGKey(0)] * len(members))
     abstract = jax.eval_shape(jax.vmap(init), stack(members), keys)
     step, runner = runs.restore_intact(manager, abstract, print)
     if step == 0:
         raise RunError(f"{cli.run_dir}: no intact checkpoint (the damaged ones are in orbax-damaged/)")
-    params = jax.tree.map(lambda x: x[cli.member], runner.target_params)  # as train.qrdqn exports: the averaged weights
+    # as train.qrdqn exports: the averaged weights
+    params = jax.tree.map(lambda x: x[cli.member], runner.target_params)
     config = members[cli.member]
     algo = args.algo
-    export_policy(cli.out, params, config.preset, algo.num_quantiles, sweep.point_values(config), algo.obs_stack, algo.core)
+    export_policy(
+        cli.out,
+        params,
+        config.preset,
+        algo.num_quantiles,
+        sweep.point_values(config),
+        algo.obs_stack,
+        algo.core,
+    )
     print(f"wrote {cli.out} (member {cli.member}, checkpoint {step})")
 
 

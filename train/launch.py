@@ -71,7 +71,8 @@ class Placement:
     """Devices and hosts (not saved with the run: a resumed run may use other devices)."""
 
     devices: int = 0
-    """Devices per process to shard envs, replay buffer and batch over (0: all JAX sees; on CPU >1 makes host devices)."""
+    """Devices per process to shard envs, replay buffer and batch over (0: all JAX sees; on CPU >1 makes host
+    devices)."""
     coordinator_address: str | None = None
     """Multi-host: HOST:PORT of process 0 (default: $JAX_COORDINATOR_ADDRESS); starts jax.distributed."""
     num_processes: int | None = None
@@ -103,19 +104,25 @@ def force_host_devices(count: int) -> None:
         return
     try:
         jax.config.update("jax_num_cpu_devices", count)
-    except RuntimeError:  # backends already up (a caller in the same process ran JAX first): keep theirs
+    # backends already up (a caller in the same process ran JAX first): keep theirs
+    except RuntimeError:
         pass
 
 
-def start_distributed(coordinator: str | None, num_processes: int | None, process_id: int | None, force: bool) -> None:
-    """jax.distributed.initialize when a coordinator is given (flag or $JAX_COORDINATOR_ADDRESS) or `force`."""
+def start_distributed(
+    coordinator: str | None, num_processes: int | None, process_id: int | None, force: bool
+) -> None:
+    """jax.distributed.initialize when a coordinator is given (flag or $JAX_COORDINATOR_ADDRESS) or
+    `force`."""
     coordinator = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS")
     if coordinator is None and not force:
         return
     num_processes = num_processes if num_processes is not None else int_env("JAX_NUM_PROCESSES")
     process_id = process_id if process_id is not None else int_env("JAX_PROCESS_ID")
     try:
-        jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id)
+        jax.distributed.initialize(
+            coordinator_address=coordinator, num_processes=num_processes, process_id=process_id
+        )
     except (ValueError, RuntimeError) as error:
         raise UsageError(f"jax.distributed.initialize failed: {str(error).splitlines()[0]}") from error
 
@@ -128,7 +135,10 @@ def select_devices(count: int, divisible: dict[str, int]) -> list:
         local = jax.local_devices(process_index=process)
         if count > len(local):
             hint = "on CPU, `--devices N` makes N host devices when it is given at start-up"
-            raise UsageError(f"--devices {count}: process {process} has only {len(local)} {local[0].platform} device(s) ({hint})")
+            raise UsageError(
+                f"--devices {count}: process {process} has only {len(local)} {local[0].platform} "
+                f"device(s) ({hint})"
+            )
         devices += local[: count or None]
     for name, value in divisible.items():
         if value % len(devices):

@@ -25,7 +25,9 @@ def quantile_huber_loss(predicted: jax.Array, target: jax.Array, kappa: float = 
     return jnp.mean(jnp.sum(jnp.mean(weight * huber / kappa, axis=-1), axis=-1))
 
 
-def large_margin_loss(q_values: jax.Array, action: jax.Array, weight: jax.Array, margin: float = 0.8) -> jax.Array:
+def large_margin_loss(
+    q_values: jax.Array, action: jax.Array, weight: jax.Array, margin: float = 0.8
+) -> jax.Array:
     """DQfD's supervised loss (Hester et al. 2018): mean over the batch of
     weight * (max_a [Q(s, a) + margin * 1{a != a_E}] - Q(s, a_E)).
 

@@ -24,9 +24,13 @@ class GRUCore(nn.Module):
     def __call__(self, steps: jax.Array) -> jax.Array:
         inputs, units = steps.shape[-1], self.units
         weights = {
-            "gru/input_kernel": self.param("input_kernel", nn.initializers.lecun_normal(), (inputs, 3 * units)),
+            "gru/input_kernel": self.param(
+                "input_kernel", nn.initializers.lecun_normal(), (inputs, 3 * units)
+            ),
             "gru/input_bias": self.param("input_bias", nn.initializers.zeros, (3 * units,)),
-            "gru/hidden_kernel": self.param("hidden_kernel", nn.initializers.orthogonal(), (units, 3 * units)),
+            "gru/hidden_kernel": self.param(
+                "hidden_kernel", nn.initializers.orthogonal(), (units, 3 * units)
+            ),
             "gru/hidden_bias": self.param("hidden_bias", nn.initializers.zeros, (3 * units,)),
         }
         return gru_forward(weights, steps, jnp)

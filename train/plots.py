@@ -51,13 +51,23 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
         label = f"member {m}: {point}seed {mine[0]['seed']}" if len(members) > 1 else curve
         (line,) = axes[0].plot(steps, success, lw=1.2, label=label)
         axes[1].plot(wall, success, lw=1.2, color=line.get_color())
-        if all(r.get("held_rate") not in (None, "") for r in mine):  # runs before the held metric have none
+        # runs before the held metric have none
+        if all(r.get("held_rate") not in (None, "") for r in mine):
             held = [100 * float(r["held_rate"]) for r in mine]
-            axes[0].plot(steps, held, "--", lw=1.0, color=line.get_color(), label="held (last 60 s)" if m == members[0] else None)
+            axes[0].plot(
+                steps,
+                held,
+                "--",
+                lw=1.0,
+                color=line.get_color(),
+                label="held (last 60 s)" if m == members[0] else None,
+            )
             axes[1].plot(wall, held, "--", lw=1.0, color=line.get_color())
         if m in results and "success_rate" in results[m]:
             final = 100 * results[m]["success_rate"]
-            axes[0].plot(steps[-1], final, "o", color=line.get_color(), label=final_label if m == members[0] else None)
+            axes[0].plot(
+                steps[-1], final, "o", color=line.get_color(), label=final_label if m == members[0] else None
+            )
             axes[1].plot(wall[-1], final, "o", color=line.get_color())
     axes[0].set_xlabel("env steps (millions, per agent)")
     axes[1].set_xlabel("wall time (min)")
@@ -75,7 +85,8 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
 
 
 def sweep_labels(config: dict) -> list[str]:
-    """Per grid point of a train.qrdqn sweep, the values of the flags that vary ("navigate_z 1, hover_z 3, ")."""
+    """Per grid point of a train.qrdqn sweep, the values of the flags that vary ("navigate_z 1, hover_z 3,
+    ")."""
     if config.get("algorithm", "qrdqn") != "qrdqn" or not config:
         return []
     flags_type = sweep.env_flags(sweep=True)
@@ -90,7 +101,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     run_dir = Path(argv[0])
     if not (run_dir / "metrics.csv").exists():
-        print(f"error: {run_dir}: no metrics.csv (is it a run directory under checkpoints/runs/?)", file=sys.stderr)
+        print(
+            f"error: {run_dir}: no metrics.csv (is it a run directory under checkpoints/runs/?)",
+            file=sys.stderr,
+        )
         return 2
     try:
         out = plot_learning_curve(run_dir, argv[1] if len(argv) == 2 else None)

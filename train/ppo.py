@@ -1,6 +1,7 @@
 """PPO (brax's `ppo.train`) on the continuous-action blimp task, thousands of envs on device.
 
-    python -m train.ppo --num-envs 1024 --total-steps 20000000     # paper preset, continuous actions (the defaults)
+    python -m train.ppo --num-envs 1024 --total-steps 20000000     # paper preset, continuous actions (the
+    defaults)
     python -m train.ppo --preset full --w-progress 0                # our preset; the paper's reward
     python -m train.ppo --help                                      # every flag, documented
 
@@ -81,19 +82,24 @@ class Args:
     seed: int = 0
     """Seed of the networks, the envs and the evaluations."""
     name: str | None = None
-    """Run directory name, one folder under --runs-dir (default: generated from the time); an existing one is refused."""
+    """Run directory name, one folder under --runs-dir (default: generated from the time); an existing one is
+    refused."""
     runs_dir: Annotated[Path, tyro.conf.arg(aliases=("--out-dir",))] = runs.RUNS_DIR
     """Where run directories go."""
     overwrite: bool = False
     """Replace an existing run of the same --name (it is deleted first)."""
     num_evals: int = 20
-    """Evaluations over the run, the first at step 0: one progress line, metrics.csv row and policy.npz each."""
+    """Evaluations over the run, the first at step 0: one progress line, metrics.csv row and policy.npz
+    each."""
     curve_episodes: int = 256
-    """Fresh random-target episodes per evaluation during training (the same ones each time; deterministic policy, noise on)."""
+    """Fresh random-target episodes per evaluation during training (the same ones each time; deterministic
+    policy, noise on)."""
     eval_episodes: int = 1000
-    """Fresh random-target episodes for the final evaluation, as train.qrdqn's (0: none; if = --curve-episodes, the last one)."""
+    """Fresh random-target episodes for the final evaluation, as train.qrdqn's (0: none; if =
+    --curve-episodes, the last one)."""
     devices: int = 0
-    """XLA host devices on a CPU backend (0: one per core). Must be set before JAX starts; ignored otherwise."""
+    """XLA host devices on a CPU backend (0: one per core). Must be set before JAX starts; ignored
+    otherwise."""
 
     # --- environment and reward: every numeric EnvConfig field, one value each ---
     env: Annotated[EnvFlag, tyro.conf.OmitArgPrefixes] = dataclasses.field(default_factory=EnvFlag)
@@ -149,15 +155,23 @@ def check_args(args: Args) -> None:
     if (args.batch_size * args.num_minibatches) % args.num_envs:
         raise UsageError(
             f"--batch-size x --num-minibatches ({args.batch_size} x {args.num_minibatches} = "
-            f"{args.batch_size * args.num_minibatches} segments) must be a multiple of --num-envs {args.num_envs}"
+            f"{args.batch_size * args.num_minibatches} segments) must be a multiple of --num-envs "
+            f"{args.num_envs}"
         )
     check_flags(args, ("discounting", "gae_lambda"), lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
-    check_flags(args, ("learning_rate", "clipping_epsilon", "reward_scaling", "max_grad_norm"), lambda v: v > 0.0, "> 0")
+    check_flags(
+        args,
+        ("learning_rate", "clipping_epsilon", "reward_scaling", "max_grad_norm"),
+        lambda v: v > 0.0,
+        "> 0",
+    )
     if args.entropy_cost < 0.0:
         raise UsageError(f"--entropy-cost must be >= 0, got {args.entropy_cost}")
     for name in ("policy_hidden", "value_hidden"):
         if not getattr(args, name) or min(getattr(args, name)) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} needs one or more widths >= 1, got {list(getattr(args, name))}")
+            raise UsageError(
+                f"--{name.replace('_', '-')} needs one or more widths >= 1, got {list(getattr(args, name))}"
+            )
     env_config(args)  # EnvConfig validates every weight, noise and radius
 
 
@@ -195,7 +209,10 @@ def _batch_wrapper_class():
             if action_repeat != 1 or randomization_fn is not None:
                 raise ValueError("BlimpBatch supports neither action_repeat nor a brax randomization_fn")
             if episode_length is not None and episode_length != env.config.episode_steps:
-                raise ValueError(f"episode_length {episode_length} is not the env's episode_steps {env.config.episode_steps}")
+                raise ValueError(
+                    f"episode_length {episode_length} is not the env's episode_steps "
+                    f"{env.config.episode_steps}"
+                )
             super().__init__(env)
 
         def reset(self, rng):
@@ -205,7 +222,9 @@ def _batch_wrapper_class():
             state = jax.vmap(self.env.reset)(rng)
             cfg = self.env.config
             if cfg.auto_reset:
-                stagger = jax.random.randint(jax.random.fold_in(rng[0], 1), rng.shape[:1], 0, cfg.episode_steps)
+                stagger = jax.random.randint(
+                    jax.random.fold_in(rng[0], 1), rng.shape[:1], 0, cfg.episode_steps
+                )
                 state.info["steps"] = stagger.astype(state.info["steps"].dtype)
             zero = jnp.zeros(rng.shape[:1], jnp.float32)
             state.info["episode_done"] = zero
@@ -216,11 +235,20 @@ def _batch_wrapper_class():
             import jax
 
             # BlimpEnv's auto-reset rebuilds every info key from a fresh reset, so ours stay out of its step.
-            inner = state.replace(info={k: v for k, v in state.info.items() if k not in ("episode_done", "episode_metrics")})
+            inner = state.replace(
+                info={k: v for k, v in state.info.items() if k not in ("episode_done", "episode_metrics")}
+            )
             nstate = jax.vmap(self.env.step)(inner, action)
-            m = nstate.metrics  # its episode statistics are valid where done, like brax's episode_metrics
-            episode = {"sum_reward": m["episode_return"], "length": m["episode_steps"], "success": m["episode_reached"]}
-            return nstate.replace(info={**nstate.info, "episode_done": nstate.done, "episode_metrics": episode})
+            # its episode statistics are valid where done, like brax's episode_metrics
+            m = nstate.metrics
+            episode = {
+                "sum_reward": m["episode_return"],
+                "length": m["episode_steps"],
+                "success": m["episode_reached"],
+            }
+            return nstate.replace(
+                info={**nstate.info, "episode_done": nstate.done, "episode_metrics": episode}
+            )
 
     return BlimpBatch
 
@@ -285,7 +313,11 @@ def make_inference(args: Args):
 
     from blimpjax.env import OBS_SIZE
 
-    normalize = running_statistics.normalize if args.normalize_observations else types.identity_observation_preprocessor
+    normalize = (
+        running_statistics.normalize
+        if args.normalize_observations
+        else types.identity_observation_preprocessor
+    )
     action_size = env_config(args).num_actions
     network = network_factory(args)(OBS_SIZE, action_size, preprocess_observations_fn=normalize)
     return ppo_networks.make_inference_fn(network)
@@ -312,7 +344,9 @@ def brax_jax_compat():
 
     def device_put_replicated(tree, devices):
         sharding = NamedSharding(Mesh(np.asarray(list(devices)), ("devices",)), PartitionSpec("devices"))
-        return jax.tree.map(lambda x: jax.device_put(jnp.stack([jnp.asarray(x)] * len(devices)), sharding), tree)
+        return jax.tree.map(
+            lambda x: jax.device_put(jnp.stack([jnp.asarray(x)] * len(devices)), sharding), tree
+        )
 
     jax.device_put_replicated = device_put_replicated
     try:
@@ -346,7 +380,9 @@ def run(args: Args) -> Path:
 
     devices = jax.local_device_count()
     if args.num_envs % devices:
-        raise UsageError(f"--num-envs {args.num_envs} must be a multiple of the {devices} devices (see --devices)")
+        raise UsageError(
+            f"--num-envs {args.num_envs} must be a multiple of the {devices} devices (see --devices)"
+        )
     run_dir = runs.run_directory(args.name, "ppo", args.runs_dir, args.overwrite)
     board = runs.Board(run_dir, 1)
     runs.write_json(run_dir / "config.json", {"algorithm": "ppo", **runs.flat_fields(args)})
@@ -356,36 +392,61 @@ def run(args: Args) -> Path:
     env = make_env(args)
     planned = planned_steps(args)
     print(
-        f"training PPO on {args.num_envs} envs ({devices} device(s), {args.preset} preset, continuous actions) "
+        f"training PPO on {args.num_envs} envs ({devices} device(s), {args.preset} preset, "
+        f"continuous actions) "
         f"for {planned:,} env steps ({iteration_steps(args):,} per iteration) -> {run_dir}",
         flush=True,
     )
     t0 = time.perf_counter()
     evaluate = make_evaluate(args)
-    eval_key = jax.random.PRNGKey(10_000 + args.seed)  # the same episodes at every evaluation, as train.qrdqn's final one
+    # the same episodes at every evaluation, as train.qrdqn's final one
+    eval_key = jax.random.PRNGKey(10_000 + args.seed)
     latest: dict = {}  # the evaluation of the policy brax handed to `evaluate_and_save` last
 
     def write_row(step: int, training: dict) -> None:
         e, t = latest["metrics"], {k: float(np.mean(v)) for k, v in training.items()}
         wall = time.perf_counter() - t0
         sps = t.get("training/sps", float("nan"))
-        losses = [t.get(f"training/{k}", float("nan")) for k in ("policy_loss", "v_loss", "entropy_loss", "kl_mean")]
-        row = [0, args.seed, latest["evaluation"], step, f"{wall:.1f}", f"{sps:.0f}", f"{e['success_rate']:.4f}"]
+        losses = [
+            t.get(f"training/{k}", float("nan")) for k in ("policy_loss", "v_loss", "entropy_loss", "kl_mean")
+        ]
+        row = [
+            0,
+            args.seed,
+            latest["evaluation"],
+            step,
+            f"{wall:.1f}",
+            f"{sps:.0f}",
+            f"{e['success_rate']:.4f}",
+        ]
         row += [f"{e['return_mean']:.3f}", f"{e['crash_rate']:.4f}", f"{e['altitude_error_m']:.2f}"]
         row += [f"{x:.5f}" for x in losses]
         log.write([row])
         scalars = {k: e[k] for k in ("success_rate", "return_mean", "crash_rate", "altitude_error_m")}
-        board.scalars(0, step, scalars | dict(zip(("policy_loss", "value_loss", "entropy_loss", "kl"), losses, strict=True)))
+        board.scalars(
+            0,
+            step,
+            scalars | dict(zip(("policy_loss", "value_loss", "entropy_loss", "kl"), losses, strict=True)),
+        )
         print(
-            f"[{step / planned:6.1%}] {step:>12,} steps  {sps:>9,.0f} steps/s  success {e['success_rate']:.2f}  "
-            f"return {e['return_mean']:8.2f}  crashes {e['crash_rate']:.2f}  v_loss {losses[1]:.4f}  {wall:6.0f} s",
+            f"[{step / planned:6.1%}] {step:>12,} steps  {sps:>9,.0f} steps/s  success "
+            f"{e['success_rate']:.2f}  "
+            f"return {e['return_mean']:8.2f}  crashes {e['crash_rate']:.2f}  v_loss {losses[1]:.4f} "
+            f" {wall:6.0f} s",
             flush=True,
         )
 
     def evaluate_and_save(step: int, make_policy, params) -> None:
         """brax's policy_params_fn: at step 0 and after every training epoch, before progress_fn."""
         params = host_params(params)
-        export_ppo_policy(policy_path, params, args.preset, args.activation, args.normalize_observations, reward_config(args))
+        export_ppo_policy(
+            policy_path,
+            params,
+            args.preset,
+            args.activation,
+            args.normalize_observations,
+            reward_config(args),
+        )
         metrics = jax.tree.map(np.asarray, evaluate(params, eval_key, args.curve_episodes))
         latest.update(step=step, params=params, metrics=metrics, evaluation=latest.get("evaluation", -1) + 1)
         if step == 0:  # brax calls progress_fn only after training epochs
@@ -395,17 +456,22 @@ def run(args: Args) -> Path:
         write_row(step, training)
 
     with brax_jax_compat():
-        _, params, _ = ppo.train(environment=env, progress_fn=progress, policy_params_fn=evaluate_and_save, **train_kwargs(args))
+        _, params, _ = ppo.train(
+            environment=env, progress_fn=progress, policy_params_fn=evaluate_and_save, **train_kwargs(args)
+        )
     train_wall = time.perf_counter() - t0
     params = host_params(params)
-    export_ppo_policy(policy_path, params, args.preset, args.activation, args.normalize_observations, reward_config(args))
+    export_ppo_policy(
+        policy_path, params, args.preset, args.activation, args.normalize_observations, reward_config(args)
+    )
 
     row = {"member": 0, "config": reward_config(args), "seed": args.seed, "env_steps": planned}
     row["train_wall_s"] = round(train_wall, 1)  # compilation and the evaluations included
     row["env_steps_per_s"] = round(planned / train_wall)
     if args.eval_episodes:
         if args.eval_episodes == args.curve_episodes and latest.get("step") == planned:
-            metrics = latest["metrics"]  # the same policy on the same episodes: the last evaluation is the final one
+            # the same policy on the same episodes: the last evaluation is the final one
+            metrics = latest["metrics"]
         else:
             metrics = jax.tree.map(np.asarray, evaluate(params, eval_key, args.eval_episodes))
         row |= final_metrics(metrics, args.eval_episodes)
@@ -470,7 +536,8 @@ def print_results(row: dict) -> None:
     if "success_rate" not in row:
         return
     print(
-        f"final policy on {row['episodes']} fresh episodes: success {row['success_rate']:.3f}  return {row['return_mean']:.2f}  "
+        f"final policy on {row['episodes']} fresh episodes: success {row['success_rate']:.3f}  "
+        f"return {row['return_mean']:.2f}  "
         f"|alt err| {row['altitude_error_m']:.1f} m  crashes {row['crash_rate']:.3f}"
     )
     print_bands(None, row)
@@ -479,7 +546,8 @@ def print_results(row: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     def body() -> None:
         args = parse(Args, argv)
-        force_host_devices(args.devices or os.cpu_count() or 1)  # one XLA host device per core by default
+        # one XLA host device per core by default
+        force_host_devices(args.devices or os.cpu_count() or 1)
         check_args(args)
         run(args)
 

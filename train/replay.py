@@ -49,18 +49,26 @@ def add(buffer: Buffer, batch: Transition, valid: jax.Array | bool = True) -> Bu
     add overwrites it and `sample` never sees it (used while an n-step window fills).
     """
     slots = buffer.data.reward.shape[0]
-    data = jax.tree.map(lambda store, x: jax.lax.dynamic_update_index_in_dim(store, x, buffer.position, 0), buffer.data, batch)
+    data = jax.tree.map(
+        lambda store, x: jax.lax.dynamic_update_index_in_dim(store, x, buffer.position, 0), buffer.data, batch
+    )
     step = jnp.where(valid, 1, 0)
-    return Buffer(data=data, position=(buffer.position + step) % slots, size=jnp.minimum(buffer.size + step, slots))
+    return Buffer(
+        data=data, position=(buffer.position + step) % slots, size=jnp.minimum(buffer.size + step, slots)
+    )
 
 
-def sample_rows(buffer: Buffer, key: jax.Array, batch_size: int, num_envs: int) -> tuple[jax.Array, jax.Array]:
+def sample_rows(
+    buffer: Buffer, key: jax.Array, batch_size: int, num_envs: int
+) -> tuple[jax.Array, jax.Array]:
     """The (slot, env) of each row `sample` draws with `key`: env counts over all `num_envs` envs."""
     rows = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size * num_envs, 1))
     return rows // num_envs, rows % num_envs
 
 
-def sample(buffer: Buffer, key: jax.Array, batch_size: int, num_envs: int | None = None, env_offset=0) -> Transition:
+def sample(
+    buffer: Buffer, key: jax.Array, batch_size: int, num_envs: int | None = None, env_offset=0
+) -> Transition:
     """Uniform sample of filled rows (with replacement).
 
     Rows are drawn over all `num_envs` envs (default: the buffer's). When the env axis is

@@ -32,7 +32,8 @@ from blimpjax.files import atomic_write
 from train.launch import PLACEMENT_FIELDS, RunError, UsageError
 
 RUNS_DIR = Path("checkpoints/runs")
-# Flags of where a run is placed, not of the run: left out of its config.json (a resume names the run directory itself).
+# Flags of where a run is placed, not of the run: left out of its config.json (a resume names the run
+# directory itself).
 NOT_SAVED = ("runs_dir", "overwrite", *PLACEMENT_FIELDS)
 
 
@@ -88,7 +89,9 @@ def flat_fields(config: Any, skip: tuple[str, ...] = ()) -> dict[str, Any]:
 def from_flat(cls: type, flat: dict[str, Any]) -> Any:
     """A dataclass whose fields are values or dataclasses of values, from one flat dict of leaf
     values (unknown names are skipped: a flag of an older version that no longer exists)."""
-    nested = {f.name: f.default_factory for f in dataclasses.fields(cls) if isinstance(f.default_factory, type)}
+    nested = {
+        f.name: f.default_factory for f in dataclasses.fields(cls) if isinstance(f.default_factory, type)
+    }
     nested = {name: part for name, part in nested.items() if dataclasses.is_dataclass(part)}
     own = {f.name for f in dataclasses.fields(cls)} - set(nested)
     values: dict[str, dict[str, Any]] = {part: {} for part in nested}
@@ -135,14 +138,16 @@ class MetricsLog:
             f.write(text)
 
     def write(self, rows: list[list[Any]]) -> None:
-        """Append whole rows in one write (a kill leaves at most the last chunk's rows out, never half a row)."""
+        """Append whole rows in one write (a kill leaves at most the last chunk's rows out, never half a
+        row)."""
         with self.path.open("a") as log:
             log.write("".join(",".join(str(c) for c in row) + "\n" for row in rows))
             log.flush()
 
 
 CSV_HEADER = (
-    "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,held_rate,return_mean,crashes,loss,epsilon"
+    "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,held_rate,return_mean,"
+    "crashes,loss,epsilon"
 )
 
 
@@ -185,8 +190,12 @@ def train_chunks(
             if first
             else f"no intact checkpoint in {run_dir}: from the start"
         )
-    log = MetricsLog(run_dir / "metrics.csv" if lead else Path(os.devnull), CSV_HEADER, chunk_column=3, resume_from=first)
-    board = Board(run_dir, len(members), purge_step=(first + 1) * chunk_steps if resume else None, enabled=lead)
+    log = MetricsLog(
+        run_dir / "metrics.csv" if lead else Path(os.devnull), CSV_HEADER, chunk_column=3, resume_from=first
+    )
+    board = Board(
+        run_dir, len(members), purge_step=(first + 1) * chunk_steps if resume else None, enabled=lead
+    )
     where += f" on {jax.process_count()} processes" if jax.process_count() > 1 else ""
     say(f"training {len(members)} agent(s) x {where}, {total_steps:,} env steps each -> {run_dir}")
     t0 = time.perf_counter()
@@ -200,14 +209,33 @@ def train_chunks(
         success, ret = summary["reached_sum"] / episodes, summary["return_sum"] / episodes
         held = summary["held_sum"] / episodes
         log.write(
-            [i, g, seed + s, c + 1, env_steps, f"{wall:.1f}", f"{rate:.0f}", int(summary["episodes"][i]), f"{success[i]:.4f}"]
+            [
+                i,
+                g,
+                seed + s,
+                c + 1,
+                env_steps,
+                f"{wall:.1f}",
+                f"{rate:.0f}",
+                int(summary["episodes"][i]),
+                f"{success[i]:.4f}",
+            ]
             + [f"{held[i]:.4f}", f"{ret[i]:.3f}", int(summary["crashes"][i]), f"{summary['loss'][i]:.5f}"]
             + [f"{summary['epsilon'][i]:.3f}"]
             for i, (g, s) in enumerate(members)
         )
         for i in range(len(members)):
-            values = {"success_rate": success[i], "held_rate": held[i], "return_mean": ret[i], "episodes": summary["episodes"][i]}
-            values |= {"crashes": summary["crashes"][i], "loss": summary["loss"][i], "epsilon": summary["epsilon"][i]}
+            values = {
+                "success_rate": success[i],
+                "held_rate": held[i],
+                "return_mean": ret[i],
+                "episodes": summary["episodes"][i],
+            }
+            values |= {
+                "crashes": summary["crashes"][i],
+                "loss": summary["loss"][i],
+                "epsilon": summary["epsilon"][i],
+            }
             board.scalars(i, env_steps, values | {"env_steps_per_s": rate})
         say(
             f"[{env_steps / total_steps:6.1%}] {env_steps:>12,} steps  {rate:>9,.0f} steps/s  "
@@ -218,7 +246,9 @@ def train_chunks(
         if "finite" in summary and not np.all(summary["finite"]):
             manager.wait_until_finished()
             board.close()
-            raise RunError(diverged_message(run_dir, c + 1, np.flatnonzero(~summary["finite"]), manager.latest_step()))
+            raise RunError(
+                diverged_message(run_dir, c + 1, np.flatnonzero(~summary["finite"]), manager.latest_step())
+            )
         if (c + 1) % checkpoint_every == 0 or c + 1 == num_chunks:
             manager.save(c + 1, args=ocp.args.StandardSave(runner))
     board.close()
@@ -235,7 +265,8 @@ def diverged_message(run_dir: Path, chunk: int, members: Any, last_good: int | N
     )
     return (
         f"training diverged in chunk {chunk}: non-finite loss or parameters in member(s) "
-        f"{', '.join(str(int(m)) for m in members)}; {good} (resuming repeats the same steps: start a new run "
+        f"{', '.join(str(int(m)) for m in members)}; {good} (resuming repeats the same steps: start "
+        f"a new run "
         f"with a smaller --learning-rate or --max-grad-norm); no policy.npz or results.json was written"
     )
 
@@ -258,12 +289,17 @@ def given_flags(argv: Sequence[str], names: Sequence[str], aliases: dict[str, st
     return given
 
 
-def resumed_flags(saved: dict[str, Any], asked: dict[str, Any], given: set[str], changeable: Sequence[str]) -> dict[str, Any]:
+def resumed_flags(
+    saved: dict[str, Any], asked: dict[str, Any], given: set[str], changeable: Sequence[str]
+) -> dict[str, Any]:
     """The flat config a resumed run continues with: the saved one, with the `changeable` flags the
     command line gives. A given flag that would change anything else is refused by name."""
     for name in sorted(given & set(asked) - set(changeable)):
         if name not in saved:
-            raise UsageError(f"--{name.replace('_', '-')} cannot be given with --resume (the run's directory is the one resumed)")
+            raise UsageError(
+                f"--{name.replace('_', '-')} cannot be given with --resume (the run's directory is "
+                f"the one resumed)"
+            )
         if asked[name] != saved[name]:
             allowed = ", ".join(f"--{c.replace('_', '-')}" for c in changeable)
             raise UsageError(
@@ -272,7 +308,9 @@ def resumed_flags(saved: dict[str, Any], asked: dict[str, Any], given: set[str],
             )
     changes = {name: asked[name] for name in changeable if name in given}
     if "total_steps" in changes and changes["total_steps"] < saved["total_steps"]:
-        raise UsageError(f"--total-steps on --resume extends a run: {changes['total_steps']} < its {saved['total_steps']}")
+        raise UsageError(
+            f"--total-steps on --resume extends a run: {changes['total_steps']} < its {saved['total_steps']}"
+        )
     return saved | changes
 
 
@@ -295,7 +333,8 @@ def restore_intact(manager: Any, target: Any, say: Callable[[str], None]) -> tup
             extra = sorted(set(shapes) ^ set(wanted))[0]
             side = "the checkpoint" if extra in shapes else "this run's state"
             raise UsageError(
-                f"checkpoint {step} does not fit this run: {extra} is only in {side} (written by another version of the code?)"
+                f"checkpoint {step} does not fit this run: {extra} is only in {side} (written by "
+                f"another version of the code?)"
             )
         for path, shape in wanted.items():
             if shapes[path] != shape:
@@ -323,7 +362,9 @@ def _drop_orbax_leftovers() -> None:
 
     def hook(unraisable: Any) -> None:
         text = f"{unraisable.object!r} {unraisable.exc_value!r}"
-        if any(mark in text for mark in ("_read_array", "orbax", "Event loop is closed", "reading array index")):
+        if any(
+            mark in text for mark in ("_read_array", "orbax", "Event loop is closed", "reading array index")
+        ):
             return
         previous(unraisable)
 
@@ -371,7 +412,8 @@ def _stored_shapes(manager: Any, step: int) -> dict[str, tuple]:
     """Leaf path -> shape of a checkpoint's arrays, from its metadata (raises when that is unreadable)."""
     import orbax.checkpoint as ocp
 
-    with _quiet_absl():  # orbax warns that the item folder has no step metadata of its own: it never does
+    # orbax warns that the item folder has no step metadata of its own: it never does
+    with _quiet_absl():
         metadata = ocp.StandardCheckpointer().metadata(Path(manager.directory) / str(step) / "default")
     return _shapes(getattr(metadata, "item_metadata", metadata))
 
@@ -384,7 +426,9 @@ def _shapes(tree: Any) -> dict[str, tuple]:
         return str(next(getattr(entry, a) for a in ("name", "key", "idx") if hasattr(entry, a)))
 
     leaves = jax.tree_util.tree_leaves_with_path(tree, is_leaf=lambda x: hasattr(x, "shape"))
-    return {"/".join(name(e) for e in path): tuple(leaf.shape) for path, leaf in leaves if hasattr(leaf, "shape")}
+    return {
+        "/".join(name(e) for e in path): tuple(leaf.shape) for path, leaf in leaves if hasattr(leaf, "shape")
+    }
 
 
 @contextlib.contextmanager
@@ -421,7 +465,8 @@ class Board:
         self.root, self.members, self.purge_step = run_dir / "tensorboard", members, purge_step
         self.writers: dict[int, Any] = {}
         self.enabled = enabled
-        logging.getLogger("tensorboardX.x2num").setLevel(logging.ERROR)  # a NaN loss is reported by the guard
+        # a NaN loss is reported by the guard
+        logging.getLogger("tensorboardX.x2num").setLevel(logging.ERROR)
 
     def _writer(self, member: int) -> Any:
         if member not in self.writers:

@@ -30,7 +30,12 @@ def replicated(tree: Any) -> Any:
 
 
 def compile_stack(
-    init: Callable, update: Callable, specs: Callable[[Any], Any], example_config: Any, devices: list, donate: bool = True
+    init: Callable,
+    update: Callable,
+    specs: Callable[[Any], Any],
+    example_config: Any,
+    devices: list,
+    donate: bool = True,
 ) -> tuple[Callable, Callable]:
     """`start(configs, keys)` builds one agent per member of the stacked `configs` and `keys`;
     `chunk(configs, runner)` runs `update` for every member. `specs(abstract_state)` says where
@@ -42,10 +47,16 @@ def compile_stack(
     whole = NamedSharding(mesh, P())
     v_init = jax.jit(jax.vmap(init), in_shardings=whole, out_shardings=shardings)
     sharded = jax.shard_map(
-        jax.vmap(update), mesh=mesh, in_specs=(P(), state_specs), out_specs=(state_specs, P()), check_vma=False
+        jax.vmap(update),
+        mesh=mesh,
+        in_specs=(P(), state_specs),
+        out_specs=(state_specs, P()),
+        check_vma=False,
     )
     donated = 1 if donate else ()
-    v_update = jax.jit(sharded, in_shardings=(whole, shardings), out_shardings=(shardings, whole), donate_argnums=donated)
+    v_update = jax.jit(
+        sharded, in_shardings=(whole, shardings), out_shardings=(shardings, whole), donate_argnums=donated
+    )
 
     def host(tree):  # inputs that every process holds alike, placed by jit on every device
         return jax.tree.map(np.asarray, tree)
@@ -61,7 +72,9 @@ def compile_stack(
 
 def to_host(tree: Any) -> Any:
     """Replicated (or single-device) arrays as numpy, on any process of a multi-host run."""
-    return jax.tree.map(lambda x: np.asarray(x.addressable_data(0)) if isinstance(x, jax.Array) else np.asarray(x), tree)
+    return jax.tree.map(
+        lambda x: np.asarray(x.addressable_data(0)) if isinstance(x, jax.Array) else np.asarray(x), tree
+    )
 
 
 def stack(trees: list) -> Any:

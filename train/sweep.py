@@ -52,7 +52,8 @@ def _value(config: EnvConfig, name: str) -> Any:
     value = getattr(config, name)
     if isinstance(value, bool | int | float | str):
         return value
-    array = np.asarray(value, np.float32)  # float32 as the env holds it, written as its shortest decimal (0.95)
+    # float32 as the env holds it, written as its shortest decimal (0.95)
+    array = np.asarray(value, np.float32)
     return float(str(array)) if array.ndim == 0 else tuple(float(str(x)) for x in array)
 
 
@@ -83,7 +84,8 @@ def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None) -> 
     paper_reward = ", ".join(f"{k} {v:g}" for k, v in REWARDS["paper"].items())
     preset_help = tyro.conf.arg(help=EnvConfig.__dataclass_fields__["preset"].metadata["help"])
     reward_help = tyro.conf.arg(
-        help=f"ours: the paper's eq. (5)-(9) plus our progress term; paper: the paper's reward exactly ({paper_reward})."
+        help=f"ours: the paper's eq. (5)-(9) plus our progress term; paper: the paper's reward "
+        f"exactly ({paper_reward})."
     )
     specs: list[tuple[str, Any, dataclasses.Field]] = [
         ("preset", Annotated[Literal["paper", "full"], preset_help], dataclasses.field(default="paper")),
@@ -108,13 +110,20 @@ def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None) -> 
             hint = "(default: " + "; ".join(f"{k} {_flag_text(v)}" for k, v in depends.items()) + ")"
         if name in trainer_defaults:
             task = _value(default, name)
-            help_text += f" Training default {trainer_defaults[name]:g}; the task's (EnvConfig, the evaluations'): {task:g}."
+            help_text += (
+                f" Training default {trainer_defaults[name]:g};"
+                f" the task's (EnvConfig, the evaluations'): {task:g}."
+            )
             value = (trainer_defaults[name],) if sweep else trainer_defaults[name]
         if sweep and not _is_static(field) and not isinstance(_value(default, name), tuple):
             help_text += " Several values: a sweep."
         metavar = None
         if depends is not None:
-            metavar = "LOW HIGH" if isinstance(_value(default, name), tuple) else ("FLOAT [FLOAT ...]" if sweep else "FLOAT")
+            metavar = (
+                "LOW HIGH"
+                if isinstance(_value(default, name), tuple)
+                else ("FLOAT [FLOAT ...]" if sweep else "FLOAT")
+            )
         arg = tyro.conf.arg(help=help_text, aliases=aliases, help_behavior_hint=hint, metavar=metavar)
         specs.append((name, Annotated[kind, arg], dataclasses.field(default=value)))
     cls = dataclasses.make_dataclass("EnvFlags" if sweep else "EnvFlag", specs)
