@@ -33,7 +33,7 @@ from pathlib import Path
 from blimpjax.params import FLAP_STALL_COMMAND as FLAP_STALL
 from train.explore import TeacherController
 from train.launch import UsageError, parse, run_cli
-from train.runs import writable_file, write_json
+from train.rundir import writable_file, write_json
 
 ELEVATORS = (-1.0, -FLAP_STALL, 0.0, 1.0)
 

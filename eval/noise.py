@@ -20,7 +20,7 @@ import numpy as np
 
 from eval.tasks import TASKS, Condition, cli_main, fly_task, make_controllers, task_metrics
 from train.launch import UsageError
-from train.runs import writable_file, write_json
+from train.rundir import writable_file, write_json
 
 # The number each task's figure shows, and the goal band drawn behind it (agents issue).
 HEADLINE = {

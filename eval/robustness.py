@@ -23,7 +23,7 @@ from typing import Literal
 from blimpjax.files import atomic_write
 from eval.tasks import SQUARE, Condition, check_condition, cli_main, fly_task, make_controllers, task_metrics
 from train.launch import UsageError
-from train.runs import writable_dir
+from train.rundir import writable_dir
 
 # Paper, Table I (a, b) and the wind study: average time per square in s; None = NA; True = completed,
 # no time given (the 2 m/s run was one lap only).

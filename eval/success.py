@@ -29,7 +29,7 @@ from blimpjax.controllers import PIDController, load_controller
 from train import explore, sweep
 from train.evaluate import evaluate_policy, print_bands, result_row
 from train.launch import UsageError, parse, run_cli
-from train.runs import writable_file, write_json
+from train.rundir import writable_file, write_json
 
 
 @dataclasses.dataclass

@@ -20,7 +20,7 @@ from typing import Literal
 import numpy as np
 
 from train.launch import UsageError, parse, run_cli
-from train.runs import writable_file, write_json
+from train.rundir import writable_file, write_json
 
 
 @dataclasses.dataclass(frozen=True)

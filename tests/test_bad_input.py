@@ -15,7 +15,7 @@ import pytest
 
 import blimpjax.env  # noqa: F401  (import-time work happens here, outside the captured calls)
 from eval import robustness, success, tasks
-from train import export, ppo, qrdqn, runs
+from train import export, ppo, qrdqn, rundir
 
 ROOT = Path(__file__).resolve().parents[1]
 # a run directory with a config.json and no checkpoint (made by the fixture)
@@ -107,7 +107,7 @@ def workdir(tmp_path_factory):
     old = root / OLD
     old.mkdir(parents=True)
     (old / "config.json").write_text(
-        json.dumps(runs.flat_fields(qrdqn.make_args(), skip=runs.NOT_SAVED), default=str)
+        json.dumps(rundir.flat_fields(qrdqn.make_args(), skip=rundir.NOT_SAVED), default=str)
     )
     return root
 

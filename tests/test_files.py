@@ -8,12 +8,12 @@ import pytest
 
 from blimpjax.files import atomic_write
 from blimpjax.policy import NumpyPolicy, export_policy
-from train import runs
+from train import rundir
 
 
 def test_a_write_that_fails_midway_leaves_the_old_file(tmp_path):
     path = tmp_path / "results.json"
-    runs.write_json(path, {"success_rate": 0.5})
+    rundir.write_json(path, {"success_rate": 0.5})
     with pytest.raises(RuntimeError), atomic_write(path) as f:
         f.write('{"success_rate": 0.')
         raise RuntimeError("killed")

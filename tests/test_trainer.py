@@ -808,12 +808,12 @@ def test_a_reused_name_is_refused_and_overwrite_replaces_it(tiny_run, tmp_path, 
     rc, out, err = _main_captured(E2E_FLAGS)
     assert rc == 2 and err.count("\n") == 1 and "exists: --resume" in err and "--overwrite replaces it" in err
     assert (tiny_run.run_dir / "metrics.csv").read_text() == before  # nothing of the old run touched
-    from train import runs
+    from train import rundir
 
     old = tmp_path / "runs" / "x"
     old.mkdir(parents=True)
     (old / "metrics.csv").write_text("old")
-    assert runs.run_directory("x", "qrdqn", tmp_path / "runs", overwrite=True) == old.resolve()
+    assert rundir.run_directory("x", "qrdqn", tmp_path / "runs", overwrite=True) == old.resolve()
     assert list(old.iterdir()) == []
 
 

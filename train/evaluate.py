@@ -128,7 +128,7 @@ def finish_run(run_dir, act, params, members: list, run: Any, algo: Any, t0: flo
     seed offset, env config) of the stacked `params`; write results.json, the TensorBoard HParams,
     the table and the learning curve."""
     from blimpjax.policy import export_policy
-    from train import runs, sweep
+    from train import logs, rundir, sweep
     from train.plots import plot_learning_curve
 
     results, seed, episodes = [], run.seed, run.eval_episodes
@@ -151,7 +151,7 @@ def finish_run(run_dir, act, params, members: list, run: Any, algo: Any, t0: flo
         "eval_obs_noise_std": run.eval_obs_noise,
         "members": results,
     }
-    runs.write_json(run_dir / "results.json", summary)
-    runs.write_hparams(run_dir, results)
+    rundir.write_json(run_dir / "results.json", summary)
+    logs.write_hparams(run_dir, results)
     print_table(results, sweep.varying([r["config"] for r in results]))
     print(f"learning curve: {plot_learning_curve(run_dir)}")

@@ -18,7 +18,7 @@ import orbax.checkpoint as ocp
 import tyro
 
 from blimpjax.policy import export_policy
-from train import explore, qrdqn, runs, sweep
+from train import checkpoints, explore, qrdqn, rundir, sweep
 from train.launch import RunError, UsageError, parse, run_cli
 from train.sharding import stack
 
@@ -52,7 +52,7 @@ def export(cli: ExportArgs) -> None:
     members = [c for c in configs for _ in range(args.run.num_seeds)]
     if not 0 <= cli.member < len(members):
         raise UsageError(f"--member must be in [0, {len(members) - 1}]")
-    runs.writable_file(cli.out, "--out")
+    rundir.writable_file(cli.out, "--out")
     orbax_dir = (cli.run_dir / "orbax").resolve()
     manager = ocp.CheckpointManager(orbax_dir) if orbax_dir.is_dir() else None
     if manager is None or manager.latest_step() is None:
@@ -62,7 +62,7 @@ def export(cli: ExportArgs) -> None:
     )
     keys = jax.numpy.stack([jax.random.PRNGKey(0)] * len(members))
     abstract = jax.eval_shape(jax.vmap(init), stack(members), keys)
-    step, runner = runs.restore_intact(manager, abstract, print)
+    step, runner = checkpoints.restore_intact(manager, abstract, print)
     if step == 0:
         raise RunError(f"{cli.run_dir}: no intact checkpoint (the damaged ones are in orbax-damaged/)")
     # as train.qrdqn exports: the averaged weights

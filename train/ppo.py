@@ -62,7 +62,7 @@ import tyro
 
 from blimpjax.config import EnvConfig
 from blimpjax.policy import export_ppo_policy
-from train import runs, sweep
+from train import logs, rundir, sweep
 from train.evaluate import evaluate_policy, print_bands, result_row
 from train.launch import UsageError, check_flags, force_host_devices, parse, run_cli
 from train.plots import plot_learning_curve
@@ -84,7 +84,7 @@ class Args:
     name: str | None = None
     """Run directory name, one folder under --runs-dir (default: generated from the time); an existing one is
     refused."""
-    runs_dir: Annotated[Path, tyro.conf.arg(aliases=("--out-dir",))] = runs.RUNS_DIR
+    runs_dir: Annotated[Path, tyro.conf.arg(aliases=("--out-dir",))] = rundir.RUNS_DIR
     """Where run directories go."""
     overwrite: bool = False
     """Replace an existing run of the same --name (it is deleted first)."""
@@ -136,12 +136,12 @@ class Args:
     activation: Literal["swish", "relu", "tanh"] = "swish"
     """Activation of both MLPs."""
 
-    __getattr__ = runs.flat_getattr  # args.preset reads args.env.preset
+    __getattr__ = rundir.flat_getattr  # args.preset reads args.env.preset
 
 
 def make_args(**flags: Any) -> Args:
     """Args from flat flag values (as config.json stores them; earlier spellings accepted)."""
-    return runs.from_flat(Args, sweep.from_saved(flags, EnvFlag) | flags)
+    return rundir.from_flat(Args, sweep.from_saved(flags, EnvFlag) | flags)
 
 
 def check_args(args: Args) -> None:
@@ -383,10 +383,10 @@ def run(args: Args) -> Path:
         raise UsageError(
             f"--num-envs {args.num_envs} must be a multiple of the {devices} devices (see --devices)"
         )
-    run_dir = runs.run_directory(args.name, "ppo", args.runs_dir, args.overwrite)
-    board = runs.Board(run_dir, 1)
-    runs.write_json(run_dir / "config.json", {"algorithm": "ppo", **runs.flat_fields(args)})
-    log = runs.MetricsLog(run_dir / "metrics.csv", CSV_HEADER)
+    run_dir = rundir.run_directory(args.name, "ppo", args.runs_dir, args.overwrite)
+    board = logs.Board(run_dir, 1)
+    rundir.write_json(run_dir / "config.json", {"algorithm": "ppo", **rundir.flat_fields(args)})
+    log = logs.MetricsLog(run_dir / "metrics.csv", CSV_HEADER)
     policy_path = run_dir / "policy.npz"
 
     env = make_env(args)
@@ -476,9 +476,9 @@ def run(args: Args) -> Path:
             metrics = jax.tree.map(np.asarray, evaluate(params, eval_key, args.eval_episodes))
         row |= final_metrics(metrics, args.eval_episodes)
     results = {"algorithm": "ppo", "wall_s": time.perf_counter() - t0, "members": [row]}
-    runs.write_json(run_dir / "results.json", results)
+    rundir.write_json(run_dir / "results.json", results)
     board.close()
-    runs.write_hparams(run_dir, [row])
+    logs.write_hparams(run_dir, [row])
     print_results(row)
     print(f"policy: {policy_path}")
     print(f"learning curve: {plot_learning_curve(run_dir)}")

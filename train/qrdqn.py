@@ -32,11 +32,12 @@ from jax.sharding import PartitionSpec as P
 
 from blimpjax import memory
 from blimpjax.env import OBS_SIZE, BlimpEnv
-from train import explore, launch, replay, runs, sweep
+from train import explore, launch, loop, replay, rundir, sweep
 from train.evaluate import finish_run
 from train.launch import UsageError, check_flags
 from train.losses import large_margin_loss, quantile_huber_loss
 from train.networks import QuantileNetwork, greedy_action
+from train.resume import given_flags, resumed_flags
 from train.sharding import AXIS, compile_stack, on_env_axis, replicated, stack, to_host
 
 # ----------------------------------------------------------------------------------------------
@@ -128,7 +129,7 @@ class RunConfig:
     name: str | None = None
     """Run directory name, one folder under --runs-dir (default: generated from the time); an existing one is
     refused."""
-    runs_dir: Path = runs.RUNS_DIR
+    runs_dir: Path = rundir.RUNS_DIR
     """Where run directories go."""
     overwrite: bool = False
     """Replace an existing run of the same --name (it is deleted first)."""
@@ -158,12 +159,12 @@ class Args:
     env: Annotated[EnvFlags, _FLAT] = dataclasses.field(default_factory=EnvFlags)
     placement: Annotated[launch.Placement, _FLAT] = dataclasses.field(default_factory=launch.Placement)
 
-    __getattr__ = runs.flat_getattr
+    __getattr__ = rundir.flat_getattr
 
 
 def make_args(**flags: Any) -> Args:
     """Args from flat flag values (as config.json stores them; earlier spellings accepted)."""
-    return runs.from_flat(Args, sweep.from_saved(flags, EnvFlags) | flags)
+    return rundir.from_flat(Args, sweep.from_saved(flags, EnvFlags) | flags)
 
 
 def check_args(args: Args) -> None:
@@ -415,14 +416,9 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         runner, stats = jax.lax.scan(
             lambda r, x: iteration(env_config, r, x), runner, None, length=config.log_every
         )
-        summary = {
-            k: jnp.sum(v)
-            if k in ("episodes", "return_sum", "reached_sum", "held_sum", "crashes")
-            else jnp.mean(v)
-            for k, v in stats.items()
-        }
+        summary = {k: jnp.sum(v) if k in loop.CHUNK_SUMS else jnp.mean(v) for k, v in stats.items()}
         summary["epsilon"] = epsilon(runner.env_steps)
-        # the divergence guard (train.runs.train_chunks)
+        # the divergence guard (train.loop.train_chunks)
         leaves = [runner.loss, *jax.tree.leaves(runner.params)]
         summary["finite"] = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
         return runner, summary
@@ -466,10 +462,10 @@ def compile_train(args: Args, devices: list, donate: bool = True):
 def train(args: Args, devices: list) -> Path:
     """Train every member of the sweep, checkpoint, evaluate and export; returns the run directory."""
     resume = args.run.resume
-    fresh = lambda: runs.run_directory(args.run.name, "qrdqn", args.run.runs_dir, args.run.overwrite)  # noqa: E731
+    fresh = lambda: rundir.run_directory(args.run.name, "qrdqn", args.run.runs_dir, args.run.overwrite)  # noqa: E731
     run_dir = resume.resolve() if resume is not None else fresh()
     if jax.process_index() == 0:
-        runs.write_json(run_dir / "config.json", runs.flat_fields(args, skip=runs.NOT_SAVED))
+        rundir.write_json(run_dir / "config.json", rundir.flat_fields(args, skip=rundir.NOT_SAVED))
 
     a, grid, configs = args.algo, sweep.sweep_grid(args.env), sweep.env_configs(args.env)
     members = [(g, s) for g in range(len(grid)) for s in range(args.run.num_seeds)]
@@ -480,7 +476,7 @@ def train(args: Args, devices: list) -> Path:
     runner = start(stacked_config, keys)
 
     where = f"{a.num_envs} envs on {len(devices)} {devices[0].platform} device(s)"
-    runner, t0 = runs.train_chunks(
+    runner, t0 = loop.train_chunks(
         run_dir,
         runner,
         lambda r: chunk(stacked_config, r),
@@ -504,14 +500,14 @@ def load_args(run_dir: Path, argv: list[str] | None = None, asked: Args | None =
     """The Args a run was started with (its config.json), resuming into `run_dir`; with the command
     line `argv` parsed as `asked`, the flags that may change on resume taken from it (train.runs)."""
     # runs from before the teacher
-    saved = {"teacher_share": 0.0, "teacher_margin": 0.0} | runs.read_config(run_dir)
+    saved = {"teacher_share": 0.0, "teacher_margin": 0.0} | rundir.read_config(run_dir)
     if asked is not None:
-        given = runs.given_flags(argv or [], list(runs.flat_fields(asked)), sweep.ALIASES) - {
+        given = given_flags(argv or [], list(rundir.flat_fields(asked)), sweep.ALIASES) - {
             "resume",
             *launch.PLACEMENT_FIELDS,
         }
-        saved = runs.resumed_flags(
-            saved, runs.flat_fields(asked), given, ("total_steps", "eval_episodes", "checkpoint_every")
+        saved = resumed_flags(
+            saved, rundir.flat_fields(asked), given, ("total_steps", "eval_episodes", "checkpoint_every")
         )
     args = make_args(**saved)
     return dataclasses.replace(args, run=dataclasses.replace(args.run, resume=run_dir))
