@@ -1,4 +1,4 @@
-"""The model's behaviour targets (the physics spec's list), flown and measured in one compiled batch.
+"""The model's behaviour targets (`docs/physics.md`, "Behaviour targets"), flown and measured in one batch.
 
     python -m eval.physics [--json docs/physics/behaviour.json] [--plot docs/physics/behaviour.png]
     python -m eval.physics --set munk_moment_factor=1.0 cg_body_m=-0.01,0,0.33   # an ablation
@@ -169,7 +169,7 @@ def level_trim(runs: dict) -> tuple[float, dict]:
 
 
 def measure(runs: dict) -> dict:
-    """Every behaviour target's quantity (see the physics spec), in plain floats."""
+    """Every behaviour target's quantity (`docs/physics.md`, "Behaviour targets"), in plain floats."""
     out: dict = {}
     idle = runs["idle"]
     minute = slice(0, at(60) + 1)
