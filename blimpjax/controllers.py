@@ -20,7 +20,7 @@ from __future__ import annotations
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -198,16 +198,64 @@ class PIDController:
 
 
 @struct.dataclass
-class PolicyState:
+class IncrementState:
+    """The carry of a controller that flies the env's incremental actions."""
+
     delta: jax.Array  # (8,) the current action's command change per tick
     # bool: the change is still to be made this step (one increment per step, increment_per_tick off)
     pending: jax.Array
+    # what the decider keeps between decisions: a policy's memory (`PolicyMemory`), the teacher's PID
+    decider: Any
+
+
+@struct.dataclass
+class PolicyMemory:
     # the policy's input at its last decision (`blimpjax.memory`); unused when obs_stack is 1
     stack: jax.Array
     action: jax.Array  # int32: its last discrete action, -1 before the first
 
 
-class ActionController:
+class IncrementController:
+    """A tick controller that flies the env's incremental actions, as the env's own step does: a
+    decision every 0.5 s step picks an action (`choose`), whose command change is applied on every tick
+    (`increment_per_tick`) or once per step. Subclasses say how an action is chosen."""
+
+    config: EnvConfig
+    name: str
+
+    def init_decider(self, blimp: BlimpState) -> Any:
+        raise NotImplementedError
+
+    def choose(
+        self, decider: Any, obs: jax.Array, blimp: BlimpState, target_ned: jax.Array
+    ) -> tuple[jax.Array, Any]:
+        """(the action, the decider's new state)."""
+        raise NotImplementedError
+
+    def init(self, blimp: BlimpState) -> IncrementState:
+        return IncrementState(
+            delta=jnp.zeros(NUM_ACTUATORS, jnp.float32),
+            pending=jnp.bool_(False),
+            decider=self.init_decider(blimp),
+        )
+
+    def decide(
+        self, carry: IncrementState, obs: jax.Array, blimp: BlimpState, target_ned: jax.Array
+    ) -> IncrementState:
+        action, decider = self.choose(carry.decider, obs, blimp, target_ned)
+        return IncrementState(
+            delta=command_delta(self.config, action), pending=jnp.bool_(True), decider=decider
+        )
+
+    def tick(
+        self, carry: IncrementState, blimp: BlimpState, target_ned: jax.Array, command: jax.Array
+    ) -> tuple[IncrementState, jax.Array]:
+        if self.config.increment_per_tick:
+            return carry, command + carry.delta
+        return carry.replace(pending=jnp.bool_(False)), command + jnp.where(carry.pending, carry.delta, 0.0)
+
+
+class ActionController(IncrementController):
     """Any policy `act(obs (10,)) -> action` (an int action, or k rates if `config.continuous`) flown
     with the env's incremental actions: a Q-network, a brax PPO policy, a policy file.
 
@@ -228,38 +276,24 @@ class ActionController:
         self.name = name
         self.obs_stack = obs_stack
 
-    def init(self, blimp: BlimpState) -> PolicyState:
+    def init_decider(self, blimp: BlimpState) -> PolicyMemory:
         size = memory.input_size(self.obs_stack, self.config.num_actions, OBS_SIZE)
-        return PolicyState(
-            delta=jnp.zeros(NUM_ACTUATORS, jnp.float32),
-            pending=jnp.bool_(False),
-            stack=jnp.zeros(size),
-            action=jnp.int32(-1),
-        )
+        return PolicyMemory(stack=jnp.zeros(size), action=jnp.int32(-1))
 
-    def decide(
-        self, carry: PolicyState, obs: jax.Array, blimp: BlimpState, target_ned: jax.Array
-    ) -> PolicyState:
+    def choose(
+        self, decider: PolicyMemory, obs: jax.Array, blimp: BlimpState, target_ned: jax.Array
+    ) -> tuple[jax.Array, PolicyMemory]:
         k, n = self.obs_stack, self.config.num_actions
         stack = obs
         if k > 1:  # the first decision of an episode starts the memory
             stack = jnp.where(
-                carry.action < 0,
+                decider.action < 0,
                 memory.start(obs, k, n, jnp),
-                memory.push(carry.stack, obs, carry.action, k, n, jnp),
+                memory.push(decider.stack, obs, decider.action, k, n, jnp),
             )
         action = self.act(stack)
-        remembered = action.astype(jnp.int32) if k > 1 else carry.action
-        return PolicyState(
-            delta=command_delta(self.config, action), pending=jnp.bool_(True), stack=stack, action=remembered
-        )
-
-    def tick(
-        self, carry: PolicyState, blimp: BlimpState, target_ned: jax.Array, command: jax.Array
-    ) -> tuple[PolicyState, jax.Array]:
-        if self.config.increment_per_tick:
-            return carry, command + carry.delta
-        return carry.replace(pending=jnp.bool_(False)), command + jnp.where(carry.pending, carry.delta, 0.0)
+        remembered = action.astype(jnp.int32) if k > 1 else decider.action
+        return action, PolicyMemory(stack=stack, action=remembered)
 
 
 class PolicyController(ActionController):
@@ -312,7 +346,10 @@ class PolicyController(ActionController):
             shape, dtype = obs.shape[:-1], jnp.int32
         if self.backend == "numpy":
             out = jax.ShapeDtypeStruct(shape, dtype)
-            host = lambda o: np.asarray(self.policy.act(np.asarray(o)), dtype)  # noqa: E731
+
+            def host(o):
+                return np.asarray(self.policy.act(np.asarray(o)), dtype)
+
             return jax.pure_callback(host, out, obs, vmap_method="expand_dims")
         if self.policy.continuous:
             return ppo_forward(self._weights, obs, self.policy.metadata, jnp).astype(dtype)

@@ -1,4 +1,4 @@
-"""The paper's RL environment as a brax `Env` (tasks-and-training.md).
+"""The paper's RL environment as a brax `Env` (docs/environment.md).
 
 One `BlimpEnv` is one blimp: `reset(key)` and `step(state, action)` are pure and unbatched,
 so `jax.vmap` gives thousands. A policy step is `ticks_per_step` physics ticks (0.5 s). Episodes
@@ -24,6 +24,24 @@ from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
 from blimpjax.params import BlimpParams
 
 OBS_SIZE = 10
+# What `state.metrics` holds after every step, declared once: the gym wrapper's info, the trainers'
+# statistics and the evaluations read these names.
+REWARD_TERMS = (
+    "reward_success",
+    "reward_track",
+    "reward_navigate",
+    "reward_hover",
+    "reward_act",
+    "reward_progress",
+    "reward_crash",
+    "reward_altitude_hold",
+)
+# The flight: 3-D distance to the target, altitude error (+ = above the target), 1.0 on the step that touches
+# the ground.
+FLIGHT_METRICS = ("distance_m", "altitude_error_m", "crashed")
+# Valid where `done`: the statistics of the episode that just ended (so far, elsewhere).
+EPISODE_METRICS = ("episode_return", "episode_reached", "episode_held", "episode_steps")
+METRICS = ("reward", *REWARD_TERMS, *FLIGHT_METRICS, *EPISODE_METRICS)
 # Observation layout, paper eq. (4): s_act' = (m0, m2, s, f0, f2), s_blimp = (l_r, psi_r, z_r, |V|, w)
 OBS_NAMES = (
     "m0",
@@ -161,7 +179,8 @@ def reward_terms(
     term `w_progress * approach_mps / PROGRESS_SPEED_MPS` is a difference of potentials
     (distance), so it sums to about (first distance - last distance) / 2 m over an episode: it
     tells the learner at once that flying toward the target pays, without changing where the
-    reward is highest. `w_progress = 0` (the default) is the paper's reward.
+    reward is highest. `w_progress = 0` is the paper's reward (`EnvConfig` defaults to 0.5, the main
+    job's).
 
     `crash_penalty` is paid once on the step that touches the ground, after the clip. Without it
     a crash is the best way out of an episode of negative rewards: it ends the episode (no
@@ -209,17 +228,8 @@ def reward_terms(
     near = jnp.exp(-((jnp.asarray(planar_distance_m, jnp.float32) / radius) ** 2))
     r_altitude_hold = r_altitude_hold * jnp.where(config.altitude_hold_planar_m > 0, near, 1.0)
     total = total + config.crash_penalty * r_crash + config.w_altitude_hold * r_altitude_hold
-    return {
-        "reward": total,
-        "reward_success": r_success,
-        "reward_track": r_track,
-        "reward_navigate": r_navigate,
-        "reward_hover": r_hover,
-        "reward_act": r_act,
-        "reward_progress": r_progress,
-        "reward_crash": r_crash,
-        "reward_altitude_hold": r_altitude_hold,
-    }
+    terms = (r_success, r_track, r_navigate, r_hover, r_act, r_progress, r_crash, r_altitude_hold)
+    return {"reward": total, **dict(zip(REWARD_TERMS, terms, strict=True))}
 
 
 @struct.dataclass
@@ -282,7 +292,7 @@ class BlimpEnv(Env):
             "episode_held": zero,
             "key": key,
         }
-        metrics = {name: zero for name in self._metric_names()}
+        metrics = {name: zero for name in METRICS}
         return State(pipeline_state=blimp, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -364,17 +374,9 @@ class BlimpEnv(Env):
         # touching the ground inside the radius is not holding
         inside = terms["reward_success"] * (1.0 - crashed)
         held = info["episode_held"] + (steps > cfg.episode_steps - hold_steps) * inside / hold_steps
-        metrics = {
-            **terms,
-            "distance_m": distance_m,
-            "altitude_error_m": altitude_error_m,
-            "crashed": crashed.astype(jnp.float32),
-            # Valid where `done`: the statistics of the episode that just ended.
-            "episode_return": episode_return,
-            "episode_reached": reached,
-            "episode_held": held,
-            "episode_steps": steps.astype(jnp.float32),
-        }
+        flight = (distance_m, altitude_error_m, crashed.astype(jnp.float32))
+        episode = (episode_return, reached, held, steps.astype(jnp.float32))
+        metrics = terms | dict(zip(FLIGHT_METRICS + EPISODE_METRICS, flight + episode, strict=True))
         new_info = {
             **info,
             "command": command,
@@ -454,27 +456,6 @@ class BlimpEnv(Env):
             pipeline_state=_where(done, fresh.pipeline_state, state.pipeline_state),
             obs=jnp.where(done, fresh.obs, state.obs),
             info=info,
-        )
-
-    @staticmethod
-    def _metric_names() -> tuple[str, ...]:
-        return (
-            "reward",
-            "reward_success",
-            "reward_track",
-            "reward_navigate",
-            "reward_hover",
-            "reward_act",
-            "reward_progress",
-            "reward_crash",
-            "reward_altitude_hold",
-            "distance_m",
-            "altitude_error_m",
-            "crashed",
-            "episode_return",
-            "episode_reached",
-            "episode_held",
-            "episode_steps",
         )
 
 

@@ -51,20 +51,6 @@ def ned_to_body(q: jax.Array, v_ned: jax.Array) -> jax.Array:
     return rotation_matrix(q).T @ v_ned
 
 
-def quat_multiply(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Hamilton product a * b of quaternions [w, x, y, z]."""
-    aw, ax, ay, az = a[0], a[1], a[2], a[3]
-    bw, bx, by, bz = b[0], b[1], b[2], b[3]
-    return jnp.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
-
-
 # World ENU (x east, y north, z up) is only for tasks and plots; NED lives inside.
 # numpy: safe to import under jit
 _NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], dtype=np.float32)

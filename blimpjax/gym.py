@@ -37,22 +37,11 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from blimpjax.config import PRESETS, EnvConfig, make_config
+from blimpjax.env import METRICS
 
-# The scalars every step reports in `info`, in the order they are packed after the observation.
-STEP_INFO = (
-    "distance_m",
-    "altitude_error_m",  # + = above the target
-    "reward_success",
-    "reward_track",
-    "reward_navigate",
-    "reward_hover",
-    "reward_act",
-    "reward_progress",
-    "crashed",
-    "episode_return",  # so far (the whole episode's where it ended)
-    "episode_reached",  # 1 if the blimp has been within the success radius at any step so far
-    "episode_steps",  # policy steps so far (the whole episode's where it ended)
-)
+# The scalars every step reports in `info`, in the order they are packed after the observation: every
+# metric of `BlimpEnv.step` but the reward, which gymnasium returns on its own (blimpjax.env.METRICS).
+STEP_INFO = tuple(name for name in METRICS if name != "reward")
 # Packed layout of one step: obs (10), reward, truncation, steps, STEP_INFO, position_ned (3), target_ned (3).
 _OBS = slice(0, 10)
 _REWARD, _TRUNCATION, _STEPS = 10, 11, 12

@@ -1,8 +1,8 @@
 """A policy's memory: its last k observations and the k - 1 actions between them, as one input.
 
 The paper's policy sees one noisy observation, so it cannot tell its own buoyancy bias, trim or
-the wind from what it sees now; the paper names memory as future work. With `k` > 1 the network's
-input is the stack (newest first)
+the wind from what it sees now; the paper names memory as future work. With `k` > 1 the network's input is the
+stack (newest first)
 
     [o_t, o_(t-1), ..., o_(t-k+1), a_(t-1), ..., a_(t-k+1)]
 

@@ -63,6 +63,8 @@ CASES = [
     (ppo, ["--runs-dir", "/proc/x"], "cannot write there"),
     (ppo, ["--name", "../x"], "must be a single directory name"),
     (ppo, ["--name", "old"], "exists: --resume"),
+    (ppo, ["--resume", "no/such/run"], "no config.json there"),
+    (ppo, ["--devices", "-1"], "--devices must be >= 0"),
     (ppo, ["--learning-rate", "-1"], "--learning-rate must be > 0"),
     (ppo, ["--preset", "bogus"], "invalid choice 'bogus'"),
     (export, ["no/such/run"], "is not a training run"),

@@ -6,11 +6,9 @@ The easy task: targets up to 60 m away in x and y at the spawn altitude, 60 s ep
 paper's actions, the tracking and success reward with a strong progress term and no action
 penalty, noise off. Doing nothing (always IDLE) almost never reaches them; a policy that has
 learned to point the nose at the target and open the throttle does. The return is the robust signal at this
-budget
-(measured: IDLE -38, the untrained network -44, the trained policy -16 to -22 in two settings);
-the success rate rises more slowly (IDLE 3 %, trained 10-13 %). If learning breaks anywhere
-(loss, targets, replay, n-step returns, exploration, the env's reward), the return stays near
-the baselines.
+budget (measured: IDLE -38, the untrained network -44, the trained policy -16 to -22 in two settings); the
+success rate rises more slowly (IDLE 3 %, trained 10-13 %). If learning breaks anywhere (loss, targets,
+replay, n-step returns, exploration, the env's reward), the return stays near the baselines.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 on the blimp, the JAX controller that keeps it in the eval tasks, and the trainer that keeps it per env.
 
 The numpy policy fed one observation per step must choose exactly the action of the JAX
-controller flying the same weights through the env, so that what flies onboard is what was trained
-and evaluated.
+controller flying the same weights through the env, so that what flies onboard is what was trained and
+evaluated.
 """
 
 from __future__ import annotations
@@ -140,8 +140,8 @@ def flight(memory_policy):
     for _ in range(40):
         observations.append(np.asarray(state.obs))
         state, carry = step(state, carry)
-        actions.append(int(carry.action))
-        stacks.append(np.asarray(carry.stack))
+        actions.append(int(carry.decider.action))
+        stacks.append(np.asarray(carry.decider.stack))
     return np.stack(observations), np.array(actions), np.stack(stacks)
 
 

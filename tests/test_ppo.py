@@ -32,7 +32,7 @@ from blimpjax.env import OBS_SIZE, BlimpEnv, command_limits, continuous_basis, i
 from blimpjax.policy import FORMAT_VERSION, PPO_FORMAT_VERSION, NumpyPolicy, export_ppo_policy
 from eval import tasks
 from eval.tasks import FAR, Condition, fly_task, make_controllers
-from train import export, ppo
+from train import export, ppo, ppo_brax
 from train.ppo import Args, UsageError, check_args
 
 pytestmark = pytest.mark.usefixtures("compilation_cache")
@@ -173,6 +173,39 @@ def test_export_cli_points_a_ppo_run_to_its_policy(tiny_run, tmp_path, capsys):
     assert not (tmp_path / "p.npz").exists()
 
 
+@pytest.mark.slow  # two train.ppo runs through main(): 3 min of compiling brax's trainer
+def test_resume_extends_a_run_from_its_last_evaluation(tmp_path):
+    """--resume continues from brax's checkpoint of the last evaluation, keeps the evaluations'
+    interval, and logs on from there; --total-steps extends the run."""
+    argv = [*TINY, "--num-evals", "2", "--out-dir", str(tmp_path)]
+    rc, stdout = _main_quietly(argv)
+    assert rc == 0, stdout
+    run_dir = tmp_path / "t"
+    assert sorted(p.name for p in (run_dir / ppo.CHECKPOINTS).iterdir()) == ["000000000000", "000000000001"]
+    rc, stdout = _main_quietly(["--resume", str(run_dir), "--total-steps", "192"])
+    assert rc == 0, stdout
+    assert "resumed at 64" in stdout
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert [(r["evaluation"], r["env_steps"]) for r in rows] == [
+        ("0", "0"),
+        ("1", "64"),
+        ("2", "128"),
+        ("3", "192"),
+    ]
+    results = json.loads((run_dir / "results.json").read_text())["members"][0]
+    assert results["env_steps"] == 192
+    assert json.loads((run_dir / "config.json").read_text())["total_steps"] == 192
+
+
+def test_resume_sets_a_damaged_checkpoint_aside(tmp_path, capsys):
+    damaged = tmp_path / ppo.CHECKPOINTS / "000000000003"
+    damaged.mkdir(parents=True)
+    (damaged / "garbage").write_text("not a checkpoint")
+    assert ppo.last_checkpoint(tmp_path / ppo.CHECKPOINTS) == (0, None)
+    assert "note: checkpoint 3 is damaged" in capsys.readouterr().out
+    assert (tmp_path / f"{ppo.CHECKPOINTS}-damaged" / "000000000003" / "garbage").exists()
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
@@ -230,8 +263,9 @@ def _brax_params(args: Args, seed: int = 0):
     """Freshly initialised brax PPO params for `args`' networks, with a non-trivial observation normaliser."""
     from brax.training.acme import running_statistics, specs
 
-    make_policy = ppo.make_inference(args)
-    network = ppo.network_factory(args)(OBS_SIZE, make_config(args.preset, continuous=True).num_actions)
+    action_size = make_config(args.preset, continuous=True).num_actions
+    make_policy = ppo_brax.make_inference(args, action_size)
+    network = ppo_brax.network_factory(args)(OBS_SIZE, action_size)
     k_policy, k_value, k_mean, k_std = jax.random.split(jax.random.PRNGKey(seed), 4)
     normalizer = running_statistics.init_state(specs.Array((OBS_SIZE,), jnp.dtype("float32")))
     normalizer = normalizer.replace(

@@ -5,8 +5,8 @@ Compilation dominates the runtime (a compiled `update` costs 10-30 s on a small 
 - every compiled program is built once per module (`scope="module"` fixtures) at tiny sizes;
 - the module turns on JAX's persistent compilation cache (in a fresh temporary directory, so no
   state leaks between test sessions): `run()` builds new closures on every call, and the cache lets
-  runs whose programs are identical (the end-to-end run, both resume runs and the resumed one) share
-  one compilation;
+  runs whose programs are identical (the end-to-end run, both resume runs and the resumed one) share one
+  compilation;
 - the end-to-end run and the resume runs are configured so that their compiled programs are
   identical: `total_steps` enters the program only through the epsilon decay length
   `epsilon_fraction * total_steps`, which is 12.8 env steps in both (0.2 x 64 and 0.1 x 128).

@@ -4,8 +4,7 @@ UsageError naming the first array that differs.
 
 A failed orbax restore leaves reads in flight that end in thousands of lines of tracebacks on
 standard error, from Python and from C++ threads; the restore silences file descriptor 2 while it
-runs and drops those late reports (`_quiet_fd2`, `_drop_orbax_leftovers`), so that only our note is
-seen.
+runs and drops those late reports (`_quiet_fd2`, `_drop_orbax_leftovers`), so that only our note is seen.
 """
 
 from __future__ import annotations

@@ -24,9 +24,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from blimpjax.config import make_config
-from blimpjax.controllers import ActionController, PIDController, PIDGains, PIDState
+from blimpjax.controllers import IncrementController, PIDController, PIDGains, PIDState
 from blimpjax.dynamics import F0, F2, M0
-from blimpjax.env import command_delta
 from train.launch import UsageError
 from train.sharding import AXIS
 
@@ -233,26 +232,19 @@ def teach(
     return jnp.where(flown > 0, taught, action), exploration.replace(teacher=teacher), 1.0 - flown
 
 
-@struct.dataclass
-class TeacherState:
-    delta: jax.Array  # (8,) the action's command change per tick
-    pending: jax.Array  # bool, as blimpjax.controllers.PolicyState
-    pid: Any
-
-
-class TeacherController(ActionController):
+class TeacherController(IncrementController):
     """The teacher as a tick controller (`python -m eval.success teacher`): the trainer's teacher
     envs fly exactly this, one `teacher_action` per 0.5 s step through the env's increments."""
 
     def __init__(self, config: Any) -> None:
-        super().__init__(lambda obs: jnp.int32(0), config, name="teacher")
+        self.config = config
+        self.name = "teacher"
         self.pid = PIDController(config, TEACHER_GAINS)
 
-    def init(self, blimp: Any) -> TeacherState:
-        return TeacherState(
-            delta=jnp.zeros(8, jnp.float32), pending=jnp.bool_(False), pid=self.pid.init(blimp)
-        )
+    def init_decider(self, blimp: Any) -> PIDState:
+        return self.pid.init(blimp)
 
-    def decide(self, carry: TeacherState, obs: jax.Array, blimp: Any, target_ned: jax.Array) -> TeacherState:
-        action, pid = teacher_action(self.pid, carry.pid, blimp, target_ned)
-        return TeacherState(delta=command_delta(self.config, action), pending=jnp.bool_(True), pid=pid)
+    def choose(
+        self, decider: PIDState, obs: jax.Array, blimp: Any, target_ned: jax.Array
+    ) -> tuple[jax.Array, PIDState]:
+        return teacher_action(self.pid, decider, blimp, target_ned)

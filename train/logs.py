@@ -63,8 +63,8 @@ class Board:
     evaluation, and at the end its HParams entry: sweep values, seed and final metrics).
     `purge_step` (a resumed run) drops the events an interrupted run logged after its checkpoint."""
 
-    def __init__(self, run_dir: Path, members: int, purge_step: int | None = None, enabled: bool = True):
-        self.root, self.members, self.purge_step = run_dir / "tensorboard", members, purge_step
+    def __init__(self, run_dir: Path, purge_step: int | None = None, enabled: bool = True):
+        self.root, self.purge_step = run_dir / "tensorboard", purge_step
         self.writers: dict[int, Any] = {}
         self.enabled = enabled
         # a NaN loss is reported by the guard
@@ -103,7 +103,7 @@ class Board:
 
 def write_hparams(run_dir: Path, rows: list[dict[str, Any]]) -> None:
     """One TensorBoard HParams entry per member of a finished run (its sweep values, seed, final metrics)."""
-    board = Board(run_dir, len(rows))
+    board = Board(run_dir)
     for row in rows:
         board.hparams(
             row["member"],

@@ -74,7 +74,7 @@ def train_chunks(
     csv_path = run_dir / "metrics.csv" if lead else Path(os.devnull)
     log = logs.MetricsLog(csv_path, logs.CSV_HEADER, chunk_column=3, resume_from=first)
     purge_step = (first + 1) * chunk_steps if resume else None
-    board = logs.Board(run_dir, len(members), purge_step=purge_step, enabled=lead)
+    board = logs.Board(run_dir, purge_step=purge_step, enabled=lead)
     where += f" on {jax.process_count()} processes" if jax.process_count() > 1 else ""
     say(f"training {len(members)} agent(s) x {where}, {total_steps:,} env steps each -> {run_dir}")
     t0 = time.perf_counter()

@@ -10,27 +10,6 @@ channel in [-1, 1]^k (thrust, nose up, nose left, and the servo on "full"), appl
 tick of the 0.5 s step like the discrete actions' increments. The policy is brax's tanh-squashed
 Gaussian MLP; the exported, deterministic action is tanh of its mean.
 
-How the env meets brax's trainer, and why not through brax's default wrappers.
-`ppo.train(wrap_env=True)` wraps with `envs.training.wrap`: VmapWrapper, EpisodeWrapper,
-AutoResetWrapper. Two of them clash with what `BlimpEnv` already does:
-
-- `EpisodeWrapper` counts `info["steps"]` itself and rewrites `info["truncation"]`. `BlimpEnv.step`
-  already adds 1 to `info["steps"]`, so the count would advance by 2 per step and episodes would
-  be cut at 200 steps instead of 400; its float `steps` would also replace the env's int32 one.
-- `AutoResetWrapper` resets a finished env to the start state cached at the first reset: every
-  env would fly the same target in the same conditions forever, which undoes the random targets
-  and the domain randomisation. `BlimpEnv`'s own auto-reset samples a fresh episode.
-
-So `wrap_env_fn=BlimpBatch`: a vmap over the auto-resetting `BlimpEnv` and nothing else. Step
-counting, truncation and auto-reset stay the env's; the first reset staggers the episode clocks
-so that episodes do not all end in lockstep. `BlimpBatch` adds only the info keys brax's rollout
-reads (`episode_done`, `episode_metrics`). What brax's PPO needs from an env is exactly what
-`BlimpEnv` gives: `done = 1, truncation = 0` at a crash (termination: no bootstrap) and
-`done = 1, truncation = 1` at the time limit. brax's GAE masks the truncated transition out
-(its `next_observation` is already the reset one) and bootstraps the step before it from the
-value of the last real observation, so `info["final_obs"]` is not needed. `episode_length` is
-`config.episode_steps`.
-
 Evaluations are ours, not brax's evaluator (`run_evals=False`): in `policy_params_fn`, which brax
 calls at step 0 and after every training epoch, the deterministic policy flies
 `train.evaluate.evaluate_policy` (fresh random-target episodes, noise on, no auto-reset), the
@@ -39,20 +18,25 @@ evaluation of the QR-DQN trainer's results.json, so the two trainers' numbers co
 A run writes `checkpoints/runs/NAME/`: config.json, metrics.csv (one row per evaluation: env
 steps, wall time, training env steps/s, success rate, return, crash rate and mean |altitude
 error| over `--curve-episodes` episodes, the PPO losses), policy.npz (at every evaluation, so an
-interrupted run keeps its latest policy; there is no resume), results.json (`--eval-episodes`
+interrupted run keeps its latest policy), brax-checkpoints/ (brax's own checkpoint of the
+networks and the observation normaliser at every evaluation), results.json (`--eval-episodes`
 episodes of the final policy, with the success rate per band of target altitude; wall time) and
-learning_curve.png. On a CPU, `--devices 0` (default) makes one XLA host device per core before
-JAX starts, and brax `pmap`s the envs and the gradient over them.
+learning_curve.png.
 
-Defaults, and why: the short runs that chose them, and where they get, are in
-docs/training-notes.md ("PPO").
+The command line follows train.qrdqn's: `--name`, `--runs-dir` and `--overwrite` for the run
+directory; `--devices N` (0, the default: every device JAX sees, which on a CPU is one; N > 1 on a
+CPU makes N XLA host devices), over which brax `pmap`s the envs and the gradient; `--resume RUN_DIR`
+continues a run from its last evaluation, and may extend it (`--total-steps`) or change
+`--eval-episodes`. brax restores the networks and the normaliser but not the optimiser's moments or
+the envs' states, so a resumed PPO run continues the same policy but is not bit-identical to one
+that was never interrupted (train.qrdqn's resume is).
+
+Usage, logged metrics and the defaults: docs/training.md ("PPO").
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import os
 import sys
 import time
 from pathlib import Path
@@ -60,12 +44,14 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
+import blimpjax.env
 from blimpjax.config import EnvConfig
 from blimpjax.policy import export_ppo_policy
-from train import logs, rundir, sweep
+from train import launch, logs, ppo_brax, rundir, sweep
 from train.evaluate import evaluate_policy, print_bands, result_row
-from train.launch import UsageError, check_flags, force_host_devices, parse, run_cli
+from train.launch import UsageError, check_flags, parse, run_cli
 from train.plots import plot_learning_curve
+from train.resume import resumed_config
 
 EnvFlag = sweep.env_flags(sweep=False)
 
@@ -97,9 +83,12 @@ class Args:
     eval_episodes: int = 1000
     """Fresh random-target episodes for the final evaluation, as train.qrdqn's (0: none; if =
     --curve-episodes, the last one)."""
-    devices: int = 0
-    """XLA host devices on a CPU backend (0: one per core). Must be set before JAX starts; ignored
-    otherwise."""
+    resume: Path | None = None
+    """Continue the run in this directory from its last evaluation, with its saved config; --total-steps
+    and --eval-episodes may be given to extend or change it."""
+    placement: Annotated[launch.Placement, tyro.conf.OmitArgPrefixes] = dataclasses.field(
+        default_factory=launch.Placement
+    )
 
     # --- environment and reward: every numeric EnvConfig field, one value each ---
     env: Annotated[EnvFlag, tyro.conf.OmitArgPrefixes] = dataclasses.field(default_factory=EnvFlag)
@@ -148,10 +137,8 @@ def check_args(args: Args) -> None:
     positive = ["num_envs", "total_steps", "num_evals", "curve_episodes", "unroll_length", "batch_size"]
     positive += ["num_minibatches", "num_updates_per_batch"]
     check_flags(args, positive, lambda v: v >= 1, ">= 1")
-    if args.devices < 0:
-        raise UsageError(f"--devices must be >= 0, got {args.devices}")
-    if args.eval_episodes < 0:
-        raise UsageError(f"--eval-episodes must be >= 0, got {args.eval_episodes}")
+    check_flags(args, ["devices"], lambda v: v >= 0, ">= 0 (0: all)")
+    check_flags(args, ["eval_episodes", "entropy_cost"], lambda v: v >= 0, ">= 0")
     if (args.batch_size * args.num_minibatches) % args.num_envs:
         raise UsageError(
             f"--batch-size x --num-minibatches ({args.batch_size} x {args.num_minibatches} = "
@@ -165,8 +152,6 @@ def check_args(args: Args) -> None:
         lambda v: v > 0.0,
         "> 0",
     )
-    if args.entropy_cost < 0.0:
-        raise UsageError(f"--entropy-cost must be >= 0, got {args.entropy_cost}")
     for name in ("policy_hidden", "value_hidden"):
         if not getattr(args, name) or min(getattr(args, name)) < 1:
             raise UsageError(
@@ -194,93 +179,12 @@ def iteration_steps(args: Args) -> int:
 # ----------------------------------------------------------------------------------------------
 
 
-def _batch_wrapper_class():
-    from brax.envs.base import Wrapper
-
-    class BlimpBatch(Wrapper):
-        """A batch of `BlimpEnv`s for brax's trainers: vmap, plus the info keys brax's rollout reads.
-
-        Steps, truncation and auto-reset are the wrapped env's own (see the module docstring).
-        With auto-reset (training), the first reset staggers the episode clocks uniformly over
-        the episode length.
-        """
-
-        def __init__(self, env, episode_length=None, action_repeat=1, randomization_fn=None):
-            if action_repeat != 1 or randomization_fn is not None:
-                raise ValueError("BlimpBatch supports neither action_repeat nor a brax randomization_fn")
-            if episode_length is not None and episode_length != env.config.episode_steps:
-                raise ValueError(
-                    f"episode_length {episode_length} is not the env's episode_steps "
-                    f"{env.config.episode_steps}"
-                )
-            super().__init__(env)
-
-        def reset(self, rng):
-            import jax
-            import jax.numpy as jnp
-
-            state = jax.vmap(self.env.reset)(rng)
-            cfg = self.env.config
-            if cfg.auto_reset:
-                stagger = jax.random.randint(
-                    jax.random.fold_in(rng[0], 1), rng.shape[:1], 0, cfg.episode_steps
-                )
-                state.info["steps"] = stagger.astype(state.info["steps"].dtype)
-            zero = jnp.zeros(rng.shape[:1], jnp.float32)
-            state.info["episode_done"] = zero
-            state.info["episode_metrics"] = {"sum_reward": zero, "length": zero, "success": zero}
-            return state
-
-        def step(self, state, action):
-            import jax
-
-            # BlimpEnv's auto-reset rebuilds every info key from a fresh reset, so ours stay out of its step.
-            inner = state.replace(
-                info={k: v for k, v in state.info.items() if k not in ("episode_done", "episode_metrics")}
-            )
-            nstate = jax.vmap(self.env.step)(inner, action)
-            # its episode statistics are valid where done, like brax's episode_metrics
-            m = nstate.metrics
-            episode = {
-                "sum_reward": m["episode_return"],
-                "length": m["episode_steps"],
-                "success": m["episode_reached"],
-            }
-            return nstate.replace(
-                info={**nstate.info, "episode_done": nstate.done, "episode_metrics": episode}
-            )
-
-    return BlimpBatch
-
-
-def make_env(args: Args):
-    """The training env: one unbatched, auto-resetting `BlimpEnv`, for `wrap_env_fn=BlimpBatch`."""
-    from blimpjax.env import BlimpEnv
-
-    return BlimpEnv(env_config(args))
-
-
-def network_factory(args: Args):
-    import functools
-
-    from brax.training.agents.ppo import networks as ppo_networks
-    from flax import linen
-
-    activation = {"swish": linen.swish, "relu": linen.relu, "tanh": linen.tanh}[args.activation]
-    return functools.partial(
-        ppo_networks.make_ppo_networks,
-        policy_hidden_layer_sizes=tuple(args.policy_hidden),
-        value_hidden_layer_sizes=tuple(args.value_hidden),
-        activation=activation,
-    )
-
-
 def train_kwargs(args: Args) -> dict:
     """Everything `brax.training.agents.ppo.train` gets besides the envs and the callbacks."""
     return dict(
         num_timesteps=args.total_steps,
         wrap_env=True,
-        wrap_env_fn=_batch_wrapper_class(),
+        wrap_env_fn=ppo_brax.batch_wrapper_class(),
         num_envs=args.num_envs,
         episode_length=env_config(args).episode_steps,
         learning_rate=args.learning_rate,
@@ -295,7 +199,7 @@ def train_kwargs(args: Args) -> dict:
         reward_scaling=args.reward_scaling,
         max_grad_norm=args.max_grad_norm,
         normalize_observations=args.normalize_observations,
-        network_factory=network_factory(args),
+        network_factory=ppo_brax.network_factory(args),
         seed=args.seed,
         num_evals=args.num_evals,
         # Evaluations are ours (train.evaluate.evaluate_policy in policy_params_fn); brax still builds an
@@ -305,140 +209,103 @@ def train_kwargs(args: Args) -> dict:
     )
 
 
-def make_inference(args: Args):
-    """brax's `make_policy(params, deterministic)` for this run's networks, as `ppo.train` builds it."""
-    from brax.training import types
-    from brax.training.acme import running_statistics
-    from brax.training.agents.ppo import networks as ppo_networks
-
-    from blimpjax.env import OBS_SIZE
-
-    normalize = (
-        running_statistics.normalize
-        if args.normalize_observations
-        else types.identity_observation_preprocessor
-    )
-    action_size = env_config(args).num_actions
-    network = network_factory(args)(OBS_SIZE, action_size, preprocess_observations_fn=normalize)
-    return ppo_networks.make_inference_fn(network)
-
-
-@contextlib.contextmanager
-def brax_jax_compat():
-    """`jax.device_put_replicated` for the duration of a brax training call.
-
-    brax 0.14.2 (the latest release) still calls it, and jax 0.10 removed it (google/brax#671).
-    The replacement is the one jax's deprecation message points to: `jax.device_put` of each
-    leaf stacked once per device, sharded over a 1-D mesh of those devices, which is what
-    brax's `pmap`ped training epoch takes. Installed only while needed, and only if missing.
-    """
-    import jax
-
-    if hasattr(jax, "device_put_replicated"):  # jax < 0.10
-        yield
-        return
-
-    import jax.numpy as jnp
-    import numpy as np
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    def device_put_replicated(tree, devices):
-        sharding = NamedSharding(Mesh(np.asarray(list(devices)), ("devices",)), PartitionSpec("devices"))
-        return jax.tree.map(
-            lambda x: jax.device_put(jnp.stack([jnp.asarray(x)] * len(devices)), sharding), tree
-        )
-
-    jax.device_put_replicated = device_put_replicated
-    try:
-        yield
-    finally:
-        del jax.device_put_replicated
-
-
-def deterministic_act(make_policy, params):
-    """`act(obs) -> actions` of the deterministic policy (tanh of the mean), for evaluate_policy."""
-    import jax
-
-    policy = make_policy(params, deterministic=True)
-    return lambda obs: policy(obs, jax.random.PRNGKey(0))[0]
-
-
 # ----------------------------------------------------------------------------------------------
 # The run: progress, CSV log, export, final evaluation
 # ----------------------------------------------------------------------------------------------
 
-CSV_HEADER = (
-    "member,seed,evaluation,env_steps,wall_s,steps_per_s,success_rate,return_mean,crash_rate,altitude_error_m,"
-    "policy_loss,value_loss,entropy_loss,kl\n"
+# metrics.csv of a PPO run: one row per evaluation; brax's training losses under our names.
+LOSS_COLUMNS = {
+    "policy_loss": "policy_loss",
+    "value_loss": "v_loss",
+    "entropy_loss": "entropy_loss",
+    "kl": "kl_mean",
+}
+CSV_HEADER = ",".join(
+    ("member", "seed", "evaluation", "env_steps", "wall_s", "steps_per_s")
+    + ("success_rate", "return_mean", "crash_rate", "altitude_error_m", *LOSS_COLUMNS)
 )
 
 
-def run(args: Args) -> Path:
+# The flags that may change on --resume, as in train.qrdqn (there: also --checkpoint-every).
+CHANGEABLE_ON_RESUME = ("total_steps", "eval_episodes")
+CHECKPOINTS = "brax-checkpoints"  # brax's own checkpoints of the networks, one per evaluation
+
+
+def run(args: Args, devices: list) -> Path:
+    """Train (or, with --resume, continue) one PPO agent on `devices`, evaluate and export; returns the
+    run directory."""
     import jax
     import numpy as np
+    from brax.training import checkpoint
     from brax.training.agents.ppo import train as ppo
 
-    devices = jax.local_device_count()
-    if args.num_envs % devices:
-        raise UsageError(
-            f"--num-envs {args.num_envs} must be a multiple of the {devices} devices (see --devices)"
-        )
-    run_dir = rundir.run_directory(args.name, "ppo", args.runs_dir, args.overwrite)
-    board = logs.Board(run_dir, 1)
-    rundir.write_json(run_dir / "config.json", {"algorithm": "ppo", **rundir.flat_fields(args)})
-    log = logs.MetricsLog(run_dir / "metrics.csv", CSV_HEADER)
+    resume = args.resume
+    if resume is None:
+        run_dir = rundir.run_directory(args.name, "ppo", args.runs_dir, args.overwrite)
+    else:
+        run_dir = resume.resolve()
+    if resume is None:
+        interval = evaluation_interval(args.num_evals, args.total_steps, iteration_steps(args))
+    else:  # a resumed run keeps its evaluations' interval, also when --total-steps extends it
+        interval = rundir.read_config(run_dir)["evaluation_interval_steps"]
+    saved = {"algorithm": "ppo", **rundir.flat_fields(args, skip=rundir.NOT_SAVED)}
+    rundir.write_json(run_dir / "config.json", saved | {"evaluation_interval_steps": interval})
     policy_path = run_dir / "policy.npz"
+    done_steps, done_evals, restored = 0, 0, None
+    if resume is not None:
+        done_evals, restored = last_checkpoint(run_dir / CHECKPOINTS)
+        done_steps = done_evals * interval
+        if restored is None:
+            print(f"no intact checkpoint in {run_dir}: from the start", flush=True)
+    resumed = restored is not None
+    remaining = -(-(args.total_steps - done_steps) // interval) if args.total_steps > done_steps else 0
+    planned = done_steps + remaining * interval
+    log = logs.MetricsLog(run_dir / "metrics.csv", CSV_HEADER, chunk_column=2, resume_from=done_evals)
+    board = logs.Board(run_dir, purge_step=done_steps + 1 if resumed else None)
 
-    env = make_env(args)
-    planned = planned_steps(args)
     print(
-        f"training PPO on {args.num_envs} envs ({devices} device(s), {args.preset} preset, "
-        f"continuous actions) "
-        f"for {planned:,} env steps ({iteration_steps(args):,} per iteration) -> {run_dir}",
+        f"training PPO on {args.num_envs} envs ({len(devices)} device(s), {args.preset} preset, "
+        f"continuous actions) for {planned:,} env steps ({iteration_steps(args):,} per iteration) -> "
+        f"{run_dir}" + (f", resumed at {done_steps:,}" if resumed else ""),
         flush=True,
     )
     t0 = time.perf_counter()
     evaluate = make_evaluate(args)
     # the same episodes at every evaluation, as train.qrdqn's final one
     eval_key = jax.random.PRNGKey(10_000 + args.seed)
-    latest: dict = {}  # the evaluation of the policy brax handed to `evaluate_and_save` last
+    # the evaluation of the policy brax handed to `evaluate_and_save` last
+    latest: dict = {"evaluation": done_evals, "step": done_steps}
+    network_config = checkpoint.network_config(
+        observation_size=blimpjax.env.OBS_SIZE,
+        action_size=env_config(args).num_actions,
+        normalize_observations=args.normalize_observations,
+        network_factory=ppo_brax.network_factory(args),
+    )
 
     def write_row(step: int, training: dict) -> None:
         e, t = latest["metrics"], {k: float(np.mean(v)) for k, v in training.items()}
         wall = time.perf_counter() - t0
         sps = t.get("training/sps", float("nan"))
-        losses = [
-            t.get(f"training/{k}", float("nan")) for k in ("policy_loss", "v_loss", "entropy_loss", "kl_mean")
-        ]
-        row = [
-            0,
-            args.seed,
-            latest["evaluation"],
-            step,
-            f"{wall:.1f}",
-            f"{sps:.0f}",
-            f"{e['success_rate']:.4f}",
-        ]
-        row += [f"{e['return_mean']:.3f}", f"{e['crash_rate']:.4f}", f"{e['altitude_error_m']:.2f}"]
-        row += [f"{x:.5f}" for x in losses]
+        losses = [t.get(f"training/{k}", float("nan")) for k in LOSS_COLUMNS.values()]
+        row = [0, args.seed, latest["evaluation"], step, f"{wall:.1f}", f"{sps:.0f}"]
+        row += [f"{e['success_rate']:.4f}", f"{e['return_mean']:.3f}", f"{e['crash_rate']:.4f}"]
+        row += [f"{e['altitude_error_m']:.2f}"] + [f"{x:.5f}" for x in losses]
         log.write([row])
         scalars = {k: e[k] for k in ("success_rate", "return_mean", "crash_rate", "altitude_error_m")}
-        board.scalars(
-            0,
-            step,
-            scalars | dict(zip(("policy_loss", "value_loss", "entropy_loss", "kl"), losses, strict=True)),
-        )
+        board.scalars(0, step, scalars | dict(zip(LOSS_COLUMNS, losses, strict=True)))
         print(
-            f"[{step / planned:6.1%}] {step:>12,} steps  {sps:>9,.0f} steps/s  success "
-            f"{e['success_rate']:.2f}  "
-            f"return {e['return_mean']:8.2f}  crashes {e['crash_rate']:.2f}  v_loss {losses[1]:.4f} "
-            f" {wall:6.0f} s",
+            f"[{step / planned:6.1%}] {step:>12,} steps  {sps:>9,.0f} steps/s  "
+            f"success {e['success_rate']:.2f}  return {e['return_mean']:8.2f}  "
+            f"crashes {e['crash_rate']:.2f}  v_loss {losses[1]:.4f}  {wall:6.0f} s",
             flush=True,
         )
 
     def evaluate_and_save(step: int, make_policy, params) -> None:
         """brax's policy_params_fn: at step 0 and after every training epoch, before progress_fn."""
-        params = host_params(params)
+        if resumed and step == 0:  # the restored policy: evaluated and logged before
+            return
+        step += done_steps
+        params = ppo_brax.host_params(params)
         export_ppo_policy(
             policy_path,
             params,
@@ -448,28 +315,48 @@ def run(args: Args) -> Path:
             reward_config(args),
         )
         metrics = jax.tree.map(np.asarray, evaluate(params, eval_key, args.curve_episodes))
-        latest.update(step=step, params=params, metrics=metrics, evaluation=latest.get("evaluation", -1) + 1)
+        evaluation = latest["evaluation"] + (step > latest["step"])
+        latest.update(step=step, params=params, metrics=metrics, evaluation=evaluation)
+        checkpoint.save(run_dir / CHECKPOINTS, evaluation, params, network_config)
         if step == 0:  # brax calls progress_fn only after training epochs
             write_row(0, {})
 
     def progress(step: int, training: dict) -> None:
-        write_row(step, training)
+        write_row(step + done_steps, training)
 
-    with brax_jax_compat():
-        _, params, _ = ppo.train(
-            environment=env, progress_fn=progress, policy_params_fn=evaluate_and_save, **train_kwargs(args)
-        )
+    if remaining > 0:
+        local_devices = len(devices) // jax.process_count()
+        kwargs = train_kwargs(args) | {
+            "num_timesteps": remaining * interval,
+            "max_devices_per_host": local_devices,
+        }
+        if resumed:
+            # brax restores the networks and the normaliser, and draws its envs and keys afresh
+            kwargs |= {"num_evals": remaining + 1, "restore_params": restored, "seed": args.seed + done_evals}
+        with ppo_brax.brax_jax_compat():
+            _, params, _ = ppo.train(
+                environment=ppo_brax.make_env(env_config(args)),
+                progress_fn=progress,
+                policy_params_fn=evaluate_and_save,
+                **kwargs,
+            )
+        params = ppo_brax.host_params(params)
+    else:
+        params = ppo_brax.host_params(restored)
     train_wall = time.perf_counter() - t0
-    params = host_params(params)
     export_ppo_policy(
         policy_path, params, args.preset, args.activation, args.normalize_observations, reward_config(args)
     )
 
     row = {"member": 0, "config": reward_config(args), "seed": args.seed, "env_steps": planned}
     row["train_wall_s"] = round(train_wall, 1)  # compilation and the evaluations included
-    row["env_steps_per_s"] = round(planned / train_wall)
+    row["env_steps_per_s"] = round((planned - done_steps) / train_wall)
     if args.eval_episodes:
-        if args.eval_episodes == args.curve_episodes and latest.get("step") == planned:
+        if (
+            args.eval_episodes == args.curve_episodes
+            and latest.get("step") == planned
+            and "metrics" in latest
+        ):
             # the same policy on the same episodes: the last evaluation is the final one
             metrics = latest["metrics"]
         else:
@@ -485,23 +372,40 @@ def run(args: Args) -> Path:
     return run_dir
 
 
+def last_checkpoint(directory: Path) -> tuple[int, Any]:
+    """(evaluation, params) of the newest of a run's brax checkpoints that loads; (0, None) when there
+    is none (the run starts again from the beginning). A damaged one is moved aside to
+    `brax-checkpoints-damaged/` with a one-line note."""
+    import shutil
+
+    from brax.training import checkpoint
+
+    steps = sorted((int(p.name) for p in directory.glob("[0-9]*") if p.name.isdigit()), reverse=True)
+    for evaluation in steps:
+        path = directory / f"{evaluation:012d}"
+        try:
+            return evaluation, checkpoint.load(path)
+        except Exception as error:  # noqa: BLE001  (any unreadable checkpoint is damage)
+            aside = directory.parent / f"{CHECKPOINTS}-damaged" / path.name
+            aside.parent.mkdir(exist_ok=True)
+            shutil.rmtree(aside, ignore_errors=True)
+            shutil.move(str(path), aside)
+            reason = (str(error).strip().splitlines() or [type(error).__name__])[0][:160]
+            print(f"note: checkpoint {evaluation} is damaged ({reason}); moved it to {aside}", flush=True)
+    return 0, None
+
+
 def planned_steps(args: Args) -> int:
     """The env steps brax's ppo.train runs: whole iterations, the same number between evaluations."""
-    per_eval, chunk = max(args.num_evals - 1, 1), iteration_steps(args)
-    return per_eval * -(-args.total_steps // (per_eval * chunk)) * chunk
+    return evaluation_interval(args.num_evals, args.total_steps, iteration_steps(args)) * max(
+        args.num_evals - 1, 1
+    )
 
 
-def host_params(params):
-    """brax's (normalizer, policy, value) as plain single-device float32 arrays.
-
-    The params brax hands out before training carry weak types (a Python float `std_eps` in the
-    normaliser state), those after an epoch do not; without this the evaluation would compile twice.
-    """
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), params)
+def evaluation_interval(num_evals: int, total_steps: int, iteration: int) -> int:
+    """The env steps between two evaluations: whole iterations, `total_steps` rounded up."""
+    per_eval = max(num_evals - 1, 1)
+    return -(-total_steps // (per_eval * iteration)) * iteration
 
 
 def make_evaluate(args: Args):
@@ -514,11 +418,12 @@ def make_evaluate(args: Args):
 
     import jax
 
-    make_policy, config = make_inference(args), env_config(args)
+    config = env_config(args)
+    make_policy = ppo_brax.make_inference(args, config.num_actions)
     compiled: dict = {}
 
     def one(params, key, episodes):
-        return evaluate_policy(deterministic_act(make_policy, params), config, key, episodes)
+        return evaluate_policy(ppo_brax.deterministic_act(make_policy, params), config, key, episodes)
 
     def evaluate(params, key, episodes: int):
         if episodes not in compiled:
@@ -545,11 +450,16 @@ def print_results(row: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     def body() -> None:
-        args = parse(Args, argv)
-        # one XLA host device per core by default
-        force_host_devices(args.devices or os.cpu_count() or 1)
+        argv_ = sys.argv[1:] if argv is None else argv
+        args = parse(Args, argv_)
+        if args.resume is not None:
+            resumed = resumed_config(
+                args.resume, argv_, args, CHANGEABLE_ON_RESUME, sweep.ALIASES, make_args, {"algorithm": "ppo"}
+            )
+            args = dataclasses.replace(resumed, resume=args.resume, placement=args.placement)
+        launch.start(args.placement)  # before anything touches a device
         check_args(args)
-        run(args)
+        run(args, launch.select_devices(args.placement.devices, {"num-envs": args.num_envs}))
 
     return run_cli(body)
 

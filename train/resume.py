@@ -1,14 +1,16 @@
 """What a resumed run continues with: its saved config.json, with the few flags that may change on
---resume (both trainers). Any other flag given with --resume is refused by name, so that a resumed
-run is the run it continues.
+--resume (both trainers). Any other flag given with --resume is refused by name, so that a resumed run is the
+run it continues.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
-from train.launch import UsageError
+from train.launch import PLACEMENT_FIELDS, UsageError
+from train.rundir import flat_fields, read_config
 
 
 def given_flags(argv: Sequence[str], names: Sequence[str], aliases: dict[str, str]) -> set[str]:
@@ -49,3 +51,23 @@ def resumed_flags(
             f"--total-steps on --resume extends a run: {changes['total_steps']} < its {saved['total_steps']}"
         )
     return saved | changes
+
+
+def resumed_config(
+    run_dir: Path,
+    argv: Sequence[str],
+    asked: Any,
+    changeable: Sequence[str],
+    aliases: dict[str, str],
+    make_args: Callable[..., Any],
+    older: dict[str, Any] | None = None,
+) -> Any:
+    """The Args a run continues with on `--resume run_dir` (both trainers): its config.json, with the
+    `changeable` flags that the command line `argv` (parsed as `asked`) gives; `older` fills the flags
+    that runs of an earlier version did not save. Placement flags (devices, hosts) are the command
+    line's, never saved."""
+    if not (run_dir / "config.json").exists():
+        raise UsageError(f"--resume {run_dir}: no config.json there")
+    saved = (older or {}) | read_config(run_dir)
+    given = given_flags(argv, list(flat_fields(asked)), aliases) - {"resume", *PLACEMENT_FIELDS}
+    return make_args(**resumed_flags(saved, flat_fields(asked), given, changeable))
