@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from types import SimpleNamespace
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -98,11 +99,6 @@ def short_rollouts():
     return states, not_ended
 
 
-def _leaves_close(a, b, atol=1e-5):
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=atol, rtol=1e-5)
-
-
 # --------------------------------------------------------------------------------------------
 # 1. Observation shape and range
 # --------------------------------------------------------------------------------------------
@@ -117,17 +113,18 @@ def test_observation_has_ten_values_in_unit_box_at_reset_and_after_random_steps(
     assert c.env.action_size == (7 if preset == "paper" else 9)
     n = BATCH
     key_act = jax.random.PRNGKey(2)
-    assert s.obs.shape == (n, OBS_SIZE)
-    assert np.all(np.isfinite(s.obs)) and np.all(np.abs(s.obs) <= 1.0)
+    chex.assert_shape(s.obs, (n, OBS_SIZE))
+    chex.assert_tree_all_finite(s.obs)
+    assert np.all(np.abs(s.obs) <= 1.0)
     seen_max = np.abs(np.asarray(s.obs)).max(axis=0)
     for k in jax.random.split(key_act, 25):
         actions = jax.random.randint(k, (n,), 0, c.config.num_actions)
         s = c.vstep(s, actions)
         obs = np.asarray(s.obs)
-        assert obs.shape == (n, OBS_SIZE)
-        assert np.all(np.isfinite(obs))
+        chex.assert_shape(obs, (n, OBS_SIZE))
+        chex.assert_tree_all_finite((obs, s.reward))
         assert np.all(obs >= -1.0) and np.all(obs <= 1.0)
-        assert np.all(np.isfinite(np.asarray(s.reward))) and np.all(np.abs(np.asarray(s.reward)) <= 1.0)
+        assert np.all(np.abs(np.asarray(s.reward)) <= 1.0)
         seen_max = np.maximum(seen_max, np.abs(obs).max(axis=0))
     # The observation is informative: planar distance and bearing vary over the batch.
     assert seen_max[5] > 0.1 and seen_max[6] > 0.1
@@ -138,10 +135,10 @@ def test_reset_observation_is_at_rest_with_idle_actuators(paper_batch):
     obs = np.asarray(s.obs)
     idle = np.zeros(5, np.float32)
     idle[2] = PAPER_SERVO  # (m0, m2, servo, f0, f2): idle, the servo at the paper's fixed angle
-    np.testing.assert_array_equal(obs[:, :5], np.tile(idle, (BATCH, 1)))
+    chex.assert_trees_all_equal(obs[:, :5], np.tile(idle, (BATCH, 1)))
     np.testing.assert_allclose(obs[:, 8:], 0.0, atol=1e-6)  # at rest
-    np.testing.assert_array_equal(
-        np.asarray(s.info["command"]), np.tile(np.asarray(idle_command(paper_config())), (BATCH, 1))
+    chex.assert_trees_all_equal(
+        s.info["command"], np.tile(np.asarray(idle_command(paper_config())), (BATCH, 1))
     )
     np.testing.assert_allclose(
         np.asarray(s.pipeline_state.position_ned), np.tile([0.0, 0.0, -100.0], (BATCH, 1))
@@ -172,7 +169,8 @@ def test_action_table_matches_paper_table(preset):
     config = make_config(preset)
     table = np.asarray(action_table(config))
     n = 7 if preset == "paper" else 9
-    assert table.shape == (n, 8) and config.num_actions == n
+    chex.assert_shape(table, (n, 8))
+    assert config.num_actions == n
     for a in range(n):
         expected = np.zeros(8)
         for index, value in EXPECTED_ROWS[ACTION_NAMES[a]].items():
@@ -195,8 +193,8 @@ def test_one_step_of_each_action_changes_exactly_its_actuators(preset):
     s0 = _reset(config, jax.random.PRNGKey(11))
     before = np.asarray(s0.info["command"])
     # zero; the paper's servo at its angle
-    np.testing.assert_array_equal(before, np.asarray(idle_command(config)))
-    np.testing.assert_array_equal(np.asarray(s0.pipeline_state.actuators), before)
+    chex.assert_trees_all_equal(before, idle_command(config))
+    chex.assert_trees_all_equal(s0.pipeline_state.actuators, before)
     for a in range(config.num_actions):
         name = ACTION_NAMES[a]
         expected = np.zeros(8)
@@ -477,9 +475,13 @@ def test_auto_reset_draws_new_episode_and_keeps_final_observation(short_rollouts
     assert float(after.info["params"].buoyancy) != float(before.info["params"].buoyancy)
     assert not np.allclose(after.info["params"].wind, before.info["params"].wind)
     # final_obs: the observation the episode ended on (= the same step without the episode end).
-    np.testing.assert_allclose(after.info["final_obs"], not_ended.obs, atol=1e-6)
-    np.testing.assert_allclose(
-        after.info["final_obs"], observe(not_ended.pipeline_state, before.info["target_ned"]), atol=1e-6
+    # (rtol: numpy's default, 1e-7; chex's is 1e-6)
+    chex.assert_trees_all_close(after.info["final_obs"], not_ended.obs, atol=1e-6, rtol=1e-7)
+    chex.assert_trees_all_close(
+        after.info["final_obs"],
+        observe(not_ended.pipeline_state, before.info["target_ned"]),
+        atol=1e-6,
+        rtol=1e-7,
     )
     # obs: the new episode's first observation, at rest at a fresh spawn point, idle actuators.
     # The full preset draws the spawn altitude in [30, 130] m per episode.
@@ -487,7 +489,9 @@ def test_auto_reset_draws_new_episode_and_keeps_final_observation(short_rollouts
     assert 30.0 <= -float(after.pipeline_state.position_ned[2]) <= 130.0
     assert float(after.pipeline_state.position_ned[2]) != float(auto[0].pipeline_state.position_ned[2])
     np.testing.assert_array_equal(np.asarray(after.pipeline_state.velocity_body), 0.0)
-    np.testing.assert_allclose(after.obs, observe(after.pipeline_state, after.info["target_ned"]), atol=1e-6)
+    chex.assert_trees_all_close(
+        after.obs, observe(after.pipeline_state, after.info["target_ned"]), atol=1e-6, rtol=1e-7
+    )
     np.testing.assert_array_equal(np.asarray(after.obs)[:5], 0.0)
     assert not np.allclose(after.obs, after.info["final_obs"])
     # Episode bookkeeping restarts; the metrics describe the episode that ended.
@@ -497,7 +501,7 @@ def test_auto_reset_draws_new_episode_and_keeps_final_observation(short_rollouts
     expected_return = sum(float(s.reward) for s in auto[1:])
     assert float(after.metrics["episode_return"]) == pytest.approx(expected_return, abs=1e-5)
     assert float(after.metrics["episode_steps"]) == 3.0
-    np.testing.assert_allclose(not_ended.info["target_ned"], before.info["target_ned"])
+    chex.assert_trees_all_close(not_ended.info["target_ned"], before.info["target_ned"], rtol=1e-7)
 
 
 # --------------------------------------------------------------------------------------------
@@ -629,11 +633,11 @@ def test_vmapped_step_matches_unbatched_step(paper_noisy, paper_batch):
     batched = paper_batch
     index = 2
     single = _reset(paper_noisy.config, jax.random.split(jax.random.PRNGKey(0), BATCH)[index])
-    _leaves_close(jax.tree.map(lambda x: x[index], batched), single)
+    chex.assert_trees_all_close(jax.tree.map(lambda x: x[index], batched), single, atol=1e-5, rtol=1e-5)
     for a in actions:
         batched = paper_noisy.vstep(batched, a)
         single = _step(paper_noisy.config, single, a[index])
-    _leaves_close(jax.tree.map(lambda x: x[index], batched), single)
+    chex.assert_trees_all_close(jax.tree.map(lambda x: x[index], batched), single, atol=1e-5, rtol=1e-5)
     # Each env has its own random stream: the noisy observations differ across the batch.
     obs = np.asarray(batched.obs)
     assert not np.allclose(obs[0], obs[1])
@@ -670,8 +674,8 @@ def test_open_loop_ticks_match_the_per_tick_loop_on_a_batch_with_ground_strikes(
     for i in range(12):
         actions = jax.random.randint(jax.random.PRNGKey(100 + i), (16,), 0, env.action_size)
         fast, slow = both(states, actions)
-        _leaves_close(fast, slow, atol=1e-4)
-        np.testing.assert_array_equal(np.asarray(fast.done), np.asarray(slow.done))
+        chex.assert_trees_all_close(fast, slow, atol=1e-4, rtol=1e-5)
+        chex.assert_trees_all_equal(fast.done, slow.done)
         crashes += float(jnp.sum(fast.metrics["crashed"]))
         states = fast
     assert crashes >= 8  # the half-lift blimps spawned at 1 m strike the ground within the run

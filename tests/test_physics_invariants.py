@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -90,8 +91,7 @@ def test_jitted_vmapped_step_equals_unbatched_step_per_blimp():
     for i in range(n):
         pick = lambda tree, i=i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
         one = jit_step(pick(params), pick(states), commands[i], 0.1)
-        for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(pick(batched)), strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+        chex.assert_trees_all_close(one, pick(batched), rtol=1e-5, atol=1e-6)
 
 
 def test_gradient_through_a_step_at_rest_is_finite():
@@ -99,7 +99,7 @@ def test_gradient_through_a_step_at_rest_is_finite():
         return -step(BlimpParams(), rest_state(), command, 0.1).position_ned[2]
 
     grad = jax.grad(altitude_after)(jnp.zeros(8))
-    assert bool(jnp.all(jnp.isfinite(grad)))
+    chex.assert_tree_all_finite(grad)
 
 
 def test_actuator_sign_semantics():
@@ -175,8 +175,8 @@ def test_vmap_with_shared_params_and_nested_vmap_match_one_blimp():
         for i in range(3):
             state = jax.tree.map(lambda x, i=i, s=scale: s * x[i], states)
             one = jit_step(params, state, command, 0.1)
-            for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(nested), strict=True):
-                np.testing.assert_allclose(b[member, i], a, rtol=1e-5, atol=1e-6)
+            picked = jax.tree.map(lambda x, m=member, i=i: x[m, i], nested)
+            chex.assert_trees_all_close(picked, one, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.slow

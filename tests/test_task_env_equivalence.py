@@ -8,6 +8,7 @@ as `NumpyPolicy` (the onboard code) through a host callback.
 
 from pathlib import Path
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -75,14 +76,16 @@ def test_the_task_and_the_trainer_fly_the_same_trajectory(flights):
     trainer_enu = np.stack([trainer_ned[:, 1], trainer_ned[:, 0], -trainer_ned[:, 2]], axis=1)
     assert len(task_enu) == STEPS
     assert np.abs(task_enu[-1] - task_enu[0]).max() > 5.0  # it really flew somewhere
-    # Same operations; 1 mm allows for XLA fusing the two programs differently.
-    np.testing.assert_allclose(task_enu, trainer_enu, atol=1e-3)
+    # Same operations; 1 mm allows for XLA fusing the two programs differently (rtol: numpy's default).
+    chex.assert_trees_all_close(task_enu, trainer_enu, atol=1e-3, rtol=1e-7)
 
 
 def test_the_numpy_policy_flies_the_same_trajectory(flights):
     by_task, _, _ = flights
-    np.testing.assert_allclose(by_task["numpy"]["position_enu"], by_task["jax"]["position_enu"], atol=1e-3)
-    np.testing.assert_array_equal(by_task["numpy"]["command"], by_task["jax"]["command"])
+    chex.assert_trees_all_close(
+        by_task["numpy"]["position_enu"], by_task["jax"]["position_enu"], atol=1e-3, rtol=1e-7
+    )
+    chex.assert_trees_all_equal(by_task["numpy"]["command"], by_task["jax"]["command"])
 
 
 def test_the_trainer_evaluation_pays_the_tasks_rewards(flights):
