@@ -1,4 +1,4 @@
-"""Environment configuration and its presets (tasks-and-training.md).
+"""Environment configuration and its presets (docs/environment.md).
 
 `EnvConfig` is a `flax.struct` dataclass: the fields that change the shape of the problem
 (preset, action set, episode length) are static; every number (reward weights, noise, radii,

@@ -1,7 +1,7 @@
 """Controllers that fly the blimp in the evaluation tasks: a cascaded PID and trained policies.
 
 Every controller has the same three pure functions, so `blimpjax.rollout.rollout` flies any of
-them through `BlimpEnv`'s own step under `jit` and `vmap` (tasks-and-training.md, "PID baseline"):
+them through `BlimpEnv`'s own step under `jit` and `vmap` (docs/environment.md, "PID baseline"):
 
     carry = controller.init(blimp)
     carry = controller.decide(carry, obs, blimp, target_ned)             # once per policy step (0.5 s)
@@ -44,8 +44,8 @@ from blimpjax.policy import NumpyPolicy, ppo_forward, quantile_forward
 class PIDGains:
     """Gains of the cascaded PID, in SI units (rad, m, s) and normalised actuator commands.
 
-    Chosen by hand on the nominal square, hover and 4 m/s wind (docs/results.md); every outer
-    loop saturates the reference it hands the inner one.
+    Chosen by hand on the nominal square, hover and 4 m/s wind (docs/environment.md, "PID baseline"); every
+    outer loop saturates the reference it hands the inner one.
     """
 
     # heading error (rad) -> yaw-rate reference (rad/s) -> rudders f2 = f3 and tail motor m2
@@ -72,7 +72,7 @@ class PIDGains:
     speed_mps: float = 3.0
     # Above the target the reference rises by this much per metre, to speed_max_mps: in this model the
     # elevators only hold the nose down at speed, and the 0.1 kg light blimp climbs otherwise
-    # (docs/results.md).
+    # (docs/environment.md, "PID baseline").
     descent_speed_gain: float = 0.5
     speed_max_mps: float = 5.0
     slow_down_radius_m: float = 20.0  # the reference falls linearly to 0 inside this planar distance
@@ -102,7 +102,8 @@ class PIDController:
     Reads the true state (attitude, rates, GPS velocity), as the reference autopilot reads its
     estimator. Where the preset allows the thrust-vectoring servo ("full"), the climb-rate error
     also tilts the thrust vector up or down; on the "paper" preset the servo stays forward and
-    altitude comes from pitch alone, which in this model only bites at speed (docs/results.md).
+    altitude comes from pitch alone, which in this model only bites at speed (docs/environment.md,
+    "PID baseline").
     """
 
     def __init__(self, config: EnvConfig | None = None, gains: PIDGains | None = None):

@@ -7,7 +7,7 @@ thousands. Frames: world NED, body FRD, origin at the CV. Actuators are advanced
 (first-order lag, rate limits) and held constant inside the RK4 step, as are the wind and the
 air density. The 3x3 inverses, cross products and matrix-vector products are written out
 (`matvec`): elementwise code that XLA fuses, where each `@` was a kernel of its own
-(docs/performance.md; broadcasts and sums instead measured 3x slower).
+(docs/history.md, "The throughput work"; broadcasts and sums instead measured 3x slower).
 """
 
 from __future__ import annotations
@@ -277,8 +277,8 @@ def _components_first(plain):
     Under `jax.vmap` the batch axis comes first: (n, 3) per vector, so every 3-vector the tick
     stacks is a minor axis of 3 that XLA on CPU cannot vectorise. This rule moves the batch to
     the trailing axis, (3, n), runs the same code (each component a contiguous row) and moves it
-    back: 1.6x the ticks per second at 4096 blimps (docs/performance.md), the same numbers up
-    to float32 rounding. Unbatched arguments (one set of params for many blimps) are broadcast.
+    back: 1.6x the ticks per second at 4096 blimps (docs/history.md, "The throughput work"), the same numbers
+    up to float32 rounding. Unbatched arguments (one set of params for many blimps) are broadcast.
     """
 
     @jax.custom_batching.custom_vmap

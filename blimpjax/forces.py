@@ -6,8 +6,8 @@ air-relative velocity `v_r`; safe norms keep values and gradients finite at zero
 Layout: components first. A vector is (3,), the fins' points (3, 8), and a batch of blimps
 adds *trailing* axes ((3, n), (3, 8, n); `dynamics.step`'s batching rule lays it out so):
 every component is then a contiguous row that XLA on CPU vectorises, where a leading batch
-axis made each 3-vector an unvectorisable minor axis of 3 (docs/performance.md). So the code
-indexes components with `v[0]`, sums over axis 0 (stations) or 1 (fins, motors), and shapes
+axis made each 3-vector an unvectorisable minor axis of 3 (docs/history.md, "The throughput work"). So the
+code indexes components with `v[0]`, sums over axis 0 (stations) or 1 (fins, motors), and shapes
 its constants with `_col`. Cross products are written out (jnp.cross lowers to gathers).
 """
 

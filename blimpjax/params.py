@@ -1,4 +1,4 @@
-"""Physical parameters of the blimp and the per-episode conditions (model spec, `blimp-model.md`).
+"""Physical parameters of the blimp and the per-episode conditions (the model spec: docs/physics.md).
 
 One source of truth for every number of the physics: `BlimpParams()` is the nominal blimp of
 the paper's reference simulator. It is a frozen dataclass and a jax pytree, so a batch of

@@ -3,7 +3,7 @@
 - `gym_env_ticks_per_second`: `blimpjax.gym.BlimpGymEnv` stepped one policy step at a time from
   Python, as a single-env trainer (SB3) drives it.
 - `sb3_qrdqn_throughput`: `sb3_contrib.QRDQN` with the paper's hyperparameters
-  (tasks-and-training.md, "QR-DQN as the reference code ran it") on that env for a wall-time
+  (docs/training.md, "QR-DQN as the reference code ran it") on that env for a wall-time
   budget, then the greedy policy on fresh episodes.
 
     python -m eval.bench_sb3 BUDGET_S [EVAL_EPISODES] [SEED] [TORCH_THREADS]   # one JSON line
@@ -24,7 +24,7 @@ import platform
 import sys
 import time
 
-# tasks-and-training.md: QR-DQN as the reference code ran it (1 env, SB3 1.1, 7 days).
+# docs/training.md, "QR-DQN as the reference code ran it": (1 env, SB3 1.1, 7 days).
 PAPER_TOTAL_TIMESTEPS = 1_209_600
 PAPER_QRDQN = dict(
     learning_rate=1e-4,

@@ -1,4 +1,4 @@
-"""Task metrics from trajectories (tasks-and-training.md, "Evaluation tasks"): pure numpy, one run.
+"""Task metrics from trajectories (docs/environment.md, "Evaluation tasks"): pure numpy, one run.
 
 A trajectory is sampled once per policy step (0.5 s); positions are world ENU (x east, y north,
 z up) like the paper's figures. Waypoint switching itself is `advance_waypoint`, the one rule

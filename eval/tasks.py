@@ -4,7 +4,7 @@
     python -m eval.tasks --controller pid checkpoints/main-qrdqn/policy.npz --task hover --plot hover.png
     python -m eval.tasks --controller pid --task square --buoyancy 0.9 --wind 2 0 0 --json out.json
 
-Task definitions live here, once (tasks-and-training.md, "Evaluation tasks"), in world ENU like
+Task definitions live here, once (docs/environment.md, "Evaluation tasks"), in world ENU like
 the paper's figures; the simulation converts to NED at the edge. `fly_task` flies one controller
 through a task under a batch of conditions in one compiled, vectorised program; every run is
 deterministic for a given seed, and every condition of a batch sees the same noise stream.

@@ -107,17 +107,7 @@ def test_old_flag_spellings_still_work():
     )
     new = tyro.cli(
         qrdqn.Args,
-        args=[
-            "--success-radius-m",
-            "5",
-            "--obs-noise-std",
-            "0.1",
-            "--trim-mass-range-kg",
-            "-0.1",
-            "0.1",
-            "--preset",
-            "full",
-        ],
+        args="--success-radius-m 5 --obs-noise-std 0.1 --trim-mass-range-kg -0.1 0.1 --preset full".split(),
     )
     assert old == new
     (config,) = sweep.env_configs(old.env)

@@ -1,4 +1,4 @@
-"""The aerodynamic force terms against hand-computed cases (blimp-model.md, "Forces").
+"""The aerodynamic force terms against hand-computed cases (docs/physics.md, "Forces").
 
 Each case switches off every other term, so the numbers follow from the formulas alone:
 q = 1/2 rho V^2, a lift segment's force c(alpha) q S with c = slope * alpha up to the 22 deg

@@ -105,16 +105,7 @@ def test_eval_success_flies_the_episodes_its_flags_ask_for(tmp_path):
     from eval import success
 
     out = tmp_path / "here.json"
-    flags = [
-        "--target-altitude-range-m",
-        "100",
-        "100",
-        "--target-xy-range-m",
-        "0",
-        "0",
-        "--episode-steps",
-        "4",
-    ]
+    flags = "--target-altitude-range-m 100 100 --target-xy-range-m 0 0 --episode-steps 4".split()
     assert success.main(["pid", "--episodes", "3", *flags, "--json", str(out)]) == 0
     (row,) = json.loads(out.read_text())
     assert row["success_rate"] == 1.0 and row["episode_steps"] == 4 and row["target_xy_range_m"] == [0.0, 0.0]

@@ -37,18 +37,7 @@ from train.ppo import Args, UsageError, check_args
 
 pytestmark = pytest.mark.usefixtures("compilation_cache")
 
-TINY = [
-    "--num-envs",
-    "16",
-    "--batch-size",
-    "8",
-    "--num-minibatches",
-    "2",
-    "--unroll-length",
-    "4",
-    "--total-steps",
-    "64",
-]
+TINY = "--num-envs 16 --batch-size 8 --num-minibatches 2 --unroll-length 4 --total-steps 64".split()
 TINY += ["--num-evals", "1", "--curve-episodes", "8", "--eval-episodes", "8", "--policy-hidden", "16", "16"]
 TINY += ["--value-hidden", "16", "--name", "t"]
 CSV_HEADER = (

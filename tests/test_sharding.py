@@ -81,18 +81,7 @@ def test_bad_device_flags_are_one_line_errors(flags, message, capsys):
     assert message in err and err.startswith("error: ") and len(err.strip().splitlines()) == 1
 
 
-TINY_FLAGS = [
-    "--num-envs",
-    "16",
-    "--log-every",
-    "3",
-    "--batch-size",
-    "32",
-    "--buffer-size",
-    "256",
-    "--learning-starts",
-    "0",
-]
+TINY_FLAGS = "--num-envs 16 --log-every 3 --batch-size 32 --buffer-size 256 --learning-starts 0".split()
 TINY_FLAGS += ["--total-steps", "96", "--eval-episodes", "20", "--checkpoint-every", "1"]
 
 

@@ -396,28 +396,8 @@ def test_cli_unknown_preset_is_one_line_and_exit_2(capsys):
 # An end-to-end run through main(), then export
 # ----------------------------------------------------------------------------------------------
 
-BASE_FLAGS = [
-    "--num-envs",
-    "16",
-    "--log-every",
-    "2",
-    "--batch-size",
-    "32",
-    "--buffer-size",
-    "256",
-    "--learning-starts",
-    "0",
-]
-BASE_FLAGS += [
-    "--checkpoint-every",
-    "1",
-    "--target-update-interval",
-    "48",
-    "--n-step",
-    "2",
-    "--epsilon-end",
-    "0.02",
-]
+BASE_FLAGS = "--num-envs 16 --log-every 2 --batch-size 32 --buffer-size 256 --learning-starts 0".split()
+BASE_FLAGS += "--checkpoint-every 1 --target-update-interval 48 --n-step 2 --epsilon-end 0.02".split()
 E2E_FLAGS = BASE_FLAGS + [
     "--total-steps",
     str(16 * 2 * 2),

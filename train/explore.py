@@ -8,7 +8,7 @@ P(n) ~ n^-mu on 1 .. max_repeat (mu = 2: most repeats are short, some are long).
 early when the episode ends. Why it was tried: the paper preset descends only at full thrust
 with the nose held down, commands that the actions change in small increments, and single random
 steps are a random walk around half thrust, where the blimp climbs. Measured: it did not make
-the agent descend (docs/training-notes.md, "Why the agent does not descend").
+the agent descend (docs/history.md, "Why the agent does not descend").
 
 The teacher (`teach`, `TeacherController`) is the second behaviour policy: the PID flying a
 share of the envs through the agent's own actions.
@@ -137,7 +137,7 @@ def flown_by_teacher(env: jax.Array, num_envs: int, share: float) -> jax.Array:
 # and turns at 30 % of its rate (55 % before) while far above the target. Measured on the main job's
 # 1000 evaluation episodes: 93.3 % success against the baseline gains' 74.3 %, no band of target
 # altitude under 67 % (26 % before); on 1000 other episodes 93.2 % against 75.6 %
-# (docs/training-notes.md, "A better teacher").
+# (docs/training.md, "The teacher").
 TEACHER_GAINS = PIDGains(
     cruise_altitude_error_m=5.0,
     climb_rate_max_mps=3.0,

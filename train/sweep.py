@@ -36,7 +36,7 @@ ALIASES = {
     "target_altitude_range_m": "target_altitude_range",
 }
 # train.qrdqn trains with less observation noise than the task's 0.05 and is evaluated under the
-# task's (docs/training-notes.md, "Observation noise in training").
+# task's (docs/training.md, "Observation noise in training").
 QRDQN_TRAINING_DEFAULTS = {"obs_noise_std": 0.02}
 
 
