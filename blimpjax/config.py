@@ -25,12 +25,17 @@ PRESETS = ("paper", "full")
 PAPER_SERVO = -10.0 / 90.0
 
 
+# Each field's metadata keeps its default as a plain value too, so that a command line can read the
+# defaults without building an EnvConfig, i.e. before JAX starts its backends (train.sweep.task_default).
 def _f(value: float, help: str) -> Any:
-    return struct.field(default_factory=lambda: jnp.float32(value), metadata={"help": help})
+    return struct.field(default_factory=lambda: jnp.float32(value), metadata={"help": help, "default": value})
 
 
 def _pair(low: float, high: float, help: str) -> Any:
-    return struct.field(default_factory=lambda: jnp.array([low, high], jnp.float32), metadata={"help": help})
+    return struct.field(
+        default_factory=lambda: jnp.array([low, high], jnp.float32),
+        metadata={"help": help, "default": (low, high)},
+    )
 
 
 def _static(default: Any, help: str) -> Any:

@@ -6,13 +6,15 @@ from __future__ import annotations
 import dataclasses
 import io
 import re
+import subprocess
+import sys
 from contextlib import redirect_stdout
 
 import numpy as np
 import pytest
 import tyro
 
-from blimpjax.config import REWARDS, EnvConfig, make_config
+from blimpjax.config import PRESETS, REWARDS, EnvConfig, make_config
 from train import ppo, qrdqn, sweep
 
 
@@ -133,3 +135,23 @@ def test_any_reward_field_sweeps_by_its_own_name():
     ]
     configs = sweep.env_configs(args.env)
     assert [float(c.action_weight) for c in configs] == [1.0, 2.0, 1.0, 2.0]
+
+
+def test_the_flags_defaults_are_the_configs_without_building_one():
+    """train.sweep reads the defaults from the declarations (so that importing a trainer starts no
+    JAX backend); they are what make_config builds, for every preset and reward."""
+    for preset in PRESETS:
+        for reward in REWARDS:
+            config = make_config(preset, reward=reward)
+            for field in dataclasses.fields(EnvConfig):
+                assert sweep.declared_default(field.name, preset, reward) == sweep._value(config, field.name)
+
+
+def test_importing_the_trainers_and_tools_starts_no_jax_backend():
+    """`--devices N` on a CPU makes N host devices only if nothing ran on JAX before the flags are read."""
+    code = (
+        "import train.qrdqn, train.ppo, train.export, eval.tasks, eval.success, eval.robustness;"
+        "from jax._src import xla_bridge; assert not xla_bridge._backends, 'a backend started at import'"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]

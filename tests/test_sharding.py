@@ -68,6 +68,24 @@ def test_sizes_must_divide_by_the_device_count(report):
     ]
 
 
+@pytest.mark.parametrize("trainer", ["train.qrdqn", "train.ppo"])
+def test_devices_n_makes_n_host_devices_on_a_cpu(trainer):
+    """In a fresh process `--devices 3` makes 3 XLA host devices (shown by the size check against them)."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    flags = ["--devices", "3", "--num-envs", "16", "--name", "x", "--runs-dir", "/nonexistent/never-written"]
+    done = subprocess.run(
+        [sys.executable, "-m", trainer, *flags],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+        env=env,
+    )
+    assert done.returncode == 2 and "--num-envs 16 must divide by the number of devices, 3" in done.stderr, (
+        done.stderr[-2000:]
+    )
+
+
 @pytest.mark.parametrize(
     "flags, message",
     [
@@ -76,6 +94,9 @@ def test_sizes_must_divide_by_the_device_count(report):
     ],
 )
 def test_bad_device_flags_are_one_line_errors(flags, message, capsys):
+    import jax
+
+    jax.devices()  # JAX is running (as after any earlier test): --devices can no longer add host devices
     assert main(["--num-envs", "16", "--total-steps", "10000", *flags]) == 2
     err = capsys.readouterr().err
     assert message in err and err.startswith("error: ") and len(err.strip().splitlines()) == 1

@@ -18,7 +18,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 import tyro
 
-from blimpjax.config import PRESETS, REWARDS, EnvConfig, make_config
+from blimpjax.config import PRESET_FIELDS, PRESETS, REWARDS, EnvConfig, make_config
 from train.launch import UsageError
 
 # Not flags: set by the trainer (continuous actions for PPO, auto-reset in training) or by --preset.
@@ -57,9 +57,23 @@ def _value(config: EnvConfig, name: str) -> Any:
     return float(str(array)) if array.ndim == 0 else tuple(float(str(x)) for x in array)
 
 
+def declared_default(name: str, preset: str = "paper", reward: str = "ours") -> Any:
+    """A field's value in `make_config(preset, reward)`, as `_value` writes it, read from the
+    declarations (the field's default, the preset's and the reward's values) without building an
+    EnvConfig: the flags are made at import, and a module import must not start JAX's backends, or
+    `--devices N` could no longer make N host devices (tests/test_config.py checks them equal)."""
+    overrides = {"preset": preset} | PRESET_FIELDS[preset] | REWARDS[reward]
+    field = EnvConfig.__dataclass_fields__[name]
+    raw = overrides.get(name, field.metadata.get("default", field.default))
+    if isinstance(raw, bool | str) or _is_static(field):
+        return raw
+    value = np.asarray(raw, np.float32)
+    return float(str(value)) if value.ndim == 0 else tuple(float(str(x)) for x in value)
+
+
 def task_default(name: str) -> Any:
     """EnvConfig's own value of a field: the task's, what the evaluations fly."""
-    return _value(EnvConfig(), name)
+    return declared_default(name)
 
 
 def _flag_text(value: Any) -> str:
@@ -68,8 +82,8 @@ def _flag_text(value: Any) -> str:
 
 def varying_defaults(name: str) -> dict[str, Any] | None:
     """The field's value under each preset and reward where they differ (else None: one default)."""
-    presets = {f"--preset {p}": _value(make_config(p), name) for p in PRESETS}
-    rewards = {f"--reward {r}": _value(make_config("paper", reward=r), name) for r in REWARDS}
+    presets = {f"--preset {p}": declared_default(name, p) for p in PRESETS}
+    rewards = {f"--reward {r}": declared_default(name, reward=r) for r in REWARDS}
     values = {k: v for axis in (presets, rewards) if len(set(axis.values())) > 1 for k, v in axis.items()}
     return values or None
 
@@ -80,7 +94,6 @@ def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None) -> 
     `trainer_defaults` gives a scalar field a training default of the trainer's own in place of
     EnvConfig's (which stays the task's, what the evaluations fly); its help names both."""
     trainer_defaults = trainer_defaults or {}
-    default = EnvConfig()
     paper_reward = ", ".join(f"{k} {v:g}" for k, v in REWARDS["paper"].items())
     preset_help = tyro.conf.arg(help=EnvConfig.__dataclass_fields__["preset"].metadata["help"])
     reward_help = tyro.conf.arg(
@@ -94,7 +107,7 @@ def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None) -> 
     for field in _fields():
         name, help_text = field.name, field.metadata.get("help", "")
         aliases = (f"--{ALIASES[name].replace('_', '-')}",) if name in ALIASES else None
-        value = _value(default, name)
+        value = declared_default(name)
         depends = varying_defaults(name)
         hint = None
         if _is_static(field):
@@ -109,19 +122,19 @@ def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None) -> 
             value = None
             hint = "(default: " + "; ".join(f"{k} {_flag_text(v)}" for k, v in depends.items()) + ")"
         if name in trainer_defaults:
-            task = _value(default, name)
+            task = declared_default(name)
             help_text += (
                 f" Training default {trainer_defaults[name]:g};"
                 f" the task's (EnvConfig, the evaluations'): {task:g}."
             )
             value = (trainer_defaults[name],) if sweep else trainer_defaults[name]
-        if sweep and not _is_static(field) and not isinstance(_value(default, name), tuple):
+        if sweep and not _is_static(field) and not isinstance(declared_default(name), tuple):
             help_text += " Several values: a sweep."
         metavar = None
         if depends is not None:
             metavar = (
                 "LOW HIGH"
-                if isinstance(_value(default, name), tuple)
+                if isinstance(declared_default(name), tuple)
                 else ("FLOAT [FLOAT ...]" if sweep else "FLOAT")
             )
         arg = tyro.conf.arg(help=help_text, aliases=aliases, help_behavior_hint=hint, metavar=metavar)
@@ -137,8 +150,7 @@ def flag_name(field: str) -> str:
 
 def scalar_fields() -> list[str]:
     """The fields a sweep can vary: every scalar pytree field of EnvConfig."""
-    default = EnvConfig()
-    return [f.name for f in _fields() if not _is_static(f) and np.ndim(getattr(default, f.name)) == 0]
+    return [f.name for f in _fields() if not _is_static(f) and np.ndim(declared_default(f.name)) == 0]
 
 
 def sweep_grid(flags: Any) -> list[dict[str, float]]:
