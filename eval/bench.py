@@ -30,6 +30,7 @@ from pathlib import Path
 
 import tyro
 
+from eval.progress import progress
 from train.launch import force_host_devices
 
 
@@ -112,16 +113,15 @@ def training_throughput(
     print(header)
     print("-" * len(header))
     rows = []
-    for d in devices:
-        for n in sizes:
-            command = ["-m", "eval.bench_train", str(iterations), str(d), str(n)]
-            row = _python_json(command, f"the training benchmark at num_envs {n}")
-            print(
-                f"{row['devices']:>7} {n:>8} {row['env_steps_per_s']:>14,.0f} {row['gradient_steps']:>16} "
-                f"{row['replay_ratio']:>13.2f} {row['first_chunk_s']:>14.1f}",
-                flush=True,
-            )
-            rows.append(row)
+    for d, n in progress([(d, n) for d in devices for n in sizes], "training benchmark"):
+        command = ["-m", "eval.bench_train", str(iterations), str(d), str(n)]
+        row = _python_json(command, f"the training benchmark at num_envs {n}")
+        print(
+            f"{row['devices']:>7} {n:>8} {row['env_steps_per_s']:>14,.0f} {row['gradient_steps']:>16} "
+            f"{row['replay_ratio']:>13.2f} {row['first_chunk_s']:>14.1f}",
+            flush=True,
+        )
+        rows.append(row)
     return rows
 
 
@@ -263,7 +263,7 @@ def main(args: Args) -> dict:
     )
     print(header)
     print("-" * len(header))
-    for n in args.sizes:
+    for n in progress(args.sizes, "simulator benchmark"):
         shards = len(used) if n % len(used) == 0 else 1
         phys = physics_ticks_per_second(n, args.ticks, args.repeats, used[:shards])
         row = {"num_blimps": n, "devices": shards, "physics_ticks_per_s": phys, "realtime_factor": phys * 0.1}

@@ -1,57 +1,135 @@
 """How far the paper preset can climb and descend: the physics limit behind the trainer's success rate.
 
-    python -m eval.descent [--seconds 200] [--episodes 1000] [--json OUT]
+    python -m eval.descent SUB-COMMAND [FLAGS]   # python -m eval.descent SUB-COMMAND --help for its flags
 
-1. Constant commands from rest at 100 m (nominal blimp, calm air, no noise): the altitude after
-   `--seconds`, for thrust m0 = m1 in {0, 0.2, 0.5} and elevator f0 = f1 in {-1, -0.49, 0, +1}
-   (-0.49: the flaps at their 22 deg stall, the strongest nose-down).
-   The full preset's actuators for comparison: full thrust with full nose-down, and half thrust
-   vectored straight down (servo -1), after 60 s.
-   The strongest descent while turning: the steady sink rate per constant rudder command.
-2. The vertical force balance (NED, + = down) after 200 s at thrust 0.5, full nose-down: gas lift
-   minus weight, the hull, and the fins with the motors, and the pitch moments.
-3. A hand-written heuristic on the paper's task (noise on, the paper's 7 incremental actions):
-   thrust to 50 %, rudder against the bearing, elevator against the altitude difference. Its
-   success rate per band of target altitude is a reference for what a simple controller reaches.
-4. How the PID, the trainer's teacher (the PID in the agent's 7 actions) and each `--policy` fly
-   the low targets of the trainer's evaluation episodes (PRNGKey(10000), spawn at 100 m, targets
-   below `--low-m`): mean altitude, thrust and elevator command over the episode, success, and
-   the mean planar distance to the target, the sink rate over 60-140 s, and
-   the mean return under the main job's reward, with the altitude weights at 1 and with the
-   progress term in place of the tracking term, at discounts
-   0.98, 0.995 and 1. Where a policy's thrust falls, the buoyant blimp climbs; where a controller
-   that descends earns less than one that does not, the reward itself says not to descend.
+Every sub-command prints its table and, with `--json OUT`, writes its numbers; `all` runs every
+one in the order below and writes them all in one file (docs/eval/descent.json).
 
-    python -m eval.descent --policy checkpoints/main-qrdqn/policy.npz --json docs/eval/descent.json
+`commands`: constant commands from rest at 100 m (nominal blimp, calm air, no noise): the altitude
+after `--seconds`, for thrust m0 = m1 in {0, 0.2, 0.5} and elevator f0 = f1 in {-1, -0.49, 0, +1}
+(-0.49: the flaps at their 22 deg stall, the strongest nose-down). The full preset's actuators for
+comparison: full thrust with full nose-down, and half thrust vectored straight down (servo -1),
+after 60 s.
+
+    python -m eval.descent commands --seconds 200
+
+`turning`: the strongest descent while turning: the steady sink rate, airspeed, yaw rate and turn
+radius per constant rudder command.
+
+    python -m eval.descent turning --json /tmp/turning.json
+
+`balance`: the vertical force balance (NED, + = down) after `--seconds` at thrust 0.5, full
+nose-down: gas lift minus weight, the hull, and the fins with the motors, and the pitch moments.
+
+    python -m eval.descent balance --seconds 200
+
+`heuristic`: a hand-written heuristic on the paper's task (noise on, the paper's 7 incremental
+actions): thrust to 50 %, rudder against the bearing, elevator against the altitude difference,
+on `--episodes` episodes. Its success rate per band of target altitude is a reference for what a
+simple controller reaches.
+
+    python -m eval.descent heuristic --episodes 1000
+
+`low-targets`: how the PID, the trainer's teacher (the PID in the agent's 7 actions) and each
+`--policy` fly the low targets of the trainer's evaluation episodes (the first `--episodes` of
+PRNGKey(10000), spawn at 100 m, targets below `--low-m`): mean altitude, thrust and elevator
+command over the episode, success, and the mean planar distance to the target, the sink rate over
+60-140 s, and the mean return under the main job's reward, with the altitude weights at 1 and with
+the progress term in place of the tracking term, at discounts 0.98, 0.995 and 1. Where a policy's
+thrust falls, the buoyant blimp climbs; where a controller that descends earns less than one that
+does not, the reward itself says not to descend.
+
+    python -m eval.descent low-targets --policy checkpoints/main-qrdqn/policy.npz --low-m 25
+
+`all`: every one of the above, with the flags of each.
+
+    python -m eval.descent all --policy checkpoints/main-qrdqn/policy.npz --json docs/eval/descent.json
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
+from typing import Annotated
+
+import tyro
 
 from blimpjax.params import FLAP_STALL_COMMAND as FLAP_STALL
-from train.explore import TeacherController
-from train.launch import UsageError, parse, run_cli
+from eval.low_targets import low_targets_report
+from train.launch import UsageError, check_flags, parse, run_cli
 from train.rundir import writable_file, write_json
 
 ELEVATORS = (-1.0, -FLAP_STALL, 0.0, 1.0)
 
 
 @dataclasses.dataclass
-class Args:
-    """Measure the climb and descent the paper preset allows."""
-
-    seconds: float = 200.0
-    """Flight time of the constant-command runs (the paper's episode is 200 s)."""
-    episodes: int = 1000
-    """Random-target episodes for the heuristic."""
+class _Json:
     json: Path | None = None
     """Write the results here as JSON."""
+
+
+@dataclasses.dataclass
+class _Seconds:
+    seconds: float = 200.0
+    """Flight time (s) of the constant commands and before the force balance (the paper's episode: 200 s)."""
+
+
+@dataclasses.dataclass
+class _Episodes:
+    episodes: int = 1000
+    """Random-target episodes (drawn from PRNGKey(10000), as the trainer's evaluation)."""
+
+
+@dataclasses.dataclass
+class _LowTargets:
     policy: tuple[Path, ...] = ()
     """policy.npz files whose flight to low targets is profiled beside the PID's."""
     low_m: float = 60.0
-    """Profile the episodes whose target is below this altitude."""
+    """Profile the episodes whose target is below this altitude (m)."""
+
+
+@dataclasses.dataclass
+class Commands(_Json, _Seconds):
+    """Altitude after constant commands from rest at 100 m, and the full preset's descents."""
+
+
+@dataclasses.dataclass
+class Turning(_Json):
+    """The strongest descent's steady sink rate and turn radius per rudder command."""
+
+
+@dataclasses.dataclass
+class Balance(_Json, _Seconds):
+    """The vertical forces and pitch moments after --seconds of the strongest full nose-down."""
+
+
+@dataclasses.dataclass
+class Heuristic(_Json, _Episodes):
+    """A hand-written heuristic's success on the paper's task, per band of target altitude."""
+
+
+@dataclasses.dataclass
+class LowTargets(_Json, _LowTargets, _Episodes):
+    """How the PID, the teacher and each --policy fly the low targets of the evaluation episodes."""
+
+
+@dataclasses.dataclass
+class All(_Json, _LowTargets, _Episodes, _Seconds):
+    """Every investigation, in one JSON file."""
+
+
+Investigation = Commands | Turning | Balance | Heuristic | LowTargets | All
+
+# the command line: one sub-command per investigation
+Command = (
+    Annotated[Commands, tyro.conf.subcommand("commands")]
+    | Annotated[Turning, tyro.conf.subcommand("turning")]
+    | Annotated[Balance, tyro.conf.subcommand("balance")]
+    | Annotated[Heuristic, tyro.conf.subcommand("heuristic")]
+    | Annotated[LowTargets, tyro.conf.subcommand("low-targets")]
+    | Annotated[All, tyro.conf.subcommand("all")]
+)
 
 
 def fly(thrust, elevator, servo=None, seconds: float = 200.0, rudder=0.0, start=None):
@@ -218,101 +296,10 @@ def heuristic_success(episodes: int) -> dict:
     }
 
 
-PROFILE_S = (0, 10, 20, 40, 60, 100, 150, 200)
-SINK_WINDOW_S = (60, 140)
-
-
-# The rewards whose returns the profile reports: the main job's, with the altitude weights at 1,
-# and the progress term alone (no tracking term: success, action penalty and approach speed).
-RETURN_REWARDS = {
-    "main job": {},
-    "navigate_z = hover_z = 1": {"navigate_z": 1.0, "hover_z": 1.0},
-    "w_track = 0, w_progress = 1": {"w_track": 0.0, "w_progress": 1.0},
-}
-RETURN_GAMMAS = (0.98, 0.995, 1.0)
-
-
-def low_target_profile(policies: tuple[Path, ...], episodes: int, low_m: float) -> dict:
-    """Per controller ("pid", "teacher": the PID in the agent's actions, and each policy file), the
-    mean altitude, thrust m0 and elevator f0 at the times PROFILE_S over the evaluation episodes
-    whose target is below `low_m`, their success rate, and their mean return under each of
-    RETURN_REWARDS discounted by each of RETURN_GAMMAS (the objective a Q-learner maximises)."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from blimpjax.config import make_config
-    from blimpjax.controllers import PIDController, load_controller
-    from blimpjax.env import BlimpEnv
-    from blimpjax.rollout import rollout
-
-    config = make_config("paper")
-    env = BlimpEnv(config.replace(auto_reset=False))
-    start = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(10_000), episodes))
-    low = np.flatnonzero(-np.asarray(start.info["target_ned"][:, 2]) < low_m)
-    start = jax.tree.map(lambda x: x[low], start)
-
-    def record(state, extra, alive):
-        command = state.info["command"]
-        altitude = -state.pipeline_state.position_ned[2]
-        planar = jnp.linalg.norm(state.pipeline_state.position_ned[:2] - state.info["target_ned"][:2])
-        reached = state.metrics["reward_success"] * alive
-        return jnp.stack([altitude, command[0], command[4], state.reward * alive, reached, planar])
-
-    def fly(controller, config_):  # the reward weights change the returns, not the flight
-        env = BlimpEnv(config_.replace(auto_reset=False))
-        return jax.vmap(lambda s: rollout(env, controller, s, config.episode_steps, record)[1])(start)
-
-    controllers = {"pid": PIDController(env.config), "teacher": TeacherController(env.config)}
-    try:
-        controllers |= {str(p): load_controller(str(p), backend="jax", noise=True) for p in policies}
-    except ValueError as error:
-        raise UsageError(str(error)) from None
-    step_at = lambda t: min(round(t / (config.ticks_per_step * config.dt)), config.episode_steps) - 1  # noqa: E731
-    steps, sink_steps = [step_at(t) for t in PROFILE_S], [step_at(t) for t in SINK_WINDOW_S]
-    result = {
-        "episodes": int(len(low)),
-        "mean_target_altitude_m": float(np.mean(-np.asarray(start.info["target_ned"][:, 2]))),
-    }
-    for name, controller in controllers.items():
-        flown = jax.jit(lambda cfg, c=controller: fly(c, cfg))
-        returns = {}
-        for label, weights in RETURN_REWARDS.items():
-            full = np.asarray(flown(make_config("paper", **weights)))  # (episodes, steps, 6)
-            rewards = full[..., 3]
-            returns[label] = {
-                f"{g:g}": float(np.mean(rewards @ g ** np.arange(rewards.shape[1]))) for g in RETURN_GAMMAS
-            }
-        trace = full[:, np.maximum(steps, 0)]
-        result[name] = {
-            "time_s": list(PROFILE_S),
-            "altitude_m": trace[..., 0].mean(0).round(1).tolist(),
-            "thrust": trace[..., 1].mean(0).round(3).tolist(),
-            "elevator": trace[..., 2].mean(0).round(3).tolist(),
-            "planar_distance_m": trace[..., 5].mean(0).round(1).tolist(),
-            # the mean sink rate over SINK_WINDOW_S, where every controller here holds its descent
-            "sink_rate_mps": float(
-                np.mean(full[:, sink_steps[0], 0] - full[:, sink_steps[1], 0]) / np.diff(SINK_WINDOW_S)[0]
-            ),
-            "success_rate": float(np.mean(full[..., 4].max(axis=1))),
-            "returns": returns,
-        }
-    return result
-
-
-def main(args: Args) -> dict:
-    if args.seconds <= 0 or args.episodes < 1:
-        raise UsageError("--seconds must be > 0 and --episodes >= 1")
-    if args.json is not None:
-        writable_file(args.json, "--json")
-    for path in args.policy:
-        if not path.is_file():
-            raise UsageError(f"--policy {path} does not exist")
-    rows = constant_commands(args.seconds)
-    print(
-        f"altitude (m) after {args.seconds:g} s of a constant command, from rest at 100 m (nominal, "
-        f"calm air):"
-    )
+def commands_report(seconds: float) -> dict:
+    """`commands`: the constant-command table and the full preset's descents, printed."""
+    rows = constant_commands(seconds)
+    print(f"altitude (m) after {seconds:g} s of a constant command, from rest at 100 m (nominal, calm air):")
     print(f"{'thrust':>8}" + "".join(f"{f'f0 = {e:+.2f}':>12}" for e in ELEVATORS))
     for t in (0.0, 0.2, 0.5):
         print(f"{t:>8.1f}" + "".join(f"{r['altitude_m']:>12.1f}" for r in rows if r["thrust"] == t))
@@ -322,6 +309,11 @@ def main(args: Args) -> dict:
             f"full preset: thrust {r['thrust']:.1f}, servo {r['servo']:+.0f}, f0 {r['elevator']:+.0f}: "
             f"{r['altitude_m']:.1f} m after {r['seconds']:g} s"
         )
+    return {"seconds": seconds, "constant_commands": rows, "full_preset": full}
+
+
+def turning_report() -> dict:
+    """`turning`: the strongest descent while turning, printed."""
     turning = turning_descents()
     print(
         "\nthe strongest descent (thrust 0.5, f0 at the flap stall) while turning, steady state "
@@ -334,9 +326,14 @@ def main(args: Args) -> dict:
             f"{r['forward_speed_mps']:.2f} m/s, "
             f"yaw rate {r['yaw_rate_rps']:.3f} rad/s, {radius}"
         )
-    balance = force_balance(args.seconds)
+    return {"turning_descents": turning}
+
+
+def balance_report(seconds: float) -> dict:
+    """`balance`: the force balance after `seconds` at thrust 0.5, full nose-down, printed."""
+    balance = force_balance(seconds)
     print(
-        f"\nafter {args.seconds:g} s at thrust 0.5, f0 = -1: pitch {balance['pitch_deg']:.1f} deg, "
+        f"\nafter {seconds:g} s at thrust 0.5, f0 = -1: pitch {balance['pitch_deg']:.1f} deg, "
         f"airspeed {balance['airspeed_mps']:.2f} m/s, sinking {balance['sink_rate_mps']:.2f} m/s"
     )
     for name in ("lift_minus_weight", "hull", "fins_and_motors"):
@@ -344,61 +341,65 @@ def main(args: Args) -> dict:
             f"  {name:18s} vertical force {balance[f'{name}_down_n']:+6.2f} N (+ = down), "
             f"pitch moment {balance[f'{name}_pitch_moment_nm']:+6.2f} N m (+ = nose up)"
         )
-    heuristic = heuristic_success(args.episodes)
+    return {"seconds": seconds, "force_balance": balance}
+
+
+def heuristic_report(episodes: int) -> dict:
+    """`heuristic`: the heuristic's success on `episodes` episodes, printed."""
+    heuristic = heuristic_success(episodes)
     print(
-        f"\nheuristic on the paper task ({args.episodes} episodes, noise on): success "
+        f"\nheuristic on the paper task ({episodes} episodes, noise on): success "
         f"{heuristic['success_rate']:.1%}"
     )
     print(
         "  by target altitude: "
         + "  ".join(f"{k} m {v:.0%}" for k, v in heuristic["success_by_target_altitude"].items())
     )
-    profile = low_target_profile(args.policy, args.episodes, args.low_m)
-    print(
-        f"\nflying the {profile['episodes']} targets below {args.low_m:g} m (mean "
-        f"{profile['mean_target_altitude_m']:.1f} m) "
-        "from 100 m: mean altitude / thrust / elevator at"
-    )
-    print(f"{'':>40}" + "".join(f"{f'{t} s':>18}" for t in PROFILE_S))
-    names = ["pid", "teacher", *map(str, args.policy)]
-    for name in names:
-        row = profile[name]
-        cells = (
-            f"{a:5.1f} {m:.2f} {e:+.2f}"
-            for a, m, e in zip(row["altitude_m"], row["thrust"], row["elevator"], strict=True)
-        )
-        print(f"{name[-40:]:>40}" + "".join(f"{c:>18}" for c in cells))
-    window = f"{SINK_WINDOW_S[0]}-{SINK_WINDOW_S[1]} s"
-    print(f"mean planar distance to the target (m) at the same times, and the sink rate over {window}:")
-    for name in names:
-        row = profile[name]
-        cells = "".join(f"{d:>18.1f}" for d in row["planar_distance_m"])
-        print(f"{name[-40:]:>40}{cells}   sink {row['sink_rate_mps']:.2f} m/s")
-    print(
-        "\nsuccess, and mean return (discount "
-        + " / ".join(f"{g:g}" for g in RETURN_GAMMAS)
-        + ") on those episodes:"
-    )
-    for name in names:
-        row = profile[name]
-        cells = "".join(
-            f"  {label}: " + " / ".join(f"{v:7.1f}" for v in row["returns"][label].values())
-            for label in RETURN_REWARDS
-        )
-        print(f"{name[-40:]:>40}  success {row['success_rate']:5.1%}{cells}")
-    result = {
-        "seconds": args.seconds,
-        "constant_commands": rows,
-        "full_preset": full,
-        "turning_descents": turning,
-        "force_balance": balance,
-        "heuristic": heuristic,
-        "low_target_profile": profile,
-    }
+    return {"heuristic": heuristic}
+
+
+def check(args: Investigation) -> None:
+    """The flags' values, before anything flies: one UsageError for the first bad one."""
+    if isinstance(args, _Seconds):
+        check_flags(args, ["seconds"], lambda v: 0 < v < math.inf, "> 0 and finite")
+    if isinstance(args, _Episodes):
+        check_flags(args, ["episodes"], lambda v: v >= 1, ">= 1")
+    if isinstance(args, _LowTargets):
+        from blimpjax.config import make_config
+
+        lowest = float(make_config("paper").target_altitude_range_m[0])
+        check_flags(args, ["low_m"], lambda v: v > lowest, f"above the lowest target altitude, {lowest:g} m")
+        for path in args.policy:
+            if not path.is_file():
+                raise UsageError(f"--policy {path} does not exist")
+    if args.json is not None:
+        writable_file(args.json, "--json")
+
+
+def main(args: Investigation) -> dict:
+    """Run the sub-command `args` names (every investigation for `all`) and write its JSON."""
+    check(args)
+    every = isinstance(args, All)
+    result = {}
+    if every or isinstance(args, Commands):
+        result |= commands_report(args.seconds)
+    if every or isinstance(args, Turning):
+        result |= turning_report()
+    if every or isinstance(args, Balance):
+        result |= balance_report(args.seconds)
+    if every or isinstance(args, Heuristic):
+        result |= heuristic_report(args.episodes)
+    if every or isinstance(args, LowTargets):
+        result |= low_targets_report(args.policy, args.episodes, args.low_m)
     if args.json is not None:
         write_json(args.json, result)
     return result
 
 
+def cli(argv: list[str] | None = None) -> int:
+    """The command line: exit status 0, or 2 with one `error:` line for a bad flag."""
+    return run_cli(lambda: main(parse(Command, argv)))
+
+
 if __name__ == "__main__":
-    raise SystemExit(run_cli(lambda: main(parse(Args, None))))
+    raise SystemExit(cli())

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Literal
 
 from blimpjax.files import atomic_write
+from eval.progress import progress
 from eval.tasks import SQUARE, Condition, check_condition, cli_main, fly_task, make_controllers, task_metrics
 from train.launch import UsageError
 from train.rundir import writable_dir
@@ -208,7 +209,7 @@ def run(args: Args) -> list[dict]:
     controllers = make_controllers(args.controller, args.noise, args.pid_preset, args.backend, args.obs_noise)
     writable_dir(args.out, "--out")  # before the flights, not after them
     rows, runs = [], {}
-    for controller in controllers:
+    for controller in progress(controllers, "controllers"):
         print(
             f"{controller.name}: {len(cells)} cells x {args.time_limit:.0f} s in one vectorised run ...",
             flush=True,

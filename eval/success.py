@@ -26,6 +26,7 @@ import tyro
 
 from blimpjax.config import EnvConfig, make_config
 from blimpjax.controllers import PIDController, load_controller
+from eval.progress import progress
 from train import explore, sweep
 from train.evaluate import evaluate_policy, print_bands, result_row
 from train.launch import UsageError, parse, run_cli
@@ -82,7 +83,7 @@ def run(args: Args) -> list[dict]:
     overrides = episode_overrides(args)
     with_overrides(make_config("paper"), overrides)  # a bad value fails before any policy flies
     rows = []
-    for path in args.policy:
+    for path in progress(args.policy, "policies"):
         obs_stack = 1
         if str(path) == "pid":
             config = make_config(args.pid_preset)
