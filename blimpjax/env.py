@@ -21,9 +21,9 @@ from blimpjax.brax_base import Env, State
 from blimpjax.config import EnvConfig
 from blimpjax.dynamics import F0, F2, M0, M1, M2, SERVO, BlimpState
 from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
+from blimpjax.layout import OBS_SCALE, OBS_SIZE
 from blimpjax.params import BlimpParams
 
-OBS_SIZE = 10
 # What `state.metrics` holds after every step, declared once: the gym wrapper's info, the trainers'
 # statistics and the evaluations read these names.
 REWARD_TERMS = (
@@ -42,21 +42,6 @@ FLIGHT_METRICS = ("distance_m", "altitude_error_m", "crashed")
 # Valid where `done`: the statistics of the episode that just ended (so far, elsewhere).
 EPISODE_METRICS = ("episode_return", "episode_reached", "episode_held", "episode_steps")
 METRICS = ("reward", *REWARD_TERMS, *FLIGHT_METRICS, *EPISODE_METRICS)
-# Observation layout, paper eq. (4): s_act' = (m0, m2, s, f0, f2), s_blimp = (l_r, psi_r, z_r, |V|, w)
-OBS_NAMES = (
-    "m0",
-    "m2",
-    "servo",
-    "f0",
-    "f2",
-    "planar_distance",
-    "bearing",
-    "altitude_difference",
-    "speed",
-    "vertical_speed",
-)
-# Scales of the reference code: distances / 100 m (planar also / sqrt 2), angle / pi, speeds / 8 and / 2 m/s.
-OBS_SCALE = (1.0, 1.0, 1.0, 1.0, 1.0, 100.0 * 2.0**0.5, jnp.pi, 100.0, 8.0, 2.0)
 ACTION_NAMES = (
     "IDLE",
     "THRUST+",
@@ -90,6 +75,17 @@ def action_table(config: EnvConfig) -> jax.Array:
     if config.preset == "full":
         rows += [row(sv=s), row(sv=-s)]
     return jnp.stack(rows)
+
+
+def action_toward(error: jax.Array, step: jax.Array) -> jax.Array:
+    """The discrete action toward a goal on the paper's three channels (thrust m0, elevator f0, rudder
+    f2): `error` (3,) is goal minus current and `step` (3,) one policy step's change of each. The
+    channel furthest from its goal in steps moves (THRUST+- 1/2, NOSE_UP/DOWN 3/4, NOSE_LEFT/RIGHT
+    5/6, as `action_table`); IDLE (0) once every channel is within half a step. int32."""
+    scaled = jnp.abs(error) / step
+    channel = jnp.argmax(scaled)
+    action = 1 + 2 * channel + (error[channel] < 0)  # up: 1, 3, 5; down: 2, 4, 6
+    return jnp.where(scaled[channel] < 0.5, 0, action).astype(jnp.int32)
 
 
 def continuous_basis(config: EnvConfig) -> jax.Array:

@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from blimpjax.layout import OBS_NAMES, OBS_SCALE
 from blimpjax.policy import NumpyPolicy
 
 Vector = Sequence[float] | np.ndarray  # a 3-vector, a quaternion or 8 commands, as a list or an array
@@ -38,20 +39,6 @@ Vector = Sequence[float] | np.ndarray  # a 3-vector, a quaternion or 8 commands,
 M0, M1, M2, SERVO, F0, F1, F2, F3 = range(8)
 NUM_ACTUATORS = 8
 
-# env.OBS_NAMES and env.OBS_SCALE: paper eq. (4), scaled by the reference code's divisors.
-OBS_NAMES = (
-    "m0",
-    "m2",
-    "servo",
-    "f0",
-    "f2",
-    "planar_distance",
-    "bearing",
-    "altitude_difference",
-    "speed",
-    "vertical_speed",
-)
-OBS_SCALE = (1.0, 1.0, 1.0, 1.0, 1.0, 100.0 * math.sqrt(2.0), math.pi, 100.0, 8.0, 2.0)
 _OBSERVED_ACTUATORS = [M0, M2, SERVO, F0, F2]
 
 # A channel moves these actuators together by one increment (env.action_table's rows).

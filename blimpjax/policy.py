@@ -160,7 +160,7 @@ def export_ppo_policy(
 def _write(path: Path, metadata: dict, weights: dict, reward_config: dict | None) -> Path:
     """policy.npz: the weights, and the metadata with the env's observation layout and the reward trained
     on."""
-    from blimpjax.env import OBS_NAMES, OBS_SCALE, OBS_SIZE
+    from blimpjax.layout import OBS_NAMES, OBS_SCALE, OBS_SIZE
 
     layout = {"obs_size": OBS_SIZE, "obs_names": list(OBS_NAMES), "obs_scale": [float(s) for s in OBS_SCALE]}
     metadata = {**metadata, **layout, "reward_config": reward_config or {}}

@@ -28,10 +28,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import tyro
-
 from eval.progress import progress
-from train.launch import force_host_devices
+from train.launch import RunError, UsageError, force_host_devices, parse, run_cli
 
 
 @dataclasses.dataclass
@@ -69,19 +67,17 @@ class Args:
 
 def _check(args: Args) -> None:
     if not args.sizes or any(n < 1 for n in args.sizes):
-        raise SystemExit(f"error: --sizes must be positive integers, got {args.sizes}")
+        raise UsageError(f"--sizes must be positive integers, got {args.sizes}")
     if args.ticks < 5 or args.repeats < 1 or args.devices < 0:
-        raise SystemExit("error: --ticks must be >= 5, --repeats >= 1 and --devices >= 0")
+        raise UsageError("--ticks must be >= 5, --repeats >= 1 and --devices >= 0")
     if any(n < 1 for n in args.train_sizes) or args.train_iterations < 1:
-        raise SystemExit("error: --train-sizes and --train-iterations must be positive integers")
+        raise UsageError("--train-sizes and --train-iterations must be positive integers")
     if any(d < 0 for d in args.train_devices) or not args.train_devices:
-        raise SystemExit("error: --train-devices must be integers >= 0 (0: all)")
+        raise UsageError("--train-devices must be integers >= 0 (0: all)")
     if args.gym_steps < 0 or args.peers_budget < 0 or args.peers_eval_episodes < 1:
-        raise SystemExit("error: --gym-steps and --peers-budget must be >= 0, --peers-eval-episodes >= 1")
+        raise UsageError("--gym-steps and --peers-budget must be >= 0, --peers-eval-episodes >= 1")
     if args.peers_budget and args.ours_steps < 4096 * 50:
-        raise SystemExit(
-            "error: --ours-steps must be at least one chunk of the main job (4096 envs x 50 = 204800)"
-        )
+        raise UsageError("--ours-steps must be at least one chunk of the main job (4096 envs x 50 = 204800)")
 
 
 def _python(command: list[str], what: str, cwd: Path | None = None) -> str:
@@ -91,7 +87,7 @@ def _python(command: list[str], what: str, cwd: Path | None = None) -> str:
     env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).resolve().parents[1]), env.get("PYTHONPATH", "")])
     done = subprocess.run([sys.executable, *command], env=env, capture_output=True, text=True, cwd=cwd)
     if done.returncode != 0:
-        raise SystemExit(f"error: {what} failed:\n{done.stderr[-2000:]}")
+        raise RunError(f"{what} failed:\n{done.stderr[-2000:]}")
     return done.stdout
 
 
@@ -295,4 +291,4 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    raise SystemExit(run_cli(lambda: main(parse(Args, None))))

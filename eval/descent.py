@@ -265,19 +265,15 @@ def heuristic_action(obs):
     """Paper actions: move the actuator that is furthest from where the heuristic wants it."""
     import jax.numpy as jnp
 
+    from blimpjax.env import action_toward
+
     thrust, elevator, rudder = obs[0], obs[3], obs[4]
     bearing, altitude_difference = obs[6], obs[7]  # + = target to the right / below
     # past it the flaps lose lift
     elevator = jnp.clip(-5.0 * altitude_difference, -FLAP_STALL, FLAP_STALL)
     want = jnp.array([0.5, elevator, jnp.clip(-4.0 * bearing, -1, 1)])
     error = want - jnp.array([thrust, elevator, rudder])
-    scaled = jnp.abs(error) / jnp.array([0.05, 0.125, 0.125])  # in increments per 0.5 s step
-    channel = jnp.argmax(scaled)
-    up = error[channel] > 0
-    action = jnp.where(
-        channel == 0, jnp.where(up, 1, 2), jnp.where(channel == 1, jnp.where(up, 3, 4), jnp.where(up, 5, 6))
-    )
-    return jnp.where(scaled[channel] < 0.5, 0, action)
+    return action_toward(error, jnp.array([0.05, 0.125, 0.125]))  # in increments per 0.5 s step
 
 
 def heuristic_success(episodes: int) -> dict:

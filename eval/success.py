@@ -11,7 +11,7 @@ noise (5 %, as the trainer's own evaluation does, whatever the policy trained wi
 sets the observation noise's std for all) on `--episodes` episodes drawn
 from `PRNGKey(10_000 + --seed)`, the trainer's key, so a run's results.json is reproduced.
 Success: within the success radius at any step of the 200 s; held: the share of the last 60 s
-inside it (docs/training-notes.md).
+inside it (docs/environment.md, "Episodes").
 """
 
 from __future__ import annotations

@@ -27,7 +27,6 @@ from blimpjax.onboard import (
     ACTION_NAMES,
     CONTINUOUS_ACTION_NAMES,
     OBS_NAMES,
-    OBS_SCALE,
     Actuation,
     ActuatorModel,
     OnboardController,
@@ -84,8 +83,7 @@ def test_actuation_numbers_equal_the_presets_config(preset):
 
 
 def test_layout_and_names_equal_the_envs():
-    assert OBS_NAMES == env.OBS_NAMES
-    np.testing.assert_array_equal(np.float32(OBS_SCALE), np.float32(env.OBS_SCALE))
+    # The observation layout is blimpjax.layout's in both (one source); the names restated here:
     assert ACTION_NAMES == env.ACTION_NAMES
     assert CONTINUOUS_ACTION_NAMES == POLICY_CONTINUOUS_NAMES
     assert PAPER_SERVO == Actuation.for_preset("paper").servo_range[0]

@@ -16,7 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from blimpjax.env import ACTION_NAMES, OBS_NAMES, OBS_SIZE
+from blimpjax.env import ACTION_NAMES
+from blimpjax.layout import OBS_NAMES, OBS_SIZE
 from blimpjax.policy import FORMAT_VERSION, NumpyPolicy, export_policy
 from train.networks import QuantileNetwork, greedy_action
 

@@ -26,6 +26,7 @@ from flax import struct
 from blimpjax.config import make_config
 from blimpjax.controllers import IncrementController, PIDController, PIDGains, PIDState
 from blimpjax.dynamics import F0, F2, M0
+from blimpjax.env import action_toward
 from train.launch import UsageError
 from train.sharding import AXIS
 
@@ -112,10 +113,7 @@ def teacher_action(
     cfg = pid.config
     per_step = cfg.ticks_per_step if cfg.increment_per_tick else 1
     step = per_step * jnp.stack([cfg.thrust_increment, cfg.fin_increment, cfg.fin_increment])
-    scaled = jnp.abs(error) / step
-    channel = jnp.argmax(scaled)
-    action = 1 + 2 * channel + (error[channel] < 0)  # up: 1, 3, 5; down: 2, 4, 6
-    return jnp.where(scaled[channel] < 0.5, 0, action).astype(jnp.int32), pid_state
+    return action_toward(error, step), pid_state
 
 
 def teacher_envs(num_envs: int, share: float, offset: jax.Array, local: int) -> jax.Array:
