@@ -165,7 +165,9 @@ def constant_commands(seconds: float) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
-    altitude_after = lambda thrust, elevator: -fly(thrust, elevator, seconds=seconds).position_ned[2]  # noqa: E731
+    def altitude_after(thrust, elevator):
+        return -fly(thrust, elevator, seconds=seconds).position_ned[2]
+
     thrusts, elevators = jnp.array([0.0, 0.2, 0.5]), jnp.array(ELEVATORS)
     grid = jax.jit(jax.vmap(jax.vmap(altitude_after, (None, 0)), (0, None)))(thrusts, elevators)
     return [

@@ -64,7 +64,10 @@ def low_target_profile(policies: tuple[Path, ...], episodes: int, low_m: float) 
         controllers |= {str(p): load_controller(str(p), backend="jax", noise=True) for p in policies}
     except ValueError as error:
         raise UsageError(str(error)) from None
-    step_at = lambda t: min(round(t / (config.ticks_per_step * config.dt)), config.episode_steps) - 1  # noqa: E731
+
+    def step_at(t):
+        return min(round(t / (config.ticks_per_step * config.dt)), config.episode_steps) - 1
+
     steps, sink_steps = [step_at(t) for t in PROFILE_S], [step_at(t) for t in SINK_WINDOW_S]
     result = {
         "episodes": int(len(low)),
