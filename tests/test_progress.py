@@ -43,6 +43,7 @@ def test_on_a_terminal_the_bar_goes_to_stderr_and_stdout_gets_the_same_text(monk
     assert "flights" in err.getvalue() and "/3" in err.getvalue()
 
 
+@pytest.mark.slow  # two eval.success flights: 30 s; the bar's own tests above are instant
 def test_eval_success_prints_the_same_with_or_without_the_bar(capsys, monkeypatch):
     """A real loop (`eval.success` over its policies): no bar when stderr is captured, a bar when it
     is a terminal, and the same stdout both times."""
