@@ -271,9 +271,9 @@ def heuristic_action(obs):
 
     thrust, elevator, rudder = obs[0], obs[3], obs[4]
     bearing, altitude_difference = obs[6], obs[7]  # + = target to the right / below
-    # past it the flaps lose lift
-    elevator = jnp.clip(-5.0 * altitude_difference, -FLAP_STALL, FLAP_STALL)
-    want = jnp.array([0.5, elevator, jnp.clip(-4.0 * bearing, -1, 1)])
+    # nose down toward a target below, within the flap's stall (past it the flaps lose lift)
+    wanted_elevator = jnp.clip(-5.0 * altitude_difference, -FLAP_STALL, FLAP_STALL)
+    want = jnp.array([0.5, wanted_elevator, jnp.clip(-4.0 * bearing, -1, 1)])
     error = want - jnp.array([thrust, elevator, rudder])
     return action_toward(error, jnp.array([0.05, 0.125, 0.125]))  # in increments per 0.5 s step
 

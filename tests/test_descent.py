@@ -123,3 +123,15 @@ def test_a_bad_flag_is_one_error_line_before_anything_flies(reports, capsys, arg
     out, err = capsys.readouterr()
     assert out == "" and reports == []
     assert err.startswith("error: ") and err.count("\n") == 1 and message in err, err
+
+
+def test_the_heuristic_noses_down_toward_a_target_below():
+    """Thrust at its 50 %, rudder on the bearing, elevator level, target 50 m below: the elevator is the
+    channel furthest from the heuristic's goal (the flap's stall), so it moves: NOSE_DOWN (4)."""
+    import jax.numpy as jnp
+
+    from eval.descent import heuristic_action
+
+    obs = jnp.zeros(10).at[0].set(0.5).at[7].set(0.5)  # m0 0.5; altitude difference +0.5 (50 m below)
+    assert int(heuristic_action(obs)) == 4
+    assert int(heuristic_action(obs.at[3].set(-0.49))) == 0  # at the stall already: IDLE
