@@ -2,7 +2,7 @@
 
 A trajectory is sampled once per policy step (0.5 s); positions are world ENU (x east, y north,
 z up) like the paper's figures. Waypoint switching itself is `advance_waypoint`, the one rule
-that both the simulation (every 0.1 s tick) and `waypoint_indices` (replaying a hand-made or
+that both the simulation (after every 0.5 s policy step) and `waypoint_indices` (replaying a hand-made or
 recorded path) use.
 """
 

@@ -189,7 +189,8 @@ class Args:
     seed: int = 0
     """Noise seed, the same for every cell."""
     noise: bool = True
-    """Observation and actuator noise as in training; --no-noise for noise-free runs."""
+    """Observation and actuator noise, the task's 5 % for every controller (train.qrdqn trains at 0.02
+    on the observations); --no-noise for noise-free runs."""
     obs_noise: float | None = None
     """Observation noise std in scaled units in place of the preset's 0.05 (see eval.tasks)."""
     pid_preset: Literal["paper", "full"] = "full"

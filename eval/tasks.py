@@ -255,8 +255,8 @@ class Args:
     seed: int = 0
     """Seed of the observation, actuator and gust noise."""
     noise: bool = True
-    """Observation and actuator noise, the preset's (5 %, the training default) for every controller;
-    --no-noise for none."""
+    """Observation and actuator noise, the task's 5 % for every controller (whatever a policy was
+    trained with: train.qrdqn trains at 0.02 on the observations); --no-noise for none."""
     obs_noise: float | None = None
     """Observation noise std in scaled units in place of the preset's 0.05 (the actuator noise stays)."""
     duration: float | None = None
