@@ -190,20 +190,41 @@ def _rotation(q: jax.Array) -> jax.Array:
     )
 
 
-def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x):
+def _aerodynamic_forces(params, rho_air, actuators, v_r, w):
+    """The hull's and the actuators' (fins, motors) force and moment: the costly part of a derivative."""
+    f_hull, m_hull = hull_forces(params, rho_air, v_r, w)
+    f_act, m_act = actuator_forces(params, rho_air, actuators, v_r, w)
+    return f_hull + f_act, m_hull + m_act
+
+
+def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x, held=None):
+    """d/dt of (position, quaternion, velocity, angular velocity); `held`: aerodynamic forces to use
+    instead of evaluating them at `x` (the "rk4-held" scheme)."""
     _, q, v, w = x
     rot = _rotation(q)
     v_r = v - matvec(jnp.swapaxes(rot, 0, 1), wind_ned)
     down_body = rot[2]  # R^T e_z: the world "down" direction in body axes
 
     f_rest, m_rest = restoring_forces(params, rho_air, rho_helium, down_body)
-    f_hull, m_hull = hull_forces(params, rho_air, v_r, w)
-    f_act, m_act = actuator_forces(params, rho_air, actuators, v_r, w)
+    if held is None:
+        f_hull, m_hull = hull_forces(params, rho_air, v_r, w)
+        f_act, m_act = actuator_forces(params, rho_air, actuators, v_r, w)
+        f_aero, m_aero = f_hull + f_act, m_hull + m_act
+    else:
+        f_aero, m_aero = held
     f_cor, m_cor = coriolis(mp, v, w, v_r, params.munk_moment_factor)
-    v_dot, w_dot = _solve(mp, f_rest + f_hull + f_act - f_cor, m_rest + m_hull + m_act - m_cor)
+    if held is None:  # the RK4 default keeps its order of sums, bit for bit
+        v_dot, w_dot = _solve(mp, f_rest + f_hull + f_act - f_cor, m_rest + m_hull + m_act - m_cor)
+    else:
+        v_dot, w_dot = _solve(mp, f_rest + f_aero - f_cor, m_rest + m_aero - m_cor)
+    return matvec(rot, v), _quaternion_rate(q, w), v_dot, w_dot
+
+
+def _quaternion_rate(q, w):
+    """dq/dt = q * [0, w] / 2 for the body rates w."""
     qw, qx, qy, qz = q[0], q[1], q[2], q[3]
     p, qq, r = w[0], w[1], w[2]
-    q_dot = 0.5 * jnp.stack(  # q * [0, w]
+    return 0.5 * jnp.stack(
         [
             -qx * p - qy * qq - qz * r,
             qw * p + qy * r - qz * qq,
@@ -211,7 +232,6 @@ def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x):
             qw * r + qx * qq - qy * p,
         ]
     )
-    return matvec(rot, v), q_dot, v_dot, w_dot
 
 
 def advance_actuators(params: BlimpParams, actuators: jax.Array, command: jax.Array, dt: float) -> jax.Array:
@@ -237,8 +257,56 @@ def advance_gust(params: BlimpParams, state: BlimpState, dt: float, noise: jax.A
     return decay * state.gust_ned + params.turbulence * jnp.sqrt(1.0 - decay * decay) * noise
 
 
+# The integrators a tick may use (`step`'s `integrator`, each in `substeps` equal steps of the tick):
+# RK4, the default; RK2 (midpoint); semi-implicit Euler (velocities first, then the pose from the new
+# velocities); RK4 with the hull's and actuators' forces evaluated once per step, at its start, and
+# held across its four stages. eval.integrators measures them against RK4 at 1 ms.
+INTEGRATORS = ("rk4", "rk2", "euler", "rk4-held")
+
+
+def _integrate(f, x0, dt: float, integrator: str, aero=None):
+    """One tick of `integrator` on the state tuple x0 with derivative function `f(x, held)`."""
+
+    def moved(x, k, h):
+        return jax.tree.map(lambda a, b: a + h * b, x, k)
+
+    if integrator == "rk4":
+        k1 = f(x0, None)
+        k2 = f(jax.tree.map(lambda x, k: x + 0.5 * dt * k, x0, k1), None)
+        k3 = f(jax.tree.map(lambda x, k: x + 0.5 * dt * k, x0, k2), None)
+        k4 = f(jax.tree.map(lambda x, k: x + dt * k, x0, k3), None)
+        return jax.tree.map(
+            lambda x, a, b, c, d: x + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d), x0, k1, k2, k3, k4
+        )
+    if integrator == "rk4-held":
+        held = aero(x0)
+        k1 = f(x0, held)
+        k2 = f(moved(x0, k1, 0.5 * dt), held)
+        k3 = f(moved(x0, k2, 0.5 * dt), held)
+        k4 = f(moved(x0, k3, dt), held)
+        return jax.tree.map(
+            lambda x, a, b, c, d: x + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d), x0, k1, k2, k3, k4
+        )
+    if integrator == "rk2":
+        k1 = f(x0, None)
+        return moved(x0, f(moved(x0, k1, 0.5 * dt), None), dt)
+    if integrator == "euler":
+        _, _, v_dot, w_dot = f(x0, None)
+        velocity, angular_velocity = x0[2] + dt * v_dot, x0[3] + dt * w_dot
+        # the pose moves with the new velocities
+        position = x0[0] + dt * matvec(_rotation(x0[1]), velocity)
+        return (position, x0[1] + dt * _quaternion_rate(x0[1], angular_velocity), velocity, angular_velocity)
+    raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+
+
 def _step(
-    params: BlimpParams, state: BlimpState, command: jax.Array, gust_noise: jax.Array, dt: float
+    params: BlimpParams,
+    state: BlimpState,
+    command: jax.Array,
+    gust_noise: jax.Array,
+    dt: float,
+    integrator: str = "rk4",
+    substeps: int = 1,
 ) -> BlimpState:
     """`step` for one blimp, or for a batch laid out components first (batch on the trailing axes)."""
     actuators = advance_actuators(params, state.actuators, command, dt)
@@ -248,17 +316,21 @@ def _step(
     rho_air, rho_helium = isa(-state.position_ned[2], params.temperature_offset)
     mp = mass_properties(params, rho_air)
 
-    def f(x):
-        return _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x)
+    def f(x, held):
+        return _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x, held)
+
+    def aero(x):
+        rot = _rotation(x[1])
+        v_r = x[2] - matvec(jnp.swapaxes(rot, 0, 1), wind_ned)
+        return _aerodynamic_forces(params, rho_air, actuators, v_r, x[3])
 
     x0 = (state.position_ned, state.quaternion, state.velocity_body, state.angular_velocity_body)
-    k1 = f(x0)
-    k2 = f(jax.tree.map(lambda x, k: x + 0.5 * dt * k, x0, k1))
-    k3 = f(jax.tree.map(lambda x, k: x + 0.5 * dt * k, x0, k2))
-    k4 = f(jax.tree.map(lambda x, k: x + dt * k, x0, k3))
-    position, quaternion, velocity, angular_velocity = jax.tree.map(
-        lambda x, a, b, c, d: x + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d), x0, k1, k2, k3, k4
-    )
+    if substeps == 1:
+        position, quaternion, velocity, angular_velocity = _integrate(f, x0, dt, integrator, aero)
+    else:  # the rigid body in `substeps` steps, the actuators and the wind held over the tick
+        h = dt / substeps
+        x = jax.lax.fori_loop(0, substeps, lambda _, x: _integrate(f, x, h, integrator, aero), x0)
+        position, quaternion, velocity, angular_velocity = x
     quaternion = quaternion / jnp.sqrt(jnp.sum(quaternion**2, 0))
     position, velocity = _ground_contact(position, quaternion, velocity)
     return BlimpState(
@@ -305,18 +377,25 @@ def _components_first(plain):
 
 
 @functools.cache
-def _batchable_step(dt: float):
+def _batchable_step(dt: float, integrator: str = "rk4", substeps: int = 1):
     """`_step` at a fixed dt, components first under `jax.vmap`."""
-    return _components_first(functools.partial(_step, dt=dt))
+    return _components_first(functools.partial(_step, dt=dt, integrator=integrator, substeps=substeps))
 
 
-def _advance(params: BlimpParams, state: BlimpState, commands: jax.Array, gust_noise: jax.Array, dt: float):
+def _advance(
+    params: BlimpParams,
+    state: BlimpState,
+    commands: jax.Array,
+    gust_noise: jax.Array,
+    dt: float,
+    integrator: str = "rk4",
+):
     """`_step` once per row of `commands` (ticks first, in either layout), and whether any tick ended on the
     ground."""
 
     def tick(carry, xs):
         state, touched = carry
-        state = _step(params, state, xs[0], xs[1], dt)
+        state = _step(params, state, xs[0], xs[1], dt, integrator)
         return (state, touched | (state.position_ned[2] >= 0.0)), None
 
     (state, touched), _ = jax.lax.scan(tick, (state, state.position_ned[2] > jnp.inf), (commands, gust_noise))
@@ -324,10 +403,10 @@ def _advance(params: BlimpParams, state: BlimpState, commands: jax.Array, gust_n
 
 
 @functools.cache
-def _batchable_advance(dt: float):
+def _batchable_advance(dt: float, integrator: str = "rk4"):
     """`_advance` at a fixed dt, components first under `jax.vmap`: one transpose in and out for all its
     ticks."""
-    return _components_first(functools.partial(_advance, dt=dt))
+    return _components_first(functools.partial(_advance, dt=dt, integrator=integrator))
 
 
 def advance(
@@ -336,6 +415,7 @@ def advance(
     commands: jax.Array,
     dt: float = 0.1,
     gust_noise: jax.Array | None = None,
+    integrator: str = "rk4",
 ) -> tuple[BlimpState, jax.Array]:
     """`step` once for each row of `commands` (ticks, 8), with `gust_noise` (ticks, 3) per tick.
 
@@ -347,7 +427,7 @@ def advance(
     commands = jnp.asarray(commands, jnp.float32)
     if gust_noise is None:
         gust_noise = jnp.zeros((commands.shape[0], 3), jnp.float32)
-    return _batchable_advance(float(dt))(params, state, commands, gust_noise)
+    return _batchable_advance(float(dt), _checked(integrator))(params, state, commands, gust_noise)
 
 
 def step(
@@ -356,16 +436,29 @@ def step(
     command: jax.Array,
     dt: float = 0.1,
     gust_noise: jax.Array | None = None,
+    integrator: str = "rk4",
+    substeps: int = 1,
 ) -> BlimpState:
     """Advance one blimp by `dt` seconds towards the actuator `command` (8,) in [-1, 1].
 
     `gust_noise` is a (3,) standard-normal draw that drives the turbulence; without it the
     gust state only decays (the env passes fresh noise every tick). `jax.vmap` it for many
-    blimps: its batching rule runs the batch components first (`_batchable_step`).
+    blimps: its batching rule runs the batch components first (`_batchable_step`). `integrator` is
+    one of `INTEGRATORS` ("rk4", the default: docs/physics.md, "Numerics"), applied in `substeps`
+    equal steps of `dt` with the actuators advanced once for the whole of `dt`.
     """
     if gust_noise is None:
         gust_noise = jnp.zeros_like(state.gust_ned)
-    return _batchable_step(float(dt))(params, state, jnp.asarray(command, jnp.float32), gust_noise)
+    if int(substeps) < 1:
+        raise ValueError(f"substeps must be >= 1, got {substeps}")
+    step_ = _batchable_step(float(dt), _checked(integrator), int(substeps))
+    return step_(params, state, jnp.asarray(command, jnp.float32), gust_noise)
+
+
+def _checked(integrator: str) -> str:
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+    return integrator
 
 
 def _ground_contact(position_ned: jax.Array, quaternion: jax.Array, velocity_body: jax.Array):

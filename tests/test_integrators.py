@@ -1,0 +1,63 @@
+"""The integrators of `blimpjax.dynamics`: RK4 stays the default bit for bit, every other scheme is a
+consistent integrator of the same model (its error shrinks with the step), and the study's CLI checks
+its flags (eval.integrators)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from blimpjax import BlimpParams, dynamics, rest_state
+from eval import integrators
+
+PARAMS = BlimpParams().replace(wind=jnp.array([1.0, 2.0, 0.0]), buoyancy=0.95)
+COMMAND = jnp.array([0.5, 0.4, 0.3, 0.2, -0.3, -0.2, 0.4, 0.5])
+
+
+def _fly(integrator: str, dt: float, seconds: float = 5.0):
+    state = rest_state(jnp.array([0.0, 0.0, -50.0]), yaw=0.3)
+
+    def tick(s, _):
+        return dynamics.step(PARAMS, s, COMMAND, dt, integrator=integrator), None
+
+    return jax.jit(lambda s: jax.lax.scan(tick, s, None, length=round(seconds / dt))[0])(state)
+
+
+def test_rk4_is_the_default_bit_for_bit():
+    state = rest_state(jnp.array([0.0, 0.0, -50.0]))
+    default = dynamics.step(PARAMS, state, COMMAND, 0.1)
+    named = dynamics.step(PARAMS, state, COMMAND, 0.1, integrator="rk4")
+    for a, b in zip(jax.tree.leaves(default), jax.tree.leaves(named), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("integrator", [i for i in dynamics.INTEGRATORS if i != "rk4"])
+def test_every_scheme_converges_to_rk4_as_the_step_shrinks(integrator):
+    """Over 5 s of a turning, climbing flight in wind, the distance to RK4 at 10 ms falls when the
+    scheme's step falls from 0.1 s to 0.025 s (a consistent scheme of the same equations)."""
+    reference = _fly("rk4", 0.01).position_ned
+    coarse = float(jnp.linalg.norm(_fly(integrator, 0.1).position_ned - reference))
+    fine = float(jnp.linalg.norm(_fly(integrator, 0.025).position_ned - reference))
+    assert np.isfinite(coarse) and fine < coarse, (coarse, fine)
+
+
+def test_an_unknown_integrator_is_a_value_error():
+    with pytest.raises(ValueError, match="integrator must be one of"):
+        dynamics.step(PARAMS, rest_state(), COMMAND, 0.1, integrator="leapfrog")
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--blimps", "0"], "--blimps must be >= 1"),
+        (["--reference-dt", "0.003"], "--reference-dt must divide 0.1 s"),
+        (["--seconds", "0"], "--seconds must be in"),
+    ],
+)
+def test_the_study_cli_rejects_bad_flags(argv, message):
+    from train.launch import UsageError, parse
+
+    with pytest.raises(UsageError, match=message):
+        integrators.main(parse(integrators.Args, argv))
