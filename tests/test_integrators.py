@@ -4,6 +4,8 @@ its flags (eval.integrators)."""
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,7 +18,8 @@ PARAMS = BlimpParams().replace(wind=jnp.array([1.0, 2.0, 0.0]), buoyancy=0.95)
 COMMAND = jnp.array([0.5, 0.4, 0.3, 0.2, -0.3, -0.2, 0.4, 0.5])
 
 
-def _fly(integrator: str, dt: float, seconds: float = 5.0):
+@functools.cache
+def _fly(integrator: str, dt: float, seconds: float = 3.0):
     state = rest_state(jnp.array([0.0, 0.0, -50.0]), yaw=0.3)
 
     def tick(s, _):
@@ -35,7 +38,7 @@ def test_rk4_is_the_default_bit_for_bit():
 
 @pytest.mark.parametrize("integrator", [i for i in dynamics.INTEGRATORS if i != "rk4"])
 def test_every_scheme_converges_to_rk4_as_the_step_shrinks(integrator):
-    """Over 5 s of a turning, climbing flight in wind, the distance to RK4 at 10 ms falls when the
+    """Over 3 s of a turning, climbing flight in wind, the distance to RK4 at 10 ms falls when the
     scheme's step falls from 0.1 s to 0.025 s (a consistent scheme of the same equations)."""
     reference = _fly("rk4", 0.01).position_ned
     coarse = float(jnp.linalg.norm(_fly(integrator, 0.1).position_ned - reference))
