@@ -100,8 +100,11 @@ def parse_overrides(items: tuple[str, ...]) -> dict:
     return out
 
 
-def fly(named: dict[str, Scenario]) -> dict[str, dict[str, np.ndarray]]:
-    """Fly every scenario for TICKS ticks; per scenario `position` (NED), `velocity` (body), `euler` (rad)."""
+def fly(
+    named: dict[str, Scenario], integrator: str = "rk4", substeps: int = 1
+) -> dict[str, dict[str, np.ndarray]]:
+    """Fly every scenario for TICKS ticks (`dynamics.step`'s `integrator` in `substeps` per tick); per
+    scenario `position` (NED), `velocity` (body), `euler` (rad)."""
     import jax
     import jax.numpy as jnp
 
@@ -124,7 +127,7 @@ def fly(named: dict[str, Scenario]) -> dict[str, dict[str, np.ndarray]]:
 
     def rollout(p, s, command):
         def tick(s, _):
-            s = step(p, s, command, DT)
+            s = step(p, s, command, DT, integrator=integrator, substeps=substeps)
             roll, pitch, yaw = euler_angles(s)
             return s, (s.position_ned, s.velocity_body, jnp.stack([roll, pitch, yaw]))
 
@@ -289,6 +292,10 @@ class Args:
     """Draw the behaviour-target flights here (PNG)."""
     set: tuple[str, ...] = ()
     """BlimpParams overrides for every flight, FIELD=VALUE or FIELD=X,Y,Z (an ablation)."""
+    integrator: str = "rk4"
+    """The integrator of every tick (blimpjax.dynamics.INTEGRATORS; eval.integrators compares them)."""
+    substeps: int = 1
+    """Steps of the integrator per 0.1 s tick."""
 
 
 def main(args: Args) -> dict:
@@ -304,15 +311,21 @@ def main(args: Args) -> dict:
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as error:
             raise SystemExit(f"error: cannot write {path}: {error.strerror}") from None
+    from blimpjax.dynamics import INTEGRATORS
+
+    if args.integrator not in INTEGRATORS or args.substeps < 1:
+        raise SystemExit(f"error: --integrator must be one of {INTEGRATORS} and --substeps >= 1")
     overrides = parse_overrides(args.set)
-    runs = fly(scenarios(overrides))
+    runs = fly(scenarios(overrides), args.integrator, args.substeps)
     results = measure(runs)
     params = BlimpParams(**{k: np.asarray(v, np.float32) for k, v in overrides.items()})
     results["10_static_derivatives_6mps"] = static_derivatives(params, airspeed_mps=6.0)
     if overrides:
         results["overrides"] = overrides
+    if (args.integrator, args.substeps) != ("rk4", 1):
+        results["integrator"] = {"integrator": args.integrator, "substeps": args.substeps}
     for name, value in results.items():
-        if name == "overrides":
+        if name in ("overrides", "integrator"):
             print(f"{name}: {value}")
         elif isinstance(value, dict):
             print(name + ": " + ", ".join(f"{k} {v:.3f}" for k, v in value.items()))
