@@ -190,14 +190,14 @@ def _rotation(q: jax.Array) -> jax.Array:
     )
 
 
-def _aerodynamic_forces(params, rho_air, actuators, v_r, w):
+def _aerodynamic_forces(params, rho_air, actuators, v_r, w, stations=16):
     """The hull's and the actuators' (fins, motors) force and moment: the costly part of a derivative."""
-    f_hull, m_hull = hull_forces(params, rho_air, v_r, w)
+    f_hull, m_hull = hull_forces(params, rho_air, v_r, w, stations)
     f_act, m_act = actuator_forces(params, rho_air, actuators, v_r, w)
     return f_hull + f_act, m_hull + m_act
 
 
-def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x, held=None):
+def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x, held=None, stations=16):
     """d/dt of (position, quaternion, velocity, angular velocity); `held`: aerodynamic forces to use
     instead of evaluating them at `x` (the "rk4-held" scheme)."""
     _, q, v, w = x
@@ -207,7 +207,7 @@ def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x, held=N
 
     f_rest, m_rest = restoring_forces(params, rho_air, rho_helium, down_body)
     if held is None:
-        f_hull, m_hull = hull_forces(params, rho_air, v_r, w)
+        f_hull, m_hull = hull_forces(params, rho_air, v_r, w, stations)
         f_act, m_act = actuator_forces(params, rho_air, actuators, v_r, w)
         f_aero, m_aero = f_hull + f_act, m_hull + m_act
     else:
@@ -307,6 +307,7 @@ def _step(
     dt: float,
     integrator: str = "rk4",
     substeps: int = 1,
+    stations: int = 16,
 ) -> BlimpState:
     """`step` for one blimp, or for a batch laid out components first (batch on the trailing axes)."""
     actuators = advance_actuators(params, state.actuators, command, dt)
@@ -317,12 +318,12 @@ def _step(
     mp = mass_properties(params, rho_air)
 
     def f(x, held):
-        return _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x, held)
+        return _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x, held, stations)
 
     def aero(x):
         rot = _rotation(x[1])
         v_r = x[2] - matvec(jnp.swapaxes(rot, 0, 1), wind_ned)
-        return _aerodynamic_forces(params, rho_air, actuators, v_r, x[3])
+        return _aerodynamic_forces(params, rho_air, actuators, v_r, x[3], stations)
 
     x0 = (state.position_ned, state.quaternion, state.velocity_body, state.angular_velocity_body)
     if substeps == 1:
@@ -377,9 +378,10 @@ def _components_first(plain):
 
 
 @functools.cache
-def _batchable_step(dt: float, integrator: str = "rk4", substeps: int = 1):
+def _batchable_step(dt: float, integrator: str = "rk4", substeps: int = 1, stations: int = 16):
     """`_step` at a fixed dt, components first under `jax.vmap`."""
-    return _components_first(functools.partial(_step, dt=dt, integrator=integrator, substeps=substeps))
+    numerics = {"integrator": integrator, "substeps": substeps, "stations": stations}
+    return _components_first(functools.partial(_step, dt=dt, **numerics))
 
 
 def _advance(
@@ -438,6 +440,7 @@ def step(
     gust_noise: jax.Array | None = None,
     integrator: str = "rk4",
     substeps: int = 1,
+    hull_stations: int = 16,
 ) -> BlimpState:
     """Advance one blimp by `dt` seconds towards the actuator `command` (8,) in [-1, 1].
 
@@ -445,13 +448,14 @@ def step(
     gust state only decays (the env passes fresh noise every tick). `jax.vmap` it for many
     blimps: its batching rule runs the batch components first (`_batchable_step`). `integrator` is
     one of `INTEGRATORS` ("rk4", the default: docs/physics.md, "Numerics"), applied in `substeps`
-    equal steps of `dt` with the actuators advanced once for the whole of `dt`.
+    equal steps of `dt` with the actuators advanced once for the whole of `dt`; the hull's strip
+    theory at `hull_stations` Gauss-Legendre stations.
     """
     if gust_noise is None:
         gust_noise = jnp.zeros_like(state.gust_ned)
-    if int(substeps) < 1:
-        raise ValueError(f"substeps must be >= 1, got {substeps}")
-    step_ = _batchable_step(float(dt), _checked(integrator), int(substeps))
+    if int(substeps) < 1 or int(hull_stations) < 1:
+        raise ValueError(f"substeps and hull_stations must be >= 1, got {substeps}, {hull_stations}")
+    step_ = _batchable_step(float(dt), _checked(integrator), int(substeps), int(hull_stations))
     return step_(params, state, jnp.asarray(command, jnp.float32), gust_noise)
 
 

@@ -112,8 +112,19 @@ def surface_force(rho_air, axial, normal, deflection_rad, area_m2, slope, stall_
     return axial_force, normal_force
 
 
-def hull_forces(params: BlimpParams, rho_air, v_r, w):
-    """Axial drag, hull lift segments, strip-theory cross-flow drag and linear rotational damping."""
+def hull_stations(count: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre nodes on [-1, 1] and their weights times R(x) / b for `count` strip-theory
+    stations along the hull (16, the default, as the module's constants)."""
+    if count == 16:
+        return _NODES, _RADIUS_WEIGHTS
+    nodes, weights = np.polynomial.legendre.leggauss(count)
+    return nodes.astype(np.float32), (weights * np.sqrt(1.0 - nodes**2)).astype(np.float32)
+
+
+def hull_forces(params: BlimpParams, rho_air, v_r, w, stations: int = 16):
+    """Axial drag, hull lift segments, strip-theory cross-flow drag (at `stations` Gauss-Legendre
+    stations) and linear rotational damping."""
+    station_nodes, radius_weights = hull_stations(stations)
     u_r = v_r[0]
     frontal_m2 = 0.25 * np.pi * params.hull_diameter_m**2
     axial_area = params.hull_axial_cd * frontal_m2 + params.parasitic_area_m2
@@ -143,9 +154,9 @@ def hull_forces(params: BlimpParams, rho_air, v_r, w):
         * params.hull_crossflow_cd
         * a
         * b
-        * _col(_RADIUS_WEIGHTS, a)
+        * _col(radius_weights, a)
     )
-    x = a * _col(_NODES, a)
+    x = a * _col(station_nodes, a)
     vy = v_r[1] + w[2] * x
     vz = v_r[2] - w[1] * x
     c = coeff * jnp.sqrt(vy * vy + vz * vz + _EPS)

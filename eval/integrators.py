@@ -10,6 +10,7 @@ for each 0.5 s policy step, from rest at the preset's spawn altitudes. The refer
 `--reference-dt` (1 ms), twice: with the actuators advanced exactly at every 1 ms step (the
 continuous flight), and with them advanced once per 0.1 s tick and held over it, as every tick of
 the model does (so the second isolates the integrator's own error from the actuators' hold).
+The last rows are RK4 with the hull's strip theory at 8 and 4 stations instead of 16.
 Reported per scheme at 0.1 s: the distance from each reference's position and the angle from its
 attitude after `--seconds` (median, 90th percentile and largest over the blimps), the hull and fin
 evaluations per tick, XLA's cost analysis of one vmapped tick per blimp (FLOPs, bytes of
@@ -30,9 +31,20 @@ import numpy as np
 from train.launch import UsageError, check_flags, parse, run_cli
 from train.rundir import writable_file
 
-# The schemes measured: (integrator, substeps per 0.1 s tick), and how many times each evaluates the
-# hull's strip theory and the fins per tick (the costly part of a derivative).
-SCHEMES = (("rk4", 1), ("rk2", 1), ("rk2", 2), ("euler", 2), ("euler", 4), ("rk4-held", 1), ("rk4-held", 2))
+# The schemes measured: (integrator, substeps per 0.1 s tick, hull strip-theory stations), and how
+# many times each evaluates the hull's strip theory and the fins per tick (the costly part of a
+# derivative).
+SCHEMES = (
+    ("rk4", 1, 16),
+    ("rk2", 1, 16),
+    ("rk2", 2, 16),
+    ("euler", 2, 16),
+    ("euler", 4, 16),
+    ("rk4-held", 1, 16),
+    ("rk4-held", 2, 16),
+    ("rk4", 1, 8),
+    ("rk4", 1, 4),
+)
 STAGES = {"rk4": 4, "rk2": 2, "euler": 1, "rk4-held": 1}
 
 
@@ -77,7 +89,14 @@ def flights(args: Args):
 
 
 def fly(
-    params: Any, start: Any, commands: Any, dt: float, integrator: str, substeps: int = 1, inner: int = 1
+    params: Any,
+    start: Any,
+    commands: Any,
+    dt: float,
+    integrator: str,
+    substeps: int = 1,
+    inner: int = 1,
+    stations: int = 16,
 ) -> Any:
     """The blimps' state after the rows of `commands` (one per 0.1 s tick), each tick `substeps` calls
     of `dynamics.step` over `dt` (actuators advanced each call), each call in `inner` steps."""
@@ -88,7 +107,8 @@ def fly(
     def one(p, state, command_rows):
         def tick(s, command):
             def sub(x, _):
-                return dynamics.step(p, x, command, dt, integrator=integrator, substeps=inner), None
+                numerics = {"integrator": integrator, "substeps": inner, "hull_stations": stations}
+                return dynamics.step(p, x, command, dt, **numerics), None
 
             return jax.lax.scan(sub, s, None, length=substeps)[0], None
 
@@ -110,7 +130,7 @@ def errors(state: Any, reference: Any) -> dict[str, dict[str, float]]:
     return {"position_m": summary(position), "attitude_deg": summary(angle)}
 
 
-def cost_per_tick(integrator: str, substeps: int = 1, n: int = 256) -> dict[str, float]:
+def cost_per_tick(integrator: str, substeps: int = 1, stations: int = 16, n: int = 256) -> dict[str, float]:
     """XLA's cost analysis of one vmapped 0.1 s tick, per blimp."""
     import jax
     import jax.numpy as jnp
@@ -120,13 +140,16 @@ def cost_per_tick(integrator: str, substeps: int = 1, n: int = 256) -> dict[str,
     params = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), BlimpParams())
     state = jax.vmap(lambda z: rest_state(jnp.stack([0.0, 0.0, z])))(jnp.full((n,), -50.0))
     command = jnp.full((n, 8), 0.3)
-    one = jax.vmap(lambda p, s, c: dynamics.step(p, s, c, 0.1, integrator=integrator, substeps=substeps))
+    numerics = {"integrator": integrator, "substeps": substeps, "hull_stations": stations}
+    one = jax.vmap(lambda p, s, c: dynamics.step(p, s, c, 0.1, **numerics))
     cost = jax.jit(one).lower(params, state, command).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     return {"flops": float(cost.get("flops", 0.0)) / n, "bytes": float(cost.get("bytes accessed", 0.0)) / n}
 
 
-def ticks_per_second(integrator: str, substeps: int, n: int, repeats: int, ticks: int = 100) -> float:
+def ticks_per_second(
+    integrator: str, substeps: int, n: int, repeats: int, stations: int = 16, ticks: int = 100
+) -> float:
     import jax
     import jax.numpy as jnp
 
@@ -139,7 +162,9 @@ def ticks_per_second(integrator: str, substeps: int, n: int, repeats: int, ticks
     def run(s, c):
         def tick(x, command):
             return jax.vmap(
-                lambda p, y, u: dynamics.step(p, y, u, 0.1, integrator=integrator, substeps=substeps)
+                lambda p, y, u: dynamics.step(
+                    p, y, u, 0.1, integrator=integrator, substeps=substeps, hull_stations=stations
+                )
             )(params, x, command), None
 
         return jax.lax.scan(tick, s, c)[0]
@@ -176,15 +201,17 @@ def main(args: Args) -> dict:
         f"{args.blimps} blimps, {args.seconds:g} s ({time.perf_counter() - t0:.0f} s to fly)"
     )
     rows = []
-    for integrator, inner in progress(SCHEMES, "schemes"):
-        name = integrator if inner == 1 else f"{integrator} x{inner}"
+    for integrator, inner, stations in progress(SCHEMES, "schemes"):
+        name = integrator + ("" if inner == 1 else f" x{inner}") + ("" if stations == 16 else f" s{stations}")
         row: dict[str, Any] = {"scheme": name, "integrator": integrator, "substeps": inner}
-        row["hull_evaluations_per_tick"] = STAGES[integrator] * inner
-        flown = fly(params, start, commands, 0.1, integrator, inner=inner)
+        row |= {"hull_stations": stations, "hull_evaluations_per_tick": STAGES[integrator] * inner}
+        flown = fly(params, start, commands, 0.1, integrator, inner=inner, stations=stations)
         row["against_continuous"], row["against_held"] = errors(flown, continuous), errors(flown, held)
-        row |= cost_per_tick(integrator, inner)
+        row |= cost_per_tick(integrator, inner, stations)
         if args.timing_blimps:
-            row["ticks_per_s"] = ticks_per_second(integrator, inner, args.timing_blimps, args.repeats)
+            row["ticks_per_s"] = ticks_per_second(
+                integrator, inner, args.timing_blimps, args.repeats, stations
+            )
         rows.append(row)
     base = rows[0]
     print(
