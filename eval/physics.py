@@ -101,7 +101,7 @@ def parse_overrides(items: tuple[str, ...]) -> dict:
 
 
 def fly(
-    named: dict[str, Scenario], integrator: str = "rk4", substeps: int = 1
+    named: dict[str, Scenario], integrator: str = "rk4", substeps: int = 1, hull_stations: int = 16
 ) -> dict[str, dict[str, np.ndarray]]:
     """Fly every scenario for TICKS ticks (`dynamics.step`'s `integrator` in `substeps` per tick); per
     scenario `position` (NED), `velocity` (body), `euler` (rad)."""
@@ -127,7 +127,7 @@ def fly(
 
     def rollout(p, s, command):
         def tick(s, _):
-            s = step(p, s, command, DT, integrator=integrator, substeps=substeps)
+            s = step(p, s, command, DT, integrator=integrator, substeps=substeps, hull_stations=hull_stations)
             roll, pitch, yaw = euler_angles(s)
             return s, (s.position_ned, s.velocity_body, jnp.stack([roll, pitch, yaw]))
 
@@ -296,6 +296,8 @@ class Args:
     """The integrator of every tick (blimpjax.dynamics.INTEGRATORS; eval.integrators compares them)."""
     substeps: int = 1
     """Steps of the integrator per 0.1 s tick."""
+    hull_stations: int = 16
+    """Gauss-Legendre stations of the hull's strip theory."""
 
 
 def main(args: Args) -> dict:
@@ -313,17 +315,20 @@ def main(args: Args) -> dict:
             raise SystemExit(f"error: cannot write {path}: {error.strerror}") from None
     from blimpjax.dynamics import INTEGRATORS
 
-    if args.integrator not in INTEGRATORS or args.substeps < 1:
-        raise SystemExit(f"error: --integrator must be one of {INTEGRATORS} and --substeps >= 1")
+    if args.integrator not in INTEGRATORS or args.substeps < 1 or args.hull_stations < 1:
+        raise SystemExit(
+            f"error: --integrator must be one of {INTEGRATORS}, --substeps and --hull-stations >= 1"
+        )
     overrides = parse_overrides(args.set)
-    runs = fly(scenarios(overrides), args.integrator, args.substeps)
+    runs = fly(scenarios(overrides), args.integrator, args.substeps, args.hull_stations)
     results = measure(runs)
     params = BlimpParams(**{k: np.asarray(v, np.float32) for k, v in overrides.items()})
     results["10_static_derivatives_6mps"] = static_derivatives(params, airspeed_mps=6.0)
     if overrides:
         results["overrides"] = overrides
-    if (args.integrator, args.substeps) != ("rk4", 1):
-        results["integrator"] = {"integrator": args.integrator, "substeps": args.substeps}
+    if (args.integrator, args.substeps, args.hull_stations) != ("rk4", 1, 16):
+        numerics = {"integrator": args.integrator, "substeps": args.substeps}
+        results["integrator"] = numerics | {"hull_stations": args.hull_stations}
     for name, value in results.items():
         if name in ("overrides", "integrator"):
             print(f"{name}: {value}")
