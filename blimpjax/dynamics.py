@@ -190,33 +190,32 @@ def _rotation(q: jax.Array) -> jax.Array:
     )
 
 
+def _air_velocity(rot, v, wind_ned):
+    """The body's velocity through the air, in body axes."""
+    return v - matvec(jnp.swapaxes(rot, 0, 1), wind_ned)
+
+
 def _aerodynamic_forces(params, rho_air, actuators, v_r, w, stations=16):
-    """The hull's and the actuators' (fins, motors) force and moment: the costly part of a derivative."""
+    """(f_hull, m_hull, f_act, m_act): the hull's and the actuators' (fins, motors) forces and
+    moments, the costly part of a derivative."""
     f_hull, m_hull = hull_forces(params, rho_air, v_r, w, stations)
     f_act, m_act = actuator_forces(params, rho_air, actuators, v_r, w)
-    return f_hull + f_act, m_hull + m_act
+    return f_hull, m_hull, f_act, m_act
 
 
 def _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x, held=None, stations=16):
-    """d/dt of (position, quaternion, velocity, angular velocity); `held`: aerodynamic forces to use
-    instead of evaluating them at `x` (the "rk4-held" scheme)."""
+    """d/dt of (position, quaternion, velocity, angular velocity); `held`: the aerodynamic forces
+    (`_aerodynamic_forces`) to use instead of evaluating them at `x` (the "rk4-held" scheme)."""
     _, q, v, w = x
     rot = _rotation(q)
-    v_r = v - matvec(jnp.swapaxes(rot, 0, 1), wind_ned)
+    v_r = _air_velocity(rot, v, wind_ned)
     down_body = rot[2]  # R^T e_z: the world "down" direction in body axes
 
     f_rest, m_rest = restoring_forces(params, rho_air, rho_helium, down_body)
-    if held is None:
-        f_hull, m_hull = hull_forces(params, rho_air, v_r, w, stations)
-        f_act, m_act = actuator_forces(params, rho_air, actuators, v_r, w)
-        f_aero, m_aero = f_hull + f_act, m_hull + m_act
-    else:
-        f_aero, m_aero = held
+    aero = _aerodynamic_forces(params, rho_air, actuators, v_r, w, stations) if held is None else held
+    f_hull, m_hull, f_act, m_act = aero
     f_cor, m_cor = coriolis(mp, v, w, v_r, params.munk_moment_factor)
-    if held is None:  # the RK4 default keeps its order of sums, bit for bit
-        v_dot, w_dot = _solve(mp, f_rest + f_hull + f_act - f_cor, m_rest + m_hull + m_act - m_cor)
-    else:
-        v_dot, w_dot = _solve(mp, f_rest + f_aero - f_cor, m_rest + m_aero - m_cor)
+    v_dot, w_dot = _solve(mp, f_rest + f_hull + f_act - f_cor, m_rest + m_hull + m_act - m_cor)
     return matvec(rot, v), _quaternion_rate(q, w), v_dot, w_dot
 
 
@@ -264,22 +263,15 @@ def advance_gust(params: BlimpParams, state: BlimpState, dt: float, noise: jax.A
 INTEGRATORS = ("rk4", "rk2", "euler", "rk4-held")
 
 
-def _integrate(f, x0, dt: float, integrator: str, aero=None):
-    """One tick of `integrator` on the state tuple x0 with derivative function `f(x, held)`."""
+def _integrate(f, x0, dt: float, integrator: str, aero):
+    """One step of `integrator` (one of INTEGRATORS, checked by the caller) over `dt` on the state
+    tuple x0, with the derivative function `f(x, held)` and the aerodynamic forces `aero(x)`."""
 
     def moved(x, k, h):
         return jax.tree.map(lambda a, b: a + h * b, x, k)
 
-    if integrator == "rk4":
-        k1 = f(x0, None)
-        k2 = f(jax.tree.map(lambda x, k: x + 0.5 * dt * k, x0, k1), None)
-        k3 = f(jax.tree.map(lambda x, k: x + 0.5 * dt * k, x0, k2), None)
-        k4 = f(jax.tree.map(lambda x, k: x + dt * k, x0, k3), None)
-        return jax.tree.map(
-            lambda x, a, b, c, d: x + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d), x0, k1, k2, k3, k4
-        )
-    if integrator == "rk4-held":
-        held = aero(x0)
+    if integrator in ("rk4", "rk4-held"):
+        held = aero(x0) if integrator == "rk4-held" else None
         k1 = f(x0, held)
         k2 = f(moved(x0, k1, 0.5 * dt), held)
         k3 = f(moved(x0, k2, 0.5 * dt), held)
@@ -290,13 +282,11 @@ def _integrate(f, x0, dt: float, integrator: str, aero=None):
     if integrator == "rk2":
         k1 = f(x0, None)
         return moved(x0, f(moved(x0, k1, 0.5 * dt), None), dt)
-    if integrator == "euler":
-        _, _, v_dot, w_dot = f(x0, None)
-        velocity, angular_velocity = x0[2] + dt * v_dot, x0[3] + dt * w_dot
-        # the pose moves with the new velocities
-        position = x0[0] + dt * matvec(_rotation(x0[1]), velocity)
-        return (position, x0[1] + dt * _quaternion_rate(x0[1], angular_velocity), velocity, angular_velocity)
-    raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+    # semi-implicit Euler: the velocities first, then the pose moves with the new velocities
+    _, _, v_dot, w_dot = f(x0, None)
+    velocity, angular_velocity = x0[2] + dt * v_dot, x0[3] + dt * w_dot
+    position = x0[0] + dt * matvec(_rotation(x0[1]), velocity)
+    return (position, x0[1] + dt * _quaternion_rate(x0[1], angular_velocity), velocity, angular_velocity)
 
 
 def _step(
@@ -321,8 +311,7 @@ def _step(
         return _derivatives(params, mp, rho_air, rho_helium, actuators, wind_ned, x, held, stations)
 
     def aero(x):
-        rot = _rotation(x[1])
-        v_r = x[2] - matvec(jnp.swapaxes(rot, 0, 1), wind_ned)
+        v_r = _air_velocity(_rotation(x[1]), x[2], wind_ned)
         return _aerodynamic_forces(params, rho_air, actuators, v_r, x[3], stations)
 
     x0 = (state.position_ned, state.quaternion, state.velocity_body, state.angular_velocity_body)
@@ -384,20 +373,13 @@ def _batchable_step(dt: float, integrator: str = "rk4", substeps: int = 1, stati
     return _components_first(functools.partial(_step, dt=dt, **numerics))
 
 
-def _advance(
-    params: BlimpParams,
-    state: BlimpState,
-    commands: jax.Array,
-    gust_noise: jax.Array,
-    dt: float,
-    integrator: str = "rk4",
-):
+def _advance(params: BlimpParams, state: BlimpState, commands: jax.Array, gust_noise: jax.Array, dt: float):
     """`_step` once per row of `commands` (ticks first, in either layout), and whether any tick ended on the
     ground."""
 
     def tick(carry, xs):
         state, touched = carry
-        state = _step(params, state, xs[0], xs[1], dt, integrator)
+        state = _step(params, state, xs[0], xs[1], dt)
         return (state, touched | (state.position_ned[2] >= 0.0)), None
 
     (state, touched), _ = jax.lax.scan(tick, (state, state.position_ned[2] > jnp.inf), (commands, gust_noise))
@@ -405,10 +387,10 @@ def _advance(
 
 
 @functools.cache
-def _batchable_advance(dt: float, integrator: str = "rk4"):
+def _batchable_advance(dt: float):
     """`_advance` at a fixed dt, components first under `jax.vmap`: one transpose in and out for all its
     ticks."""
-    return _components_first(functools.partial(_advance, dt=dt, integrator=integrator))
+    return _components_first(functools.partial(_advance, dt=dt))
 
 
 def advance(
@@ -417,7 +399,6 @@ def advance(
     commands: jax.Array,
     dt: float = 0.1,
     gust_noise: jax.Array | None = None,
-    integrator: str = "rk4",
 ) -> tuple[BlimpState, jax.Array]:
     """`step` once for each row of `commands` (ticks, 8), with `gust_noise` (ticks, 3) per tick.
 
@@ -429,7 +410,7 @@ def advance(
     commands = jnp.asarray(commands, jnp.float32)
     if gust_noise is None:
         gust_noise = jnp.zeros((commands.shape[0], 3), jnp.float32)
-    return _batchable_advance(float(dt), _checked(integrator))(params, state, commands, gust_noise)
+    return _batchable_advance(float(dt))(params, state, commands, gust_noise)
 
 
 def step(

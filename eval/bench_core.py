@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import time
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -37,9 +39,10 @@ def _batch(n: int):
     return params, states, commands
 
 
-def physics_ticks_per_second(n: int, ticks: int, repeats: int, devices) -> float:
-    """`blimpjax.step` vmapped over n blimps, `lax.scan` over ticks, batch sharded over devices."""
-    vstep = jax.vmap(step, in_axes=(0, 0, 0, None))
+def physics_ticks_per_second(n: int, ticks: int, repeats: int, devices, **numerics: Any) -> float:
+    """`blimpjax.step` vmapped over n blimps, `lax.scan` over ticks, batch sharded over devices;
+    `numerics` (integrator, substeps, hull_stations) go to `step`."""
+    vstep = jax.vmap(functools.partial(step, **numerics), in_axes=(0, 0, 0, None))
 
     @jax.jit
     def run(params, states, commands):
@@ -68,11 +71,10 @@ def env_ticks_per_second(n: int, steps: int, repeats: int, devices, config: EnvC
     return n * steps * env.config.ticks_per_step / seconds
 
 
-def flops_per_tick(n: int = 256) -> dict[str, float]:
-    """XLA's cost analysis of one vmapped tick, per blimp."""
-    compiled = (
-        jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None)), static_argnums=3).lower(*_batch(n), 0.1).compile()
-    )
+def flops_per_tick(n: int = 256, **numerics: Any) -> dict[str, float]:
+    """XLA's cost analysis of one vmapped tick, per blimp (`numerics` as physics_ticks_per_second)."""
+    vstep = jax.vmap(functools.partial(step, **numerics), in_axes=(0, 0, 0, None))
+    compiled = jax.jit(vstep, static_argnums=3).lower(*_batch(n), 0.1).compile()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     return {

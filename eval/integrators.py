@@ -130,56 +130,10 @@ def errors(state: Any, reference: Any) -> dict[str, dict[str, float]]:
     return {"position_m": summary(position), "attitude_deg": summary(angle)}
 
 
-def cost_per_tick(integrator: str, substeps: int = 1, stations: int = 16, n: int = 256) -> dict[str, float]:
-    """XLA's cost analysis of one vmapped 0.1 s tick, per blimp."""
-    import jax
-    import jax.numpy as jnp
-
-    from blimpjax import BlimpParams, dynamics, rest_state
-
-    params = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), BlimpParams())
-    state = jax.vmap(lambda z: rest_state(jnp.stack([0.0, 0.0, z])))(jnp.full((n,), -50.0))
-    command = jnp.full((n, 8), 0.3)
-    numerics = {"integrator": integrator, "substeps": substeps, "hull_stations": stations}
-    one = jax.vmap(lambda p, s, c: dynamics.step(p, s, c, 0.1, **numerics))
-    cost = jax.jit(one).lower(params, state, command).compile().cost_analysis()
-    cost = cost[0] if isinstance(cost, list) else cost
-    return {"flops": float(cost.get("flops", 0.0)) / n, "bytes": float(cost.get("bytes accessed", 0.0)) / n}
-
-
-def ticks_per_second(
-    integrator: str, substeps: int, n: int, repeats: int, stations: int = 16, ticks: int = 100
-) -> float:
-    import jax
-    import jax.numpy as jnp
-
-    from blimpjax import BlimpParams, dynamics, rest_state
-
-    params = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), BlimpParams())
-    state = jax.vmap(lambda z: rest_state(jnp.stack([0.0, 0.0, z])))(jnp.linspace(-150.0, -50.0, n))
-    commands = jnp.broadcast_to(jnp.linspace(-1.0, 1.0, 8), (ticks, n, 8))
-
-    def run(s, c):
-        def tick(x, command):
-            return jax.vmap(
-                lambda p, y, u: dynamics.step(
-                    p, y, u, 0.1, integrator=integrator, substeps=substeps, hull_stations=stations
-                )
-            )(params, x, command), None
-
-        return jax.lax.scan(tick, s, c)[0]
-
-    run = jax.jit(run)
-    jax.block_until_ready(run(state, commands))  # compile
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(run(state, commands))
-        best = min(best, time.perf_counter() - t0)
-    return n * ticks / best
-
-
 def main(args: Args) -> dict:
+    import jax
+
+    from eval import bench_core
     from eval.progress import progress
 
     check_flags(args, ["blimps", "repeats"], lambda v: v >= 1, ">= 1")
@@ -207,11 +161,15 @@ def main(args: Args) -> dict:
         row |= {"hull_stations": stations, "hull_evaluations_per_tick": STAGES[integrator] * inner}
         flown = fly(params, start, commands, 0.1, integrator, inner=inner, stations=stations)
         row["against_continuous"], row["against_held"] = errors(flown, continuous), errors(flown, held)
-        row |= cost_per_tick(integrator, inner, stations)
+        numerics = {"integrator": integrator, "substeps": inner, "hull_stations": stations}
+        cost = bench_core.flops_per_tick(**numerics)
+        row |= {"flops": cost["flops"], "bytes": cost["bytes"]}
         if args.timing_blimps:
-            row["ticks_per_s"] = ticks_per_second(
-                integrator, inner, args.timing_blimps, args.repeats, stations
+            devices = jax.devices()[:1]
+            rate = bench_core.physics_ticks_per_second(
+                args.timing_blimps, 100, args.repeats, devices, **numerics
             )
+            row["ticks_per_s"] = rate
         rows.append(row)
     base = rows[0]
     print(

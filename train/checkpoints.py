@@ -165,10 +165,16 @@ def _quiet_absl() -> Any:
 
 def _set_aside(manager: Any, step: int, error: Exception, say: Callable[[str], None]) -> None:
     directory = Path(manager.directory)
-    aside = directory.parent / "orbax-damaged" / str(step)
-    aside.parent.mkdir(exist_ok=True)
-    shutil.rmtree(aside, ignore_errors=True)
-    shutil.move(str(directory / str(step)), aside)
+    set_aside(directory / str(step), directory.parent / "orbax-damaged", step, error, say)
     manager.reload()
+
+
+def set_aside(path: Path, damaged_dir: Path, step: int, error: Exception, say: Callable[[str], None]) -> None:
+    """Move the damaged checkpoint `path` into `damaged_dir` (replacing an earlier one of its name) and
+    say so in one line, with the first line of `error`."""
+    aside = damaged_dir / path.name
+    damaged_dir.mkdir(exist_ok=True)
+    shutil.rmtree(aside, ignore_errors=True)
+    shutil.move(str(path), aside)
     reason = (str(error).strip().splitlines() or [type(error).__name__])[0][:160]
     say(f"note: checkpoint {step} is damaged ({reason}); moved it to {aside} and took the one before")

@@ -47,7 +47,7 @@ import tyro
 import blimpjax.env
 from blimpjax.config import EnvConfig
 from blimpjax.policy import export_ppo_policy
-from train import launch, logs, ppo_brax, rundir, sweep
+from train import checkpoints, launch, logs, ppo_brax, rundir, sweep
 from train.evaluate import evaluate_policy, print_bands, result_row
 from train.launch import UsageError, check_flags, parse, run_cli
 from train.plots import plot_learning_curve
@@ -242,11 +242,9 @@ def run(args: Args, devices: list) -> Path:
     resume = args.resume
     if resume is None:
         run_dir = rundir.run_directory(args.name, "ppo", args.runs_dir, args.overwrite)
-    else:
-        run_dir = resume.resolve()
-    if resume is None:
         interval = evaluation_interval(args.num_evals, args.total_steps, iteration_steps(args))
     else:  # a resumed run keeps its evaluations' interval, also when --total-steps extends it
+        run_dir = resume.resolve()
         interval = rundir.read_config(run_dir)["evaluation_interval_steps"]
     saved = {"algorithm": "ppo", **rundir.flat_fields(args, skip=rundir.NOT_SAVED)}
     rundir.write_json(run_dir / "config.json", saved | {"evaluation_interval_steps": interval})
@@ -282,6 +280,10 @@ def run(args: Args, devices: list) -> Path:
         network_factory=ppo_brax.network_factory(args),
     )
 
+    def export(params) -> None:
+        settings = (args.preset, args.activation, args.normalize_observations, reward_config(args))
+        export_ppo_policy(policy_path, params, *settings)
+
     def write_row(step: int, training: dict) -> None:
         e, t = latest["metrics"], {k: float(np.mean(v)) for k, v in training.items()}
         wall = time.perf_counter() - t0
@@ -306,14 +308,7 @@ def run(args: Args, devices: list) -> Path:
             return
         step += done_steps
         params = ppo_brax.host_params(params)
-        export_ppo_policy(
-            policy_path,
-            params,
-            args.preset,
-            args.activation,
-            args.normalize_observations,
-            reward_config(args),
-        )
+        export(params)
         metrics = jax.tree.map(np.asarray, evaluate(params, eval_key, args.curve_episodes))
         evaluation = latest["evaluation"] + (step > latest["step"])
         latest.update(step=step, params=params, metrics=metrics, evaluation=evaluation)
@@ -344,9 +339,7 @@ def run(args: Args, devices: list) -> Path:
     else:
         params = ppo_brax.host_params(restored)
     train_wall = time.perf_counter() - t0
-    export_ppo_policy(
-        policy_path, params, args.preset, args.activation, args.normalize_observations, reward_config(args)
-    )
+    export(params)
 
     row = {"member": 0, "config": reward_config(args), "seed": args.seed, "env_steps": planned}
     row["train_wall_s"] = round(train_wall, 1)  # compilation and the evaluations included
@@ -375,9 +368,7 @@ def run(args: Args, devices: list) -> Path:
 def last_checkpoint(directory: Path) -> tuple[int, Any]:
     """(evaluation, params) of the newest of a run's brax checkpoints that loads; (0, None) when there
     is none (the run starts again from the beginning). A damaged one is moved aside to
-    `brax-checkpoints-damaged/` with a one-line note."""
-    import shutil
-
+    `brax-checkpoints-damaged/` with a one-line note (train.checkpoints.set_aside)."""
     from brax.training import checkpoint
 
     steps = sorted((int(p.name) for p in directory.glob("[0-9]*") if p.name.isdigit()), reverse=True)
@@ -386,12 +377,8 @@ def last_checkpoint(directory: Path) -> tuple[int, Any]:
         try:
             return evaluation, checkpoint.load(path)
         except Exception as error:  # noqa: BLE001  (any unreadable checkpoint is damage)
-            aside = directory.parent / f"{CHECKPOINTS}-damaged" / path.name
-            aside.parent.mkdir(exist_ok=True)
-            shutil.rmtree(aside, ignore_errors=True)
-            shutil.move(str(path), aside)
-            reason = (str(error).strip().splitlines() or [type(error).__name__])[0][:160]
-            print(f"note: checkpoint {evaluation} is damaged ({reason}); moved it to {aside}", flush=True)
+            damaged_dir = directory.parent / f"{CHECKPOINTS}-damaged"
+            checkpoints.set_aside(path, damaged_dir, evaluation, error, lambda line: print(line, flush=True))
     return 0, None
 
 

@@ -50,9 +50,11 @@ def _is_static(field: dataclasses.Field) -> bool:
 
 def _value(config: EnvConfig, name: str) -> Any:
     value = getattr(config, name)
-    if isinstance(value, bool | int | float | str):
-        return value
-    # float32 as the env holds it, written as its shortest decimal (0.95)
+    return value if isinstance(value, bool | int | float | str) else _float32(value)
+
+
+def _float32(value: Any) -> Any:
+    """A number or a pair as the env holds it, float32, written as its shortest decimal (0.95)."""
     array = np.asarray(value, np.float32)
     return float(str(array)) if array.ndim == 0 else tuple(float(str(x)) for x in array)
 
@@ -65,10 +67,7 @@ def declared_default(name: str, preset: str = "paper", reward: str = "ours") -> 
     overrides = {"preset": preset} | PRESET_FIELDS[preset] | REWARDS[reward]
     field = EnvConfig.__dataclass_fields__[name]
     raw = overrides.get(name, field.metadata.get("default", field.default))
-    if isinstance(raw, bool | str) or _is_static(field):
-        return raw
-    value = np.asarray(raw, np.float32)
-    return float(str(value)) if value.ndim == 0 else tuple(float(str(x)) for x in value)
+    return raw if _is_static(field) or isinstance(raw, bool | str) else _float32(raw)
 
 
 def task_default(name: str) -> Any:
