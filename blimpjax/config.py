@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from blimpjax.dynamics import DEFAULT_INTEGRATOR
 from blimpjax.validation import check_range, coerce_sequences, is_concrete
 
 PRESETS = ("paper", "full")
@@ -66,6 +67,10 @@ class EnvConfig:
     )
     ticks_per_step: int = _static(5, "Physics ticks per policy step.")
     dt: float = _static(0.1, "Physics tick in s.")
+    integrator: str = _static(
+        DEFAULT_INTEGRATOR,
+        "The physics tick's integration scheme: rk4, rk2, euler or rk4-held (docs/physics.md, 'Numerics').",
+    )
     increment_per_tick: bool = _static(
         True, "Apply the action's command change on every tick (the reference code) or once per step."
     )
@@ -192,6 +197,10 @@ def _validate(config: EnvConfig) -> None:
     for name, low in (("episode_steps", 1), ("ticks_per_step", 1)):
         if int(getattr(config, name)) < low:
             raise ValueError(f"EnvConfig.{name} must be >= {low}, got {getattr(config, name)}")
+    from blimpjax.dynamics import INTEGRATORS
+
+    if config.integrator not in INTEGRATORS:
+        raise ValueError(f"EnvConfig.integrator must be one of {INTEGRATORS}, got {config.integrator!r}")
     if not 0.0 < float(config.dt) <= 1.0:
         raise ValueError(f"EnvConfig.dt must be in (0, 1] s, got {config.dt}")
     for name, (low, high) in _RANGES.items():

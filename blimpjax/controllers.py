@@ -406,8 +406,12 @@ def load_controller(
         raise ValueError(
             f"{spec} is not a policy file written by train.qrdqn or train.ppo ({error})"
         ) from error
+    # a file written before the integrator was recorded was trained on RK4
+    integrator = policy.metadata.get("reward_config", {}).get("integrator", "rk4")
     config = with_noise(
-        make_config(policy.metadata.get("preset", "paper"), continuous=policy.continuous),
+        make_config(
+            policy.metadata.get("preset", "paper"), continuous=policy.continuous, integrator=integrator
+        ),
         noise,
         obs_noise_std,
     )

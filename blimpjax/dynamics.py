@@ -261,6 +261,8 @@ def advance_gust(params: BlimpParams, state: BlimpState, dt: float, noise: jax.A
 # velocities); RK4 with the hull's and actuators' forces evaluated once per step, at its start, and
 # held across its four stages. eval.integrators measures them against RK4 at 1 ms.
 INTEGRATORS = ("rk4", "rk2", "euler", "rk4-held")
+# The scheme `step`, `advance` and `EnvConfig` use unless told otherwise (docs/physics.md, "Numerics").
+DEFAULT_INTEGRATOR = "rk4"
 
 
 def _integrate(f, x0, dt: float, integrator: str, aero):
@@ -295,7 +297,7 @@ def _step(
     command: jax.Array,
     gust_noise: jax.Array,
     dt: float,
-    integrator: str = "rk4",
+    integrator: str = DEFAULT_INTEGRATOR,
     substeps: int = 1,
     stations: int = 16,
 ) -> BlimpState:
@@ -367,19 +369,26 @@ def _components_first(plain):
 
 
 @functools.cache
-def _batchable_step(dt: float, integrator: str = "rk4", substeps: int = 1, stations: int = 16):
+def _batchable_step(dt: float, integrator: str = DEFAULT_INTEGRATOR, substeps: int = 1, stations: int = 16):
     """`_step` at a fixed dt, components first under `jax.vmap`."""
     numerics = {"integrator": integrator, "substeps": substeps, "stations": stations}
     return _components_first(functools.partial(_step, dt=dt, **numerics))
 
 
-def _advance(params: BlimpParams, state: BlimpState, commands: jax.Array, gust_noise: jax.Array, dt: float):
+def _advance(
+    params: BlimpParams,
+    state: BlimpState,
+    commands: jax.Array,
+    gust_noise: jax.Array,
+    dt: float,
+    integrator: str = DEFAULT_INTEGRATOR,
+):
     """`_step` once per row of `commands` (ticks first, in either layout), and whether any tick ended on the
     ground."""
 
     def tick(carry, xs):
         state, touched = carry
-        state = _step(params, state, xs[0], xs[1], dt)
+        state = _step(params, state, xs[0], xs[1], dt, integrator)
         return (state, touched | (state.position_ned[2] >= 0.0)), None
 
     (state, touched), _ = jax.lax.scan(tick, (state, state.position_ned[2] > jnp.inf), (commands, gust_noise))
@@ -387,10 +396,10 @@ def _advance(params: BlimpParams, state: BlimpState, commands: jax.Array, gust_n
 
 
 @functools.cache
-def _batchable_advance(dt: float):
+def _batchable_advance(dt: float, integrator: str = DEFAULT_INTEGRATOR):
     """`_advance` at a fixed dt, components first under `jax.vmap`: one transpose in and out for all its
     ticks."""
-    return _components_first(functools.partial(_advance, dt=dt))
+    return _components_first(functools.partial(_advance, dt=dt, integrator=integrator))
 
 
 def advance(
@@ -399,8 +408,10 @@ def advance(
     commands: jax.Array,
     dt: float = 0.1,
     gust_noise: jax.Array | None = None,
+    integrator: str = DEFAULT_INTEGRATOR,
 ) -> tuple[BlimpState, jax.Array]:
-    """`step` once for each row of `commands` (ticks, 8), with `gust_noise` (ticks, 3) per tick.
+    """`step` once for each row of `commands` (ticks, 8), with `gust_noise` (ticks, 3) per tick, each tick
+    by `integrator` (as `step`'s).
 
     Returns the last state and whether any tick ended on the ground (z >= 0). The same numbers
     as a `lax.scan` of `step` (up to float32 rounding); under `jax.vmap` the batch is laid out
@@ -410,7 +421,7 @@ def advance(
     commands = jnp.asarray(commands, jnp.float32)
     if gust_noise is None:
         gust_noise = jnp.zeros((commands.shape[0], 3), jnp.float32)
-    return _batchable_advance(float(dt))(params, state, commands, gust_noise)
+    return _batchable_advance(float(dt), _checked(integrator))(params, state, commands, gust_noise)
 
 
 def step(
@@ -419,7 +430,7 @@ def step(
     command: jax.Array,
     dt: float = 0.1,
     gust_noise: jax.Array | None = None,
-    integrator: str = "rk4",
+    integrator: str = DEFAULT_INTEGRATOR,
     substeps: int = 1,
     hull_stations: int = 16,
 ) -> BlimpState:
@@ -428,8 +439,8 @@ def step(
     `gust_noise` is a (3,) standard-normal draw that drives the turbulence; without it the
     gust state only decays (the env passes fresh noise every tick). `jax.vmap` it for many
     blimps: its batching rule runs the batch components first (`_batchable_step`). `integrator` is
-    one of `INTEGRATORS` ("rk4", the default: docs/physics.md, "Numerics"), applied in `substeps`
-    equal steps of `dt` with the actuators advanced once for the whole of `dt`; the hull's strip
+    one of `INTEGRATORS` (`DEFAULT_INTEGRATOR` unless told: docs/physics.md, "Numerics"), applied in
+    `substeps` equal steps of `dt` with the actuators advanced once for the whole of `dt`; the hull's strip
     theory at `hull_stations` Gauss-Legendre stations.
     """
     if gust_noise is None:

@@ -6,6 +6,10 @@ end by truncation at `episode_steps` (bootstrap through it) or by termination on
 ground (no bootstrap). With `auto_reset` (default) a finished env starts a new episode in the
 same step, with a freshly sampled target and freshly drawn conditions; the observation it
 ended on is kept in `info["final_obs"]` for bootstrapping.
+
+The next episode is drawn ahead (`BlimpEnv.step`, "Episodes drawn ahead"): the k-th episode of an
+env comes from `fold_in(episode_key, k)` whenever it is drawn, so a step on which no env ended does
+no fresh-episode work, and the numbers do not depend on when the draws happen.
 """
 
 from __future__ import annotations
@@ -17,10 +21,16 @@ import jax.numpy as jnp
 from flax import struct
 
 from blimpjax import dynamics
+from blimpjax.actions import ACTION_NAMES as ACTION_NAMES
+from blimpjax.actions import action_table as action_table
+from blimpjax.actions import action_toward as action_toward
+from blimpjax.actions import command_delta, command_limits, idle_command
+from blimpjax.actions import continuous_basis as continuous_basis
 from blimpjax.brax_base import Env, State
 from blimpjax.config import EnvConfig
-from blimpjax.dynamics import F0, F2, M0, M1, M2, SERVO, BlimpState
+from blimpjax.dynamics import F0, F2, M0, M2, SERVO, BlimpState
 from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
+from blimpjax.lanes import where, where_computed
 from blimpjax.layout import OBS_SCALE, OBS_SIZE
 from blimpjax.params import BlimpParams
 
@@ -42,96 +52,6 @@ FLIGHT_METRICS = ("distance_m", "altitude_error_m", "crashed")
 # Valid where `done`: the statistics of the episode that just ended (so far, elsewhere).
 EPISODE_METRICS = ("episode_return", "episode_reached", "episode_held", "episode_steps")
 METRICS = ("reward", *REWARD_TERMS, *FLIGHT_METRICS, *EPISODE_METRICS)
-ACTION_NAMES = (
-    "IDLE",
-    "THRUST+",
-    "THRUST-",
-    "NOSE_UP",
-    "NOSE_DOWN",
-    "NOSE_LEFT",
-    "NOSE_RIGHT",
-    "SERVO+",
-    "SERVO-",
-)
-
-
-def action_table(config: EnvConfig) -> jax.Array:
-    """(num_actions, 8) command change per tick for each discrete action (paper Table of actions)."""
-    t, f, s = config.thrust_increment, config.fin_increment, config.servo_increment
-    z = jnp.zeros_like(t)
-
-    def row(m0=z, m1=z, m2=z, sv=z, f0=z, f1=z, f2=z, f3=z):
-        return jnp.stack([m0, m1, m2, sv, f0, f1, f2, f3])
-
-    rows = [
-        row(),
-        row(m0=t, m1=t),
-        row(m0=-t, m1=-t),
-        row(f0=f, f1=f),
-        row(f0=-f, f1=-f),
-        row(m2=f, f2=f, f3=f),
-        row(m2=-f, f2=-f, f3=-f),
-    ]
-    if config.preset == "full":
-        rows += [row(sv=s), row(sv=-s)]
-    return jnp.stack(rows)
-
-
-def action_toward(error: jax.Array, step: jax.Array) -> jax.Array:
-    """The discrete action toward a goal on the paper's three channels (thrust m0, elevator f0, rudder
-    f2): `error` (3,) is goal minus current and `step` (3,) one policy step's change of each. The
-    channel furthest from its goal in steps moves (THRUST+- 1/2, NOSE_UP/DOWN 3/4, NOSE_LEFT/RIGHT
-    5/6, as `action_table`); IDLE (0) once every channel is within half a step. int32."""
-    scaled = jnp.abs(error) / step
-    channel = jnp.argmax(scaled)
-    action = 1 + 2 * channel + (error[channel] < 0)  # up: 1, 3, 5; down: 2, 4, 6
-    return jnp.where(scaled[channel] < 0.5, 0, action).astype(jnp.int32)
-
-
-def continuous_basis(config: EnvConfig) -> jax.Array:
-    """(k, 8): command change per tick for a continuous action of +1 on each channel."""
-    table = action_table(config)
-    channels = [table[1], table[3], table[5]]  # thrust, nose up, nose left
-    if config.preset == "full":
-        channels.append(table[7])  # servo
-    return jnp.stack(channels)
-
-
-def command_delta(config: EnvConfig, action: jax.Array) -> jax.Array:
-    """(8,) command change per tick for an action: a row of the action table, or continuous rates times the
-    basis."""
-    if config.continuous:
-        return jnp.clip(action, -1.0, 1.0) @ continuous_basis(config)
-    return action_table(config)[action]
-
-
-def command_limits(config: EnvConfig) -> tuple[jax.Array, jax.Array]:
-    """Lower and upper bound of each of the 8 actuator commands under the preset."""
-    one = jnp.ones(8)
-    low = (
-        -one.at[M0]
-        .set(-config.thrust_range[0])
-        .at[M1]
-        .set(-config.thrust_range[0])
-        .at[SERVO]
-        .set(-config.servo_range[0])
-    )
-    high = (
-        one.at[M0]
-        .set(config.thrust_range[1])
-        .at[M1]
-        .set(config.thrust_range[1])
-        .at[SERVO]
-        .set(config.servo_range[1])
-    )
-    return low, high
-
-
-def idle_command(config: EnvConfig) -> jax.Array:
-    """The command an episode starts from: zero, clipped to the preset (the paper's servo at its fixed
-    angle)."""
-    low, high = command_limits(config)
-    return jnp.clip(jnp.zeros(dynamics.NUM_ACTUATORS, jnp.float32), low, high)
 
 
 def held_window_steps(config: EnvConfig) -> int:
@@ -248,9 +168,19 @@ class BlimpEnv(Env):
     and the `key`; `state.metrics` holds every reward term and a few flight numbers.
     """
 
-    def __init__(self, config: EnvConfig | None = None, base_params: BlimpParams | None = None):
+    def __init__(
+        self,
+        config: EnvConfig | None = None,
+        base_params: BlimpParams | None = None,
+        refill_every_steps: int = 10,
+    ):
+        """`refill_every_steps`: how often (policy steps since reset) the envs that started their drawn-ahead
+        episode draw the one after it, all in one batch; only the speed depends on it, not the numbers."""
+        if int(refill_every_steps) < 1:
+            raise ValueError(f"refill_every_steps must be at least 1, got {refill_every_steps}")
         self.config = config if config is not None else EnvConfig()
         self.base_params = base_params if base_params is not None else BlimpParams()
+        self.refill_every_steps = int(refill_every_steps)
 
     # ----- brax Env interface -----
     @property
@@ -268,28 +198,50 @@ class BlimpEnv(Env):
     def reset(self, rng: jax.Array) -> State:
         key, episode_key = jax.random.split(rng)
         blimp, params, target_ned = self.sample_episode(episode_key)
-        return self.start(key, blimp, params, target_ned)
+        return self.start(key, blimp, params, target_ned, episode_key=episode_key)
 
-    def start(self, key: jax.Array, blimp: BlimpState, params: BlimpParams, target_ned: jax.Array) -> State:
+    def start(
+        self,
+        key: jax.Array,
+        blimp: BlimpState,
+        params: BlimpParams,
+        target_ned: jax.Array,
+        episode_key: jax.Array | None = None,
+    ) -> State:
         """The first state of a given episode (a task's spawn, target and conditions); `key` drives its
-        noise."""
-        command = idle_command(self.config)
+        noise. With `auto_reset`, the episodes after it come from `episode_key` (default: from `key`)."""
         obs = observe(blimp, target_ned)
         zero = jnp.float32(0.0)
         info: dict[str, Any] = {
-            "params": params,
-            "target_ned": target_ned,
-            "command": command,
-            "steps": jnp.int32(0),
+            **self._episode_info(params, target_ned),
             "truncation": zero,
             "final_obs": obs,
+            "key": key,
+        }
+        if self.config.auto_reset:
+            episode_key = jax.random.fold_in(key, 2) if episode_key is None else episode_key
+            info |= {
+                "episode_key": episode_key,
+                "episode_index": jnp.int32(0),
+                "clock": jnp.int32(0),
+                "next_episode": self._draw(episode_key, jnp.int32(1)),
+                "next_ready": jnp.bool_(True),
+            }
+        metrics = {name: zero for name in METRICS}
+        return State(pipeline_state=blimp, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
+
+    def _episode_info(self, params: BlimpParams, target_ned: jax.Array) -> dict[str, Any]:
+        """What an episode's info starts from."""
+        zero = jnp.float32(0.0)
+        return {
+            "params": params,
+            "target_ned": target_ned,
+            "command": idle_command(self.config),
+            "steps": jnp.int32(0),
             "episode_return": zero,
             "episode_reached": zero,
             "episode_held": zero,
-            "key": key,
         }
-        metrics = {name: zero for name in METRICS}
-        return State(pipeline_state=blimp, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
         """One policy step of a discrete (or continuous) action: its command change on every tick."""
@@ -311,7 +263,8 @@ class BlimpEnv(Env):
         physics, observation, reward and episode ends. Returns the new state and the controller's carry."""
         cfg = self.config
         info = state.info
-        key, k_noise, k_reset = jax.random.split(info["key"], 3)
+        # (the third key once drew the fresh episodes; split in three, the noise stays as it was)
+        key, k_noise, _ = jax.random.split(info["key"], 3)
         params: BlimpParams = info["params"]
         target_ned = info["target_ned"]
         low, high = command_limits(cfg)
@@ -332,7 +285,7 @@ class BlimpEnv(Env):
 
             command, sent = jax.lax.scan(command_tick, info["command"], act_noise)
             blimp, crashed = dynamics.advance(
-                params, state.pipeline_state, sent, cfg.dt, gust_noise=gust_noise
+                params, state.pipeline_state, sent, cfg.dt, gust_noise=gust_noise, integrator=cfg.integrator
             )
         else:
 
@@ -341,7 +294,9 @@ class BlimpEnv(Env):
                 carry, command = controller.tick(carry, blimp, target_ned, command)
                 command = jnp.clip(command, low, high)
                 sent = jnp.clip(command + noise[0], low, high)
-                blimp = dynamics.step(params, blimp, sent, cfg.dt, gust_noise=noise[1])
+                blimp = dynamics.step(
+                    params, blimp, sent, cfg.dt, gust_noise=noise[1], integrator=cfg.integrator
+                )
                 return (blimp, command, touched | (blimp.position_ned[2] >= 0.0), carry), None
 
             start = (state.pipeline_state, info["command"], jnp.bool_(False), carry)
@@ -393,7 +348,7 @@ class BlimpEnv(Env):
             info=new_info,
         )
         if cfg.auto_reset:
-            state = self._reset_where_done(state, done, k_reset)
+            state = self._reset_where_done(state, done)
         return state, carry
 
     def retarget(self, state: State, target_ned: jax.Array) -> State:
@@ -440,20 +395,40 @@ class BlimpEnv(Env):
         )
         return blimp, params, target_ned
 
-    def _reset_where_done(self, state: State, done: jax.Array, key: jax.Array) -> State:
-        fresh = self.reset(key)
-        keep = ("final_obs", "truncation", "key")  # the ending step's view survives the reset
+    def _draw(self, episode_key: jax.Array, index: jax.Array) -> dict[str, Any]:
+        """Episode `index` (1, 2, ...) of the env whose episodes come from `episode_key`, ready to start."""
+        blimp, params, target_ned = self.sample_episode(jax.random.fold_in(episode_key, index))
+        return {"blimp": blimp, "params": params, "target_ned": target_ned, "obs": observe(blimp, target_ned)}
+
+    def _reset_where_done(self, state: State, done: jax.Array) -> State:
+        """Episodes drawn ahead: where `done`, the env starts the episode waiting in `next_episode`; every
+        `refill_every_steps` steps the envs that used theirs draw the next one, in one batch. An env that
+        ends twice in between draws its episode in the step (skipped on steps where none does)."""
+        info = state.info
+        ready = info["next_ready"]
+        fresh = where_computed(
+            done & ~ready,
+            lambda: self._draw(info["episode_key"], info["episode_index"] + 1),
+            info["next_episode"],
+        )
+        started = self._episode_info(fresh["params"], fresh["target_ned"])
+        index = info["episode_index"] + done.astype(jnp.int32)
+        ready = ready & ~done
+        clock = info["clock"] + 1
+        due = (clock % self.refill_every_steps == 0) & ~ready
+        next_episode = where_computed(
+            due, lambda: self._draw(info["episode_key"], index + 1), info["next_episode"]
+        )
         info = {
-            name: (state.info[name] if name in keep else _where(done, fresh.info[name], state.info[name]))
-            for name in state.info
+            **info,
+            **where(done, started, {name: info[name] for name in started}),
+            "episode_index": index,
+            "clock": clock,
+            "next_episode": next_episode,
+            "next_ready": ready | due,
         }
-        info["key"] = state.info["key"]
         return state.replace(
-            pipeline_state=_where(done, fresh.pipeline_state, state.pipeline_state),
-            obs=jnp.where(done, fresh.obs, state.obs),
+            pipeline_state=where(done, fresh["blimp"], state.pipeline_state),
+            obs=jnp.where(done, fresh["obs"], state.obs),
             info=info,
         )
-
-
-def _where(condition: jax.Array, new: Any, old: Any) -> Any:
-    return jax.tree.map(lambda a, b: jnp.where(condition, a, b), new, old)

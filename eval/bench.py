@@ -61,6 +61,8 @@ class Args:
     """Fresh episodes for the greedy success rate of both agents in the side-by-side comparison."""
     ours_steps: int = 8_192_000
     """Env steps of the `train.qrdqn` run (main-job defaults, 4096 envs) beside SB3's."""
+    integrator: str = "rk4"
+    """The physics tick's scheme for every section (rk4, rk2, euler, rk4-held: docs/physics.md)."""
     json: Path | None = None
     """Write the results here as JSON."""
 
@@ -76,6 +78,10 @@ def _check(args: Args) -> None:
         raise UsageError("--train-devices must be integers >= 0 (0: all)")
     if args.gym_steps < 0 or args.peers_budget < 0 or args.peers_eval_episodes < 1:
         raise UsageError("--gym-steps and --peers-budget must be >= 0, --peers-eval-episodes >= 1")
+    from blimpjax.dynamics import INTEGRATORS
+
+    if args.integrator not in INTEGRATORS:
+        raise UsageError(f"--integrator must be one of {INTEGRATORS}, got {args.integrator!r}")
     if args.peers_budget and args.ours_steps < 4096 * 50:
         raise UsageError("--ours-steps must be at least one chunk of the main job (4096 envs x 50 = 204800)")
 
@@ -96,25 +102,26 @@ def _python_json(command: list[str], what: str) -> dict:
 
 
 def training_throughput(
-    sizes: tuple[int, ...], iterations: int, devices: tuple[int, ...] = (0,)
+    sizes: tuple[int, ...], iterations: int, devices: tuple[int, ...] = (0,), integrator: str = "rk4"
 ) -> list[dict]:
-    """`train.qrdqn` env steps/s per (devices, num_envs), each in a fresh process."""
+    """`train.qrdqn` env steps/s per (devices, num_envs), each in a fresh process, beside the env alone
+    and the iteration without its gradient steps on the same devices (`eval.bench_train`)."""
     if not sizes:
         return []
-    header = (
-        f"{'devices':>7} {'num_envs':>8} {'train steps/s':>14} {'grad steps/iter':>16} {'replay ratio':>13}"
-    )
-    header += f" {'first chunk s':>14}"
-    print("\ntraining throughput (train.qrdqn defaults, learning included)")
+    header = f"{'devices':>7} {'num_envs':>8} {'train steps/s':>14} {'env alone':>10} {'train/env':>9}"
+    header += f" {'iteration ms':>12} {'actor ms':>9} {'env ms':>7} {'gradient ms':>11} {'grad steps':>10}"
+    print("\ntraining throughput (train.qrdqn defaults, teacher and learning included)")
     print(header)
     print("-" * len(header))
     rows = []
     for d, n in progress([(d, n) for d in devices for n in sizes], "training benchmark"):
-        command = ["-m", "eval.bench_train", str(iterations), str(d), str(n)]
+        command = ["-m", "eval.bench_train", str(iterations), str(d), str(n), f"integrator={integrator}"]
         row = _python_json(command, f"the training benchmark at num_envs {n}")
         print(
-            f"{row['devices']:>7} {n:>8} {row['env_steps_per_s']:>14,.0f} {row['gradient_steps']:>16} "
-            f"{row['replay_ratio']:>13.2f} {row['first_chunk_s']:>14.1f}",
+            f"{row['devices']:>7} {n:>8} {row['env_steps_per_s']:>14,.0f}"
+            f" {row['env_alone_steps_per_s']:>10,.0f}"
+            f" {row['training_over_env']:>9.2f} {row['iteration_ms']:>12.1f} {row['actor_ms']:>9.1f}"
+            f" {row['env_alone_ms']:>7.1f} {row['gradient_steps_ms']:>11.1f} {row['gradient_steps']:>10}",
             flush=True,
         )
         rows.append(row)
@@ -233,13 +240,29 @@ def side_by_side(budget_s: float, eval_episodes: int, ours_steps: int) -> dict |
     return {"sb3": sb3, "ours": ours, "train_steps_per_s_ratio": ratio}
 
 
+def ratios(result: dict) -> dict[str, float]:
+    """The run's ratios, which the code controls on any machine: env / physics at each size, training /
+    the env alone on the training's own devices at each size, ours / SB3."""
+    out = {}
+    for row in result["results"]:
+        if "env_over_physics" in row:
+            out[f"env/physics at {row['num_blimps']}"] = row["env_over_physics"]
+    for row in result["training"]:
+        if "training_over_env" in row:
+            out[f"training/env at {row['num_envs']} on {row['devices']}"] = row["training_over_env"]
+    if result.get("side_by_side"):
+        out["ours/SB3 training env steps/s"] = result["side_by_side"]["train_steps_per_s_ratio"]
+    return out
+
+
 def main(args: Args) -> dict:
     _check(args)
     devices = args.devices or os.cpu_count() or 1
     force_host_devices(devices)  # before JAX's first operation
     import jax
 
-    from eval.bench_core import env_ticks_per_second, flops_per_tick, physics_ticks_per_second
+    from blimpjax.config import EnvConfig
+    from eval.bench_core import env_ticks_per_second, flops_per_tick, machine_limits, physics_ticks_per_second
 
     backend = jax.default_backend()
     used = jax.devices()[: (devices if backend == "cpu" else 1)]
@@ -247,27 +270,50 @@ def main(args: Args) -> dict:
         f"blimpjax simulator benchmark: {backend}, {len(used)} device(s), "
         f"{platform.processor() or platform.machine()}"
     )
-    flops = flops_per_tick()
-    print(f"cost of one tick per blimp (XLA cost analysis): {flops['flops']:.0f} FLOPs,")
+    numerics = {"integrator": args.integrator}
+    flops = flops_per_tick(**numerics)
+    limits = machine_limits(used)
+    print(f"cost of one {args.integrator} tick per blimp (XLA cost analysis): {flops['flops']:.0f} FLOPs,")
     print(
         f"  {flops['transcendentals']:.0f} transcendentals, {flops['bytes']:.0f} bytes of fusion "
         f"inputs/outputs"
     )
-    rows = []
-    header = (
-        f"{'blimps':>8} {'physics ticks/s':>16} {'x real time':>12} {'env ticks/s':>14} {'env steps/s':>12}"
+    print(
+        f"this machine on {len(used)} device(s): {limits['stream_gb_per_s']:.1f} GB/s streaming, "
+        f"{limits['matmul_gflop_per_s']:.0f} GFLOP/s in an fp32 matmul"
     )
+    rows = []
+    header = f"{'blimps':>8} {'physics ticks/s':>16} {'x real time':>12} {'GFLOP/s':>8} {'of matmul':>9}"
+    header += f" {'GB/s':>6} {'of stream':>9}"
+    if args.env:
+        header += f" {'env ticks/s':>12} {'env steps/s':>12} {'env/physics':>11}"
     print(header)
     print("-" * len(header))
+    config = EnvConfig(integrator=args.integrator)
     for n in progress(args.sizes, "simulator benchmark"):
         shards = len(used) if n % len(used) == 0 else 1
-        phys = physics_ticks_per_second(n, args.ticks, args.repeats, used[:shards])
-        row = {"num_blimps": n, "devices": shards, "physics_ticks_per_s": phys, "realtime_factor": phys * 0.1}
-        line = f"{n:>8} {phys:>16,.0f} {phys * 0.1:>12,.0f}"
+        phys = physics_ticks_per_second(n, args.ticks, args.repeats, used[:shards], **numerics)
+        gflops, gbs = phys * flops["flops"] / 1e9, phys * flops["bytes"] / 1e9
+        row = {
+            "num_blimps": n,
+            "devices": shards,
+            "physics_ticks_per_s": phys,
+            "realtime_factor": phys * 0.1,
+            "physics_gflop_per_s": gflops,
+            "physics_fusion_gb_per_s": gbs,
+            "of_matmul": gflops / limits["matmul_gflop_per_s"],
+            "of_stream": gbs / limits["stream_gb_per_s"],
+        }
+        line = f"{n:>8} {phys:>16,.0f} {phys * 0.1:>12,.0f} {gflops:>8.1f} {row['of_matmul']:>9.0%}"
+        line += f" {gbs:>6.1f} {row['of_stream']:>9.0%}"
         if args.env:
-            env_ticks = env_ticks_per_second(n, args.ticks // 5, args.repeats, used[:shards])
-            row |= {"env_ticks_per_s": env_ticks, "env_steps_per_s": env_ticks / 5}
-            line += f" {env_ticks:>14,.0f} {env_ticks / 5:>12,.0f}"
+            env_ticks = env_ticks_per_second(n, args.ticks // 5, args.repeats, used[:shards], config)
+            row |= {
+                "env_ticks_per_s": env_ticks,
+                "env_steps_per_s": env_ticks / 5,
+                "env_over_physics": env_ticks / phys,
+            }
+            line += f" {env_ticks:>12,.0f} {env_ticks / 5:>12,.0f} {env_ticks / phys:>11.2f}"
         print(line, flush=True)
         rows.append(row)
     result = {
@@ -277,12 +323,18 @@ def main(args: Args) -> dict:
         "cpu_count": os.cpu_count(),
         "machine": platform.machine(),
         "jax_version": jax.__version__,
+        "integrator": args.integrator,
         "cost_per_tick": flops,
+        "machine_limits": limits,
         "results": rows,
         "gym": gym_comparison(args.gym_steps, rows),
-        "training": training_throughput(args.train_sizes, args.train_iterations, args.train_devices),
+        "training": training_throughput(
+            args.train_sizes, args.train_iterations, args.train_devices, args.integrator
+        ),
         "side_by_side": side_by_side(args.peers_budget, args.peers_eval_episodes, args.ours_steps),
     }
+    result["ratios"] = ratios(result)
+    print("\nratios (this run): " + ", ".join(f"{k} {v:.2f}" for k, v in result["ratios"].items()))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2))

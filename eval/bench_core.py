@@ -55,9 +55,14 @@ def physics_ticks_per_second(n: int, ticks: int, repeats: int, devices, **numeri
 
 
 def env_ticks_per_second(n: int, steps: int, repeats: int, devices, config: EnvConfig | None = None) -> float:
-    """`BlimpEnv.step` (paper preset, random actions) vmapped over n envs, in physics ticks per second."""
+    """`BlimpEnv.step` (paper preset, random actions) vmapped over n envs, in physics ticks per second.
+
+    The episode clocks are staggered as the trainers stagger them, so that episodes end (and the
+    auto-reset starts new ones) at the rate they do in training: about n / 400 envs per step."""
     env = BlimpEnv(config or EnvConfig())
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
+    clocks = jax.random.randint(jax.random.PRNGKey(2), (n,), 0, env.config.episode_steps)
+    states.info["steps"] = clocks.astype(states.info["steps"].dtype)
 
     @jax.jit
     def run(states, key):
@@ -80,4 +85,19 @@ def flops_per_tick(n: int = 256, **numerics: Any) -> dict[str, float]:
     return {
         k: float(cost.get(v, 0.0)) / n
         for k, v in (("flops", "flops"), ("transcendentals", "transcendentals"), ("bytes", "bytes accessed"))
+    }
+
+
+def machine_limits(devices, stream_mb: int = 256, matmul_n: int = 2048, repeats: int = 5) -> dict[str, float]:
+    """This machine's own ceilings through JAX on `devices` (one shard each, as the simulator runs):
+    streaming bandwidth (`y = a * x + b` over `stream_mb` MB per device, read and write counted) and the
+    fp32 matmul rate (one `matmul_n`-square product per device)."""
+    k = len(devices)
+    x = _shard(jnp.ones((k, stream_mb * 2**20 // 4), jnp.float32), devices)
+    stream_s = _best_time(jax.jit(lambda x: 1.0001 * x + 1.0), (x,), repeats)
+    a = _shard(jnp.ones((k, matmul_n, matmul_n), jnp.float32), devices)
+    matmul_s = _best_time(jax.jit(lambda a: jnp.einsum("kij,kjl->kil", a, a)), (a,), repeats)
+    return {
+        "stream_gb_per_s": 2 * x.size * 4 / stream_s / 1e9,
+        "matmul_gflop_per_s": 2 * k * matmul_n**3 / matmul_s / 1e9,
     }

@@ -12,15 +12,45 @@ import time
 from typing import Any
 
 
-def training_steps_per_second(num_envs: int, iterations: int, devices: int = 0, **flags: Any) -> dict:
-    """The main job's defaults at `num_envs` (and any other `flags`, e.g. batch_size), learning
-    from the first iteration, over `devices` devices."""
+def _chunk_seconds(args: Any, used: list) -> tuple[float, float, Any]:
+    """The compiling first chunk's seconds, the best of two timed chunks after it, and the last summary."""
     import jax
+
+    from train import sweep
+    from train.qrdqn import compile_train
+    from train.sharding import stack
+
+    init, update, _ = compile_train(args, used)
+    configs = stack(sweep.env_configs(args.env)[:1])
+    runner = init(configs, jax.random.PRNGKey(0)[None])
+    start = time.perf_counter()
+    runner, summary = update(configs, runner)  # compile and fill the replay buffer a little
+    jax.block_until_ready(summary)
+    compile_s, best = time.perf_counter() - start, float("inf")
+    for _ in range(2):
+        start = time.perf_counter()
+        runner, summary = update(configs, runner)
+        jax.block_until_ready(summary)
+        best = min(best, time.perf_counter() - start)
+    return compile_s, best, summary
+
+
+def training_steps_per_second(
+    num_envs: int, iterations: int, devices: int = 0, profile: bool = True, **flags: Any
+) -> dict:
+    """The main job's defaults at `num_envs` (and any other `flags`, e.g. batch_size), learning
+    from the first iteration, over `devices` devices.
+
+    With `profile`, the same process also times, on the same devices: the env alone (`BlimpEnv.step`
+    with random actions, `eval.bench_core`), and the iteration without its gradient steps (acting, the
+    teacher, the env, the replay insert and the batch gather); the rest of an iteration is the
+    gradient steps."""
+    import dataclasses
+
     import jax.numpy as jnp
 
-    from train import launch, sweep
-    from train.qrdqn import compile_train, make_args
-    from train.sharding import stack
+    from train import launch
+    from train.qrdqn import make_args
 
     args = make_args(
         num_envs=num_envs,
@@ -31,19 +61,9 @@ def training_steps_per_second(num_envs: int, iterations: int, devices: int = 0, 
         **flags,
     )
     used = launch.select_devices(devices, {"num-envs": num_envs, "batch-size": args.batch_size})
-    init, update, _ = compile_train(args, used)
-    configs = stack(sweep.env_configs(args.env)[:1])
-    runner = init(configs, jax.random.PRNGKey(0)[None])
-    start = time.perf_counter()
-    runner, summary = update(configs, runner)  # compile and fill the replay buffer a little
-    jax.block_until_ready(summary)
-    compile_s = time.perf_counter() - start
-    start = time.perf_counter()
-    runner, summary = update(configs, runner)
-    jax.block_until_ready(summary)
-    seconds = time.perf_counter() - start
+    compile_s, seconds, summary = _chunk_seconds(args, used)
     g = args.algo.gradient_steps_per_iteration()
-    return {
+    row = {
         "num_envs": num_envs,
         "devices": len(used),
         "gradient_steps": g,
@@ -54,6 +74,24 @@ def training_steps_per_second(num_envs: int, iterations: int, devices: int = 0, 
         "gradient_steps_per_s": g * iterations / seconds,
         "first_chunk_s": compile_s,
         "loss_finite": bool(jnp.all(jnp.isfinite(summary["loss"]))),
+    }
+    if not profile:
+        return row
+    from eval.bench_core import env_ticks_per_second
+    from train import sweep
+
+    config = sweep.env_configs(args.env)[0]
+    env_alone = env_ticks_per_second(num_envs, iterations, 3, used, config) / config.ticks_per_step
+    # no gradient step: what is left is the actor's side of an iteration
+    actor = dataclasses.replace(args, algo=dataclasses.replace(args.algo, gradient_steps=0))
+    _, actor_s, _ = _chunk_seconds(actor, used)
+    return row | {
+        "env_alone_steps_per_s": env_alone,
+        "training_over_env": row["env_steps_per_s"] / env_alone,
+        "iteration_ms": 1e3 * seconds / iterations,
+        "actor_ms": 1e3 * actor_s / iterations,
+        "env_alone_ms": 1e3 * num_envs / env_alone,
+        "gradient_steps_ms": 1e3 * (seconds - actor_s) / iterations,
     }
 
 

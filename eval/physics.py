@@ -101,7 +101,7 @@ def parse_overrides(items: tuple[str, ...]) -> dict:
 
 
 def fly(
-    named: dict[str, Scenario], integrator: str = "rk4", substeps: int = 1, hull_stations: int = 16
+    named: dict[str, Scenario], integrator: str | None = None, substeps: int = 1, hull_stations: int = 16
 ) -> dict[str, dict[str, np.ndarray]]:
     """Fly every scenario for TICKS ticks (`dynamics.step`'s `integrator` in `substeps` per tick); per
     scenario `position` (NED), `velocity` (body), `euler` (rad)."""
@@ -109,7 +109,7 @@ def fly(
     import jax.numpy as jnp
 
     from blimpjax import BlimpParams, rest_state, step
-    from blimpjax.dynamics import euler_angles
+    from blimpjax.dynamics import DEFAULT_INTEGRATOR, euler_angles
     from blimpjax.params import neutral_structure_mass
 
     def make_params(s: Scenario) -> BlimpParams:
@@ -127,7 +127,15 @@ def fly(
 
     def rollout(p, s, command):
         def tick(s, _):
-            s = step(p, s, command, DT, integrator=integrator, substeps=substeps, hull_stations=hull_stations)
+            s = step(
+                p,
+                s,
+                command,
+                DT,
+                integrator=integrator or DEFAULT_INTEGRATOR,
+                substeps=substeps,
+                hull_stations=hull_stations,
+            )
             roll, pitch, yaw = euler_angles(s)
             return s, (s.position_ned, s.velocity_body, jnp.stack([roll, pitch, yaw]))
 
@@ -292,8 +300,9 @@ class Args:
     """Draw the behaviour-target flights here (PNG)."""
     set: tuple[str, ...] = ()
     """BlimpParams overrides for every flight, FIELD=VALUE or FIELD=X,Y,Z (an ablation)."""
-    integrator: str = "rk4"
-    """The integrator of every tick (blimpjax.dynamics.INTEGRATORS; eval.integrators compares them)."""
+    integrator: str | None = None
+    """The integrator of every tick (blimpjax.dynamics.INTEGRATORS; eval.integrators compares them);
+    default: the model's (DEFAULT_INTEGRATOR)."""
     substeps: int = 1
     """Steps of the integrator per 0.1 s tick."""
     hull_stations: int = 16
@@ -313,21 +322,22 @@ def main(args: Args) -> dict:
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as error:
             raise SystemExit(f"error: cannot write {path}: {error.strerror}") from None
-    from blimpjax.dynamics import INTEGRATORS
+    from blimpjax.dynamics import DEFAULT_INTEGRATOR, INTEGRATORS
 
-    if args.integrator not in INTEGRATORS or args.substeps < 1 or args.hull_stations < 1:
+    integrator = args.integrator or DEFAULT_INTEGRATOR
+    if integrator not in INTEGRATORS or args.substeps < 1 or args.hull_stations < 1:
         raise SystemExit(
             f"error: --integrator must be one of {INTEGRATORS}, --substeps and --hull-stations >= 1"
         )
     overrides = parse_overrides(args.set)
-    runs = fly(scenarios(overrides), args.integrator, args.substeps, args.hull_stations)
+    runs = fly(scenarios(overrides), integrator, args.substeps, args.hull_stations)
     results = measure(runs)
     params = BlimpParams(**{k: np.asarray(v, np.float32) for k, v in overrides.items()})
     results["10_static_derivatives_6mps"] = static_derivatives(params, airspeed_mps=6.0)
     if overrides:
         results["overrides"] = overrides
-    if (args.integrator, args.substeps, args.hull_stations) != ("rk4", 1, 16):
-        numerics = {"integrator": args.integrator, "substeps": args.substeps}
+    if (integrator, args.substeps, args.hull_stations) != (DEFAULT_INTEGRATOR, 1, 16):
+        numerics = {"integrator": integrator, "substeps": args.substeps}
         results["integrator"] = numerics | {"hull_stations": args.hull_stations}
     for name, value in results.items():
         if name in ("overrides", "integrator"):

@@ -101,6 +101,7 @@ def run(args: Args) -> list[dict]:
             stored = sweep.from_saved(saved, sweep.env_flags(sweep=False))
             # the task's, as the trainer's evaluation flies (--eval-obs-noise)
             stored.pop("obs_noise_std", None)
+            stored["integrator"] = controller.config.integrator  # as trained (RK4 if the file does not say)
             config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
             act, obs_stack = controller.policy_action, controller.obs_stack
         config = with_overrides(config, overrides)

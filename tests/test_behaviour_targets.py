@@ -8,6 +8,8 @@ search) runs in one vmapped, jitted 300 s rollout, compiled once for the module,
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import pytest
@@ -113,7 +115,8 @@ def test_9_level_flight_can_be_trimmed(measured):
     # target 8 asks 10,000 (4 min here): slow set
     [300, pytest.param(10_000, marks=pytest.mark.slow)],
 )
-def test_8_random_commands_on_randomised_blimps_stay_finite(ticks):
+@pytest.mark.parametrize("integrator", ["rk4", "rk2"])
+def test_8_random_commands_on_randomised_blimps_stay_finite(ticks, integrator):
     n, hold = 4096, 50
     cfg = full_config()
     key = jax.random.PRNGKey(0)
@@ -137,7 +140,7 @@ def test_8_random_commands_on_randomised_blimps_stay_finite(ticks):
         uniform(k[6], cfg.motor_constant_range),
     )
     states = jax.vmap(lambda z: rest_state(jnp.stack([0.0, 0.0, z])))(-uniform(k[7], (20.0, 300.0)))
-    vstep = jax.vmap(step, in_axes=(0, 0, 0, None, 0))
+    vstep = jax.vmap(functools.partial(step, integrator=integrator), in_axes=(0, 0, 0, None, 0))
 
     @jax.jit
     def run(states, key):

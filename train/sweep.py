@@ -196,8 +196,9 @@ def env_configs(flags: Any, **fixed: Any) -> list[EnvConfig]:
 
 
 def point_values(config: EnvConfig) -> dict[str, float]:
-    """Every sweepable field's value in a config: what results.json and the tables report."""
-    return {name: _value(config, name) for name in scalar_fields()}
+    """Every sweepable field's value in a config, and its integrator: what results.json, the tables and a
+    policy file's "reward_config" record."""
+    return {name: _value(config, name) for name in scalar_fields()} | {"integrator": config.integrator}
 
 
 def varying(points: list[dict[str, float]]) -> list[str]:
