@@ -262,7 +262,7 @@ def advance_gust(params: BlimpParams, state: BlimpState, dt: float, noise: jax.A
 # held across its four stages. eval.integrators measures them against RK4 at 1 ms.
 INTEGRATORS = ("rk4", "rk2", "euler", "rk4-held")
 # The scheme `step`, `advance` and `EnvConfig` use unless told otherwise (docs/physics.md, "Numerics").
-DEFAULT_INTEGRATOR = "rk4"
+DEFAULT_INTEGRATOR = "rk2"
 
 
 def _integrate(f, x0, dt: float, integrator: str, aero):

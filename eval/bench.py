@@ -61,8 +61,9 @@ class Args:
     """Fresh episodes for the greedy success rate of both agents in the side-by-side comparison."""
     ours_steps: int = 8_192_000
     """Env steps of the `train.qrdqn` run (main-job defaults, 4096 envs) beside SB3's."""
-    integrator: str = "rk4"
-    """The physics tick's scheme for every section (rk4, rk2, euler, rk4-held: docs/physics.md)."""
+    integrator: str | None = None
+    """The physics tick's scheme for every section (rk4, rk2, euler, rk4-held: docs/physics.md); default:
+    the model's."""
     json: Path | None = None
     """Write the results here as JSON."""
 
@@ -80,7 +81,7 @@ def _check(args: Args) -> None:
         raise UsageError("--gym-steps and --peers-budget must be >= 0, --peers-eval-episodes >= 1")
     from blimpjax.dynamics import INTEGRATORS
 
-    if args.integrator not in INTEGRATORS:
+    if args.integrator is not None and args.integrator not in INTEGRATORS:
         raise UsageError(f"--integrator must be one of {INTEGRATORS}, got {args.integrator!r}")
     if args.peers_budget and args.ours_steps < 4096 * 50:
         raise UsageError("--ours-steps must be at least one chunk of the main job (4096 envs x 50 = 204800)")
@@ -102,7 +103,7 @@ def _python_json(command: list[str], what: str) -> dict:
 
 
 def training_throughput(
-    sizes: tuple[int, ...], iterations: int, devices: tuple[int, ...] = (0,), integrator: str = "rk4"
+    sizes: tuple[int, ...], iterations: int, devices: tuple[int, ...] = (0,), integrator: str | None = None
 ) -> list[dict]:
     """`train.qrdqn` env steps/s per (devices, num_envs), each in a fresh process, beside the env alone
     and the iteration without its gradient steps on the same devices (`eval.bench_train`)."""
@@ -115,7 +116,8 @@ def training_throughput(
     print("-" * len(header))
     rows = []
     for d, n in progress([(d, n) for d in devices for n in sizes], "training benchmark"):
-        command = ["-m", "eval.bench_train", str(iterations), str(d), str(n), f"integrator={integrator}"]
+        command = ["-m", "eval.bench_train", str(iterations), str(d), str(n)]
+        command += [f"integrator={integrator}"] if integrator else []
         row = _python_json(command, f"the training benchmark at num_envs {n}")
         print(
             f"{row['devices']:>7} {n:>8} {row['env_steps_per_s']:>14,.0f}"
@@ -270,6 +272,9 @@ def main(args: Args) -> dict:
         f"blimpjax simulator benchmark: {backend}, {len(used)} device(s), "
         f"{platform.processor() or platform.machine()}"
     )
+    from blimpjax.dynamics import DEFAULT_INTEGRATOR
+
+    args = dataclasses.replace(args, integrator=args.integrator or DEFAULT_INTEGRATOR)
     numerics = {"integrator": args.integrator}
     flops = flops_per_tick(**numerics)
     limits = machine_limits(used)

@@ -12,6 +12,9 @@ import numpy as np
 import pytest
 
 from blimpjax import BlimpParams, dynamics, rest_state
+from blimpjax.actions import command_delta, command_limits
+from blimpjax.config import EnvConfig, make_config
+from blimpjax.env import BlimpEnv
 from eval import integrators
 
 PARAMS = BlimpParams().replace(wind=jnp.array([1.0, 2.0, 0.0]), buoyancy=0.95)
@@ -28,12 +31,47 @@ def _fly(integrator: str, dt: float, seconds: float = 3.0):
     return jax.jit(lambda s: jax.lax.scan(tick, s, None, length=round(seconds / dt))[0])(state)
 
 
-def test_rk4_is_the_default_bit_for_bit():
+def test_the_default_scheme_is_one_for_the_physics_and_the_env():
     state = rest_state(jnp.array([0.0, 0.0, -50.0]))
     default = dynamics.step(PARAMS, state, COMMAND, 0.1)
-    named = dynamics.step(PARAMS, state, COMMAND, 0.1, integrator="rk4")
+    named = dynamics.step(PARAMS, state, COMMAND, 0.1, integrator=dynamics.DEFAULT_INTEGRATOR)
     for a, b in zip(jax.tree.leaves(default), jax.tree.leaves(named), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert EnvConfig().integrator == dynamics.DEFAULT_INTEGRATOR
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "rk2"])
+def test_the_env_flies_its_configured_scheme(integrator):
+    """One env step of 5 ticks is `dynamics.advance` under the config's scheme, and the schemes differ."""
+    config = make_config("paper", integrator=integrator, obs_noise_std=0.0, action_noise_std=0.0)
+    env = BlimpEnv(config)
+    state = env.reset(jax.random.PRNGKey(3))
+    after = env.step(state, jnp.int32(1))  # THRUST+
+    commands = jnp.clip(
+        state.info["command"] + jnp.arange(1, 6)[:, None] * command_delta(config, jnp.int32(1)),
+        *command_limits(config),
+    )
+    expected, _ = dynamics.advance(
+        state.info["params"], state.pipeline_state, commands, integrator=integrator
+    )
+    np.testing.assert_allclose(after.pipeline_state.position_ned, expected.position_ned, atol=1e-6)
+    other = "rk2" if integrator == "rk4" else "rk4"
+    moved, _ = dynamics.advance(state.info["params"], state.pipeline_state, commands, integrator=other)
+    assert not np.allclose(
+        np.asarray(moved.velocity_body), np.asarray(expected.velocity_body), atol=1e-7, rtol=0
+    )
+
+
+def test_a_policy_file_flies_the_scheme_it_was_trained_on(tmp_path):
+    from blimpjax.controllers import load_controller
+    from blimpjax.policy import export_policy
+    from train.networks import QuantileNetwork
+
+    network = QuantileNetwork(num_actions=7, num_quantiles=3, hidden=4)
+    params = network.init(jax.random.PRNGKey(0), jnp.zeros((1, 10)))
+    for recorded, flown in (({"integrator": "rk2"}, "rk2"), ({"integrator": "rk4"}, "rk4"), ({}, "rk4")):
+        path = export_policy(tmp_path / "policy.npz", params, "paper", 3, reward_config=recorded)
+        assert load_controller(str(path)).config.integrator == flown  # no record: trained before RK2 existed
 
 
 @pytest.mark.parametrize("integrator", [i for i in dynamics.INTEGRATORS if i != "rk4"])
