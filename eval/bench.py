@@ -284,12 +284,13 @@ def main(args: Args) -> dict:
         f"inputs/outputs"
     )
     print(
-        f"this machine on {len(used)} device(s): {limits['stream_gb_per_s']:.1f} GB/s streaming, "
+        f"this machine on {len(used)} device(s): streams {limits['stream_memory_gb_per_s']:.1f} GB/s from "
+        f"memory, {limits['stream_cache_gb_per_s']:.1f} GB/s in cache; "
         f"{limits['matmul_gflop_per_s']:.0f} GFLOP/s in an fp32 matmul"
     )
     rows = []
     header = f"{'blimps':>8} {'physics ticks/s':>16} {'x real time':>12} {'GFLOP/s':>8} {'of matmul':>9}"
-    header += f" {'GB/s':>6} {'of stream':>9}"
+    header += f" {'GB/s':>6} {'of cache':>9}"
     if args.env:
         header += f" {'env ticks/s':>12} {'env steps/s':>12} {'env/physics':>11}"
     print(header)
@@ -307,10 +308,10 @@ def main(args: Args) -> dict:
             "physics_gflop_per_s": gflops,
             "physics_fusion_gb_per_s": gbs,
             "of_matmul": gflops / limits["matmul_gflop_per_s"],
-            "of_stream": gbs / limits["stream_gb_per_s"],
+            "of_cache_stream": gbs / limits["stream_cache_gb_per_s"],
         }
         line = f"{n:>8} {phys:>16,.0f} {phys * 0.1:>12,.0f} {gflops:>8.1f} {row['of_matmul']:>9.0%}"
-        line += f" {gbs:>6.1f} {row['of_stream']:>9.0%}"
+        line += f" {gbs:>6.1f} {row['of_cache_stream']:>9.0%}"
         if args.env:
             env_ticks = env_ticks_per_second(n, args.ticks // 5, args.repeats, used[:shards], config)
             row |= {

@@ -88,16 +88,23 @@ def flops_per_tick(n: int = 256, **numerics: Any) -> dict[str, float]:
     }
 
 
-def machine_limits(devices, stream_mb: int = 256, matmul_n: int = 2048, repeats: int = 5) -> dict[str, float]:
+def machine_limits(devices, matmul_n: int = 2048, repeats: int = 5) -> dict[str, float]:
     """This machine's own ceilings through JAX on `devices` (one shard each, as the simulator runs):
-    streaming bandwidth (`y = a * x + b` over `stream_mb` MB per device, read and write counted) and the
-    fp32 matmul rate (one `matmul_n`-square product per device)."""
+    streaming bandwidth, `x <- a * x + b` in place over 256 MB per device (memory) and over 4 MB per
+    device (cache), read and write counted; and the fp32 matmul rate (one `matmul_n`-square product per
+    device)."""
     k = len(devices)
-    x = _shard(jnp.ones((k, stream_mb * 2**20 // 4), jnp.float32), devices)
-    stream_s = _best_time(jax.jit(lambda x: 1.0001 * x + 1.0), (x,), repeats)
+
+    def stream(megabytes: int, passes: int) -> float:
+        x = _shard(jnp.ones((k, megabytes * 2**20 // 4), jnp.float32), devices)
+        # passes in one program: the buffer is allocated once, so no page is faulted in while timed
+        run = jax.jit(lambda x: jax.lax.fori_loop(0, passes, lambda _, x: 1.0001 * x + 1.0, x))
+        return 2 * passes * x.size * 4 / _best_time(run, (x,), repeats) / 1e9
+
     a = _shard(jnp.ones((k, matmul_n, matmul_n), jnp.float32), devices)
     matmul_s = _best_time(jax.jit(lambda a: jnp.einsum("kij,kjl->kil", a, a)), (a,), repeats)
     return {
-        "stream_gb_per_s": 2 * x.size * 4 / stream_s / 1e9,
+        "stream_memory_gb_per_s": stream(256, 8),
+        "stream_cache_gb_per_s": stream(4, 256),
         "matmul_gflop_per_s": 2 * k * matmul_n**3 / matmul_s / 1e9,
     }
