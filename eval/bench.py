@@ -30,6 +30,7 @@ from pathlib import Path
 
 from eval.progress import progress
 from train.launch import RunError, UsageError, force_host_devices, parse, run_cli
+from train.rundir import write_json
 
 
 @dataclasses.dataclass
@@ -342,9 +343,7 @@ def main(args: Args) -> dict:
     result["ratios"] = ratios(result)
     print("\nratios (this run): " + ", ".join(f"{k} {v:.2f}" for k, v in result["ratios"].items()))
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
-        print(f"wrote {args.json}")
+        write_json(args.json, result, announce=True)
     return result
 
 

@@ -26,6 +26,7 @@ import tyro
 
 from eval.progress import progress
 from train.launch import RunError, UsageError, parse, run_cli
+from train.rundir import write_json
 
 # Run in each tree's own process: only the public API that every commit since the env's first has.
 TIMING = r"""
@@ -115,7 +116,7 @@ def _time(tree: Path, args: Args) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def main(args: Args) -> dict:
+def run(args: Args) -> dict:
     if args.rounds < 1 or args.blimps < 1 or args.ticks < 5 or args.devices < 1:
         raise UsageError("--rounds, --blimps and --devices must be >= 1, --ticks >= 5")
     if args.blimps % args.devices:
@@ -156,11 +157,13 @@ def main(args: Args) -> dict:
         + ", ".join(f"{side} {value:.2f}" for side, value in result["env_over_physics"].items())
     )
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
-        print(f"wrote {args.json}")
+        write_json(args.json, result, announce=True)
     return result
 
 
+def main(argv: list[str] | None = None) -> int:
+    return run_cli(lambda: run(parse(Args, argv)))
+
+
 if __name__ == "__main__":
-    raise SystemExit(run_cli(lambda: main(parse(Args, None))))
+    raise SystemExit(main())

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 import blimpjax.env  # noqa: F401  (import-time work happens here, outside the captured calls)
-from eval import robustness, success, tasks
+from eval import bench_commits, robustness, success, tasks
 from train import export, ppo, qrdqn, rundir
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,6 +84,8 @@ CASES = [
     (robustness, ["--wind", "abc"], "Error parsing --wind"),
     (robustness, ["--buoyancy", "-0.5"], "buoyancy must be in"),
     (success, ["no/such.npz"], "does not exist"),
+    (bench_commits, ["no-such-revision"], "git rev-parse --verify no-such-revision"),
+    (bench_commits, ["HEAD", "--rounds", "0"], "--rounds, --blimps and --devices must be >= 1"),
     (
         success,
         [str(ROOT / "checkpoints/main-qrdqn/policy.npz"), "--episodes", "0"],

@@ -111,9 +111,14 @@ def flat_getattr(self: Any, name: str) -> Any:
     raise AttributeError(name)
 
 
-def write_json(path: Path, data: Any) -> None:
+def write_json(path: Path, data: Any, announce: bool = False) -> None:
+    """`data` as JSON at `path`, whole or not at all; with `announce`, its folder made and a "wrote" line."""
+    if announce:
+        path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(path) as f:
         f.write(json.dumps(data, indent=2, default=str) + "\n")
+    if announce:
+        print(f"wrote {path}")
 
 
 def read_config(run_dir: Path) -> dict[str, Any]:
