@@ -71,6 +71,8 @@ def test_every_env_field_has_a_flag_whose_default_is_envconfigs():
         want = np.asarray(getattr(default, field.name))
         if flag_default is None:  # the preset's or the reward's: make_config resolves it
             assert sweep.varying_defaults(field.name) is not None, field.name
+        elif isinstance(flag_default, str):  # a choice (the integrator)
+            assert flag_default == getattr(default, field.name), field.name
         else:
             np.testing.assert_allclose(
                 np.asarray(flag_default, np.float64).reshape(want.shape), want, rtol=1e-6, err_msg=field.name
