@@ -17,7 +17,6 @@ action table for a discrete QR-DQN policy, or, for a continuous PPO policy, its 
 
 from __future__ import annotations
 
-import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
@@ -400,12 +399,7 @@ def load_controller(
         raise ValueError(f"controller must be 'pid' or a path to a policy .npz file, got {spec!r}")
     if not path.is_file():
         raise ValueError(f"controller file {spec} does not exist")
-    try:
-        policy = NumpyPolicy.load(path)
-    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as error:
-        raise ValueError(
-            f"{spec} is not a policy file written by train.qrdqn or train.ppo ({error})"
-        ) from error
+    policy = NumpyPolicy.load(path)  # checked: a damaged file is one ValueError naming its first problem
     # a file written before the integrator was recorded was trained on RK4
     integrator = policy.metadata.get("reward_config", {}).get("integrator", "rk4")
     config = with_noise(

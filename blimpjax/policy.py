@@ -31,21 +31,14 @@ algorithm, so that a reader that knows only QR-DQN refuses a PPO file instead of
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from blimpjax import memory
+from blimpjax.contract import CORES, FORMAT_VERSION, FORMATS, PPO_FORMAT_VERSION, policy_problem
 from blimpjax.files import atomic_write
-
-# QR-DQN; unchanged since the first export, so old files and old readers keep working
-FORMAT_VERSION = 1
-PPO_FORMAT_VERSION = 2
-# format version -> the algorithm it holds
-FORMATS = {FORMAT_VERSION: "qrdqn", PPO_FORMAT_VERSION: "ppo"}
-# what reads a QR-DQN network's input first: dense_0 and a ReLU, or a GRU over the stack
-CORES = ("mlp", "gru")
-
 
 # ---------------------------------------------------------------------------------------------
 # Writers (training side: they read the env's observation layout, so they import JAX when called)
@@ -182,6 +175,9 @@ class NumpyPolicy:
     """
 
     def __init__(self, weights: dict[str, np.ndarray], metadata: dict):
+        problem = policy_problem(weights, metadata)
+        if problem is not None:
+            raise ValueError(problem)
         self.weights = {k: np.asarray(v, np.float32) for k, v in weights.items()}
         self.metadata = metadata
         self.algorithm = metadata.get("algorithm", "qrdqn")
@@ -215,9 +211,21 @@ class NumpyPolicy:
 
     @classmethod
     def load(cls, path: str | Path) -> NumpyPolicy:
-        with np.load(path, allow_pickle=False) as data:
-            metadata = json.loads(str(data["metadata"]))
-            weights = {k: data[k] for k in data.files if k != "metadata"}
+        """The policy in `path`, checked (`policy_problem`); a file that is not one is a ValueError of one
+        line naming the file and its first problem."""
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                if "metadata" not in data.files:
+                    raise ValueError("no metadata")
+                metadata = json.loads(str(data["metadata"]))
+                weights = {k: data[k] for k in data.files if k != "metadata"}
+        except FileNotFoundError:
+            raise ValueError(f"{path}: no such file") from None
+        except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as error:
+            reason = str(error) or type(error).__name__
+            raise ValueError(f"{path}: not a readable policy file ({reason})") from None
+        if not isinstance(metadata, dict):
+            raise ValueError(f"{path}: the metadata is not a JSON object")
         version = metadata.get("format_version")
         if version not in FORMATS:
             raise ValueError(
@@ -228,7 +236,10 @@ class NumpyPolicy:
             raise ValueError(
                 f"{path}: policy format {version} holds {FORMATS[version]!r} policies, not {algorithm!r}"
             )
-        return cls(weights, metadata)
+        try:
+            return cls(weights, metadata)
+        except ValueError as error:
+            raise ValueError(f"{path}: {error}") from None
 
     def quantiles(self, obs: np.ndarray) -> np.ndarray:
         """QR-DQN: input (..., input_size) -> quantiles (..., num_actions, num_quantiles), float32 like the

@@ -210,8 +210,9 @@ def make_controllers(
         # The preset's randomisation ranges do not apply: a task sets its conditions explicitly.
         try:
             controllers.append(load_controller(spec, backend, noise, pid_preset, obs_noise))
-        except ValueError as error:
-            raise UsageError(f"--controller {spec}: {error}") from error
+        except ValueError as error:  # a policy file's problem names the file already
+            named = str(error).startswith(spec)
+            raise UsageError(f"--controller {error}" if named else f"--controller {spec}: {error}") from error
     names = [c.name for c in controllers]
     for i, name in enumerate(names):  # two policies from directories of the same name stay apart
         if names.count(name) > 1:

@@ -422,20 +422,20 @@ def test_cli_negative_buoyancy_names_the_condition(capsys):
 
 @pytest.mark.parametrize("kept", [0.0, 0.5], ids=["empty", "truncated"])
 def test_cli_cut_off_policy_file_is_one_error_line(kept, policy_path, capsys, tmp_path):
-    # An interrupted copy of policy.npz (nothing, or its first half) is "not a policy file", like any other
-    # bad file.
+    # An interrupted copy of policy.npz (nothing, or its first half) is "not a readable policy file", like
+    # any other bad file.
     data = policy_path.read_bytes()
     path = tmp_path / "policy.npz"
     path.write_bytes(data[: int(kept * len(data))])
     assert tasks.main(["--controller", str(path)]) == 2
-    assert "not a policy file" in _one_error_line(capsys)
+    assert "not a readable policy file" in _one_error_line(capsys)
 
 
 def test_cli_file_that_is_not_an_npz_archive_is_one_error_line(capsys, tmp_path):
     path = tmp_path / "policy.npz"
     path.write_text("hello")
     assert tasks.main(["--controller", str(path)]) == 2
-    assert "not a policy file" in _one_error_line(capsys)
+    assert "not a readable policy file" in _one_error_line(capsys)
 
 
 def test_robustness_cli_rejects_a_short_time_limit(capsys, tmp_path):

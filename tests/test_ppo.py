@@ -459,3 +459,19 @@ def test_ppo_learns_to_approach_the_target(tmp_path):
     rows = list(csv.DictReader((tmp_path / "learn" / "metrics.csv").open()))
     returns = [float(r["return_mean"]) for r in rows]
     assert len(returns) == 4 and max(returns[1:]) > returns[0] + 40.0, returns
+
+
+@pytest.mark.slow  # a whole train.ppo run through main(), as the tiny run
+def test_a_diverging_run_stops_with_one_line_and_leaves_no_policy(tmp_path):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rc, stdout = _main_quietly(
+            [*TINY, "--num-evals", "2", "--learning-rate", "1e30", "--out-dir", str(tmp_path)]
+        )
+    lines = [line for line in err.getvalue().splitlines() if line.startswith("error: ")]
+    assert rc == 1, stdout + err.getvalue()
+    assert len(lines) == 1 and "training diverged" in lines[0] and "the last finite state is" in lines[0], (
+        err.getvalue()
+    )
+    assert "Traceback" not in err.getvalue()
+    assert not (tmp_path / "t" / "policy.npz").exists()

@@ -39,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
+import traceback
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -302,12 +303,26 @@ def run(args: Args, devices: list) -> Path:
             flush=True,
         )
 
+    def diverged(step: int, what: str) -> launch.RunError:
+        """The run stops: one line naming the last finite state; no policy.npz is left to be mistaken for
+        a result."""
+        policy_path.unlink(missing_ok=True)
+        last = f"evaluation {latest['evaluation']} (step {latest['step']:,})"
+        return launch.RunError(
+            f"training diverged at step {step:,}: {what}; the last finite state is {last} in "
+            f"{run_dir / CHECKPOINTS} (--resume {run_dir} with a smaller --learning-rate); no policy.npz"
+        )
+
     def evaluate_and_save(step: int, make_policy, params) -> None:
         """brax's policy_params_fn: at step 0 and after every training epoch, before progress_fn."""
         if resumed and step == 0:  # the restored policy: evaluated and logged before
             return
         step += done_steps
         params = ppo_brax.host_params(params)
+        if not all(
+            np.all(np.isfinite(x)) for x in jax.tree.leaves(params) if np.issubdtype(x.dtype, np.floating)
+        ):
+            raise diverged(step, "non-finite network parameters")
         export(params)
         metrics = jax.tree.map(np.asarray, evaluate(params, eval_key, args.curve_episodes))
         evaluation = latest["evaluation"] + (step > latest["step"])
@@ -317,6 +332,9 @@ def run(args: Args, devices: list) -> Path:
             write_row(0, {})
 
     def progress(step: int, training: dict) -> None:
+        losses = {k: float(np.mean(v)) for k, v in training.items() if k.endswith("_loss")}
+        if not all(np.isfinite(v) for v in losses.values()):
+            raise diverged(step + done_steps, f"non-finite loss ({', '.join(sorted(losses))})")
         write_row(step + done_steps, training)
 
     if remaining > 0:
@@ -329,12 +347,19 @@ def run(args: Args, devices: list) -> Path:
             # brax restores the networks and the normaliser, and draws its envs and keys afresh
             kwargs |= {"num_evals": remaining + 1, "restore_params": restored, "seed": args.seed + done_evals}
         with ppo_brax.brax_jax_compat():
-            _, params, _ = ppo.train(
-                environment=ppo_brax.make_env(env_config(args)),
-                progress_fn=progress,
-                policy_params_fn=evaluate_and_save,
-                **kwargs,
-            )
+            try:
+                _, params, _ = ppo.train(
+                    environment=ppo_brax.make_env(env_config(args)),
+                    progress_fn=progress,
+                    policy_params_fn=evaluate_and_save,
+                    **kwargs,
+                )
+            except AssertionError as error:
+                # brax asserts its state replicated over devices, which NaN (not equal to itself) fails
+                # before our callbacks see it
+                if "replicated" not in "".join(traceback.format_exception(error)):
+                    raise
+                raise diverged(latest["step"] + interval, "non-finite training state") from None
         params = ppo_brax.host_params(params)
     else:
         params = ppo_brax.host_params(restored)
