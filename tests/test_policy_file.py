@@ -4,7 +4,8 @@ and its first problem (`blimpjax.contract`), and the CLIs turn that line into ex
 Before the check existed, these files loaded or failed deep inside numpy, zipfile or JAX: a truncated
 or empty file raised BadZipFile / EOFError, a missing bias a KeyError, a short kernel a broadcast
 error, and NaN or inf weights, an extra array, an integer kernel or metadata that contradicts the
-preset loaded and flew."""
+preset loaded and flew: run against the code before the check, 15 of the 16 reader cases and the 3 CLI
+cases fail (only an unknown format version was refused before)."""
 
 from __future__ import annotations
 
