@@ -31,6 +31,7 @@ from blimpjax.config import EnvConfig, make_config
 from blimpjax.dynamics import F0, F1, F2, F3, M0, M1, M2, NUM_ACTUATORS, SERVO, BlimpState
 from blimpjax.env import OBS_SIZE, command_delta, command_limits
 from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
+from blimpjax.onboard import recorded_actuation
 from blimpjax.params import FLAP_STALL_COMMAND
 from blimpjax.policy import NumpyPolicy, ppo_forward, quantile_forward
 
@@ -402,10 +403,9 @@ def load_controller(
     policy = NumpyPolicy.load(path)  # checked: a damaged file is one ValueError naming its first problem
     # a file written before the integrator was recorded was trained on RK4
     integrator = policy.metadata.get("reward_config", {}).get("integrator", "rk4")
+    trained = {"integrator": integrator, **recorded_actuation(policy.metadata, path)}
     config = with_noise(
-        make_config(
-            policy.metadata.get("preset", "paper"), continuous=policy.continuous, integrator=integrator
-        ),
+        make_config(policy.metadata.get("preset", "paper"), continuous=policy.continuous, **trained),
         noise,
         obs_noise_std,
     )

@@ -120,6 +120,50 @@ def observation(
     return np.clip(raw / np.asarray(obs_scale, np.float64), -1.0, 1.0).astype(np.float32)
 
 
+# The `Actuation` fields a policy file records (its training EnvConfig's, under "actuation").
+ACTUATION_FIELDS = (
+    "thrust_increment",
+    "fin_increment",
+    "servo_increment",
+    "thrust_range",
+    "servo_range",
+    "ticks_per_step",
+    "dt",
+    "increment_per_tick",
+)
+
+
+def actuation_record(config: Any) -> dict[str, Any]:
+    """A training `EnvConfig`'s actuation as plain JSON values, for a policy file's metadata."""
+
+    def plain(value: Any) -> Any:
+        if isinstance(value, bool | int | float):
+            return value
+        array = np.asarray(value, np.float64)
+        return [float(x) for x in array] if array.ndim else float(array)
+
+    return {name: plain(getattr(config, name)) for name in ACTUATION_FIELDS}
+
+
+def recorded_actuation(metadata: dict, path: str | Path = "policy.npz", note: bool = False) -> dict[str, Any]:
+    """The actuation a policy file records, as `Actuation` / `EnvConfig` fields. A file written before the
+    record existed gives the increments of its "reward_config" (a sweep point's) and leaves the rest to
+    the preset; with `note`, one line on stderr says so."""
+    if "actuation" in metadata:
+        values = dict(metadata["actuation"])
+    else:
+        import sys
+
+        recorded = metadata.get("reward_config", {})
+        values = {name: recorded[name] for name in ACTUATION_FIELDS if name in recorded}
+        if note:
+            print(f"note: {path} records no actuation: its preset's, with its increments", file=sys.stderr)
+    unknown = set(values) - set(ACTUATION_FIELDS)
+    if unknown:
+        raise ValueError(f"{path}: unknown actuation fields {sorted(unknown)}")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+
+
 @dataclasses.dataclass(frozen=True)
 class Actuation:
     """How an action becomes actuator commands: the `EnvConfig` fields of the same names, per preset.
@@ -282,13 +326,11 @@ class OnboardController:
 
     @classmethod
     def from_npz(cls, path: str | Path, **overrides: Any) -> OnboardController:
-        """The controller of a `policy.npz`. Its preset sets the actuation; increments the file's
-        "reward_config" holds (a sweep point's env values) win over the preset's, `overrides`
-        (any `Actuation` field, e.g. what the training run set that the file does not record) over both."""
+        """The controller of a `policy.npz`, flying the actuation it was trained with (the file's
+        "actuation"; a file written before it was recorded: the preset's, with the increments its
+        "reward_config" holds, and a one-line note on stderr); `overrides` (any `Actuation` field) win."""
         policy = NumpyPolicy.load(path)
-        recorded = policy.metadata.get("reward_config", {})
-        fields = {f.name for f in dataclasses.fields(Actuation)} - {"preset"}
-        values = {name: recorded[name] for name in fields if name in recorded}
+        values = recorded_actuation(policy.metadata, path, note=True)
         return cls(
             policy, Actuation.for_preset(policy.metadata.get("preset", "paper"), **(values | overrides))
         )

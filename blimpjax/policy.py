@@ -56,9 +56,11 @@ def export_policy(
     reward_config: dict | None = None,
     obs_stack: int = 1,
     core: str = "mlp",
+    actuation: dict | None = None,
 ) -> Path:
     """Write a QR-DQN network (format 1): the weights of one agent (a Flax params dict) and its metadata;
-    `obs_stack` is the k of its input (`blimpjax.memory`), `core` "mlp" or "gru" what reads it first."""
+    `obs_stack` is the k of its input (`blimpjax.memory`), `core` "mlp" or "gru" what reads it first,
+    `actuation` the training env's (`blimpjax.onboard.actuation_record`)."""
     from flax import traverse_util
 
     from blimpjax.config import EnvConfig
@@ -94,7 +96,7 @@ def export_policy(
         raise ValueError(
             f"the network reads {reads} inputs; obs_stack {obs_stack} makes {metadata['input_size']}"
         )
-    return _write(path, metadata, weights, reward_config)
+    return _write(path, metadata, weights, reward_config, actuation)
 
 
 def export_ppo_policy(
@@ -104,6 +106,7 @@ def export_ppo_policy(
     activation: str,
     normalize_observations: bool,
     reward_config: dict | None = None,
+    actuation: dict | None = None,
 ) -> Path:
     """Write a brax PPO policy (format 2): `params` is `ppo.train`'s `(normalizer, policy, value)` triple.
 
@@ -147,16 +150,20 @@ def export_ppo_policy(
         "activation": activation,
         "normalize_observations": bool(normalize_observations),
     }
-    return _write(path, metadata, weights, reward_config)
+    return _write(path, metadata, weights, reward_config, actuation)
 
 
-def _write(path: Path, metadata: dict, weights: dict, reward_config: dict | None) -> Path:
-    """policy.npz: the weights, and the metadata with the env's observation layout and the reward trained
-    on."""
+def _write(
+    path: Path, metadata: dict, weights: dict, reward_config: dict | None, actuation: dict | None = None
+) -> Path:
+    """policy.npz: the weights, and the metadata with the env's observation layout, the reward and the
+    actuation trained on."""
     from blimpjax.layout import OBS_NAMES, OBS_SCALE, OBS_SIZE
 
     layout = {"obs_size": OBS_SIZE, "obs_names": list(OBS_NAMES), "obs_scale": [float(s) for s in OBS_SCALE]}
     metadata = {**metadata, **layout, "reward_config": reward_config or {}}
+    if actuation is not None:
+        metadata["actuation"] = actuation
     with atomic_write(path, "wb") as f:  # a run killed mid-export leaves the previous policy whole
         np.savez(f, metadata=np.array(json.dumps(metadata)), **weights)
     return path

@@ -129,3 +129,36 @@ def test_every_shipped_policy_passes():
     assert len(shipped) >= 4
     for path in shipped:
         NumpyPolicy.load(path)
+
+
+def test_a_policy_flies_the_actuation_it_was_trained_with(tmp_path, monkeypatch, capsys):
+    """A tiny run at non-default increments and ticks per step: the file records them, and the onboard
+    loop and the JAX controller fly them; a file from before the record keeps its preset's, with a note."""
+    from blimpjax.controllers import load_controller
+    from blimpjax.onboard import OnboardController
+    from train import qrdqn
+
+    flags = (
+        "--num-envs 16 --log-every 2 --batch-size 32 --buffer-size 256 --learning-starts 0 --total-steps 64"
+    )
+    flags += " --eval-episodes 4 --thrust-increment 0.02 --fin-increment 0.05 --ticks-per-step 4 --name a"
+    monkeypatch.chdir(tmp_path)
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert qrdqn.main(flags.split()) == 0
+    path = tmp_path / "checkpoints" / "runs" / "a" / "policy.npz"
+    trained = {"thrust_increment": 0.02, "fin_increment": 0.05, "ticks_per_step": 4}
+    recorded = NumpyPolicy.load(path).metadata["actuation"]
+    onboard = OnboardController.from_npz(path).actuation
+    config = load_controller(str(path)).config
+    for name, value in trained.items():
+        assert recorded[name] == pytest.approx(value), name
+        assert getattr(onboard, name) == pytest.approx(value), name
+        assert float(getattr(config, name)) == pytest.approx(value), name
+    assert tuple(onboard.thrust_range) == (0.0, 0.5) and onboard.dt == 0.1 and onboard.increment_per_tick
+    assert "records no actuation" not in capsys.readouterr().err
+    old = OnboardController.from_npz(SHIPPED).actuation
+    assert old.ticks_per_step == 5 and old.thrust_increment == pytest.approx(0.01)
+    assert (
+        capsys.readouterr().err.strip()
+        == f"note: {SHIPPED} records no actuation: its preset's, with its increments"
+    )

@@ -20,6 +20,7 @@ from blimpjax.controllers import ActionController
 
 # brax's State, imported without its start-up noise
 from blimpjax.env import BlimpEnv, State, held_window_steps
+from blimpjax.onboard import actuation_record
 from blimpjax.rollout import rollout
 
 
@@ -143,7 +144,14 @@ def finish_run(run_dir, act, params, members: list, run: Any, algo: Any, t0: flo
             row |= result_row(evaluate(mine, config.replace(obs_noise_std=run.eval_obs_noise), eval_key))
         name = "policy.npz" if len(members) == 1 else f"policy-{i}.npz"
         export_policy(
-            run_dir / name, mine, config.preset, algo.num_quantiles, point, algo.obs_stack, algo.core
+            run_dir / name,
+            mine,
+            config.preset,
+            algo.num_quantiles,
+            point,
+            algo.obs_stack,
+            algo.core,
+            actuation_record(config),
         )
         results.append(row)
     summary = {

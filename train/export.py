@@ -17,6 +17,7 @@ import jax
 import orbax.checkpoint as ocp
 import tyro
 
+from blimpjax.onboard import actuation_record
 from blimpjax.policy import export_policy
 from train import checkpoints, explore, qrdqn, rundir, sweep
 from train.launch import RunError, UsageError, parse, run_cli
@@ -77,6 +78,7 @@ def export(cli: ExportArgs) -> None:
         sweep.point_values(config),
         algo.obs_stack,
         algo.core,
+        actuation_record(config),
     )
     print(f"wrote {cli.out} (member {cli.member}, checkpoint {step})")
 

@@ -47,6 +47,7 @@ import tyro
 
 import blimpjax.env
 from blimpjax.config import EnvConfig
+from blimpjax.onboard import actuation_record
 from blimpjax.policy import export_ppo_policy
 from train import checkpoints, launch, logs, ppo_brax, rundir, sweep
 from train.evaluate import evaluate_policy, print_bands, result_row
@@ -283,7 +284,7 @@ def run(args: Args, devices: list) -> Path:
 
     def export(params) -> None:
         settings = (args.preset, args.activation, args.normalize_observations, reward_config(args))
-        export_ppo_policy(policy_path, params, *settings)
+        export_ppo_policy(policy_path, params, *settings, actuation_record(env_config(args)))
 
     def write_row(step: int, training: dict) -> None:
         e, t = latest["metrics"], {k: float(np.mean(v)) for k, v in training.items()}
