@@ -5,7 +5,8 @@ Before the check existed, these files loaded or failed deep inside numpy, zipfil
 or empty file raised BadZipFile / EOFError, a missing bias a KeyError, a short kernel a broadcast
 error, and NaN or inf weights, an extra array, an integer kernel or metadata that contradicts the
 preset loaded and flew: run against the code before the check, 15 of the 16 reader cases and the 3 CLI
-cases fail (only an unknown format version was refused before)."""
+cases fail (only an unknown format version was refused before; the transposed kernel and the obs stack
+not the kernel's were added after that run, and load there too)."""
 
 from __future__ import annotations
 
@@ -57,6 +58,10 @@ def _damaged(kind: str, path: Path) -> Path:
         weights["extra"] = np.zeros(3, np.float32)
     elif kind == "an integer kernel":
         weights["dense_1/kernel"] = weights["dense_1/kernel"].astype(np.int32)
+    elif kind == "a transposed kernel":
+        weights["dense_2/kernel"] = weights["dense_2/kernel"].T
+    elif kind == "obs stack not the kernel's":
+        metadata["obs_stack"] = 2
     elif kind == "unknown preset":
         metadata["preset"] = "zeppelin"
     elif kind == "actions not the preset's":
@@ -86,6 +91,8 @@ CASES = {
     "inf biases": "dense_0/bias has 64 non-finite values",
     "an extra array": "extra is not an array this policy uses",
     "an integer kernel": "dense_1/kernel is int32, not a float array",
+    "a transposed kernel": "dense_2/kernel is (91, 64), the metadata implies (64, 91)",
+    "obs stack not the kernel's": "dense_0/kernel is (10, 64), the metadata implies (27, 64)",
     "unknown preset": "unknown preset 'zeppelin'",
     "actions not the preset's": "num_actions is 9; the paper preset has 7 actions",
     "obs stack 0": "obs_stack is 0, not a positive integer",
@@ -162,3 +169,10 @@ def test_a_policy_flies_the_actuation_it_was_trained_with(tmp_path, monkeypatch,
         capsys.readouterr().err.strip()
         == f"note: {SHIPPED} records no actuation: its preset's, with its increments"
     )
+
+
+def test_weights_of_another_float_width_are_cast_not_refused(tmp_path):
+    metadata, weights = _parts()
+    wide = _write(tmp_path / "wide.npz", metadata, {k: v.astype(np.float64) for k, v in weights.items()})
+    obs = np.linspace(-1, 1, 10, dtype=np.float32)
+    assert NumpyPolicy.load(wide).act(obs) == NumpyPolicy.load(SHIPPED).act(obs)
