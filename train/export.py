@@ -18,7 +18,7 @@ import orbax.checkpoint as ocp
 import tyro
 
 from blimpjax.onboard import actuation_record
-from blimpjax.policy import export_policy
+from blimpjax.policy import NumpyPolicy, export_policy
 from train import checkpoints, explore, qrdqn, rundir, sweep
 from train.launch import RunError, UsageError, parse, run_cli
 from train.sharding import stack
@@ -80,6 +80,10 @@ def export(cli: ExportArgs) -> None:
         algo.core,
         actuation_record(config),
     )
+    try:  # the round trip: the file reads back as a policy that can fly
+        NumpyPolicy.load(cli.out)
+    except ValueError as error:
+        raise RunError(str(error)) from None
     print(f"wrote {cli.out} (member {cli.member}, checkpoint {step})")
 
 
