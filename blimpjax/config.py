@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from blimpjax.dynamics import DEFAULT_INTEGRATOR
+from blimpjax.dynamics import DEFAULT_INTEGRATOR, INTEGRATORS
 from blimpjax.validation import check_range, coerce_sequences, is_concrete
 
 PRESETS = ("paper", "full")
@@ -197,8 +197,6 @@ def _validate(config: EnvConfig) -> None:
     for name, low in (("episode_steps", 1), ("ticks_per_step", 1)):
         if int(getattr(config, name)) < low:
             raise ValueError(f"EnvConfig.{name} must be >= {low}, got {getattr(config, name)}")
-    from blimpjax.dynamics import INTEGRATORS
-
     if config.integrator not in INTEGRATORS:
         raise ValueError(f"EnvConfig.integrator must be one of {INTEGRATORS}, got {config.integrator!r}")
     if not 0.0 < float(config.dt) <= 1.0:

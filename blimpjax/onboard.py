@@ -120,19 +120,6 @@ def observation(
     return np.clip(raw / np.asarray(obs_scale, np.float64), -1.0, 1.0).astype(np.float32)
 
 
-# The `Actuation` fields a policy file records (its training EnvConfig's, under "actuation").
-ACTUATION_FIELDS = (
-    "thrust_increment",
-    "fin_increment",
-    "servo_increment",
-    "thrust_range",
-    "servo_range",
-    "ticks_per_step",
-    "dt",
-    "increment_per_tick",
-)
-
-
 def actuation_record(config: Any) -> dict[str, Any]:
     """A training `EnvConfig`'s actuation as plain JSON values, for a policy file's metadata."""
 
@@ -258,6 +245,10 @@ class Actuation:
             current = np.clip(current, low, high)
             rows.append(current)
         return np.stack(rows)
+
+
+# The `Actuation` fields a policy file records (its training EnvConfig's, under "actuation").
+ACTUATION_FIELDS = tuple(f.name for f in dataclasses.fields(Actuation) if f.name != "preset")
 
 
 class ActuatorModel(NamedTuple):

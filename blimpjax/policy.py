@@ -182,16 +182,13 @@ class NumpyPolicy:
     """
 
     def __init__(self, weights: dict[str, np.ndarray], metadata: dict):
+        # the file's contract: algorithm, core, obs stack and every array checked here
         problem = policy_problem(weights, metadata)
         if problem is not None:
             raise ValueError(problem)
         self.weights = {k: np.asarray(v, np.float32) for k, v in weights.items()}
         self.metadata = metadata
         self.algorithm = metadata.get("algorithm", "qrdqn")
-        if self.algorithm not in FORMATS.values():
-            raise ValueError(
-                f"unknown policy algorithm {self.algorithm!r}: this reader knows {sorted(FORMATS.values())}"
-            )
         self.continuous = self.algorithm == "ppo"
         self.obs_size = int(metadata["obs_size"])
         if self.continuous:
@@ -203,15 +200,9 @@ class NumpyPolicy:
         # k: observations (and k - 1 actions) the network reads
         self.obs_stack = int(metadata.get("obs_stack", 1))
         self.core = metadata.get("core", "mlp")
-        if self.core not in CORES:
-            raise ValueError(
-                f"unknown network core {self.core!r} in the policy file: this reader knows {CORES}"
-            )
         self.input_size = memory.input_size(
             self.obs_stack, 0 if self.continuous else self.num_actions, self.obs_size
         )
-        if self.obs_stack < 1 or (self.continuous and self.obs_stack != 1):
-            raise ValueError(f"obs_stack {self.obs_stack}: must be >= 1, and 1 for a PPO policy")
         # the memory of the episode so far, when fed one observation per step
         self._stack: np.ndarray | None = None
         self._last_action: np.ndarray | None = None

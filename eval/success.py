@@ -26,7 +26,7 @@ import tyro
 
 from blimpjax.config import EnvConfig, make_config
 from blimpjax.controllers import PIDController, load_controller
-from blimpjax.onboard import recorded_actuation
+from blimpjax.onboard import ACTUATION_FIELDS
 from eval.progress import progress
 from train import explore, sweep
 from train.evaluate import evaluate_policy, print_bands, result_row
@@ -102,8 +102,8 @@ def run(args: Args) -> list[dict]:
             stored = sweep.from_saved(saved, sweep.env_flags(sweep=False))
             # the task's, as the trainer's evaluation flies (--eval-obs-noise)
             stored.pop("obs_noise_std", None)
-            stored["integrator"] = controller.config.integrator  # as trained (RK4 if the file does not say)
-            stored |= recorded_actuation(controller.policy.metadata, path)  # as trained
+            # the scheme and actuation it was trained with, as load_controller read them from the file
+            stored |= {name: getattr(controller.config, name) for name in ("integrator", *ACTUATION_FIELDS)}
             config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
             act, obs_stack = controller.policy_action, controller.obs_stack
         config = with_overrides(config, overrides)
