@@ -11,6 +11,9 @@ A controller has three pure functions (`blimpjax.controllers`: the PID, a policy
     noisy obs
     carry, command = controller.tick(carry, blimp, target_ned, command)  # every physics tick
 
+A privileged controller (`privileged = True`: the planner, `blimpjax.planner`) reads the env's
+whole state instead, episode parameters included: `carry = controller.decide_state(carry, state)`.
+
 The env adds the actuator noise, steps the physics, observes, pays the reward and ends episodes,
 exactly as in training (`BlimpEnv.step_with`). An episode's state is frozen from the step it
 ends on (a crash, or the time limit without auto-reset). A `hook(state, extra) -> (state, extra)`
@@ -47,11 +50,15 @@ def rollout(
     began (default: the state's `metrics`).
     """
     record = record if record is not None else (lambda s, e, alive: s.metrics)
+    privileged = getattr(controller, "privileged", False)
 
     def body(carry, _):
         state, ctrl, extra, alive = carry
         blimp, target_ned = state.pipeline_state, state.info["target_ned"]
-        ctrl = controller.decide(ctrl, state.obs, blimp, target_ned)
+        if privileged:
+            ctrl = controller.decide_state(ctrl, state)
+        else:
+            ctrl = controller.decide(ctrl, state.obs, blimp, target_ned)
         new, ctrl = env.step_with(state, controller, ctrl)
         if hook is not None:
             new, extra = hook(new, extra)

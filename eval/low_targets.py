@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from train.explore import TeacherController
+from blimpjax.teacher import TeacherController
 from train.launch import UsageError
 
 # the times (s) of the profile, and the window of its sink rate

@@ -18,7 +18,16 @@ from typing import Literal
 
 import numpy as np
 
-from eval.tasks import TASKS, Condition, cli_main, fly_task, make_controllers, task_metrics
+from eval.tasks import (
+    TASKS,
+    Condition,
+    PlannerFlags,
+    cli_main,
+    fly_task,
+    make_controllers,
+    planner_settings,
+    task_metrics,
+)
 from train.launch import UsageError
 from train.rundir import writable_file, write_json
 
@@ -30,11 +39,11 @@ HEADLINE = {
 
 
 @dataclasses.dataclass
-class Args:
+class Args(PlannerFlags):
     """Fly controllers through a task at several observation-noise levels and seeds."""
 
     controller: tuple[str, ...] = ("pid",)
-    """pid, teacher or policy.npz files (see eval.tasks)."""
+    """pid, teacher, planner, planner-full or policy.npz files (see eval.tasks)."""
     task: Literal["hover", "far"] = "hover"
     """hover at (0, 0, 50) for 600 s, or the far start (0, 0, 100) -> (50, 50, 70)."""
     obs_noise: tuple[float, ...] = (0.0, 0.01, 0.02, 0.03, 0.05)
@@ -58,9 +67,12 @@ def run(args: Args) -> list[dict]:
             writable_file(path, flag)
     task = TASKS[args.task]
     key = HEADLINE[args.task][0]
+    settings = planner_settings(args)
     rows = []
     for std in args.obs_noise:
-        for controller in make_controllers(args.controller, True, args.pid_preset, obs_noise=std):
+        for controller in make_controllers(
+            args.controller, True, args.pid_preset, obs_noise=std, planner=settings
+        ):
             for seed in args.seeds:
                 metrics = task_metrics(task, fly_task(controller, task, [Condition()], seed=seed)[0])
                 rows.append({"controller": controller.name, "obs_noise_std": std, "seed": seed, **metrics})

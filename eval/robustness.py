@@ -22,7 +22,17 @@ from typing import Literal
 
 from blimpjax.files import atomic_write
 from eval.progress import progress
-from eval.tasks import SQUARE, Condition, check_condition, cli_main, fly_task, make_controllers, task_metrics
+from eval.tasks import (
+    SQUARE,
+    Condition,
+    PlannerFlags,
+    check_condition,
+    cli_main,
+    fly_task,
+    make_controllers,
+    planner_settings,
+    task_metrics,
+)
 from train.launch import UsageError
 from train.rundir import writable_dir
 
@@ -169,11 +179,12 @@ def write_csv(rows: list[dict], path: Path) -> None:
 
 
 @dataclasses.dataclass
-class Args:
+class Args(PlannerFlags):
     """Fly the paper's robustness grid (square task, one condition changed at a time) for each controller."""
 
     controller: tuple[str, ...] = ("pid",)
-    """pid, teacher (the trainer's PID teacher), or a path to a policy.npz; each one flies every cell."""
+    """pid, teacher (the trainer's PID teacher), planner / planner-full (the privileged planner, see
+    eval.tasks), or a path to a policy.npz; each one flies every cell."""
     out: Path = Path("results/robustness")
     """Directory for robustness.md, .csv, .json and the figures."""
     buoyancy: tuple[float, ...] = (1.0, 0.95, 0.9, 0.85, 0.8)
@@ -207,7 +218,9 @@ def run(args: Args) -> list[dict]:
     cells, row_index = grid(args.buoyancy, args.trim_mass_g, args.wind, args.wind_from)
     for cell in cells:
         check_condition(cell.flight)
-    controllers = make_controllers(args.controller, args.noise, args.pid_preset, args.backend, args.obs_noise)
+    controllers = make_controllers(
+        args.controller, args.noise, args.pid_preset, args.backend, args.obs_noise, planner_settings(args)
+    )
     writable_dir(args.out, "--out")  # before the flights, not after them
     rows, runs = [], {}
     for controller in progress(controllers, "controllers"):

@@ -5,6 +5,7 @@ own final evaluation (results.json), for any policy.npz, e.g. a shipped agent.
     out.json
     python -m eval.success pid teacher   # the PID on the same episodes, and the PID in the agent's actions
     python -m eval.success teacher --target-altitude-range-m 5 25 --episode-steps 600   # other episodes
+    python -m eval.success planner --episodes 200 --planner-samples 256   # the ceiling (blimpjax.planner)
 
 Each policy flies its own preset with the reward settings stored in its file, under the task's
 noise (5 %, as the trainer's own evaluation does, whatever the policy trained with; `--obs-noise`
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+import time
 from pathlib import Path
 from typing import Literal
 
@@ -28,6 +30,7 @@ from blimpjax.config import EnvConfig, make_config
 from blimpjax.controllers import PIDController, load_controller
 from blimpjax.onboard import ACTUATION_FIELDS
 from eval.progress import progress
+from eval.tasks import PLANNER_PRESETS, PlannerFlags, make_planner, planner_settings
 from train import explore, sweep
 from train.evaluate import evaluate_policy, print_bands, result_row
 from train.launch import UsageError, parse, run_cli
@@ -35,12 +38,14 @@ from train.rundir import writable_file, write_json
 
 
 @dataclasses.dataclass
-class Args:
+class Args(PlannerFlags):
     """Greedy success and held rate of policies on fresh random-target episodes (the trainer's evaluation)."""
 
     policy: tyro.conf.Positional[tuple[Path, ...]]
     """policy.npz files (train.qrdqn or train.ppo); `pid`: the PID controller; `teacher`: the PID
-    in the paper preset's 7 actions, one per 0.5 s step (train.qrdqn --teacher-share)."""
+    in the paper preset's 7 actions, one per 0.5 s step (train.qrdqn --teacher-share); `planner` /
+    `planner-full`: the privileged, noise-free planner in the paper / full preset's actions
+    (blimpjax.planner; a ceiling, not a controller for the blimp)."""
     episodes: int = 1000
     """Fresh random-target episodes per policy."""
     seed: int = 0
@@ -83,10 +88,19 @@ def run(args: Args) -> list[dict]:
         writable_file(args.json, "--json")
     overrides = episode_overrides(args)
     with_overrides(make_config("paper"), overrides)  # a bad value fails before any policy flies
+    settings = planner_settings(args)
     rows = []
     for path in progress(args.policy, "policies"):
         obs_stack = 1
-        if str(path) == "pid":
+        if str(path) in PLANNER_PRESETS:
+            config = with_overrides(make_config(PLANNER_PRESETS[str(path)]), overrides)
+            act = make_planner(str(path), config, settings)
+            print(
+                f"{path}: {settings.samples} sequences of {settings.horizon} steps every "
+                f"{settings.every} steps, {args.episodes} episodes ...",
+                flush=True,
+            )
+        elif str(path) == "pid":
             config = make_config(args.pid_preset)
             act = PIDController(config)
         elif str(path) == "teacher":
@@ -107,16 +121,22 @@ def run(args: Args) -> list[dict]:
             config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
             act, obs_stack = controller.policy_action, controller.obs_stack
         config = with_overrides(config, overrides)
+        started = time.perf_counter()
         metrics = jax.jit(
             lambda k, a=act, cfg=config, m=obs_stack: evaluate_policy(a, cfg, k, args.episodes, obs_stack=m)
         )(jax.random.PRNGKey(10_000 + args.seed))
+        metrics = jax.block_until_ready(metrics)
+        wall_s = time.perf_counter() - started
         row = {
             "policy": str(path),
             "preset": config.preset,
             **overrides,
             "obs_noise_std": float(config.obs_noise_std),
         }
+        if str(path) in PLANNER_PRESETS:
+            row["planner"] = dataclasses.asdict(settings)
         row |= result_row(metrics)
+        row["wall_s"] = round(wall_s, 1)  # compilation included
         print(
             f"{path}: success {row['success_rate']:.1%}  held {row['held_rate']:.1%}  return "
             f"{row['return_mean']:.2f}  "
@@ -124,6 +144,9 @@ def run(args: Args) -> list[dict]:
             flush=True,
         )
         print_bands(None, row)
+        held = "  ".join(f"{k} m {v:.0%}" for k, v in row["held_by_target_altitude"].items())
+        decisions = args.episodes * config.episode_steps / wall_s
+        print(f"held by target altitude: {held}\n{wall_s:.1f} s, {decisions:,.0f} decisions/s", flush=True)
         rows.append(row)
     if args.json is not None:
         write_json(args.json, rows)

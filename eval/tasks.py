@@ -179,6 +179,46 @@ def task_metrics(task: Task, run: dict) -> dict:
 # Controllers from the command line
 # ----------------------------------------------------------------------------------------------
 
+# The planner's specs (blimpjax.planner): privileged, noise-free search through the env's own step.
+PLANNER_PRESETS = {"planner": "paper", "planner-full": "full"}
+
+
+@dataclasses.dataclass(kw_only=True)
+class PlannerFlags:
+    """The budget of the planner (`planner`: the paper preset's 7 actions, `planner-full`: the full
+    preset's 9), shared by every evaluation tool."""
+
+    planner_samples: int = 64
+    """Action sequences the planner compares per search (its warm start and the teacher's among them)."""
+    planner_horizon: int = 40
+    """Policy steps (0.5 s each) of every planner sequence."""
+    planner_every: int = 2
+    """The planner searches every this many policy steps and flies its plan in between."""
+
+
+def planner_settings(flags: PlannerFlags):
+    """The flags as `PlannerSettings`; a bad value is a UsageError naming its flag."""
+    from blimpjax.planner import PlannerSettings
+
+    settings = PlannerSettings(
+        samples=flags.planner_samples, horizon=flags.planner_horizon, every=flags.planner_every
+    )
+    try:
+        settings.check()
+    except ValueError as error:
+        message = str(error)
+        for name in ("samples", "horizon", "every"):
+            message = message.replace(f"planner {name}", f"--planner-{name}")
+        raise UsageError(message) from None
+    return settings
+
+
+def make_planner(spec: str, config, settings):
+    """The planner of a `planner` / `planner-full` spec on `config` (the preset's, noise as the task's)."""
+    from blimpjax.planner import Planner
+
+    return Planner(config, settings, name=spec)
+
 
 def make_controllers(
     specs: tuple[str, ...],
@@ -186,16 +226,18 @@ def make_controllers(
     pid_preset: str = "full",
     backend: str = "jax",
     obs_noise: float | None = None,
+    planner=None,
 ) -> list:
     """`pid`, `teacher` (the trainer's teacher: the PID with its own gains in the paper preset's 7
-    actions) or PATH.npz each; the config carries the noise setting (the preset's; `obs_noise`
-    replaces the observation noise's std). UsageError for bad input."""
+    actions), `planner` / `planner-full` (`blimpjax.planner`, with the `PlannerSettings` `planner`)
+    or PATH.npz each; the config carries the noise setting (the preset's; `obs_noise` replaces the
+    observation noise's std). UsageError for bad input."""
     from blimpjax.config import make_config
     from blimpjax.controllers import load_controller, with_noise
-    from train.explore import TeacherController
+    from blimpjax.teacher import TeacherController
 
     if not specs:
-        raise UsageError("give at least one --controller (pid, teacher or a path to a policy .npz)")
+        raise UsageError("give at least one --controller (pid, teacher, planner or a path to a policy .npz)")
     try:  # EnvConfig's own range for the std, before anything is loaded
         with_noise(make_config("paper"), noise, obs_noise)
     except ValueError as error:
@@ -205,8 +247,12 @@ def make_controllers(
         if spec == "teacher":
             controllers.append(TeacherController(with_noise(make_config("paper"), noise, obs_noise)))
             continue
+        if spec in PLANNER_PRESETS:
+            config = with_noise(make_config(PLANNER_PRESETS[spec]), noise, obs_noise)
+            controllers.append(make_planner(spec, config, planner or planner_settings(PlannerFlags())))
+            continue
         if spec != "pid" and not Path(spec).is_file():
-            raise UsageError(f"--controller {spec}: not 'pid' or 'teacher', and no such file")
+            raise UsageError(f"--controller {spec}: not pid, teacher or planner(-full), and no such file")
         # The preset's randomisation ranges do not apply: a task sets its conditions explicitly.
         try:
             controllers.append(load_controller(spec, backend, noise, pid_preset, obs_noise))
@@ -234,12 +280,13 @@ def check_condition(condition: Condition) -> None:
 
 
 @dataclasses.dataclass
-class Args:
+class Args(PlannerFlags):
     """Fly controllers through one of the paper's tasks and report its metrics."""
 
     controller: tuple[str, ...] = ("pid",)
-    """pid, teacher (the trainer's PID teacher) or a policy.npz from train.qrdqn / train.ppo; several fly
-    side by side."""
+    """pid, teacher (the trainer's PID teacher), planner / planner-full (the privileged planner on the
+    paper / full preset: a ceiling, not a controller for the blimp) or a policy.npz from train.qrdqn /
+    train.ppo; several fly side by side."""
     task: Literal["square", "hover", "far"] = "square"
     """square: 3 laps of the 100 m square at 50 m; hover at (0, 0, 50) for 600 s; far: (0, 0, 100) to (50,
     50, 70)."""
@@ -284,7 +331,9 @@ def run(args: Args) -> list[dict]:
     for flag, path in (("--json", args.json), ("--plot", args.plot)):
         if path is not None:
             writable_file(path, flag)  # before the flight, not after it
-    controllers = make_controllers(args.controller, args.noise, args.pid_preset, args.backend, args.obs_noise)
+    controllers = make_controllers(
+        args.controller, args.noise, args.pid_preset, args.backend, args.obs_noise, planner_settings(args)
+    )
     results, runs = [], {}
     for controller in controllers:
         print(f"flying {controller.name} through {task.name} ...", flush=True)

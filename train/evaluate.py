@@ -73,6 +73,7 @@ def evaluate_policy(
         "altitude_error_m": jnp.sum(altitude_error) / jnp.maximum(jnp.sum(flown), 1.0),
         "crash_rate": jnp.mean(jnp.sum(crashed, axis=1)),
         "reached": reached,  # per episode, with the target's altitude: where the policy fails
+        "held": held,
         "target_altitude_m": -start.info["target_ned"][:, 2],
     }
 
@@ -80,7 +81,7 @@ def evaluate_policy(
 def success_by_altitude(
     reached: np.ndarray, altitude_m: np.ndarray, band_m: float = 25.0
 ) -> dict[str, float]:
-    """Success rate per band of target altitude ("0-25": ...)."""
+    """The mean of a per-episode rate (reached, held) per band of target altitude ("0-25": ...)."""
     bands = {}
     for low in np.arange(0.0, float(np.max(altitude_m)) + band_m, band_m):
         inside = (altitude_m >= low) & (altitude_m < low + band_m)
@@ -90,11 +91,14 @@ def success_by_altitude(
 
 
 def result_row(metrics: dict) -> dict:
-    """results.json's numbers of one evaluation: every scalar, and the success per target-altitude band."""
+    """results.json's numbers of one evaluation: every scalar, and the success and held rate per
+    target-altitude band."""
     metrics = dict(metrics)
     reached, altitude = np.asarray(metrics.pop("reached")), np.asarray(metrics.pop("target_altitude_m"))
+    held = np.asarray(metrics.pop("held"))
     row = {k: float(v) for k, v in metrics.items()}
     row["success_by_target_altitude"] = success_by_altitude(reached, altitude)
+    row["held_by_target_altitude"] = success_by_altitude(held, altitude)
     return row
 
 

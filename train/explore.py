@@ -24,9 +24,10 @@ import jax.numpy as jnp
 from flax import struct
 
 from blimpjax.config import make_config
-from blimpjax.controllers import IncrementController, PIDController, PIDGains, PIDState
-from blimpjax.dynamics import F0, F2, M0
-from blimpjax.env import action_toward
+from blimpjax.controllers import PIDController, PIDState
+from blimpjax.teacher import TEACHER_GAINS as TEACHER_GAINS
+from blimpjax.teacher import TeacherController as TeacherController
+from blimpjax.teacher import teacher_action as teacher_action
 from train.launch import UsageError
 from train.sharding import AXIS
 
@@ -100,22 +101,6 @@ def after_step(exploration: Exploration, done: jax.Array) -> Exploration:
 # ----------------------------------------------------------------------------------------------
 
 
-def teacher_action(
-    pid: PIDController, pid_state: PIDState, blimp: Any, target_ned: jax.Array
-) -> tuple[jax.Array, PIDState]:
-    """One env's discrete action toward the PID's command (IDLE 0, THRUST+- 1/2, NOSE_UP/DOWN 3/4,
-    NOSE_LEFT/RIGHT 5/6, as `env.action_table`), and the PID's new state: the channel furthest
-    from the PID's command, in units of one step's change of its action (`pid.config`'s increments
-    over one 0.5 s step), moves; IDLE once every channel is within half a step of it."""
-    channels = jnp.array([M0, F0, F2])
-    pid_state, want = pid.tick(pid_state, blimp, target_ned, blimp.actuators)
-    error = want[channels] - blimp.actuators[channels]
-    cfg = pid.config
-    per_step = cfg.ticks_per_step if cfg.increment_per_tick else 1
-    step = per_step * jnp.stack([cfg.thrust_increment, cfg.fin_increment, cfg.fin_increment])
-    return action_toward(error, step), pid_state
-
-
 def teacher_envs(num_envs: int, share: float, offset: jax.Array, local: int) -> jax.Array:
     """1.0 for this device's envs that the teacher flies: the first round(share * num_envs) of all."""
     return flown_by_teacher(offset + jnp.arange(local), num_envs, share)
@@ -126,23 +111,6 @@ def flown_by_teacher(env: jax.Array, num_envs: int, share: float) -> jax.Array:
     num_envs))."""
     return (env < round(share * num_envs)).astype(jnp.float32)
 
-
-# The teacher's own gains: the baseline PID's, retuned for the random-target task, where a target
-# may lie 95 m below or 100 m above the spawn (the baseline's were tuned on the square and hover
-# tasks). It keeps cruise speed while the altitude error exceeds 5 m, since the elevators need speed
-# to climb or dive and it would otherwise slow down over the target and float there; it asks for up
-# to 3 m/s of climb or sink (1 before) at twice the altitude gain, pitches up to 30 deg (20 before),
-# and turns at 30 % of its rate (55 % before) while far above the target. Measured on the main job's
-# 1000 evaluation episodes: 93.3 % success against the baseline gains' 74.3 %, no band of target
-# altitude under 67 % (26 % before); on 1000 other episodes 93.2 % against 75.6 %
-# (docs/training.md, "The teacher").
-TEACHER_GAINS = PIDGains(
-    cruise_altitude_error_m=5.0,
-    climb_rate_max_mps=3.0,
-    altitude_p=0.3,
-    pitch_max_rad=0.52,
-    descent_turn_share=0.3,
-)
 
 # The teacher's share of the envs where --teacher-share is not given (the teacher flies the paper's actuators
 # only).
@@ -228,21 +196,3 @@ def teach(
     )
     flown = teacher_envs(num_envs, share, offset, local)
     return jnp.where(flown > 0, taught, action), exploration.replace(teacher=teacher), 1.0 - flown
-
-
-class TeacherController(IncrementController):
-    """The teacher as a tick controller (`python -m eval.success teacher`): the trainer's teacher
-    envs fly exactly this, one `teacher_action` per 0.5 s step through the env's increments."""
-
-    def __init__(self, config: Any) -> None:
-        self.config = config
-        self.name = "teacher"
-        self.pid = PIDController(config, TEACHER_GAINS)
-
-    def init_decider(self, blimp: Any) -> PIDState:
-        return self.pid.init(blimp)
-
-    def choose(
-        self, decider: PIDState, obs: jax.Array, blimp: Any, target_ned: jax.Array
-    ) -> tuple[jax.Array, PIDState]:
-        return teacher_action(self.pid, decider, blimp, target_ned)
