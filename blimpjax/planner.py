@@ -71,6 +71,7 @@ class PlannerSettings:
     cruise_mps: float = 4.0  # planar speed of the time to go (the paper preset's cruise at the cap)
     descent_mps: float = 0.9  # descent rate of the time to go (the paper preset's best is 0.96 m/s)
     climb_mps: float = 1.5  # climb rate of the time to go
+    spin_up_s: float = 60.0  # added to it above the target, times the share of cruise speed still to gain
     centre_s: float = 1.0  # the pull toward the centre of the success sphere, s per s
     crash_cost_s: float = 1000.0  # per step on or after touching the ground
 
@@ -88,11 +89,11 @@ class PlannerSettings:
             if not isinstance(value, int) or not low <= value <= high:
                 raise ValueError(f"planner {name} must be an integer in [{low}, {high}], got {value!r}")
         if self.every > self.horizon:
-            raise ValueError(f"planner every ({self.every}) must not exceed its horizon ({self.horizon})")
+            raise ValueError(f"planner every ({self.every}) must not exceed planner horizon ({self.horizon})")
         for name in ("cruise_mps", "descent_mps", "climb_mps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"planner {name} must be > 0, got {getattr(self, name)}")
-        for name in ("centre_s", "crash_cost_s"):
+        for name in ("spin_up_s", "centre_s", "crash_cost_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"planner {name} must be >= 0, got {getattr(self, name)}")
 
@@ -198,13 +199,19 @@ class Planner(IncrementController):
         )
         return actions
 
-    def time_to_go_s(self, metrics: dict) -> tuple[jax.Array, jax.Array]:
-        """(the time to go in s, the share of the success radius from the centre) of a step's metrics."""
+    def time_to_go_s(self, state: State) -> tuple[jax.Array, jax.Array]:
+        """(the time to go in s, the share of the success radius from the centre) of a planned state."""
         st = self.settings
         radius = self.config.success_radius_m
+        metrics = state.metrics
         distance, altitude = metrics["distance_m"], metrics["altitude_error_m"]  # + = above the target
         planar = jnp.sqrt(jnp.maximum(distance**2 - altitude**2, 0.0))
         vertical = jnp.abs(altitude) / jnp.where(altitude > 0, st.descent_mps, st.climb_mps)
+        # the paper preset descends only at speed: from a slow flight above the target, the time to
+        # speed up first
+        forward_mps = state.pipeline_state.velocity_body[0]
+        slow = jnp.clip(1.0 - forward_mps / st.cruise_mps, 0.0, 1.0)
+        vertical = vertical + jnp.where(altitude > radius, st.spin_up_s * slow, 0.0)
         slowest = jnp.maximum(planar / st.cruise_mps, vertical)
         outside = jnp.maximum(distance - radius, 0.0) / jnp.maximum(distance, 1e-3)
         return slowest * outside, jnp.minimum(distance / radius, 1.0)
@@ -217,7 +224,7 @@ class Planner(IncrementController):
 
         def paid(s, crashed, total):
             crashed = crashed | (s.metrics["crashed"] > 0)
-            ttg, centre = self.time_to_go_s(s.metrics)
+            ttg, centre = self.time_to_go_s(s)
             cost = ttg + st.centre_s * centre
             return crashed, total + step_s * jnp.where(crashed, st.crash_cost_s, cost)
 
@@ -235,7 +242,7 @@ class Planner(IncrementController):
         start = (self.planning_state(state), jnp.bool_(False), jnp.float32(0.0))
         end, _ = jax.lax.scan(planned, start, actions)
         (last, crashed, total, _), _ = jax.lax.scan(taught, (*end, teacher), None, length=st.tail_steps)
-        ttg, _ = self.time_to_go_s(last.metrics)
+        ttg, _ = self.time_to_go_s(last)
         # past the end: the time to go falling at 1 s per s, the centre term at its most meanwhile
         tail = 0.5 * ttg**2 + st.centre_s * ttg
         return total + jnp.where(crashed, st.crash_cost_s * (st.horizon + st.tail_steps) * step_s, tail)
