@@ -28,11 +28,15 @@ preset) through `BlimpEnv`'s own step, and flies the first action of the cheapes
   integral past the horizon if the time to go then fell at 1 s per second (`ttg^2 / 2`). The time
   to go is the slower of the planar distance at `cruise_mps` and the altitude error at
   `descent_mps` (above the target) or `climb_mps` (below), scaled by the share of the 3-D
-  distance that lies outside the success radius: 0 inside the sphere. Inside it a term up to
-  `centre_s` pulls toward its centre (it is `centre_s` outside). A step on the ground costs
-  `crash_cost_s`, and so does every step after it. The 0.96 m/s best descent of the paper preset
-  (docs/physics.md) is why the time to go weighs altitude: a cost of distance alone never sees a
-  descent pay within 20 s.
+  distance that lies outside the success radius: 0 inside the sphere. Where the altitude must
+  change against the blimp's own drift (a light blimp above the target, a heavy one below it:
+  privileged, from the episode's buoyancy and trim mass) it adds `spin_up_s` times the share of
+  cruise speed the blimp has yet to gain, since the paper preset climbs or descends against its
+  drift only at speed (without it the planner hangs slow above targets near its own altitude).
+  Inside the sphere a term up to `centre_s` pulls toward its centre (it is `centre_s` outside).
+  A step on the ground costs `crash_cost_s`, and so does every step after it. With `tail_steps`
+  > 0 the teacher flies that many steps after each sequence before the tail is taken (a rollout
+  of the base policy as the cost to go).
 
 A batch of planners gives each blimp what it would get alone: its samples are drawn from its own
 episode's key, and the search runs on steps counted from its episode's start.
@@ -52,6 +56,7 @@ from blimpjax.controllers import IncrementController, IncrementState, PIDControl
 from blimpjax.dynamics import BlimpState
 from blimpjax.env import BlimpEnv, State, command_delta
 from blimpjax.lanes import where_computed
+from blimpjax.params import neutral_structure_mass
 from blimpjax.teacher import TEACHER_GAINS, teacher_action
 
 # The key stream of the planner's samples, folded into the env's per-step key (whose own splits the
@@ -71,7 +76,7 @@ class PlannerSettings:
     cruise_mps: float = 4.0  # planar speed of the time to go (the paper preset's cruise at the cap)
     descent_mps: float = 0.9  # descent rate of the time to go (the paper preset's best is 0.96 m/s)
     climb_mps: float = 1.5  # climb rate of the time to go
-    spin_up_s: float = 60.0  # added to it above the target, times the share of cruise speed still to gain
+    spin_up_s: float = 60.0  # added to it against the drift, times the share of cruise speed still to gain
     centre_s: float = 1.0  # the pull toward the centre of the success sphere, s per s
     crash_cost_s: float = 1000.0  # per step on or after touching the ground
 
@@ -207,11 +212,13 @@ class Planner(IncrementController):
         distance, altitude = metrics["distance_m"], metrics["altitude_error_m"]  # + = above the target
         planar = jnp.sqrt(jnp.maximum(distance**2 - altitude**2, 0.0))
         vertical = jnp.abs(altitude) / jnp.where(altitude > 0, st.descent_mps, st.climb_mps)
-        # the paper preset descends only at speed: from a slow flight above the target, the time to
-        # speed up first
-        forward_mps = state.pipeline_state.velocity_body[0]
-        slow = jnp.clip(1.0 - forward_mps / st.cruise_mps, 0.0, 1.0)
-        vertical = vertical + jnp.where(altitude > radius, st.spin_up_s * slow, 0.0)
+        # Against the blimp's own drift (a light blimp descending, a heavy one climbing) the paper preset
+        # gains altitude or loses it only at speed: from a slow flight, the time to speed up first.
+        blimp, params = state.pipeline_state, state.info["params"]
+        light = neutral_structure_mass(params, -blimp.position_ned[2]) > params.structure_mass_kg
+        against = jnp.where(altitude > 0, light, ~light) & (jnp.abs(altitude) > radius)
+        slow = jnp.clip(1.0 - blimp.velocity_body[0] / st.cruise_mps, 0.0, 1.0)
+        vertical = vertical + jnp.where(against, st.spin_up_s * slow, 0.0)
         slowest = jnp.maximum(planar / st.cruise_mps, vertical)
         outside = jnp.maximum(distance - radius, 0.0) / jnp.maximum(distance, 1e-3)
         return slowest * outside, jnp.minimum(distance / radius, 1.0)
