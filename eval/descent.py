@@ -41,7 +41,12 @@ does not, the reward itself says not to descend.
 
     python -m eval.descent low-targets --policy checkpoints/main-qrdqn/policy.npz --low-m 25
 
-`all`: every one of the above, with the flags of each.
+`heavy`: the paper preset's cruise at the thrust cap from rest at 50 m at 90, 85 and 80 % buoyancy,
+per constant elevator: the lowest altitude and the altitude after `--seconds` (the robustness cells).
+
+    python -m eval.descent heavy --seconds 300
+
+`all`: every one of the above but `heavy`, with the flags of each.
 
     python -m eval.descent all --policy checkpoints/main-qrdqn/policy.npz --json docs/eval/descent.json
 """
@@ -95,6 +100,11 @@ class Commands(_Json, _Seconds):
 
 
 @dataclasses.dataclass
+class Heavy(_Json, _Seconds):
+    """Cruise at the thrust cap from rest at 50 m for a heavy blimp (90, 85, 80 % buoyancy) per elevator."""
+
+
+@dataclasses.dataclass
 class Turning(_Json):
     """The strongest descent's steady sink rate and turn radius per rudder command."""
 
@@ -119,7 +129,7 @@ class All(_Json, _LowTargets, _Episodes, _Seconds):
     """Every investigation, in one JSON file."""
 
 
-Investigation = Commands | Turning | Balance | Heuristic | LowTargets | All
+Investigation = Commands | Turning | Balance | Heuristic | LowTargets | Heavy | All
 
 # the command line: one sub-command per investigation
 Command = (
@@ -128,13 +138,17 @@ Command = (
     | Annotated[Balance, tyro.conf.subcommand("balance")]
     | Annotated[Heuristic, tyro.conf.subcommand("heuristic")]
     | Annotated[LowTargets, tyro.conf.subcommand("low-targets")]
+    | Annotated[Heavy, tyro.conf.subcommand("heavy")]
     | Annotated[All, tyro.conf.subcommand("all")]
 )
 
 
-def fly(thrust, elevator, servo=None, seconds: float = 200.0, rudder=0.0, start=None):
-    """The nominal blimp after `seconds` of one constant command from rest at 100 m (or from the
-    state `start`), calm air. `rudder` drives the rudders f2 = f3 and the tail motor m2 together, as the PID.
+def fly(
+    thrust, elevator, servo=None, seconds: float = 200.0, rudder=0.0, start=None, buoyancy=1.0, lowest=False
+):
+    """The nominal blimp (or one at `buoyancy`) after `seconds` of one constant command from rest at 100 m
+    (or from the state `start`), calm air. `rudder` drives the rudders f2 = f3 and the tail motor m2 together,
+    as the PID. With `lowest`, (the state, the lowest altitude on the way).
 
     `servo` defaults to the paper preset's fixed angle (thrust 10 deg below the x axis)."""
     import jax
@@ -146,7 +160,7 @@ def fly(thrust, elevator, servo=None, seconds: float = 200.0, rudder=0.0, start=
 
     servo = PAPER_SERVO if servo is None else servo
 
-    params = BlimpParams()
+    params = BlimpParams(buoyancy=buoyancy)
     command = (
         jnp.zeros(8)
         .at[jnp.array([M0, M1])]
@@ -158,7 +172,60 @@ def fly(thrust, elevator, servo=None, seconds: float = 200.0, rudder=0.0, start=
     )
     command = command.at[jnp.array([M2, F2, F3])].set(rudder)
     state = rest_state(jnp.array([0.0, 0.0, -100.0]), 0.0) if start is None else start
-    return jax.lax.fori_loop(0, round(seconds / 0.1), lambda _, s: step(params, s, command, 0.1), state)
+
+    def tick(_, carry):
+        s, low = carry
+        s = step(params, s, command, 0.1)
+        return s, jnp.minimum(low, -s.position_ned[2])
+
+    state, low = jax.lax.fori_loop(0, round(seconds / 0.1), tick, (state, -state.position_ned[2]))
+    return (state, low) if lowest else state
+
+
+HEAVY_BUOYANCIES = (0.9, 0.85, 0.8)
+HEAVY_ELEVATORS = (-FLAP_STALL, -0.25, 0.0, 0.25, FLAP_STALL, 1.0)
+
+
+def heavy_cruise(seconds: float) -> list[dict]:
+    """The paper preset's cruise at the thrust cap (0.5) with a constant elevator, from rest at 50 m (the
+    square's altitude), for a heavy blimp (buoyancy 0.9, 0.85, 0.8; calm air, no noise): the lowest altitude
+    on the way and the altitude after `seconds` (0: on the ground). The commands are set at once, faster
+    than the agent's increments can: where this sinks to the ground, no command of the paper's actuators held
+    constant keeps the blimp up."""
+    import jax
+    import jax.numpy as jnp
+
+    from blimpjax import rest_state
+
+    start = rest_state(jnp.array([0.0, 0.0, -50.0]), 0.0)
+
+    def one(buoyancy, elevator):
+        end, low = fly(0.5, elevator, seconds=seconds, start=start, buoyancy=buoyancy, lowest=True)
+        return jnp.maximum(low, 0.0), jnp.maximum(-end.position_ned[2], 0.0)
+
+    b, e = jnp.array(HEAVY_BUOYANCIES), jnp.array(HEAVY_ELEVATORS)
+    low, end = jax.jit(jax.vmap(jax.vmap(one, (None, 0)), (0, None)))(b, e)
+    return [
+        {
+            "buoyancy": bu,
+            "elevator": round(el, 3),
+            "lowest_m": float(low[i, j]),
+            "altitude_m": float(end[i, j]),
+        }
+        for i, bu in enumerate(HEAVY_BUOYANCIES)
+        for j, el in enumerate(HEAVY_ELEVATORS)
+    ]
+
+
+def heavy_report(seconds: float) -> dict:
+    """`heavy`: the heavy blimp's cruise table, printed."""
+    rows = heavy_cruise(seconds)
+    print(f"cruise at the thrust cap from rest at 50 m: lowest altitude / altitude after {seconds:g} s (m)")
+    print(f"{'buoyancy':>9}" + "".join(f"{f'f0 = {e:+.2f}':>16}" for e in HEAVY_ELEVATORS))
+    for b in HEAVY_BUOYANCIES:
+        cells = [f"{r['lowest_m']:.1f} / {r['altitude_m']:.1f}" for r in rows if r["buoyancy"] == b]
+        print(f"{b:>9.2f}" + "".join(f"{c:>16}" for c in cells))
+    return {"seconds": seconds, "heavy_cruise": rows}
 
 
 def constant_commands(seconds: float) -> list[dict]:
@@ -389,6 +456,8 @@ def main(args: Investigation) -> dict:
         result |= heuristic_report(args.episodes)
     if every or isinstance(args, LowTargets):
         result |= low_targets_report(args.policy, args.episodes, args.low_m)
+    if isinstance(args, Heavy):
+        result |= heavy_report(args.seconds)
     if args.json is not None:
         write_json(args.json, result)
     return result
