@@ -103,7 +103,7 @@ def test_low_targets_passes_its_policies(reports, tmp_path):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        ([], "Expected one of {commands, turning, balance, heuristic, low-targets, all}"),
+        ([], "Expected one of {commands, turning, balance, heuristic, low-targets, heavy, all}"),
         (["descend"], "Unrecognized options: descend"),
         (["commands", "--seconds", "0"], "--seconds must be > 0 and finite, got 0.0"),
         (["commands", "--episodes", "3"], "Unrecognized or misplaced options: --episodes"),

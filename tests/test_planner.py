@@ -16,11 +16,11 @@ from blimpjax.env import BlimpEnv, idle_command
 from blimpjax.planner import Planner, PlannerSettings
 from blimpjax.rollout import rollout
 
-# Short flights: 80 steps (40 s) from rest at 50 m to targets 20-40 m away and 15-20 m below (where
+# Short flights: 160 steps (80 s) from rest at 50 m to targets 20-40 m away and 15-20 m below (where
 # the paper preset's PID is weakest), under the task's noise.
-STEPS = 80
+STEPS = 160
 CONFIG = make_config("paper", auto_reset=False, episode_steps=STEPS)
-SETTINGS = PlannerSettings(samples=8, horizon=16, every=2)
+SETTINGS = PlannerSettings(samples=16, horizon=40, every=2)
 TARGETS = jnp.array([[30.0, 10.0, -35.0], [-20.0, 30.0, -30.0], [10.0, -25.0, -32.0]])
 
 
@@ -53,7 +53,7 @@ def test_it_plans_from_the_state_the_env_step_reaches(planner):
     """`predict` (what the search scores) is `BlimpEnv.step` without noise, from the flight's state."""
     env, start = starts()
     state = jax.tree.map(lambda x: x[0], start)
-    actions = jnp.array([1, 1, 1, 4, 4, 0, 5, 5, 6, 2, 3, 0, 1, 1, 4, 4], jnp.int32)
+    actions = jnp.tile(jnp.array([1, 1, 1, 4, 4, 0, 5, 5, 6, 2, 3, 0, 1, 1, 4, 4, 0, 6, 5, 2], jnp.int32), 2)
     predicted = jax.jit(planner.predict)(state, actions)
     quiet = BlimpEnv(CONFIG.replace(obs_noise_std=0.0, action_noise_std=0.0))
     step = jax.jit(quiet.step)
@@ -103,13 +103,12 @@ def test_it_beats_a_random_policy_and_the_pid(planned):
     )
     rand_distance = fly(random, start, env)[0]
     pid_distance = fly(PIDController(CONFIG), start, env)[0]
-    # the mean distance to the target over the flight, and at its end
-    mine, theirs = (
-        np.asarray(distance),
-        {"random": np.asarray(rand_distance), "pid": np.asarray(pid_distance)},
-    )
-    for name, other in theirs.items():
-        assert mine.mean() < other.mean(), (name, mine.mean(), other.mean())
+    # the task's own measure: a target reached (within the success radius once), and the distance at the end
+    radius = CONFIG.success_radius_m
+    mine = np.asarray(distance)
+    assert np.all(mine.min(axis=1) <= radius), mine.min(axis=1)
+    for name, other in (("random", np.asarray(rand_distance)), ("pid", np.asarray(pid_distance))):
+        assert np.sum(other.min(axis=1) <= radius) < len(TARGETS), (name, other.min(axis=1))
         assert mine[:, -1].mean() < other[:, -1].mean(), (name, mine[:, -1], other[:, -1])
 
 
