@@ -36,7 +36,13 @@ def compilation_cache(tmp_path_factory):
 
 # The modules that take longest (compile-bound), first: with `-n 2 --dist loadfile` (pyproject's
 # addopts) each module runs whole on one worker, so the longest ones must not start last.
-LONGEST_FIRST = ("test_trainer.py", "test_controllers.py", "test_learning.py", "test_ppo.py")
+LONGEST_FIRST = (
+    "test_trainer.py",
+    "test_controllers.py",
+    "test_learning.py",
+    "test_ppo.py",
+    "test_planner.py",
+)
 
 
 def pytest_collection_modifyitems(config, items):
