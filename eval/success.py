@@ -82,6 +82,8 @@ def with_overrides(config: EnvConfig, overrides: dict) -> EnvConfig:
 
 
 def run(args: Args) -> list[dict]:
+    if not args.policy:
+        raise UsageError("give at least one policy: a policy.npz, pid, teacher, planner or planner-full")
     if args.episodes < 1:
         raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
     if args.json is not None:

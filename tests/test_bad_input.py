@@ -87,6 +87,7 @@ CASES = [
     (robustness, ["--wind", "abc"], "Error parsing --wind"),
     (robustness, ["--buoyancy", "-0.5"], "buoyancy must be in"),
     (success, ["no/such.npz"], "does not exist"),
+    (success, [], "give at least one policy"),
     (success, ["planner", "--planner-samples", "1"], "--planner-samples must be an integer in [2,"),
     (success, ["planner", "--planner-horizon", "0"], "--planner-horizon must be an integer in [1,"),
     (robustness, ["--controller", "planner", "--planner-samples", "0"], "--planner-samples must be"),
