@@ -243,7 +243,10 @@ class IncrementController:
     def decide(
         self, carry: IncrementState, obs: jax.Array, blimp: BlimpState, target_ned: jax.Array
     ) -> IncrementState:
-        action, decider = self.choose(carry.decider, obs, blimp, target_ned)
+        return self.start_action(*self.choose(carry.decider, obs, blimp, target_ned))
+
+    def start_action(self, action: jax.Array, decider: Any) -> IncrementState:
+        """The carry that flies `action`'s increment from this decision on, with the decider's new state."""
         return IncrementState(
             delta=command_delta(self.config, action), pending=jnp.bool_(True), decider=decider
         )

@@ -54,7 +54,7 @@ from flax import struct
 from blimpjax.config import EnvConfig
 from blimpjax.controllers import IncrementController, IncrementState, PIDController, PIDState
 from blimpjax.dynamics import BlimpState
-from blimpjax.env import BlimpEnv, State, command_delta
+from blimpjax.env import BlimpEnv, State
 from blimpjax.lanes import where_computed
 from blimpjax.params import neutral_structure_mass
 from blimpjax.teacher import TEACHER_GAINS, teacher_action
@@ -170,9 +170,7 @@ class Planner(IncrementController):
             cost_s=cost_s,
             teacher_cost_s=teacher_cost_s,
         )
-        return IncrementState(
-            delta=command_delta(self.config, action), pending=jnp.bool_(True), decider=decider
-        )
+        return self.start_action(action, decider)
 
     # ----- the search -----
     def planning_state(self, state: State) -> State:
