@@ -19,6 +19,8 @@ from blimpjax.dynamics import DEFAULT_INTEGRATOR, INTEGRATORS
 from blimpjax.validation import check_range, coerce_sequences, is_concrete
 
 PRESETS = ("paper", "full")
+# What the agent's actions move: the commands themselves, or a correction on the PID's (EnvConfig.residual).
+RESIDUALS = ("none", "pid")
 # The paper's env pins the servo at one end of its range (AutonomousBlimpDRL v1.0 action.py:
 # cur_act[5] = -1, PWM 1000); the reference's mapping (airship_simulation gcs_blimp.py:
 # stick_angle = 100 deg * -pwm_channel) turns the stick 100 deg from straight up, i.e. the thrust
@@ -79,6 +81,11 @@ class EnvConfig:
         True, "Compute the reward from the noisy observation (the reference code)."
     )
     auto_reset: bool = _static(True, "Start a fresh episode in the step an episode ends.")
+    residual: str = _static(
+        "none",
+        "none: the agent's increments move the actuator commands (the paper); pid: they move a "
+        "correction that is added to the teacher-gain PID's command on every tick (residual RL).",
+    )
 
     # --- reward, paper eq. (5)-(9) ---
     w_success: jax.Array = _f(1.0, "w0, weight of the success reward (paper 1).")
@@ -106,6 +113,10 @@ class EnvConfig:
         0.0,
         "The altitude-hold term times exp(-(planar distance / this)^2): paid near the target only "
         "(0: everywhere).",
+    )
+
+    correction_limit: jax.Array = _f(
+        0.5, "With --residual pid: the bound of the correction on every actuator (normalised units)."
     )
 
     # --- noise: std in scaled units, on every observation and actuator command ---
@@ -171,6 +182,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "w_altitude_hold": (0.0, 100.0),
     "altitude_hold_scale_m": (0.1, 100.0),
     "altitude_hold_planar_m": (0.0, 1000.0),
+    "correction_limit": (0.0, 2.0),
     "obs_noise_std": (0.0, 1.0),
     "action_noise_std": (0.0, 1.0),
     "thrust_increment": (0.0, 1.0),
@@ -197,6 +209,8 @@ def _validate(config: EnvConfig) -> None:
     for name, low in (("episode_steps", 1), ("ticks_per_step", 1)):
         if int(getattr(config, name)) < low:
             raise ValueError(f"EnvConfig.{name} must be >= {low}, got {getattr(config, name)}")
+    if config.residual not in RESIDUALS:
+        raise ValueError(f"EnvConfig.residual must be one of {RESIDUALS}, got {config.residual!r}")
     if config.integrator not in INTEGRATORS:
         raise ValueError(f"EnvConfig.integrator must be one of {INTEGRATORS}, got {config.integrator!r}")
     if not 0.0 < float(config.dt) <= 1.0:

@@ -60,9 +60,11 @@ def held_window_steps(config: EnvConfig) -> int:
     return int(min(max(round(config.held_window_s / step_s), 1), config.episode_steps))
 
 
-def observe(blimp: BlimpState, target_ned: jax.Array) -> jax.Array:
-    """The paper's 10-value observation, scaled to [-1, 1] and clipped (noise-free)."""
-    act = blimp.actuators[jnp.array([M0, M2, SERVO, F0, F2])]
+def observe(blimp: BlimpState, target_ned: jax.Array, correction: jax.Array | None = None) -> jax.Array:
+    """The paper's 10-value observation, scaled to [-1, 1] and clipped (noise-free). With a residual
+    agent's `correction` (8,) its first five values are that correction's instead of the actuators'
+    positions: what the agent's own increments have moved (`EnvConfig.residual`)."""
+    act = (blimp.actuators if correction is None else correction)[jnp.array([M0, M2, SERVO, F0, F2])]
     delta_ned = target_ned - blimp.position_ned
     _, _, yaw = euler_from_quat(blimp.quaternion)
     planar = jnp.sqrt(delta_ned[0] ** 2 + delta_ned[1] ** 2 + 1e-12)
@@ -148,6 +150,20 @@ def reward_terms(
     return {"reward": total, **dict(zip(REWARD_TERMS, terms, strict=True))}
 
 
+def residual_pid(config: EnvConfig) -> Any:
+    """The PID a residual env (`EnvConfig.residual` "pid") adds its agent's correction to: the trainer's
+    teacher (`blimpjax.controllers.PIDController` with `blimpjax.teacher.TEACHER_GAINS`), at the env's
+    tick, clipping to its preset's command ranges (`blimpjax.numpy_pid.NumpyPID` is the same in numpy)."""
+    from blimpjax.config import make_config
+    from blimpjax.controllers import PIDController
+    from blimpjax.teacher import TEACHER_GAINS
+
+    with (
+        jax.ensure_compile_time_eval()
+    ):  # a concrete config, also inside a trace: the PID reads its servo range
+        return PIDController(make_config(config.preset, dt=config.dt), TEACHER_GAINS)
+
+
 @struct.dataclass
 class Increment:
     """The env's own action mechanics as a tick controller: the command moves by `delta` on every tick."""
@@ -181,6 +197,7 @@ class BlimpEnv(Env):
         self.config = config if config is not None else EnvConfig()
         self.base_params = base_params if base_params is not None else BlimpParams()
         self.refill_every_steps = int(refill_every_steps)
+        self.pid = residual_pid(self.config) if self.config.residual == "pid" else None
 
     # ----- brax Env interface -----
     @property
@@ -210,7 +227,7 @@ class BlimpEnv(Env):
     ) -> State:
         """The first state of a given episode (a task's spawn, target and conditions); `key` drives its
         noise. With `auto_reset`, the episodes after it come from `episode_key` (default: from `key`)."""
-        obs = observe(blimp, target_ned)
+        obs = self.observe(blimp, target_ned)
         zero = jnp.float32(0.0)
         info: dict[str, Any] = {
             **self._episode_info(params, target_ned),
@@ -233,7 +250,7 @@ class BlimpEnv(Env):
     def _episode_info(self, params: BlimpParams, target_ned: jax.Array) -> dict[str, Any]:
         """What an episode's info starts from."""
         zero = jnp.float32(0.0)
-        return {
+        info = {
             "params": params,
             "target_ned": target_ned,
             "command": idle_command(self.config),
@@ -242,6 +259,19 @@ class BlimpEnv(Env):
             "episode_reached": zero,
             "episode_held": zero,
         }
+        if self.pid is not None:  # the residual agent's correction and the PID's integrators
+            info |= {"correction": jnp.zeros(dynamics.NUM_ACTUATORS, jnp.float32), "pid": self.pid.init(None)}
+        return info
+
+    def observe(
+        self, blimp: BlimpState, target_ned: jax.Array, correction: jax.Array | None = None
+    ) -> jax.Array:
+        """`observe` for this env: a residual env observes its correction (zero where none is given: an
+        episode's start)."""
+        if self.pid is None:
+            return observe(blimp, target_ned)
+        zero = jnp.zeros(dynamics.NUM_ACTUATORS, jnp.float32)
+        return observe(blimp, target_ned, zero if correction is None else correction)
 
     def step(self, state: State, action: jax.Array) -> State:
         """One policy step of a discrete (or continuous) action: its command change on every tick."""
@@ -251,9 +281,11 @@ class BlimpEnv(Env):
             state, _ = self.step_with(state, Increment(delta), ())
             return state
         low, high = command_limits(cfg)  # the paper's text: one increment per policy step
-        state = state.replace(
-            info={**state.info, "command": jnp.clip(state.info["command"] + delta, low, high)}
-        )
+        if self.pid is not None:  # ... on the correction
+            low, high, name = -cfg.correction_limit, cfg.correction_limit, "correction"
+        else:
+            name = "command"
+        state = state.replace(info={**state.info, name: jnp.clip(state.info[name] + delta, low, high)})
         state, _ = self.step_with(state, Increment(jnp.zeros_like(delta)), ())
         return state
 
@@ -276,7 +308,31 @@ class BlimpEnv(Env):
         gust_noise = noise[a : a + g].reshape(n, 3)
 
         # Any tick on the ground is a crash, even if lift raises the blimp again by the last.
-        if isinstance(controller, Increment):
+        if self.pid is not None:
+            # Residual: the controller moves the correction, and every tick sends the PID's command
+            # plus the correction (`residual_pid`).
+            limit, pid = cfg.correction_limit, self.pid
+
+            def residual_tick(tick_carry, noise):
+                blimp, correction, pid_state, touched, carry = tick_carry
+                carry, correction = controller.tick(carry, blimp, target_ned, correction)
+                correction = jnp.clip(correction, -limit, limit)
+                pid_state, pid_command = pid.tick(pid_state, blimp, target_ned, correction)
+                command = jnp.clip(pid_command + correction, low, high)
+                sent = jnp.clip(command + noise[0], low, high)
+                blimp = dynamics.step(
+                    params, blimp, sent, cfg.dt, gust_noise=noise[1], integrator=cfg.integrator
+                )
+                touched = touched | (blimp.position_ned[2] >= 0.0)
+                return (blimp, correction, pid_state, touched, carry), command
+
+            start = (state.pipeline_state, info["correction"], info["pid"], jnp.bool_(False), carry)
+            (blimp, correction, pid_state, crashed, carry), commands = jax.lax.scan(
+                residual_tick, start, (act_noise, gust_noise)
+            )
+            command = commands[-1]
+            info = {**info, "correction": correction, "pid": pid_state}
+        elif isinstance(controller, Increment):
             # Open loop: every tick's command is known before the first, so the ticks run in one
             # `dynamics.advance` (the batch laid out components first once per step, not per tick).
             def command_tick(command, noise):
@@ -302,7 +358,7 @@ class BlimpEnv(Env):
             start = (state.pipeline_state, info["command"], jnp.bool_(False), carry)
             (blimp, command, crashed, carry), _ = jax.lax.scan(tick, start, (act_noise, gust_noise))
 
-        true_obs = observe(blimp, target_ned)
+        true_obs = self.observe(blimp, target_ned, info.get("correction"))
         noisy_obs = jnp.clip(true_obs + cfg.obs_noise_std * noise[a + g :], -1.0, 1.0)
         distance_m = jnp.sqrt(jnp.sum((target_ned - blimp.position_ned) ** 2))
         previous_m = jnp.sqrt(jnp.sum((target_ned - state.pipeline_state.position_ned) ** 2))
@@ -356,7 +412,9 @@ class BlimpEnv(Env):
         where the target changed, drawn from a key of its own so that the step's draws stay as they are."""
         cfg = self.config
         noise = cfg.obs_noise_std * jax.random.normal(jax.random.fold_in(state.info["key"], 1), (OBS_SIZE,))
-        obs = jnp.clip(observe(state.pipeline_state, target_ned) + noise, -1.0, 1.0)
+        obs = jnp.clip(
+            self.observe(state.pipeline_state, target_ned, state.info.get("correction")) + noise, -1.0, 1.0
+        )
         moved = jnp.any(target_ned != state.info["target_ned"])
         return state.replace(
             obs=jnp.where(moved, obs, state.obs), info={**state.info, "target_ned": target_ned}
@@ -398,7 +456,12 @@ class BlimpEnv(Env):
     def _draw(self, episode_key: jax.Array, index: jax.Array) -> dict[str, Any]:
         """Episode `index` (1, 2, ...) of the env whose episodes come from `episode_key`, ready to start."""
         blimp, params, target_ned = self.sample_episode(jax.random.fold_in(episode_key, index))
-        return {"blimp": blimp, "params": params, "target_ned": target_ned, "obs": observe(blimp, target_ned)}
+        return {
+            "blimp": blimp,
+            "params": params,
+            "target_ned": target_ned,
+            "obs": self.observe(blimp, target_ned),
+        }
 
     def _reset_where_done(self, state: State, done: jax.Array) -> State:
         """Episodes drawn ahead: where `done`, the env starts the episode waiting in `next_episode`; every

@@ -124,7 +124,7 @@ def actuation_record(config: Any) -> dict[str, Any]:
     """A training `EnvConfig`'s actuation as plain JSON values, for a policy file's metadata."""
 
     def plain(value: Any) -> Any:
-        if isinstance(value, bool | int | float):
+        if isinstance(value, bool | int | float | str):
             return value
         array = np.asarray(value, np.float64)
         return [float(x) for x in array] if array.ndim else float(array)
@@ -168,6 +168,10 @@ class Actuation:
     ticks_per_step: int = 5
     dt: float = 0.1
     increment_per_tick: bool = True
+    # "pid": the actions move a correction in [-correction_limit, correction_limit] on each actuator, added
+    # to the PID's command on every tick (`EnvConfig.residual`; `OnboardController.tick_command`)
+    residual: str = "none"
+    correction_limit: float = 0.5
 
     @classmethod
     def for_preset(cls, preset: str, **overrides: Any) -> Actuation:

@@ -53,6 +53,17 @@ def teacher_action(
     return action_toward(error, per_step * jnp.stack(increments)), pid_state
 
 
+def residual_teacher_action(config: Any, correction: jax.Array) -> jax.Array:
+    """A residual env's teacher (`EnvConfig.residual` "pid"): the PID alone, i.e. the discrete action that
+    steers the correction (8,) back to zero on the channel furthest from it (`action_toward`; the servo
+    only on the full preset), IDLE once it is within half a step."""
+    channels = [M0, F0, F2] + ([SERVO] if config.preset == "full" else [])
+    increments = [config.thrust_increment, config.fin_increment, config.fin_increment]
+    increments += [config.servo_increment] if config.preset == "full" else []
+    per_step = config.ticks_per_step if config.increment_per_tick else 1
+    return action_toward(-correction[jnp.array(channels)], per_step * jnp.stack(increments))
+
+
 class TeacherController(IncrementController):
     """The teacher as a tick controller (`python -m eval.success teacher`): the trainer's teacher
     envs fly exactly this, one `teacher_action` per 0.5 s step through the env's increments."""

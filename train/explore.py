@@ -27,6 +27,7 @@ from blimpjax.config import make_config
 from blimpjax.controllers import PIDController, PIDState
 from blimpjax.teacher import TEACHER_GAINS as TEACHER_GAINS
 from blimpjax.teacher import TeacherController as TeacherController
+from blimpjax.teacher import residual_teacher_action
 from blimpjax.teacher import teacher_action as teacher_action
 from train.launch import UsageError
 from train.sharding import AXIS
@@ -106,10 +107,21 @@ def teacher_envs(num_envs: int, share: float, offset: jax.Array, local: int) -> 
     return flown_by_teacher(offset + jnp.arange(local), num_envs, share)
 
 
-def flown_by_teacher(env: jax.Array, num_envs: int, share: float) -> jax.Array:
+def flown_by_teacher(env: jax.Array, num_envs: int, share: float | jax.Array) -> jax.Array:
     """1.0 where the global env index `env` is one of the teacher's envs (the first round(share *
-    num_envs))."""
-    return (env < round(share * num_envs)).astype(jnp.float32)
+    num_envs)). `share` may be traced (`teacher_scale`)."""
+    return (env < jnp.round(jnp.asarray(share, jnp.float32) * num_envs)).astype(jnp.float32)
+
+
+def teacher_scale(algo: Any, env_steps: jax.Array) -> jax.Array:
+    """What the teacher's share and margin weight are multiplied by after `env_steps` env steps: 1 until
+    the last `algo.teacher_decay` of `algo.total_steps`, then linearly down to 0 at the end (--teacher-decay;
+    0: always 1). Since the share only falls, an env below the current count was always the teacher's, so
+    its replayed rows are demonstrations."""
+    if algo.teacher_decay <= 0.0:
+        return jnp.float32(1.0)
+    left = 1.0 - jnp.asarray(env_steps, jnp.float32) / algo.total_steps
+    return jnp.clip(left / algo.teacher_decay, 0.0, 1.0)
 
 
 # The teacher's share of the envs where --teacher-share is not given (the teacher flies the paper's actuators
@@ -125,11 +137,13 @@ def with_teacher_share(algo: Any, preset: str) -> Any:
     return dataclasses.replace(algo, teacher_share=PRESET_TEACHER_SHARE[preset])
 
 
-def check_teacher(share: float, margin: float, preset: str) -> None:
-    """A clear error for a teacher the preset cannot have, or a negative margin weight."""
-    if share > 0 and (preset != "paper" or share == 1.0):
+def check_teacher(share: float, margin: float, preset: str, residual: str = "none") -> None:
+    """A clear error for a teacher the preset cannot have, or a negative margin weight. A residual agent's
+    teacher (no correction) flies either preset."""
+    if share > 0 and ((preset != "paper" and residual == "none") or share == 1.0):
         raise UsageError(
-            "--teacher-share (the PID in the paper's 7 actions) needs --preset paper and a share < 1"
+            "--teacher-share (the PID in the paper's 7 actions) needs --preset paper (or --residual pid) "
+            "and a share < 1"
         )
     if margin < 0:
         raise UsageError(f"--teacher-margin must be >= 0, got {margin}")
@@ -140,14 +154,17 @@ def margin_on(algo: Any) -> bool:
     return algo.teacher_margin > 0 and algo.teacher_share > 0
 
 
-def taught_rows(rows_env: jax.Array, algo: Any, num_envs: int, devices: int) -> jax.Array:
-    """(batches, batch_size / devices): 1.0 for the rows of this device's share of each batch (the
+def taught_rows(
+    rows_env: jax.Array, algo: Any, num_envs: int, devices: int, scale: jax.Array | float = 1.0
+) -> jax.Array:
+    """(batches, batch_size / devices): `scale` for the rows of this device's share of each batch (the
     trainer scatters each batch over the devices) whose env, `rows_env` (batches, batch_size) counted
-    over all envs, is one of the teacher's; zeros where the margin loss is off (`margin_on`)."""
+    over all envs, is one of the teacher's (its share times `scale`, `teacher_scale`); zeros where the
+    margin loss is off (`margin_on`)."""
     size = algo.batch_size // devices
     if not margin_on(algo):
         return jnp.zeros((rows_env.shape[0], size))
-    flown = flown_by_teacher(rows_env, num_envs, algo.teacher_share)
+    flown = scale * flown_by_teacher(rows_env, num_envs, algo.teacher_share * scale)
     return jax.lax.dynamic_slice_in_dim(flown, jax.lax.axis_index(AXIS) * size, size, 1)
 
 
@@ -157,42 +174,50 @@ def act(
     epsilon: jax.Array,
     keys: tuple[jax.Array, jax.Array, jax.Array],
     state: Any,
-    preset: str,
+    env_config: Any,
     algo: Any,
     sizes: tuple[int, int],
     offset: jax.Array,
     mine=lambda x: x,
+    scale: jax.Array | float = 1.0,
 ) -> tuple[jax.Array, Exploration, jax.Array]:
     """The trainer's behaviour policy: `choose` (epsilon- or ez-greedy, `algo.explore_repeat`), then
-    `teach` (the teacher's actions for its `algo.teacher_share` of the envs). `sizes`: (num_envs,
-    num_actions)."""
+    `teach` (the teacher's actions for its `algo.teacher_share` times `scale` of the envs). `sizes`:
+    (num_envs, num_actions)."""
     num_envs, num_actions = sizes
     action, exploration = choose(
         greedy, exploration, epsilon, keys, num_envs, num_actions, algo.explore_repeat, 2.0, mine
     )
-    return teach(preset, state, action, exploration, algo.teacher_share, num_envs, offset)
+    return teach(env_config, state, action, exploration, algo.teacher_share, num_envs, offset, scale)
 
 
 def teach(
-    preset: str,
+    env_config: Any,
     state: Any,
     action: jax.Array,
     exploration: Exploration,
     share: float,
     num_envs: int,
     offset: jax.Array,
+    scale: jax.Array | float = 1.0,
 ) -> tuple[jax.Array, Exploration, jax.Array]:
-    """The actions with the teacher's in place for its envs, the new exploration state, and the
-    0/1 mask of the envs the agent itself flies (for the training statistics). `share` 0: unchanged."""
+    """The actions with the teacher's in place for its envs (the first `share * scale`), the new
+    exploration state, and the 0/1 mask of the envs the agent itself flies (for the training
+    statistics). `share` 0: unchanged. A residual env's teacher is its PID alone: it steers the
+    correction back to zero (`residual_teacher_action`)."""
     local = action.shape[0]
     if share == 0.0:
         return action, exploration, jnp.ones((local,), jnp.float32)
-    # a concrete config, also when traced: the PID reads its servo range
-    with jax.ensure_compile_time_eval():
-        # the preset's limits: the paper's actuators
-        pid = PIDController(make_config(preset), TEACHER_GAINS)
-    taught, teacher = jax.vmap(lambda p, b, t: teacher_action(pid, p, b, t))(
-        exploration.teacher, state.pipeline_state, state.info["target_ned"]
-    )
-    flown = teacher_envs(num_envs, share, offset, local)
+    if env_config.residual == "pid":
+        taught = jax.vmap(lambda c: residual_teacher_action(env_config, c))(state.info["correction"])
+        teacher = exploration.teacher
+    else:
+        # a concrete config, also when traced: the PID reads its servo range
+        with jax.ensure_compile_time_eval():
+            # the preset's limits: the paper's actuators
+            pid = PIDController(make_config(env_config.preset), TEACHER_GAINS)
+        taught, teacher = jax.vmap(lambda p, b, t: teacher_action(pid, p, b, t))(
+            exploration.teacher, state.pipeline_state, state.info["target_ned"]
+        )
+    flown = teacher_envs(num_envs, share * scale, offset, local)
     return jnp.where(flown > 0, taught, action), exploration.replace(teacher=teacher), 1.0 - flown

@@ -136,6 +136,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         state = runner.env_state
         q = network.apply(runner.params, runner.stack)
         eps, keys = epsilon(runner.env_steps), (k_explore, k_random, jax.random.fold_in(k_random, 1))
+        scale = explore.teacher_scale(config, runner.env_steps)  # --teacher-decay
         # own: 1.0 for the envs the agent flies, 0.0 for the teacher's
         action, exploration, own = explore.act(
             greedy_action(q),
@@ -143,11 +144,12 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
             eps,
             keys,
             state,
-            env_config.preset,
+            env_config,
             config,
             (n, num_actions),
             offset,
             mine,
+            scale,
         )
         next_state = jax.vmap(env.step)(state, action)
         crashed = next_state.done * (1.0 - next_state.info["truncation"])
@@ -182,7 +184,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         batches = jax.tree.map(
             lambda x: jax.lax.psum_scatter(x, AXIS, scatter_dimension=1, tiled=True), batches
         )
-        taught = explore.taught_rows(envs, config, n, num_devices)  # 1.0: a row of the teacher's envs
+        taught = explore.taught_rows(envs, config, n, num_devices, scale)  # 1.0: a row of the teacher's envs
 
         def gradient_step(carry, xs):
             (params, opt_state, _), (batch, batch_taught) = carry, xs
@@ -327,7 +329,7 @@ def train(args: Args, devices: list) -> Path:
 # The flags that may change on --resume: a run is extended, re-evaluated or checkpointed differently.
 CHANGEABLE_ON_RESUME = ("total_steps", "eval_episodes", "checkpoint_every")
 # Flags that runs from before the teacher did not save.
-OLDER_RUNS = {"teacher_share": 0.0, "teacher_margin": 0.0}
+OLDER_RUNS = {"teacher_share": 0.0, "teacher_margin": 0.0, "teacher_decay": 0.0}
 
 
 def load_args(run_dir: Path, argv: list[str] | None = None, asked: Args | None = None) -> Args:

@@ -69,6 +69,9 @@ class QRDQNConfig:
     teacher_margin: float = 5.0
     """Weight of DQfD's margin loss: on the teacher's rows its action must win by 0.8 (0: off-policy only)
     [0]."""
+    teacher_decay: float = 0.0
+    """The teacher's share and margin weight fall linearly to 0 over this last share of training, so that
+    the final agent flies on its own returns (0.5: over the last half; 0: the teacher stays to the end)."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip [0.5]."""
     hidden: int = 64
@@ -172,6 +175,7 @@ def check_args(args: Args) -> None:
             f"{a.batch_size} samples)"
         )
     unit = ("gamma", "target_tau", "epsilon_start", "epsilon_end", "epsilon_fraction", "teacher_share")
+    unit += ("teacher_decay",)
     check_flags(a, unit, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
     check_flags(a, ("learning_rate", "adam_eps", "kappa", "max_grad_norm"), lambda v: v > 0.0, "> 0")
     if args.placement.devices < 0:
@@ -179,6 +183,6 @@ def check_args(args: Args) -> None:
     check_flags(a, ["learning_starts"], lambda v: v >= 0, ">= 0")
     check_flags(args.run, ["eval_episodes"], lambda v: v >= 0, ">= 0")
     check_flags(args.run, ["eval_obs_noise"], lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
-    explore.check_teacher(a.teacher_share, a.teacher_margin, args.env.preset)
+    explore.check_teacher(a.teacher_share, a.teacher_margin, args.env.preset, args.env.residual)
     # every swept flag has a value; EnvConfig validates every weight, radius and range
     sweep.env_configs(args.env)
