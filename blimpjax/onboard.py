@@ -194,6 +194,14 @@ class Actuation:
         """(8,) float32: the command an episode starts from (zero, clipped: the paper's servo at -10/90)."""
         return np.clip(np.zeros(NUM_ACTUATORS, np.float32), *self.limits())
 
+    def moved_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high), float32 (8,): what an action's increments move is clipped to: the command
+        (`limits()`), or a residual policy's correction (+-`correction_limit` on every actuator)."""
+        if self.residual == "none":
+            return self.limits()
+        limit = np.full(NUM_ACTUATORS, self.correction_limit, np.float32)
+        return -limit, limit
+
     def channel(self, name: str) -> np.ndarray:
         """(8,) float32 command change per tick of a +1 on a channel (THRUST, NOSE_UP, NOSE_LEFT, SERVO)."""
         if name not in _CHANNELS:
@@ -235,10 +243,12 @@ class Actuation:
         With `increment_per_tick` (the default, the reference code) the env adds `delta` and clips
         to `limits()` on every tick, so a step ramps the command by up to `ticks * delta`; without
         it, it adds `delta` once and clips, and holds that command for every tick. The last row is
-        the env's `state.info["command"]` after the step. (In the simulator each tick's command gets
-        Gaussian noise before the actuators see it; the command itself stays noise-free.)
+        the env's `state.info["command"]` after the step. For a residual policy (`residual` "pid") the
+        rows are its correction (`moved_limits()`; the env's `state.info["correction"]`). (In the
+        simulator each tick's command gets Gaussian noise before the actuators see it; the command
+        itself stays noise-free.)
         """
-        low, high = self.limits()
+        low, high = self.moved_limits()
         current = np.asarray(command, np.float32)
         delta = np.asarray(delta, np.float32)
         n = self.ticks_per_step if ticks is None else int(ticks)
@@ -318,6 +328,14 @@ class OnboardController:
             self._deltas = self.actuation.action_table(self.action_names)
         if len(self._deltas) != policy.num_actions:
             raise ValueError(f"the policy has {policy.num_actions} actions, its names {self.action_names}")
+        self.pid = None
+        if self.actuation.residual == "pid":
+            from blimpjax.numpy_pid import NumpyPID
+
+            # the env's residual PID: the teacher's gains, the preset's command ranges, the policy's tick
+            self.pid = NumpyPID(Actuation.for_preset(self.actuation.preset, dt=self.actuation.dt))
+        elif self.actuation.residual != "none":
+            raise ValueError(f"residual must be 'none' or 'pid', got {self.actuation.residual!r}")
 
     @classmethod
     def from_npz(cls, path: str | Path, **overrides: Any) -> OnboardController:
@@ -332,8 +350,15 @@ class OnboardController:
 
     def reset(self) -> None:
         """Call at the start of every flight or episode: a policy with memory (`obs_stack` > 1) forgets the
-        last."""
+        last, a residual policy's PID its integrators."""
         self.policy.reset()
+        if self.pid is not None:
+            self.pid.reset()
+
+    @property
+    def residual(self) -> bool:
+        """Whether the policy corrects the PID's command (`tick_command`) rather than moving the command."""
+        return self.pid is not None
 
     @property
     def dt(self) -> float:
@@ -341,8 +366,31 @@ class OnboardController:
         return self.actuation.dt
 
     def idle_command(self) -> np.ndarray:
-        """(8,) float32: the command to start from (env.idle_command)."""
+        """(8,) float32: the command to start from (env.idle_command), or a residual policy's correction
+        (zero)."""
+        if self.residual:
+            return np.zeros(NUM_ACTUATORS, np.float32)
         return self.actuation.idle_command()
+
+    def tick_command(
+        self,
+        correction: Vector,
+        position_ned_m: Vector,
+        velocity_body_mps: Vector,
+        quaternion_wxyz: Vector,
+        angular_velocity_body_rps: Vector,
+        target_ned_m: Vector,
+    ) -> np.ndarray:
+        """A residual policy's command for one tick: the PID's (`blimpjax.numpy_pid.NumpyPID`, from this
+        tick's measurements) plus the tick's correction (a row of `Decision.tick_commands`), clipped to the
+        actuators' limits, as the env's residual step sends. (8,) float32; call once per tick, in order."""
+        if self.pid is None:
+            raise ValueError("tick_command is for residual policies; this one moves the commands itself")
+        pid_command = self.pid.tick(
+            position_ned_m, velocity_body_mps, quaternion_wxyz, angular_velocity_body_rps, target_ned_m
+        )
+        total = pid_command + np.asarray(correction, np.float32)
+        return np.clip(total, *self.actuation.limits()).astype(np.float32)
 
     def observation(
         self,
@@ -390,7 +438,13 @@ class OnboardController:
         `actuators` (8,) are the measured or estimated (`ActuatorModel`) actuator positions the
         observation holds; without them the command stands in, which the motors' 1 s lag makes
         differ from what the policy was trained on.
+
+        A residual policy (`residual`) observes its own correction instead of the actuators, as the env
+        does: `command` is that correction, `actuators` is not read, and each row of `tick_commands` is a
+        tick's correction, to send through `tick_command` with that tick's measurements.
         """
+        if self.residual:
+            actuators = command
         obs = self.observation(
             position_ned_m,
             velocity_ned_mps,
