@@ -251,3 +251,17 @@ def test_teacher_envs_of_a_residual_env_fly_no_correction():
     )
     np.testing.assert_array_equal(action, [2, 2, 1, 1])  # THRUST- toward no correction; the agent's own
     np.testing.assert_array_equal(own, [0, 0, 1, 1])
+
+
+def test_gym_env_flies_the_residual():
+    from blimpjax.gym import BlimpGymEnv
+
+    gym_env = BlimpGymEnv(residual="pid", obs_noise_std=0.0)
+    obs, _ = gym_env.reset(seed=0)
+    np.testing.assert_array_equal(obs[:5], np.zeros(5))  # no correction yet
+    for _ in range(3):  # THRUST+: 0.05 of thrust correction per step
+        obs, *_ = gym_env.step(1)
+    np.testing.assert_allclose(gym_env.state.info["correction"][:2], [0.15, 0.15], atol=1e-6)
+    np.testing.assert_allclose(obs[0], 0.15, atol=1e-6)
+    # the command sent is the PID's plus the correction: more than the correction alone
+    assert float(gym_env.state.info["command"][0]) > 0.15
