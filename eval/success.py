@@ -29,6 +29,7 @@ import tyro
 from blimpjax.config import EnvConfig, make_config
 from blimpjax.controllers import PIDController, load_controller
 from blimpjax.onboard import ACTUATION_FIELDS
+from blimpjax.teacher import TEACHER_GAINS
 from eval.progress import progress
 from eval.tasks import PLANNER_PRESETS, PlannerFlags, make_planner, planner_settings
 from train import explore, sweep
@@ -43,7 +44,8 @@ class Args(PlannerFlags):
 
     policy: tyro.conf.Positional[tuple[Path, ...]]
     """policy.npz files (train.qrdqn or train.ppo); `pid`: the PID controller; `teacher`: the PID
-    in the paper preset's 7 actions, one per 0.5 s step (train.qrdqn --teacher-share); `planner` /
+    in the paper preset's 7 actions, one per 0.5 s step (train.qrdqn --teacher-share); `teacher-pid`: that
+    PID with its continuous commands (on --pid-preset), what a residual agent corrects; `planner` /
     `planner-full`: the privileged, noise-free planner in the paper / full preset's actions
     (blimpjax.planner; a ceiling, not a controller for the blimp)."""
     episodes: int = 1000
@@ -83,7 +85,9 @@ def with_overrides(config: EnvConfig, overrides: dict) -> EnvConfig:
 
 def run(args: Args) -> list[dict]:
     if not args.policy:
-        raise UsageError("give at least one policy: a policy.npz, pid, teacher, planner or planner-full")
+        raise UsageError(
+            "give at least one policy: a policy.npz, pid, teacher, teacher-pid, planner or planner-full"
+        )
     if args.episodes < 1:
         raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
     if args.json is not None:
@@ -105,6 +109,9 @@ def run(args: Args) -> list[dict]:
         elif str(path) == "pid":
             config = make_config(args.pid_preset)
             act = PIDController(config)
+        elif str(path) == "teacher-pid":  # what a residual agent corrects
+            config = make_config(args.pid_preset)
+            act = PIDController(config, TEACHER_GAINS)
         elif str(path) == "teacher":
             config = make_config("paper")
             act = explore.TeacherController(config)

@@ -229,12 +229,13 @@ def make_controllers(
     planner=None,
 ) -> list:
     """`pid`, `teacher` (the trainer's teacher: the PID with its own gains in the paper preset's 7
-    actions), `planner` / `planner-full` (`blimpjax.planner`, with the `PlannerSettings` `planner`)
+    actions), `teacher-pid` (the same PID with its continuous commands, on `pid_preset`: what a residual
+    agent corrects), `planner` / `planner-full` (`blimpjax.planner`, with the `PlannerSettings` `planner`)
     or PATH.npz each; the config carries the noise setting (the preset's; `obs_noise` replaces the
     observation noise's std). UsageError for bad input."""
     from blimpjax.config import make_config
-    from blimpjax.controllers import load_controller, with_noise
-    from blimpjax.teacher import TeacherController
+    from blimpjax.controllers import PIDController, load_controller, with_noise
+    from blimpjax.teacher import TEACHER_GAINS, TeacherController
 
     if not specs:
         raise UsageError("give at least one --controller (pid, teacher, planner or a path to a policy .npz)")
@@ -247,12 +248,19 @@ def make_controllers(
         if spec == "teacher":
             controllers.append(TeacherController(with_noise(make_config("paper"), noise, obs_noise)))
             continue
+        if spec == "teacher-pid":  # what a residual agent corrects: the PID with the teacher's gains
+            config = with_noise(make_config(pid_preset), noise, obs_noise)
+            controllers.append(PIDController(config, TEACHER_GAINS))
+            controllers[-1].name = f"teacher-pid-{pid_preset}"
+            continue
         if spec in PLANNER_PRESETS:
             config = with_noise(make_config(PLANNER_PRESETS[spec]), noise, obs_noise)
             controllers.append(make_planner(spec, config, planner or planner_settings(PlannerFlags())))
             continue
         if spec != "pid" and not Path(spec).is_file():
-            raise UsageError(f"--controller {spec}: not pid, teacher or planner(-full), and no such file")
+            raise UsageError(
+                f"--controller {spec}: not pid, teacher, teacher-pid or planner(-full), and no such file"
+            )
         # The preset's randomisation ranges do not apply: a task sets its conditions explicitly.
         try:
             controllers.append(load_controller(spec, backend, noise, pid_preset, obs_noise))
@@ -284,7 +292,8 @@ class Args(PlannerFlags):
     """Fly controllers through one of the paper's tasks and report its metrics."""
 
     controller: tuple[str, ...] = ("pid",)
-    """pid, teacher (the trainer's PID teacher), planner / planner-full (the privileged planner on the
+    """pid, teacher (the trainer's PID teacher), teacher-pid (its PID's continuous commands, on
+    --pid-preset: what a residual agent corrects), planner / planner-full (the privileged planner on the
     paper / full preset: a ceiling, not a controller for the blimp) or a policy.npz from train.qrdqn /
     train.ppo; several fly side by side."""
     task: Literal["square", "hover", "far"] = "square"

@@ -265,3 +265,10 @@ def test_gym_env_flies_the_residual():
     np.testing.assert_allclose(obs[0], 0.15, atol=1e-6)
     # the command sent is the PID's plus the correction: more than the correction alone
     assert float(gym_env.state.info["command"][0]) > 0.15
+
+
+def test_eval_tools_fly_the_pid_a_residual_agent_corrects():
+    from eval.tasks import make_controllers
+
+    (pid,) = make_controllers(("teacher-pid",), noise=True, pid_preset="paper")
+    assert pid.gains == TEACHER_GAINS and pid.config.preset == "paper" and pid.name == "teacher-pid-paper"
