@@ -116,7 +116,7 @@ class EnvConfig:
     )
 
     correction_limit: jax.Array = _f(
-        0.5, "With --residual pid: the bound of the correction on every actuator (normalised units)."
+        0.25, "With --residual pid: the bound of the correction on every actuator (normalised units)."
     )
 
     # --- noise: std in scaled units, on every observation and actuator command ---
@@ -244,9 +244,13 @@ PRESET_FIELDS: dict[str, dict[str, Any]] = {
 }
 # Where a reward departs from `EnvConfig()`'s: "ours" is the main job's (the paper's eq. (5)-(9)
 # plus the progress term, which the trainer's reward sweep chose), "paper" the paper's exactly.
+# "altitude" is ours with the altitude error weighed as much as the planar distance (navigate_z, hover_z
+# 1), a crash penalty and the success term doubled: the residual recipe's (docs/training.md, "Residual
+# actions"). Under "ours" an agent that the teacher does not hold flies to its own altitude and stays there.
 REWARDS: dict[str, dict[str, Any]] = {
     "ours": {},
     "paper": {"w_progress": 0.0, "crash_penalty": 0.0, "w_altitude_hold": 0.0},
+    "altitude": {"navigate_z": 1.0, "hover_z": 1.0, "crash_penalty": 50.0, "w_success": 2.0},
 }
 
 

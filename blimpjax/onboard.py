@@ -171,7 +171,7 @@ class Actuation:
     # "pid": the actions move a correction in [-correction_limit, correction_limit] on each actuator, added
     # to the PID's command on every tick (`EnvConfig.residual`; `OnboardController.tick_command`)
     residual: str = "none"
-    correction_limit: float = 0.5
+    correction_limit: float = 0.25
 
     @classmethod
     def for_preset(cls, preset: str, **overrides: Any) -> Actuation:

@@ -40,7 +40,7 @@ class Reference:
 
     delta: jax.Array
     pid: PIDController = struct.field(pytree_node=False, default=None)
-    limit: float = struct.field(pytree_node=False, default=0.5)
+    limit: float = struct.field(pytree_node=False, default=0.25)
 
     def tick(self, carry, blimp, target_ned, command):
         pid_state, correction = carry
@@ -75,7 +75,7 @@ def test_residual_command_is_the_pids_plus_the_correction(preset):
         np.testing.assert_allclose(
             r_state.pipeline_state.position_ned, p_state.pipeline_state.position_ned, atol=1e-4
         )
-        reached_bound |= bool(jnp.any(jnp.abs(carry[1]) >= 0.5 - 1e-6))
+        reached_bound |= bool(jnp.any(jnp.abs(carry[1]) >= 0.25 - 1e-6))
         # the residual agent observes its correction where a plain one sees its actuators
         np.testing.assert_allclose(
             residual.observe(r_state.pipeline_state, r_state.info["target_ned"], carry[1])[:5],

@@ -328,8 +328,8 @@ def train(args: Args, devices: list) -> Path:
 
 # The flags that may change on --resume: a run is extended, re-evaluated or checkpointed differently.
 CHANGEABLE_ON_RESUME = ("total_steps", "eval_episodes", "checkpoint_every")
-# Flags that runs from before the teacher did not save.
-OLDER_RUNS = {"teacher_share": 0.0, "teacher_margin": 0.0, "teacher_decay": 0.0}
+# Flags that runs from before the teacher, its decay and the residual did not save.
+OLDER_RUNS = {"teacher_share": 0.0, "teacher_margin": 0.0, "teacher_decay": 0.0, "residual": "none"}
 
 
 def load_args(run_dir: Path, argv: list[str] | None = None, asked: Args | None = None) -> Args:

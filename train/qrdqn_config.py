@@ -71,7 +71,8 @@ class QRDQNConfig:
     [0]."""
     teacher_decay: float = 0.0
     """The teacher's share and margin weight fall linearly to 0 over this last share of training, so that
-    the final agent flies on its own returns (0.5: over the last half; 0: the teacher stays to the end)."""
+    the final agent flies on its own returns (0.5: over the last half; 0: the teacher stays to the end)
+    [no teacher]."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip [0.5]."""
     hidden: int = 64

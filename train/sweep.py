@@ -94,14 +94,15 @@ def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None) -> 
     EnvConfig's (which stays the task's, what the evaluations fly); its help names both."""
     trainer_defaults = trainer_defaults or {}
     paper_reward = ", ".join(f"{k} {v:g}" for k, v in REWARDS["paper"].items())
+    altitude_reward = ", ".join(f"{k} {v:g}" for k, v in REWARDS["altitude"].items())
     preset_help = tyro.conf.arg(help=EnvConfig.__dataclass_fields__["preset"].metadata["help"])
     reward_help = tyro.conf.arg(
         help=f"ours: the paper's eq. (5)-(9) plus our progress term; paper: the paper's reward "
-        f"exactly ({paper_reward})."
+        f"exactly ({paper_reward}); altitude: ours with {altitude_reward} (the residual recipe's)."
     )
     specs: list[tuple[str, Any, dataclasses.Field]] = [
         ("preset", Annotated[Literal["paper", "full"], preset_help], dataclasses.field(default="paper")),
-        ("reward", Annotated[Literal["ours", "paper"], reward_help], dataclasses.field(default="ours")),
+        ("reward", Annotated[Literal[tuple(REWARDS)], reward_help], dataclasses.field(default="ours")),
     ]
     for field in _fields():
         name, help_text = field.name, field.metadata.get("help", "")
@@ -138,6 +139,7 @@ def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None) -> 
             )
         arg = tyro.conf.arg(help=help_text, aliases=aliases, help_behavior_hint=hint, metavar=metavar)
         specs.append((name, Annotated[kind, arg], dataclasses.field(default=value)))
+
     cls = dataclasses.make_dataclass("EnvFlags" if sweep else "EnvFlag", specs)
     cls.__doc__ = "Environment and reward (defaults from blimpjax.config.EnvConfig)."
     return cls
