@@ -83,9 +83,9 @@ def test_help_states_the_envconfig_defaults():
     text = _help(qrdqn.main)
     for flag, shown in [
         ("--w-track", "(default: 0.95)"),
-        ("--navigate-z", "(default: 0.1)"),
+        ("--navigate-z", "(default: --reward ours 0.1; --reward paper 0.1; --reward altitude 1)"),
         ("--success-radius-m", "(default: 10.0)"),
-        ("--w-progress", "(default: --reward ours 0.5; --reward paper 0)"),
+        ("--w-progress", "(default: --reward ours 0.5; --reward paper 0; --reward altitude 0.5)"),
         ("--buoyancy-range", "(default: --preset paper 1 1; --preset full 0.8 1.05)"),
     ]:
         start = text.index(flag)
