@@ -42,6 +42,7 @@ LONGEST_FIRST = (
     "test_learning.py",
     "test_ppo.py",
     "test_planner.py",
+    "test_residual.py",
 )
 
 

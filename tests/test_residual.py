@@ -50,13 +50,17 @@ class Reference:
 
 
 def random_actions(preset: str, seed: int) -> np.ndarray:
+    """IDLE for 5 steps (no correction: the PID alone), then runs of a few steps of one action, so that
+    the correction reaches its bound on some channels."""
     n = make_config(preset).num_actions
-    # runs of a few steps of one action, so that the correction reaches its bound on some channels
-    return np.repeat(np.random.default_rng(seed).integers(0, n, STEPS // 3), 3).astype(np.int32)
+    runs = np.repeat(np.random.default_rng(seed).integers(0, n, STEPS // 3), 3)
+    return np.concatenate([np.zeros(5), runs]).astype(np.int32)
 
 
 @pytest.mark.parametrize("preset", PRESETS)
 def test_residual_command_is_the_pids_plus_the_correction(preset):
+    """The residual env's step against the PID plus a hand-made correction flown by a plain env: equal
+    commands, corrections and flights, from the first steps without correction on."""
     residual_config, plain_config = configs(preset)
     residual, plain = BlimpEnv(residual_config), BlimpEnv(plain_config)
     key = jax.random.PRNGKey(4)
@@ -84,21 +88,6 @@ def test_residual_command_is_the_pids_plus_the_correction(preset):
         )
     assert reached_bound  # the clip to the correction's bound was exercised
     assert float(jnp.max(jnp.abs(r_state.info["command"] - carry[1]))) > 0.05  # the PID did something
-
-
-@pytest.mark.parametrize("preset", PRESETS)
-def test_no_correction_flies_the_pid_alone(preset):
-    residual_config, plain_config = configs(preset)
-    residual, plain = BlimpEnv(residual_config), BlimpEnv(plain_config)
-    key = jax.random.PRNGKey(7)
-    pid = PIDController(plain_config, TEACHER_GAINS)
-    idle = ActionController(lambda obs: jnp.int32(0), residual_config)
-    fly = jax.jit(lambda env, c, s: rollout(env, c, s, STEPS)[0], static_argnums=(0, 1))
-    by_pid, by_idle = fly(plain, pid, plain.reset(key)), fly(residual, idle, residual.reset(key))
-    np.testing.assert_allclose(
-        by_idle.pipeline_state.position_ned, by_pid.pipeline_state.position_ned, atol=1e-4
-    )
-    np.testing.assert_allclose(by_idle.info["command"], by_pid.info["command"], atol=1e-5)
 
 
 def test_rollout_flies_the_residual_env_as_its_step():
