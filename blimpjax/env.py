@@ -158,9 +158,8 @@ def residual_pid(config: EnvConfig) -> Any:
     from blimpjax.controllers import PIDController
     from blimpjax.teacher import TEACHER_GAINS
 
-    with (
-        jax.ensure_compile_time_eval()
-    ):  # a concrete config, also inside a trace: the PID reads its servo range
+    # a concrete config, also inside a trace: the PID reads its servo range
+    with jax.ensure_compile_time_eval():
         return PIDController(make_config(config.preset, dt=config.dt), TEACHER_GAINS)
 
 
