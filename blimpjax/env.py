@@ -27,12 +27,13 @@ from blimpjax.actions import action_toward as action_toward
 from blimpjax.actions import command_delta, command_limits, idle_command
 from blimpjax.actions import continuous_basis as continuous_basis
 from blimpjax.brax_base import Env, State
-from blimpjax.config import EnvConfig
+from blimpjax.config import EnvConfig, make_config
 from blimpjax.dynamics import F0, F2, M0, M2, SERVO, BlimpState
 from blimpjax.frames import euler_from_quat, rotation_matrix, wrap_angle
 from blimpjax.lanes import where, where_computed
 from blimpjax.layout import OBS_SCALE, OBS_SIZE
 from blimpjax.params import BlimpParams
+from blimpjax.pid import TEACHER_GAINS, PIDController
 
 # What `state.metrics` holds after every step, declared once: the gym wrapper's info, the trainers'
 # statistics and the evaluations read these names.
@@ -152,12 +153,8 @@ def reward_terms(
 
 def residual_pid(config: EnvConfig) -> Any:
     """The PID a residual env (`EnvConfig.residual` "pid") adds its agent's correction to: the trainer's
-    teacher (`blimpjax.controllers.PIDController` with `blimpjax.teacher.TEACHER_GAINS`), at the env's
-    tick, clipping to its preset's command ranges (`blimpjax.numpy_pid.NumpyPID` is the same in numpy)."""
-    from blimpjax.config import make_config
-    from blimpjax.controllers import PIDController
-    from blimpjax.teacher import TEACHER_GAINS
-
+    teacher (`blimpjax.pid.PIDController` with `blimpjax.pid.TEACHER_GAINS`), at the env's
+    tick, clipping to its preset's command ranges (`blimpjax.onboard.NumpyPID` is the same in numpy)."""
     # a concrete config, also inside a trace: the PID reads its servo range
     with jax.ensure_compile_time_eval():
         return PIDController(make_config(config.preset, dt=config.dt), TEACHER_GAINS)

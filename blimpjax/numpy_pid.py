@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from blimpjax.onboard import F0, F1, F2, F3, M0, M1, M2, NUM_ACTUATORS, SERVO, Actuation, Vector
+from blimpjax.actuation import F0, F1, F2, F3, M0, M1, M2, NUM_ACTUATORS, SERVO, Actuation, Vector
 
 # `blimpjax.controllers.PIDGains()`, field by field (params.FLAP_STALL_COMMAND is the elevator limit).
 DEFAULT_GAIN_VALUES: dict[str, float] = {

@@ -11,7 +11,7 @@ commands.
 
 This is `blimpjax.env` without JAX: `observation` is `env.observe` (noise-free) and
 `Actuation.command_ticks` is what `BlimpEnv.step` does to `state.info["command"]`. The numbers
-the env reads from `EnvConfig` (increments, command ranges, ticks per step) are restated here
+the env reads from `EnvConfig` (increments, command ranges, ticks per step) are restated
 for each preset, since `blimpjax.config` imports JAX; tests/test_onboard.py proves them, the
 action table and the command update equal to the env's.
 
@@ -22,7 +22,6 @@ actuator commands normalised, [m0, m1, m2, s, f0, f1, f2, f3] (paper eq. (1)).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -30,46 +29,26 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from blimpjax.actuation import ACTION_NAMES as ACTION_NAMES
+from blimpjax.actuation import ACTUATION_FIELDS as ACTUATION_FIELDS
+from blimpjax.actuation import CONTINUOUS_ACTION_NAMES as CONTINUOUS_ACTION_NAMES
+from blimpjax.actuation import F0 as F0
+from blimpjax.actuation import F1 as F1
+from blimpjax.actuation import F2 as F2
+from blimpjax.actuation import F3 as F3
+from blimpjax.actuation import M0 as M0
+from blimpjax.actuation import M1 as M1
+from blimpjax.actuation import M2 as M2
+from blimpjax.actuation import NUM_ACTUATORS as NUM_ACTUATORS
+from blimpjax.actuation import PAPER_SERVO as PAPER_SERVO
+from blimpjax.actuation import SERVO as SERVO
+from blimpjax.actuation import Actuation as Actuation
+from blimpjax.actuation import Vector as Vector
 from blimpjax.layout import OBS_NAMES, OBS_SCALE
+from blimpjax.numpy_pid import NumpyPID
 from blimpjax.policy import NumpyPolicy
 
-Vector = Sequence[float] | np.ndarray  # a 3-vector, a quaternion or 8 commands, as a list or an array
-
-# Actuator order of blimpjax.dynamics: main motors, tail motor, thrust-vectoring servo, four fins.
-M0, M1, M2, SERVO, F0, F1, F2, F3 = range(8)
-NUM_ACTUATORS = 8
-
-_OBSERVED_ACTUATORS = [M0, M2, SERVO, F0, F2]
-
-# A channel moves these actuators together by one increment (env.action_table's rows).
-_CHANNELS: dict[str, tuple[tuple[int, ...], str]] = {
-    "THRUST": ((M0, M1), "thrust_increment"),
-    "NOSE_UP": ((F0, F1), "fin_increment"),
-    "NOSE_LEFT": ((M2, F2, F3), "fin_increment"),
-    "SERVO": ((SERVO,), "servo_increment"),
-}
-# Each discrete action of env.ACTION_NAMES as (channel, sign); IDLE moves nothing.
-_DISCRETE: dict[str, tuple[str, float] | None] = {
-    "IDLE": None,
-    "THRUST+": ("THRUST", 1.0),
-    "THRUST-": ("THRUST", -1.0),
-    "NOSE_UP": ("NOSE_UP", 1.0),
-    "NOSE_DOWN": ("NOSE_UP", -1.0),
-    "NOSE_LEFT": ("NOSE_LEFT", 1.0),
-    "NOSE_RIGHT": ("NOSE_LEFT", -1.0),
-    "SERVO+": ("SERVO", 1.0),
-    "SERVO-": ("SERVO", -1.0),
-}
-ACTION_NAMES = tuple(_DISCRETE)  # env.ACTION_NAMES; the paper preset has the first 7
-# policy.CONTINUOUS_ACTION_NAMES; the paper preset has the first 3
-CONTINUOUS_ACTION_NAMES = tuple(_CHANNELS)
-
-PAPER_SERVO = -10.0 / 90.0  # config.PAPER_SERVO: the paper's servo, fixed with the thrust 10 deg down
-# The preset's command ranges (config.PRESET_FIELDS); every other actuation number is EnvConfig's default.
-_PRESET_RANGES: dict[str, dict[str, tuple[float, float]]] = {
-    "paper": {"thrust_range": (0.0, 0.5), "servo_range": (PAPER_SERVO, PAPER_SERVO)},
-    "full": {"thrust_range": (-1.0, 1.0), "servo_range": (-1.0, 1.0)},
-}
+_OBSERVED_ACTUATORS = [M0, M2, SERVO, F0, F2]  # what the observation holds of the 8 actuators
 
 
 def yaw_from_attitude(attitude: Vector) -> float:
@@ -151,120 +130,6 @@ def recorded_actuation(metadata: dict, path: str | Path = "policy.npz", note: bo
     return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
 
 
-@dataclasses.dataclass(frozen=True)
-class Actuation:
-    """How an action becomes actuator commands: the `EnvConfig` fields of the same names, per preset.
-
-    Increments are the command change per tick (normalised units); ranges are [low, high] of the
-    main motors' and the servo's command (every other actuator is in [-1, 1]); `dt` is the tick in s.
-    """
-
-    preset: str = "paper"
-    thrust_increment: float = 0.01
-    fin_increment: float = 0.025
-    servo_increment: float = 0.025
-    thrust_range: tuple[float, float] = _PRESET_RANGES["paper"]["thrust_range"]
-    servo_range: tuple[float, float] = _PRESET_RANGES["paper"]["servo_range"]
-    ticks_per_step: int = 5
-    dt: float = 0.1
-    increment_per_tick: bool = True
-    # "pid": the actions move a correction in [-correction_limit, correction_limit] on each actuator, added
-    # to the PID's command on every tick (`EnvConfig.residual`; `OnboardController.tick_command`)
-    residual: str = "none"
-    correction_limit: float = 0.25
-
-    @classmethod
-    def for_preset(cls, preset: str, **overrides: Any) -> Actuation:
-        """The preset's actuation (`make_config(preset)`'s numbers), with any field overridden."""
-        if preset not in _PRESET_RANGES:
-            raise ValueError(f"unknown preset {preset!r}: choose one of {tuple(_PRESET_RANGES)}")
-        unknown = set(overrides) - ({f.name for f in dataclasses.fields(cls)} - {"preset"})
-        if unknown:
-            raise ValueError(f"unknown Actuation fields {sorted(unknown)}")
-        return cls(preset=preset, **(_PRESET_RANGES[preset] | overrides))
-
-    def limits(self) -> tuple[np.ndarray, np.ndarray]:
-        """(low, high), float32 (8,): the bounds the env clips every command to (env.command_limits)."""
-        low, high = -np.ones(NUM_ACTUATORS, np.float32), np.ones(NUM_ACTUATORS, np.float32)
-        low[[M0, M1]], high[[M0, M1]] = self.thrust_range
-        low[SERVO], high[SERVO] = self.servo_range
-        return low, high
-
-    def idle_command(self) -> np.ndarray:
-        """(8,) float32: the command an episode starts from (zero, clipped: the paper's servo at -10/90)."""
-        return np.clip(np.zeros(NUM_ACTUATORS, np.float32), *self.limits())
-
-    def moved_limits(self) -> tuple[np.ndarray, np.ndarray]:
-        """(low, high), float32 (8,): what an action's increments move is clipped to: the command
-        (`limits()`), or a residual policy's correction (+-`correction_limit` on every actuator)."""
-        if self.residual == "none":
-            return self.limits()
-        limit = np.full(NUM_ACTUATORS, self.correction_limit, np.float32)
-        return -limit, limit
-
-    def channel(self, name: str) -> np.ndarray:
-        """(8,) float32 command change per tick of a +1 on a channel (THRUST, NOSE_UP, NOSE_LEFT, SERVO)."""
-        if name not in _CHANNELS:
-            raise ValueError(
-                f"unknown action channel {name!r}: this controller knows {CONTINUOUS_ACTION_NAMES}"
-            )
-        actuators, increment = _CHANNELS[name]
-        row = np.zeros(NUM_ACTUATORS, np.float32)
-        row[list(actuators)] = np.float32(getattr(self, increment))
-        return row
-
-    def action_table(self, action_names: Sequence[str] | None = None) -> np.ndarray:
-        """(num_actions, 8) float32 command change per tick of each discrete action (env.action_table)."""
-        names = (
-            action_names if action_names is not None else ACTION_NAMES[: 7 if self.preset == "paper" else 9]
-        )
-        unknown = [name for name in names if name not in _DISCRETE]
-        if unknown:
-            raise ValueError(f"unknown actions {unknown}: this controller knows {ACTION_NAMES}")
-        zero = np.zeros(NUM_ACTUATORS, np.float32)
-        moves = [_DISCRETE[name] for name in names]
-        return np.stack(
-            [zero if move is None else np.float32(move[1]) * self.channel(move[0]) for move in moves]
-        )
-
-    def continuous_basis(self, channel_names: Sequence[str] | None = None) -> np.ndarray:
-        """(k, 8) float32 command change per tick of a rate of +1 on each channel (env.continuous_basis)."""
-        names = (
-            channel_names
-            if channel_names is not None
-            else CONTINUOUS_ACTION_NAMES[: 3 if self.preset == "paper" else 4]
-        )
-        return np.stack([self.channel(name) for name in names])
-
-    def command_ticks(self, command: Vector, delta: np.ndarray, ticks: int | None = None) -> np.ndarray:
-        """(ticks, 8) float32: the command the env holds on each tick of one policy step, from the
-        command it held before the step and the action's per-tick change `delta` (8,).
-
-        With `increment_per_tick` (the default, the reference code) the env adds `delta` and clips
-        to `limits()` on every tick, so a step ramps the command by up to `ticks * delta`; without
-        it, it adds `delta` once and clips, and holds that command for every tick. The last row is
-        the env's `state.info["command"]` after the step. For a residual policy (`residual` "pid") the
-        rows are its correction (`moved_limits()`; the env's `state.info["correction"]`). (In the
-        simulator each tick's command gets Gaussian noise before the actuators see it; the command
-        itself stays noise-free.)
-        """
-        low, high = self.moved_limits()
-        current = np.asarray(command, np.float32)
-        delta = np.asarray(delta, np.float32)
-        n = self.ticks_per_step if ticks is None else int(ticks)
-        rows = []
-        for tick in range(n):
-            if self.increment_per_tick or tick == 0:
-                current = current + delta
-            current = np.clip(current, low, high)
-            rows.append(current)
-        return np.stack(rows)
-
-
-# The `Actuation` fields a policy file records (its training EnvConfig's, under "actuation").
-ACTUATION_FIELDS = tuple(f.name for f in dataclasses.fields(Actuation) if f.name != "preset")
-
-
 class ActuatorModel(NamedTuple):
     """The simulator's actuators (dynamics.advance_actuators, BlimpParams' defaults), to estimate the
     positions the observation holds where the flight controller does not measure them: motors
@@ -330,8 +195,6 @@ class OnboardController:
             raise ValueError(f"the policy has {policy.num_actions} actions, its names {self.action_names}")
         self.pid = None
         if self.actuation.residual == "pid":
-            from blimpjax.numpy_pid import NumpyPID
-
             # the env's residual PID: the teacher's gains, the preset's command ranges, the policy's tick
             self.pid = NumpyPID(Actuation.for_preset(self.actuation.preset, dt=self.actuation.dt))
         elif self.actuation.residual != "none":

@@ -12,26 +12,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from blimpjax.controllers import IncrementController, PIDController, PIDGains, PIDState
+from blimpjax.actions import action_toward
+from blimpjax.controllers import IncrementController
 from blimpjax.dynamics import F0, F2, M0, SERVO
-from blimpjax.env import action_toward
-
-# The teacher's own gains: the baseline PID's, retuned for the random-target task, where a target
-# may lie 95 m below or 100 m above the spawn (the baseline's were tuned on the square and hover
-# tasks). It keeps cruise speed while the altitude error exceeds 5 m, since the elevators need speed
-# to climb or dive and it would otherwise slow down over the target and float there; it asks for up
-# to 3 m/s of climb or sink (1 before) at twice the altitude gain, pitches up to 30 deg (20 before),
-# and turns at 30 % of its rate (55 % before) while far above the target. Measured on the main job's
-# 1000 evaluation episodes: 93.3 % success against the baseline gains' 74.3 %, no band of target
-# altitude under 67 % (26 % before); on 1000 other episodes 93.2 % against 75.6 %
-# (docs/training.md, "The teacher").
-TEACHER_GAINS = PIDGains(
-    cruise_altitude_error_m=5.0,
-    climb_rate_max_mps=3.0,
-    altitude_p=0.3,
-    pitch_max_rad=0.52,
-    descent_turn_share=0.3,
-)
+from blimpjax.pid import TEACHER_GAINS as TEACHER_GAINS
+from blimpjax.pid import PIDController, PIDGains, PIDState
 
 
 def teacher_action(

@@ -263,8 +263,9 @@ def test_sweep_grid_is_the_cartesian_product():
     args = make_args(**TINY, w_track=(0.5, 0.95), num_seeds=2)
     grid = sweep_grid(args)
     assert [p["w_track"] for p in grid] == [0.5, 0.95]
-    # w_progress: the reward's default
-    assert all(p["w_success"] == 1.0 and "w_progress" not in p for p in grid)
+    # w_progress and w_success: the reward's defaults (the altitude reward's differ), resolved by make_config
+    assert all("w_success" not in p and "w_progress" not in p for p in grid)
+    assert all(float(c.w_success) == 1.0 for c in env_configs(args))
     # --eps: the old spelling of --success-radius-m
     args = make_args(**TINY, w_track=(0.5, 0.95), eps=(5.0, 10.0, 20.0))
     grid = sweep_grid(args)
