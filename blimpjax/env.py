@@ -172,6 +172,26 @@ class Increment:
         return carry, command + self.delta
 
 
+@struct.dataclass
+class Residual:
+    """A residual env's tick controller (`EnvConfig.residual` "pid"): `inner` moves the correction, held
+    within +-`limit`, and every tick's command is the PID's plus that correction. Its carry is
+    (correction, the PID's state, the inner controller's carry)."""
+
+    inner: Any = struct.field(pytree_node=False)
+    pid: Any = struct.field(pytree_node=False)
+    limit: jax.Array
+
+    def tick(
+        self, carry: Any, blimp: BlimpState, target_ned: jax.Array, command: jax.Array
+    ) -> tuple[Any, jax.Array]:
+        correction, pid_state, inner_carry = carry
+        inner_carry, correction = self.inner.tick(inner_carry, blimp, target_ned, correction)
+        correction = jnp.clip(correction, -self.limit, self.limit)
+        pid_state, pid_command = self.pid.tick(pid_state, blimp, target_ned, correction)
+        return (correction, pid_state, inner_carry), pid_command + correction
+
+
 class BlimpEnv(Env):
     """The blimp navigation/hover task of the paper, for one blimp (vmap for many).
 
@@ -304,31 +324,11 @@ class BlimpEnv(Env):
         gust_noise = noise[a : a + g].reshape(n, 3)
 
         # Any tick on the ground is a crash, even if lift raises the blimp again by the last.
-        if self.pid is not None:
-            # Residual: the controller moves the correction, and every tick sends the PID's command
-            # plus the correction (`residual_pid`).
-            limit, pid = cfg.correction_limit, self.pid
-
-            def residual_tick(tick_carry, noise):
-                blimp, correction, pid_state, touched, carry = tick_carry
-                carry, correction = controller.tick(carry, blimp, target_ned, correction)
-                correction = jnp.clip(correction, -limit, limit)
-                pid_state, pid_command = pid.tick(pid_state, blimp, target_ned, correction)
-                command = jnp.clip(pid_command + correction, low, high)
-                sent = jnp.clip(command + noise[0], low, high)
-                blimp = dynamics.step(
-                    params, blimp, sent, cfg.dt, gust_noise=noise[1], integrator=cfg.integrator
-                )
-                touched = touched | (blimp.position_ned[2] >= 0.0)
-                return (blimp, correction, pid_state, touched, carry), command
-
-            start = (state.pipeline_state, info["correction"], info["pid"], jnp.bool_(False), carry)
-            (blimp, correction, pid_state, crashed, carry), commands = jax.lax.scan(
-                residual_tick, start, (act_noise, gust_noise)
-            )
-            command = commands[-1]
-            info = {**info, "correction": correction, "pid": pid_state}
-        elif isinstance(controller, Increment):
+        residual = self.pid is not None
+        if residual:  # the controller moves the correction; `Residual` adds the PID's command on each tick
+            controller = Residual(controller, self.pid, cfg.correction_limit)
+            carry = (info["correction"], info["pid"], carry)
+        if isinstance(controller, Increment):
             # Open loop: every tick's command is known before the first, so the ticks run in one
             # `dynamics.advance` (the batch laid out components first once per step, not per tick).
             def command_tick(command, noise):
@@ -353,6 +353,9 @@ class BlimpEnv(Env):
 
             start = (state.pipeline_state, info["command"], jnp.bool_(False), carry)
             (blimp, command, crashed, carry), _ = jax.lax.scan(tick, start, (act_noise, gust_noise))
+        if residual:
+            correction, pid_state, carry = carry
+            info = {**info, "correction": correction, "pid": pid_state}
 
         true_obs = self.observe(blimp, target_ned, info.get("correction"))
         noisy_obs = jnp.clip(true_obs + cfg.obs_noise_std * noise[a + g :], -1.0, 1.0)
