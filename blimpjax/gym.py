@@ -49,6 +49,7 @@ _INFO0 = 13
 _POSITION = slice(_INFO0 + len(STEP_INFO), _INFO0 + len(STEP_INFO) + 3)
 _TARGET = slice(_POSITION.stop, _POSITION.stop + 3)
 _PACKED = _TARGET.stop
+_DISTANCE = _INFO0 + STEP_INFO.index("distance_m")
 # After a reset, the episode's conditions follow (the full preset draws them afresh at every reset).
 CONDITIONS = ("buoyancy", "trim_mass", "temperature_offset", "wind", "turbulence", "motor_constant")
 _CONDITION_SIZES = (1, 1, 1, 3, 1, 1)
@@ -243,7 +244,11 @@ class BlimpGymEnv(gymnasium.Env):
             (9 actions, the robust randomisation ranges). Must agree with `config.preset` if both are given.
         config: an `EnvConfig` to run instead of the preset's (overrides still apply).
         continuous: rates in [-1, 1]^k (k = 3 paper, 4 full) instead of the discrete actions.
-        render_mode: None or "ansi" (a one-line text summary of the step).
+        render_mode: None, "ansi" (a one-line text summary of the step) or "rgb_array" (a 3-D view of
+            the blimp, its trail, the target with its success sphere and the wind, drawn by
+            `blimpjax.render.FlightView` with matplotlib's Agg backend: (360, 480, 3) uint8, no display
+            needed, so gymnasium's `RecordVideo` records episodes). Drawing happens in `render()` only:
+            the step costs the same in every mode. The trail is the positions at the renders so far.
         **config_overrides: `EnvConfig` fields, e.g. `w_progress=0.5, obs_noise_std=0.0`.
 
     Observation: the paper's 10 values in [-1, 1] (float32). Reward: paper eq. (5)-(9) (+ the
@@ -257,7 +262,7 @@ class BlimpGymEnv(gymnasium.Env):
     undefined): call `reset`.
     """
 
-    metadata = {"render_modes": ["ansi"], "render_fps": 2}
+    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 2}
 
     def __init__(
         self,
@@ -280,6 +285,9 @@ class BlimpGymEnv(gymnasium.Env):
         self._packed = None
         self.episode_key = None
         self._last: np.ndarray | None = None
+        self._view = None  # blimpjax.render.FlightView, made at the first rgb_array render
+        self._trail: list[np.ndarray] = []  # ENU positions at this episode's renders
+        self._rendered_step = -1
 
     @property
     def blimp_env(self):
@@ -305,6 +313,7 @@ class BlimpGymEnv(gymnasium.Env):
         self._packed, packed = self._fns.reset(self.episode_key)
         out = np.array(packed)
         self._last = out
+        self._trail, self._rendered_step = [], -1
         delta = out[_TARGET] - out[_POSITION]
         info = {
             "distance_m": float(np.sqrt(np.sum(delta**2))),
@@ -338,16 +347,46 @@ class BlimpGymEnv(gymnasium.Env):
         return out[_OBS].copy(), float(out[_REWARD]), terminated, truncated, info
 
     def render(self):
-        if self.render_mode != "ansi" or self._last is None:
+        if self._last is None or self.render_mode is None:
             return None
+        if self.render_mode == "rgb_array":
+            return self._render_rgb()
         out = self._last
         n, e, d = out[_POSITION]
         tn, te, td = out[_TARGET]
         return (
             f"step {int(out[_STEPS])}: position N {n:.1f} E {e:.1f} alt {-d:.1f} m, "
-            f"target N {tn:.1f} E {te:.1f} alt {-td:.1f} m, distance {out[_INFO0]:.1f} m, reward "
+            f"target N {tn:.1f} E {te:.1f} alt {-td:.1f} m, distance {out[_DISTANCE]:.1f} m, reward "
             f"{out[_REWARD]:+.3f}"
         )
+
+    def _render_rgb(self) -> np.ndarray:
+        from blimpjax.render import FlightView, body_to_enu, ned_to_enu
+
+        if self._view is None:
+            self._view = FlightView(success_radius_m=float(self.config.success_radius_m))
+        out = self._last
+        step = int(out[_STEPS])
+        position = ned_to_enu(out[_POSITION])
+        if step != self._rendered_step:
+            self._trail.append(position)
+            self._rendered_step = step
+        state = self.state  # unpacked from the device here, never in step()
+        blimp = state.pipeline_state
+        wind_ned = np.asarray(state.info["params"].wind) + np.asarray(blimp.gust_ned)
+        time_s = step * self.config.ticks_per_step * self.config.dt
+        return self._view.draw(
+            position,
+            body_to_enu(np.asarray(blimp.quaternion)),
+            np.asarray(self._trail),
+            ned_to_enu(out[_TARGET]),
+            ned_to_enu(wind_ned),
+            title=f"t {time_s:.1f} s, {out[_DISTANCE]:.0f} m to go",
+        )
+
+    def close(self):
+        self._view = None
+        super().close()
 
 
 def _conditions(values: np.ndarray) -> dict[str, Any]:

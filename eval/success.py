@@ -64,6 +64,37 @@ class Args(PlannerFlags):
     """Policy steps per episode (0.5 s each) instead of 400 (200 s)."""
     obs_noise: float | None = None
     """Observation noise std (scaled units) instead of the task's 0.05 (the trainer's --eval-obs-noise)."""
+    rerun: Path | None = None
+    """Write the first --rerun-episodes episodes of every policy here as a Rerun recording (.rrd; the viz
+    extra), one entity tree per policy and episode: open it with `rerun FILE`."""
+    rerun_episodes: int = 3
+    """Episodes per policy in the --rerun recording (the first of the evaluation's episodes)."""
+
+
+def record_episodes(
+    act, config: EnvConfig, key: jax.Array, episodes: int, first: int, obs_stack: int
+) -> list[dict]:
+    """The first `first` of the evaluation's `episodes` episodes, flown again with every step's samples
+    (`eval.recording.flight_samples`): one dict of numpy arrays per episode, with `time_s`."""
+    import numpy as np
+
+    from blimpjax.env import BlimpEnv
+    from blimpjax.rollout import rollout
+    from eval.recording import flight_samples
+    from train.evaluate import as_controller, episode_starts
+
+    env = BlimpEnv(config.replace(auto_reset=False))
+    controller = as_controller(act, env.config, obs_stack)
+    steps = config.episode_steps
+
+    def fly(key):
+        start = episode_starts(env, key, episodes, first)
+        record = lambda state, extra, alive: flight_samples(state)  # noqa: E731
+        return jax.vmap(lambda s: rollout(env, controller, s, steps, record)[1])(start)
+
+    samples = jax.tree.map(np.asarray, jax.jit(fly)(key))
+    time_s = (np.arange(steps) + 1) * config.ticks_per_step * config.dt
+    return [{"time_s": time_s, **{k: v[i] for k, v in samples.items()}} for i in range(first)]
 
 
 def episode_overrides(args: Args) -> dict:
@@ -92,10 +123,21 @@ def run(args: Args) -> list[dict]:
         raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
     if args.json is not None:
         writable_file(args.json, "--json")
+    if args.rerun is not None:
+        from eval.recording import require_rerun
+
+        writable_file(args.rerun, "--rerun")
+        if args.rerun.suffix != ".rrd":
+            raise UsageError(f"--rerun {args.rerun}: a Rerun recording's name ends in .rrd")
+        if not 1 <= args.rerun_episodes <= args.episodes:
+            raise UsageError(
+                f"--rerun-episodes must be in [1, --episodes = {args.episodes}], got {args.rerun_episodes}"
+            )
+        require_rerun()
     overrides = episode_overrides(args)
     with_overrides(make_config("paper"), overrides)  # a bad value fails before any policy flies
     settings = planner_settings(args)
-    rows = []
+    rows, flights = [], {}
     for path in progress(args.policy, "policies"):
         obs_stack = 1
         if str(path) in PLANNER_PRESETS:
@@ -157,10 +199,27 @@ def run(args: Args) -> list[dict]:
         decisions = args.episodes * config.episode_steps / wall_s
         print(f"held by target altitude: {held}\n{wall_s:.1f} s, {decisions:,.0f} decisions/s", flush=True)
         rows.append(row)
+        if args.rerun is not None:
+            key = jax.random.PRNGKey(10_000 + args.seed)
+            episodes = record_episodes(act, config, key, args.episodes, args.rerun_episodes, obs_stack)
+            name = policy_name(path)
+            flights |= {f"{name}-episode-{i}": episode for i, episode in enumerate(episodes)}
     if args.json is not None:
         write_json(args.json, rows)
         print(f"wrote {args.json}")
+    if args.rerun is not None:
+        from eval.recording import write_recording
+
+        write_recording(args.rerun, flights, success_radius_m=float(config.success_radius_m))
+        print(f"wrote {args.rerun} ({len(flights)} episodes; open it with: rerun {args.rerun})")
     return rows
+
+
+def policy_name(path: Path) -> str:
+    """A policy's name in a recording: `pid`, `planner`, ... or a policy file's folder (`main-qrdqn`)."""
+    if path.suffix != ".npz":
+        return str(path)
+    return path.parent.name or path.stem
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -99,18 +99,21 @@ def fly_task(
 
     Returns one dict of numpy arrays per condition, sampled every policy step (0.5 s):
     `time_s` (T,), `position_enu` (T, 3), `euler_rad` (T, 3: roll, pitch, compass heading),
+    `quaternion` (T, 4: body FRD -> NED), `wind_enu_mps` (T, 3: mean wind + gust at the blimp),
     `actuators` (T, 8), `command` (T, 8), `target_enu` (T, 3), `waypoint_index` (T,),
-    `crashed` (T,) and the env's reward terms `reward`, `reward_success`, `reward_track`,
-    `reward_act` (T,). From the step it touches the ground a blimp stays where it crashed.
+    `altitude_error_m` (T,), `crashed` (T,), and the total `reward` and every reward term
+    (`blimpjax.env.REWARD_TERMS`) (T,). From the step it touches the ground a blimp stays where it
+    crashed.
     """
     import jax
     import jax.numpy as jnp
 
     from blimpjax import dynamics
     from blimpjax.env import BlimpEnv, idle_command
-    from blimpjax.frames import enu_to_ned, euler_from_quat, ned_to_enu
+    from blimpjax.frames import enu_to_ned, euler_from_quat
     from blimpjax.rollout import rollout
     from eval.metrics import advance_waypoint, target_index
+    from eval.recording import flight_samples
 
     duration_s = task.duration_s if duration_s is None else duration_s
     base = controller.config
@@ -131,21 +134,8 @@ def fly_task(
             return env.retarget(state, waypoints_ned[target_index(index, k, total)]), index
 
         def record(state, index, alive):
-            blimp = state.pipeline_state
-            roll, pitch, yaw = euler_from_quat(blimp.quaternion)
-            return {
-                "position_enu": ned_to_enu(blimp.position_ned),
-                "euler_rad": jnp.stack([roll, pitch, yaw]),
-                "actuators": blimp.actuators,
-                "command": state.info["command"],
-                "target_enu": ned_to_enu(state.info["target_ned"]),
-                "waypoint_index": index,
-                "crashed": state.metrics["crashed"] > 0.0,
-                **{
-                    name: state.metrics[name]
-                    for name in ("reward", "reward_success", "reward_track", "reward_act")
-                },
-            }
+            roll, pitch, yaw = euler_from_quat(state.pipeline_state.quaternion)
+            return {**flight_samples(state, index), "euler_rad": jnp.stack([roll, pitch, yaw])}
 
         blimp = dynamics.rest_state(spawn_ned, jnp.deg2rad(task.spawn_heading_deg)).replace(
             actuators=idle_command(cfg)
@@ -327,6 +317,37 @@ class Args(PlannerFlags):
     """Write the metrics here (one controller: an object; several: a list of objects)."""
     plot: Path | None = None
     """Write the task's figure here (PNG)."""
+    rerun: Path | None = None
+    """Write the flights here as a Rerun recording (.rrd; the viz extra): open it with `rerun FILE`."""
+    animate: Path | None = None
+    """Write the flights here as an animation, side by side in 3-D (.gif, or an APNG .png)."""
+    animate_frames: int = 100
+    """Frames of the animation, spread evenly over the flight."""
+    animate_fps: float = 10.0
+    """Frames per second of the animation."""
+
+
+def check_outputs(args: Args) -> None:
+    """Every output path, and what writing it needs, checked before the flight."""
+    for flag, path in (("--json", args.json), ("--plot", args.plot), ("--rerun", args.rerun)):
+        if path is not None:
+            writable_file(path, flag)
+    if args.rerun is not None:
+        from eval.recording import require_rerun
+
+        if args.rerun.suffix != ".rrd":
+            raise UsageError(f"--rerun {args.rerun}: a Rerun recording's name ends in .rrd")
+        require_rerun()
+    if args.animate is not None:
+        from eval.animation import FORMATS
+
+        writable_file(args.animate, "--animate")
+        if args.animate.suffix.lower() not in FORMATS:
+            raise UsageError(f"--animate {args.animate}: the animation is a .gif or an APNG .png")
+        if not 2 <= args.animate_frames <= 2000:
+            raise UsageError(f"--animate-frames must be in [2, 2000], got {args.animate_frames}")
+        if not 0.5 <= args.animate_fps <= 60.0:
+            raise UsageError(f"--animate-fps must be in [0.5, 60], got {args.animate_fps}")
 
 
 def run(args: Args) -> list[dict]:
@@ -337,9 +358,7 @@ def run(args: Args) -> list[dict]:
         args.buoyancy, args.trim_mass, tuple(args.wind), args.turbulence, args.temperature_offset
     )
     check_condition(condition)
-    for flag, path in (("--json", args.json), ("--plot", args.plot)):
-        if path is not None:
-            writable_file(path, flag)  # before the flight, not after it
+    check_outputs(args)  # before the flight, not after it
     controllers = make_controllers(
         args.controller, args.noise, args.pid_preset, args.backend, args.obs_noise, planner_settings(args)
     )
@@ -358,6 +377,27 @@ def run(args: Args) -> list[dict]:
 
         figures.task_figure(task, runs, results, args.plot)
         print(f"wrote {args.plot}")
+    if args.rerun is not None:
+        from eval.recording import write_recording
+
+        write_recording(
+            args.rerun, runs, np.asarray(task.waypoints_enu), application_id=f"blimpjax-{task.name}"
+        )
+        print(f"wrote {args.rerun} (open it with: rerun {args.rerun})")
+    if args.animate is not None:
+        from eval.animation import animate_flights
+
+        wind = ", ".join(f"{v:g}" for v in args.wind)
+        size = animate_flights(
+            args.animate,
+            runs,
+            np.asarray(task.waypoints_enu),
+            task.total_registrations,
+            frames=args.animate_frames,
+            fps=args.animate_fps,
+            caption=f"{task.name}, wind ENU ({wind}) m/s, buoyancy {args.buoyancy:g}",
+        )
+        print(f"wrote {args.animate} ({size / 1e6:.2f} MB)")
     return results
 
 

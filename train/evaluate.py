@@ -24,6 +24,20 @@ from blimpjax.onboard import actuation_record
 from blimpjax.rollout import rollout
 
 
+def as_controller(
+    act: Callable[[jax.Array], jax.Array] | Any, env_config: EnvConfig, obs_stack: int = 1
+) -> Any:
+    """A tick controller (the PID, the planner) as it is; a policy `act(obs) -> action` flown in the env's
+    actions (`ActionController`), reading the stack of its last `obs_stack` observations and actions."""
+    return act if hasattr(act, "tick") else ActionController(act, env_config, obs_stack=obs_stack)
+
+
+def episode_starts(env: BlimpEnv, key: jax.Array, episodes: int, first: int | None = None) -> State:
+    """The first states of the evaluation's `episodes` episodes from `key` (the first `first` of them)."""
+    keys = jax.random.split(key, episodes)
+    return jax.vmap(env.reset)(keys if first is None else keys[:first])
+
+
 def evaluate_policy(
     act: Callable[[jax.Array], jax.Array] | Any,
     env_config: EnvConfig,
@@ -42,10 +56,9 @@ def evaluate_policy(
     the target and the target's altitude.
     """
     env = BlimpEnv(env_config.replace(auto_reset=False))
-    # the PID as it is
-    controller = act if hasattr(act, "tick") else ActionController(act, env.config, obs_stack=obs_stack)
+    controller = as_controller(act, env.config, obs_stack)
     if start is None:
-        start = jax.vmap(env.reset)(jax.random.split(key, episodes))
+        start = episode_starts(env, key, episodes)
 
     def record(state, extra, alive):
         crashed = alive * state.metrics["crashed"]
