@@ -49,7 +49,6 @@ _INFO0 = 13
 _POSITION = slice(_INFO0 + len(STEP_INFO), _INFO0 + len(STEP_INFO) + 3)
 _TARGET = slice(_POSITION.stop, _POSITION.stop + 3)
 _PACKED = _TARGET.stop
-_DISTANCE = _INFO0 + STEP_INFO.index("distance_m")
 # After a reset, the episode's conditions follow (the full preset draws them afresh at every reset).
 CONDITIONS = ("buoyancy", "trim_mass", "temperature_offset", "wind", "turbulence", "motor_constant")
 _CONDITION_SIZES = (1, 1, 1, 3, 1, 1)
@@ -356,7 +355,7 @@ class BlimpGymEnv(gymnasium.Env):
         tn, te, td = out[_TARGET]
         return (
             f"step {int(out[_STEPS])}: position N {n:.1f} E {e:.1f} alt {-d:.1f} m, "
-            f"target N {tn:.1f} E {te:.1f} alt {-td:.1f} m, distance {out[_DISTANCE]:.1f} m, reward "
+            f"target N {tn:.1f} E {te:.1f} alt {-td:.1f} m, distance {_distance(out):.1f} m, reward "
             f"{out[_REWARD]:+.3f}"
         )
 
@@ -381,12 +380,17 @@ class BlimpGymEnv(gymnasium.Env):
             np.asarray(self._trail),
             ned_to_enu(out[_TARGET]),
             ned_to_enu(wind_ned),
-            title=f"t {time_s:.1f} s, {out[_DISTANCE]:.0f} m to go",
+            title=f"t {time_s:.1f} s, {_distance(out):.0f} m to go",
         )
 
     def close(self):
         self._view = None
         super().close()
+
+
+def _distance(out: np.ndarray) -> float:
+    """The 3-D distance to the target of a packed step or reset output, m."""
+    return float(np.linalg.norm(out[_TARGET] - out[_POSITION]))
 
 
 def _conditions(values: np.ndarray) -> dict[str, Any]:

@@ -129,6 +129,7 @@ class FlightView:
     shape: BodyShape = dataclasses.field(default_factory=BodyShape)
     success_radius_m: float = 10.0
     scale: float | None = None
+    zoom: float = 1.0  # matplotlib's 3-D zoom: above 1 for flat boxes (a task's square), which leave room
     wind_arrow_s: float = 8.0  # the wind arrow is the distance the air moves in this long
     _figure: Any = dataclasses.field(default=None, repr=False)
 
@@ -233,7 +234,7 @@ class FlightView:
         ax.set_xlim(low[0], high[0])
         ax.set_ylim(low[1], high[1])
         ax.set_zlim(low[2], high[2])
-        ax.set_box_aspect(tuple(spans / span), zoom=1.45)
+        ax.set_box_aspect(tuple(spans / span), zoom=self.zoom)
         ax.set_xlabel("east (m)", fontsize=7, labelpad=-6)
         ax.set_ylabel("north (m)", fontsize=7, labelpad=-6)
         ax.set_zlabel("up (m)", fontsize=7, labelpad=-6)

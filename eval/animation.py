@@ -33,7 +33,7 @@ def animate_flights(
     names = list(flights)
     steps = len(next(iter(flights.values()))["time_s"])
     size_px = size_px or (480 * len(names), 400)
-    view = FlightView(size_px=size_px, panels=len(names), success_radius_m=success_radius_m)
+    view = FlightView(size_px=size_px, panels=len(names), success_radius_m=success_radius_m, zoom=1.4)
     waypoints = np.asarray(waypoints_enu, np.float64).reshape(-1, 3)
     points = np.vstack([waypoints, *(f["position_enu"] for f in flights.values())])
     limits = (points.min(0) - success_radius_m, points.max(0) + success_radius_m)

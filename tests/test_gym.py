@@ -246,3 +246,65 @@ def test_vector_env_same_step_autoreset(vector_env):
     _, _, terminations, truncations, info = env.step(np.zeros(4, np.int64))
     assert not (terminations | truncations).any() and "final_obs" not in info
     np.testing.assert_array_equal(info["episode_steps"], 1.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# render_mode="rgb_array" (blimpjax.render.FlightView, matplotlib Agg)
+# ----------------------------------------------------------------------------------------------
+
+
+def _red_pixels(frame: np.ndarray) -> int:
+    """Pixels near matplotlib's tab:red (214, 39, 40): the target's star and success sphere."""
+    return int(np.sum(np.all(np.abs(frame.astype(int) - (214, 39, 40)) < 30, axis=-1)))
+
+
+def test_rgb_array_draws_the_flight_in_render_only(paper_env, monkeypatch):
+    from blimpjax import render
+
+    draws = []
+    original = render.FlightView.draw_panels
+
+    def counted(self, *args, **kwargs):
+        draws.append(1)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(render.FlightView, "draw_panels", counted)
+    env = gymnasium.make("blimpjax/Blimp-paper-v0", render_mode="rgb_array")  # paper_env's compilation
+    obs, _ = env.reset(seed=3)
+    plain_obs, _ = paper_env.reset(seed=3)
+    first = env.render()
+    assert first.shape == (360, 480, 3) and first.dtype == np.uint8
+    assert _red_pixels(first) > 20 and len(np.unique(first.reshape(-1, 3), axis=0)) > 20
+    for _ in range(6):  # the same flight as an unrendered env's, and no drawing in step()
+        obs, reward, *_ = env.step(1)
+        plain_obs, plain_reward, *_ = paper_env.step(1)
+        np.testing.assert_array_equal(obs, plain_obs)
+        assert reward == plain_reward
+    assert len(draws) == 1
+    last = env.render()
+    assert len(draws) == 2 and last.shape == first.shape and not np.array_equal(first, last)
+    np.testing.assert_allclose(env.unwrapped._trail[-1][[1, 0]], paper_env.state.pipeline_state.position_ned[:2])
+    env.close()
+
+
+def test_check_env_and_record_video_with_rgb_array(paper_env, tmp_path):
+    import imageio
+    from gymnasium.wrappers import RecordVideo
+
+    env = gymnasium.make("blimpjax/Blimp-paper-v0", render_mode="rgb_array")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+    assert _gym_warnings(caught) == []
+    video = RecordVideo(env, str(tmp_path), step_trigger=lambda step: step == 0, video_length=5)
+    video.reset(seed=0)
+    for _ in range(8):
+        video.step(IDLE)
+    video.close()
+    files = sorted(tmp_path.glob("*.mp4"))
+    assert len(files) == 1
+    reader = imageio.get_reader(files[0], "ffmpeg")
+    frames = [frame for frame in reader]
+    reader.close()
+    # the reset's frame and video_length steps' (gymnasium stops after more than video_length frames)
+    assert len(frames) == 6 and frames[0].shape[:2] == (360, 480)
