@@ -230,7 +230,8 @@ class FlightView:
         ax.plot(*np.stack([position, nose]).T, color="tab:orange", lw=1.5)
         speed = float(np.linalg.norm(wind))
         if speed > 1e-3:
-            ax.quiver(*position, *(wind * self.wind_arrow_s), color="tab:cyan", lw=2.0, arrow_length_ratio=0.25)
+            arrow = wind * self.wind_arrow_s
+            ax.quiver(*position, *arrow, color="tab:cyan", lw=2.0, arrow_length_ratio=0.25)
         ax.set_xlim(low[0], high[0])
         ax.set_ylim(low[1], high[1])
         ax.set_zlim(low[2], high[2])

@@ -283,7 +283,8 @@ def test_rgb_array_draws_the_flight_in_render_only(paper_env, monkeypatch):
     assert len(draws) == 1
     last = env.render()
     assert len(draws) == 2 and last.shape == first.shape and not np.array_equal(first, last)
-    np.testing.assert_allclose(env.unwrapped._trail[-1][[1, 0]], paper_env.state.pipeline_state.position_ned[:2])
+    north_east = paper_env.state.pipeline_state.position_ned[:2]
+    np.testing.assert_allclose(env.unwrapped._trail[-1][[1, 0]], north_east)  # ENU east, north
     env.close()
 
 

@@ -38,7 +38,7 @@ def read_rrd(path) -> dict[str, dict]:
         for name, column in zip(batch.schema.names, batch.columns, strict=True):
             values = column.to_pylist()
             if name == "time":
-                entry["time"] += [v.total_seconds() if hasattr(v, "total_seconds") else v / 1e9 for v in values]
+                entry["time"] += [v.total_seconds() for v in values]  # a duration timeline
             else:
                 entry["columns"].setdefault(name, []).extend(values)
     return entities
