@@ -38,6 +38,7 @@ def animate_flights(
     points = np.vstack([waypoints, *(f["position_enu"] for f in flights.values())])
     limits = (points.min(0) - success_radius_m, points.max(0) + success_radius_m)
     rotations = {name: body_to_enu(f["quaternion"]) for name, f in flights.items()}
+    done_at = {name: completion_time(f, total_waypoints) for name, f in flights.items()}
     images = []
     for k in progress(np.unique(np.linspace(0, steps - 1, frames).round().astype(int)), "frames"):
         panels = []
@@ -46,6 +47,8 @@ def animate_flights(
             status = ""
             if "crashed" in f and bool(f["crashed"][k]):
                 status = "crashed"
+            elif done_at[name] is not None and f["time_s"][k] >= done_at[name]:
+                status = f"done in {done_at[name]:.0f} s"
             elif total_waypoints and "waypoint_index" in f:
                 status = f"{min(int(f['waypoint_index'][k]), total_waypoints)}/{total_waypoints} waypoints"
             panels.append(
@@ -62,6 +65,23 @@ def animate_flights(
         label = f"{caption}  t = {time_s:.0f} s".strip()
         images.append(view.draw_panels(panels, limits=limits, waypoints_enu=waypoints, caption=label))
     return write_frames(path, images, fps)
+
+
+def completion_time(flight: dict, total_waypoints: int) -> float | None:
+    """When the flight registered its last waypoint (s), or None."""
+    if not total_waypoints or "waypoint_index" not in flight:
+        return None
+    done = np.flatnonzero(np.asarray(flight["waypoint_index"]) >= total_waypoints)
+    return float(flight["time_s"][done[0]]) if len(done) else None
+
+
+def wind_words(wind_enu_mps) -> str:
+    """'calm', or '4 m/s from 90 deg' (the compass direction the wind blows from)."""
+    east, north = float(wind_enu_mps[0]), float(wind_enu_mps[1])
+    speed = float(np.linalg.norm(wind_enu_mps))
+    if speed < 1e-6:
+        return "calm"
+    return f"wind {speed:.3g} m/s from {np.degrees(np.arctan2(-east, -north)) % 360:.0f} deg"
 
 
 def write_frames(path: Path, images: list[np.ndarray], fps: float) -> int:

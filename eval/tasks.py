@@ -385,9 +385,8 @@ def run(args: Args) -> list[dict]:
         )
         print(f"wrote {args.rerun} (open it with: rerun {args.rerun})")
     if args.animate is not None:
-        from eval.animation import animate_flights
+        from eval.animation import animate_flights, wind_words
 
-        wind = ", ".join(f"{v:g}" for v in args.wind)
         size = animate_flights(
             args.animate,
             runs,
@@ -395,7 +394,7 @@ def run(args: Args) -> list[dict]:
             task.total_registrations,
             frames=args.animate_frames,
             fps=args.animate_fps,
-            caption=f"{task.name}, wind ENU ({wind}) m/s, buoyancy {args.buoyancy:g}",
+            caption=f"{task.name}, {wind_words(args.wind)}, buoyancy {args.buoyancy:g}",
         )
         print(f"wrote {args.animate} ({size / 1e6:.2f} MB)")
     return results
