@@ -203,6 +203,8 @@ def run(args: Args) -> list[dict]:
             key = jax.random.PRNGKey(10_000 + args.seed)
             episodes = record_episodes(act, config, key, args.episodes, args.rerun_episodes, obs_stack)
             name = policy_name(path)
+            if any(k.startswith(f"{name}-episode-") for k in flights):  # two files in folders of one name
+                name = f"{name}-{len(rows) - 1}"
             flights |= {f"{name}-episode-{i}": episode for i, episode in enumerate(episodes)}
     if args.json is not None:
         write_json(args.json, rows)
