@@ -111,13 +111,14 @@ def test_9_level_flight_can_be_trimmed(measured):
 
 
 @pytest.mark.parametrize(
-    "ticks",
-    # target 8 asks 10,000 (4 min here): slow set
-    [300, pytest.param(10_000, marks=pytest.mark.slow)],
+    "n, ticks",
+    # target 8 asks 4096 blimps for 10,000 ticks (4 min here): the slow set; the default run flies a
+    # quarter of the blimps for 300 ticks
+    [(1024, 300), pytest.param(4096, 10_000, marks=pytest.mark.slow)],
 )
 @pytest.mark.parametrize("integrator", ["rk4", "rk2"])
-def test_8_random_commands_on_randomised_blimps_stay_finite(ticks, integrator):
-    n, hold = 4096, 50
+def test_8_random_commands_on_randomised_blimps_stay_finite(n, ticks, integrator):
+    hold = 50
     cfg = full_config()
     key = jax.random.PRNGKey(0)
     k = jax.random.split(key, 8)
