@@ -96,6 +96,15 @@ def write_recording(
     import rerun.blueprint as rrb
 
     shape = shape or BodyShape()
+    strict = rr.strict_mode()
+    rr.set_strict_mode(True)  # a logging call rerun cannot take raises, instead of a warning and a gap
+    try:
+        _write(rr, rrb, path, flights, waypoints_enu, success_radius_m, shape, application_id)
+    finally:
+        rr.set_strict_mode(strict)
+
+
+def _write(rr, rrb, path, flights, waypoints_enu, success_radius_m, shape, application_id) -> None:
     names = {name: entity_name(name) for name in flights}
     if len(set(names.values())) != len(names):  # two names that read the same as entity paths
         names = {name: f"{entity}-{i}" for i, (name, entity) in enumerate(names.items())}
