@@ -115,6 +115,7 @@ def test_recording_round_trips_the_flight(tmp_path):
     write_recording(path, {"made up/one": flight})
     entities = read_rrd(path)
     check_tree(entities, "made_up_one", steps)
+    assert len(rerun_chunk.RrdReader(str(path)).blueprints()) == 1  # the side-by-side layout travels along
     blimp = entities["/made_up_one/world/blimp"]["columns"]
     np.testing.assert_allclose(np.asarray(blimp["Transform3D:translation"], float).reshape(-1, 3), position)
     # heading east: the body's forward axis (FLU x) is ENU east, its up axis is up
