@@ -27,26 +27,27 @@ def teacher_action(
     new state: the channel furthest from the PID's command, in units of one step's change of its
     action (`pid.config`'s increments over one 0.5 s step), moves; IDLE once every channel is within
     half a step of it. The servo is a channel only where the PID vectors the thrust (full preset)."""
-    cfg = pid.config
-    channels = [M0, F0, F2] + ([SERVO] if pid.vectoring else [])
-    increments = [cfg.thrust_increment, cfg.fin_increment, cfg.fin_increment]
-    increments += [cfg.servo_increment] if pid.vectoring else []
+    index, step = _action_channels(pid.config, servo=pid.vectoring)
     pid_state, want = pid.tick(pid_state, blimp, target_ned, blimp.actuators)
-    index = jnp.array(channels)
-    error = want[index] - blimp.actuators[index]
-    per_step = cfg.ticks_per_step if cfg.increment_per_tick else 1
-    return action_toward(error, per_step * jnp.stack(increments)), pid_state
+    return action_toward(want[index] - blimp.actuators[index], step), pid_state
 
 
 def residual_teacher_action(config: Any, correction: jax.Array) -> jax.Array:
     """A residual env's teacher (`EnvConfig.residual` "pid"): the PID alone, i.e. the discrete action that
     steers the correction (8,) back to zero on the channel furthest from it (`action_toward`; the servo
     only on the full preset), IDLE once it is within half a step."""
-    channels = [M0, F0, F2] + ([SERVO] if config.preset == "full" else [])
+    index, step = _action_channels(config, servo=config.preset == "full")
+    return action_toward(-correction[index], step)
+
+
+def _action_channels(config: Any, servo: bool) -> tuple[jax.Array, jax.Array]:
+    """The actuators the discrete actions move, in `action_toward`'s order (thrust, elevator, rudder, and
+    the servo where it moves), and one policy step's change of each (`config`'s increments)."""
+    channels = [M0, F0, F2] + ([SERVO] if servo else [])
     increments = [config.thrust_increment, config.fin_increment, config.fin_increment]
-    increments += [config.servo_increment] if config.preset == "full" else []
+    increments += [config.servo_increment] if servo else []
     per_step = config.ticks_per_step if config.increment_per_tick else 1
-    return action_toward(-correction[jnp.array(channels)], per_step * jnp.stack(increments))
+    return jnp.array(channels), per_step * jnp.stack(increments)
 
 
 class TeacherController(IncrementController):

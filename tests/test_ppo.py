@@ -38,7 +38,8 @@ from train.ppo import Args, UsageError, check_args
 pytestmark = pytest.mark.usefixtures("compilation_cache")
 
 TINY = "--num-envs 16 --batch-size 8 --num-minibatches 2 --unroll-length 4 --total-steps 64".split()
-TINY += ["--num-evals", "1", "--curve-episodes", "8", "--eval-episodes", "8", "--policy-hidden", "16", "16"]
+# --num-evals 3 asks for more evaluations than the 64 steps' one iteration gives: the run still ends at 64
+TINY += ["--num-evals", "3", "--curve-episodes", "8", "--eval-episodes", "8", "--policy-hidden", "16", "16"]
 TINY += ["--value-hidden", "16", "--name", "t"]
 CSV_HEADER = (
     "member,seed,evaluation,env_steps,wall_s,steps_per_s,success_rate,return_mean,crash_rate,altitude_error_m,"
@@ -74,6 +75,9 @@ def test_tiny_run_writes_the_run_directory(tiny_run):
     assert config["algorithm"] == "ppo"
     assert config["num_envs"] == 16 and config["total_steps"] == 64 and config["policy_hidden"] == [16, 16]
     assert "[100.0%]" in tiny_run.stdout
+    lines = [line for line in tiny_run.stdout.splitlines() if line.startswith("[")]
+    shares = [float(line[1 : line.index("%")]) for line in lines]
+    assert shares == [0.0, 100.0], tiny_run.stdout  # brax ran no epoch beyond the planned steps
 
 
 @pytest.mark.slow  # a whole train.ppo run through main(): 1.5 min of compiling brax's trainer

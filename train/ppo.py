@@ -342,11 +342,14 @@ def run(args: Args, devices: list) -> Path:
         local_devices = len(devices) // jax.process_count()
         kwargs = train_kwargs(args) | {
             "num_timesteps": remaining * interval,
+            # our evaluations, not --num-evals: a run shorter than --num-evals - 1 iterations has fewer,
+            # and brax would otherwise run --num-evals - 1 epochs of at least one iteration each
+            "num_evals": remaining + 1,
             "max_devices_per_host": local_devices,
         }
         if resumed:
             # brax restores the networks and the normaliser, and draws its envs and keys afresh
-            kwargs |= {"num_evals": remaining + 1, "restore_params": restored, "seed": args.seed + done_evals}
+            kwargs |= {"restore_params": restored, "seed": args.seed + done_evals}
         with ppo_brax.brax_jax_compat():
             try:
                 _, params, _ = ppo.train(
