@@ -2,6 +2,7 @@
 
     python -m eval.bench [--sizes 1 256 4096 16384] [--ticks 200] [--devices N] [--json OUT]
     python -m eval.bench --train-sizes 4096 --train-devices 1 0 --peers-budget 600
+    python -m eval.bench --sizes 4096 --residual pid   # the residual env (the PID on every tick)
 
 1. Simulator: ticks per second of the physics alone (`blimpjax.step`, vmapped, `lax.scan` over
    ticks) and of the RL environment (`BlimpEnv.step`: 5 ticks, observation, reward, noise,
@@ -65,6 +66,9 @@ class Args:
     integrator: str | None = None
     """The physics tick's scheme for every section (rk4, rk2, euler, rk4-held: docs/physics.md); default:
     the model's."""
+    residual: str = "none"
+    """The env's actions in the env and training sections: none, or pid (a residual agent's corrections on
+    the teacher-gain PID, `EnvConfig.residual`: the PID runs on every tick)."""
     json: Path | None = None
     """Write the results here as JSON."""
 
@@ -84,6 +88,10 @@ def _check(args: Args) -> None:
 
     if args.integrator is not None and args.integrator not in INTEGRATORS:
         raise UsageError(f"--integrator must be one of {INTEGRATORS}, got {args.integrator!r}")
+    from blimpjax.config import RESIDUALS
+
+    if args.residual not in RESIDUALS:
+        raise UsageError(f"--residual must be one of {RESIDUALS}, got {args.residual!r}")
     if args.peers_budget and args.ours_steps < 4096 * 50:
         raise UsageError("--ours-steps must be at least one chunk of the main job (4096 envs x 50 = 204800)")
 
@@ -104,7 +112,11 @@ def _python_json(command: list[str], what: str) -> dict:
 
 
 def training_throughput(
-    sizes: tuple[int, ...], iterations: int, devices: tuple[int, ...] = (0,), integrator: str | None = None
+    sizes: tuple[int, ...],
+    iterations: int,
+    devices: tuple[int, ...] = (0,),
+    integrator: str | None = None,
+    residual: str = "none",
 ) -> list[dict]:
     """`train.qrdqn` env steps/s per (devices, num_envs), each in a fresh process, beside the env alone
     and the iteration without its gradient steps on the same devices (`eval.bench_train`)."""
@@ -119,6 +131,7 @@ def training_throughput(
     for d, n in progress([(d, n) for d in devices for n in sizes], "training benchmark"):
         command = ["-m", "eval.bench_train", str(iterations), str(d), str(n)]
         command += [f"integrator={integrator}"] if integrator else []
+        command += [f"residual={residual}"] if residual != "none" else []
         row = _python_json(command, f"the training benchmark at num_envs {n}")
         print(
             f"{row['devices']:>7} {n:>8} {row['env_steps_per_s']:>14,.0f}"
@@ -258,7 +271,12 @@ def ratios(result: dict) -> dict[str, float]:
     return out
 
 
-def main(args: Args) -> dict:
+def main(argv: list[str] | None = None) -> int:
+    """The command line: parse the flags and run; a UsageError is one `error:` line and exit status 2."""
+    return run_cli(lambda: benchmark(parse(Args, argv)))
+
+
+def benchmark(args: Args) -> dict:
     _check(args)
     devices = args.devices or os.cpu_count() or 1
     force_host_devices(devices)  # before JAX's first operation
@@ -296,7 +314,9 @@ def main(args: Args) -> dict:
         header += f" {'env ticks/s':>12} {'env steps/s':>12} {'env/physics':>11}"
     print(header)
     print("-" * len(header))
-    config = EnvConfig(integrator=args.integrator)
+    config = EnvConfig(integrator=args.integrator, residual=args.residual)
+    if args.residual != "none":
+        print(f"env actions: residual {args.residual} (the PID on every tick, the agent's correction on top)")
     for n in progress(args.sizes, "simulator benchmark"):
         shards = len(used) if n % len(used) == 0 else 1
         phys = physics_ticks_per_second(n, args.ticks, args.repeats, used[:shards], **numerics)
@@ -331,12 +351,13 @@ def main(args: Args) -> dict:
         "machine": platform.machine(),
         "jax_version": jax.__version__,
         "integrator": args.integrator,
+        "residual": args.residual,
         "cost_per_tick": flops,
         "machine_limits": limits,
         "results": rows,
         "gym": gym_comparison(args.gym_steps, rows),
         "training": training_throughput(
-            args.train_sizes, args.train_iterations, args.train_devices, args.integrator
+            args.train_sizes, args.train_iterations, args.train_devices, args.integrator, args.residual
         ),
         "side_by_side": side_by_side(args.peers_budget, args.peers_eval_episodes, args.ours_steps),
     }
@@ -348,4 +369,4 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    raise SystemExit(run_cli(lambda: main(parse(Args, None))))
+    raise SystemExit(main())

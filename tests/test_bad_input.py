@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 import blimpjax.env  # noqa: F401  (import-time work happens here, outside the captured calls)
-from eval import bench_commits, robustness, success, tasks
+from eval import bench, bench_commits, robustness, success, tasks
 from train import export, ppo, qrdqn, rundir
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -96,6 +96,8 @@ CASES = [
     (success, ["planner", "--planner-horizon", "0"], "--planner-horizon must be an integer in [1,"),
     (robustness, ["--controller", "planner", "--planner-samples", "0"], "--planner-samples must be"),
     (bench_commits, ["no-such-revision"], "git rev-parse --verify no-such-revision"),
+    (bench, ["--residual", "lqr"], "--residual must be one of ('none', 'pid'), got 'lqr'"),
+    (bench, ["--sizes", "0"], "--sizes must be positive integers"),
     (bench_commits, ["HEAD", "--rounds", "0"], "--rounds, --blimps and --devices must be >= 1"),
     (
         success,
