@@ -307,6 +307,8 @@ def benchmark(args: Args) -> dict:
         f"memory, {limits['stream_cache_gb_per_s']:.1f} GB/s in cache; "
         f"{limits['matmul_gflop_per_s']:.0f} GFLOP/s in an fp32 matmul"
     )
+    if args.residual != "none":
+        print(f"env actions: residual {args.residual} (the PID on every tick, the agent's correction on top)")
     rows = []
     header = f"{'blimps':>8} {'physics ticks/s':>16} {'x real time':>12} {'GFLOP/s':>8} {'of matmul':>9}"
     header += f" {'GB/s':>6} {'of cache':>9}"
@@ -315,8 +317,6 @@ def benchmark(args: Args) -> dict:
     print(header)
     print("-" * len(header))
     config = EnvConfig(integrator=args.integrator, residual=args.residual)
-    if args.residual != "none":
-        print(f"env actions: residual {args.residual} (the PID on every tick, the agent's correction on top)")
     for n in progress(args.sizes, "simulator benchmark"):
         shards = len(used) if n % len(used) == 0 else 1
         phys = physics_ticks_per_second(n, args.ticks, args.repeats, used[:shards], **numerics)
