@@ -18,7 +18,8 @@ from typing import Annotated, Any, Literal
 import numpy as np
 import tyro
 
-from blimpjax.config import PRESET_FIELDS, PRESETS, REWARDS, EnvConfig, make_config
+from blimpjax.config import PRESET_FIELDS, PRESETS, RESIDUALS, REWARDS, EnvConfig, make_config
+from blimpjax.dynamics import INTEGRATORS
 from train.launch import UsageError
 
 # Not flags: set by the trainer (continuous actions for PPO, auto-reset in training) or by --preset.
@@ -42,6 +43,10 @@ QRDQN_TRAINING_DEFAULTS = {"obs_noise_std": 0.02}
 
 def _fields() -> list[dataclasses.Field]:
     return [f for f in dataclasses.fields(EnvConfig) if f.name not in NOT_FLAGS]
+
+
+# The static string fields' values: their flags are choices, listed in --help.
+CHOICES = {"integrator": INTEGRATORS, "residual": RESIDUALS}
 
 
 def _is_static(field: dataclasses.Field) -> bool:
@@ -111,7 +116,7 @@ def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None) -> 
         depends = varying_defaults(name)
         hint = None
         if _is_static(field):
-            kind: Any = type(value)
+            kind: Any = Literal[CHOICES[name]] if name in CHOICES else type(value)
         elif isinstance(value, tuple):
             kind = tuple[float, float]
         else:
