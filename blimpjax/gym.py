@@ -274,10 +274,10 @@ class BlimpGymEnv(gymnasium.Env):
         out = np.array(packed)
         self._last = out
         self._trail, self._rendered_step = [], -1
-        delta = out[_TARGET] - out[_POSITION]
         info = {
-            "distance_m": float(np.sqrt(np.sum(delta**2))),
-            "altitude_error_m": float(delta[2]),  # + = above the target (NED: target below)
+            "distance_m": _distance(out),
+            # + = above the target (NED: the target below)
+            "altitude_error_m": float(out[_TARGET][2] - out[_POSITION][2]),
             "target_ned": out[_TARGET].copy(),
             "position_ned": out[_POSITION].copy(),
             "conditions": _conditions(out[_PACKED:]),

@@ -92,8 +92,8 @@ class BodyShape:
             tail_motor_m=flu(params.tail_motor_position_m),
         )
 
-    def outline(self, points_per_ring: int = 48) -> list[np.ndarray]:
-        """Polylines (k, 3) in FLU: the hull's three principal ellipses and two cross-sections, and the
+    def outline(self, points_per_ring: int = 48) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Polylines (k, 3) in FLU: the hull's (its waterline, keel line and three frames across it) and the
         gondola's edges."""
         a, b, c = self.hull_half_sizes_m
         t = np.linspace(0.0, 2 * math.pi, points_per_ring + 1)
@@ -105,14 +105,15 @@ class BodyShape:
         for x in (0.0, 0.5 * a, -0.5 * a):  # frames across the hull
             r = math.sqrt(max(1.0 - (x / a) ** 2, 0.0))
             lines.append(np.stack([np.full_like(t, x), b * r * np.cos(t), c * r * np.sin(t)], -1))
+        edges = []
         centre, half = np.asarray(self.gondola_center_m), np.asarray(self.gondola_half_sizes_m)
         corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
         points = centre + corners * half
         for i in range(8):
             for j in range(i + 1, 8):
                 if np.sum(corners[i] != corners[j]) == 1:  # an edge: one coordinate differs
-                    lines.append(points[[i, j]])
-        return lines
+                    edges.append(points[[i, j]])
+        return lines, edges
 
 
 @dataclasses.dataclass
@@ -132,6 +133,17 @@ class FlightView:
     zoom: float = 1.0  # matplotlib's 3-D zoom: above 1 for flat boxes (a task's square), which leave room
     wind_arrow_s: float = 8.0  # the wind arrow is the distance the air moves in this long
     _figure: Any = dataclasses.field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        # Drawn in every frame, made once: the blimp's outline and the success sphere's three rings.
+        self._hull, self._gondola = self.shape.outline()
+        t, r = np.linspace(0.0, 2 * math.pi, 49), self.success_radius_m
+        zero = 0 * t
+        self._rings = [
+            np.stack([r * np.cos(t), r * np.sin(t), zero], -1),
+            np.stack([r * np.cos(t), zero, r * np.sin(t)], -1),
+            np.stack([zero, r * np.cos(t), r * np.sin(t)], -1),
+        ]
 
     def _axes(self):
         if self._figure is None:
@@ -215,17 +227,12 @@ class FlightView:
         if len(trail) > 1:
             ax.plot(*trail.T, color="tab:blue", lw=1.0)
         ax.plot(*target, marker="*", color="tab:red", ms=9, ls="")
-        t = np.linspace(0.0, 2 * math.pi, 49)
-        r = self.success_radius_m
-        for ring in (
-            np.stack([r * np.cos(t), r * np.sin(t), 0 * t], -1),
-            np.stack([r * np.cos(t), 0 * t, r * np.sin(t)], -1),
-            np.stack([0 * t, r * np.cos(t), r * np.sin(t)], -1),
-        ):
+        for ring in self._rings:
             ax.plot(*(target + ring).T, color="tab:red", lw=0.5, alpha=0.6)
-        for i, line in enumerate(self.shape.outline()):
-            world = position + (line * scale) @ rotation.T
-            ax.plot(*world.T, color="0.35" if i < 5 else "0.05", lw=0.7 if i < 5 else 1.0)
+        for lines, colour, width in ((self._hull, "0.35", 0.7), (self._gondola, "0.05", 1.0)):
+            for line in lines:
+                world = position + (line * scale) @ rotation.T
+                ax.plot(*world.T, color=colour, lw=width)
         nose = position + rotation @ np.array([self.shape.hull_half_sizes_m[0] * scale * 1.4, 0.0, 0.0])
         ax.plot(*np.stack([position, nose]).T, color="tab:orange", lw=1.5)
         speed = float(np.linalg.norm(wind))

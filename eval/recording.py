@@ -50,6 +50,16 @@ def require_rerun(flag: str = "--rerun"):
     return rerun
 
 
+def check_recording_path(path: Path, flag: str = "--rerun") -> None:
+    """Before any flight: the file can be written, is named .rrd, and rerun-sdk is installed (UsageError)."""
+    from train.rundir import writable_file
+
+    writable_file(path, flag)
+    if path.suffix != ".rrd":
+        raise UsageError(f"{flag} {path}: a Rerun recording's name ends in .rrd")
+    require_rerun(flag)
+
+
 def entity_name(name: str) -> str:
     """A controller's name as one entity path part (letters, digits, `_`, `-`, `.`)."""
     return re.sub(r"[^A-Za-z0-9_.\-]+", "_", name).strip("_") or "flight"
@@ -187,43 +197,26 @@ def _log_flight(rr, recording, root, flight, waypoints_enu, success_radius_m, sh
         columns=rr.LineStrips3D.columns(strips=list(segments), colors=np.tile([[40, 110, 220]], (steps, 1))),
     )
     target = np.asarray(flight["target_enu"], np.float64)
-    recording.send_columns(
-        f"{world}/target",
-        indexes=times,
-        columns=rr.Points3D.columns(positions=target).partition(np.ones(steps, int)),
-    )
-    recording.send_columns(
-        f"{world}/target/sphere",
-        indexes=times,
-        columns=rr.Ellipsoids3D.columns(
-            centers=target, half_sizes=np.full((steps, 3), float(success_radius_m))
-        ).partition(np.ones(steps, int)),
-    )
     wind = np.asarray(flight["wind_enu_mps"], np.float64)
-    recording.send_columns(
-        f"{world}/wind",
-        indexes=times,
-        columns=rr.Arrows3D.columns(origins=position, vectors=wind * WIND_ARROW_S).partition(
-            np.ones(steps, int)
+    one_per_step = np.ones(steps, int)  # one instance per row: each step's own batch
+    per_step = {
+        "world/target": rr.Points3D.columns(positions=target),
+        "world/target/sphere": rr.Ellipsoids3D.columns(
+            centers=target, half_sizes=np.full((steps, 3), float(success_radius_m))
         ),
-    )
+        "world/wind": rr.Arrows3D.columns(origins=position, vectors=wind * WIND_ARROW_S),
+    }
+    for path, columns in per_step.items():
+        recording.send_columns(f"{root}/{path}", indexes=times, columns=columns.partition(one_per_step))
+
+    series = {}
     for kind, key in (("command", "command"), ("position", "actuators")):
-        values = np.asarray(flight[key], np.float64)
         for i, name in enumerate(ACTUATOR_NAMES):
-            recording.send_columns(
-                f"{root}/actuators/{kind}/{name}",
-                indexes=times,
-                columns=rr.Scalars.columns(scalars=values[:, i]),
-            )
+            series[f"actuators/{kind}/{name}"] = np.asarray(flight[key])[:, i]
     for name in REWARD_SERIES:
         if name in flight:
-            recording.send_columns(
-                f"{root}/reward/{reward_series_name(name)}",
-                indexes=times,
-                columns=rr.Scalars.columns(scalars=np.asarray(flight[name], np.float64)),
-            )
-    recording.send_columns(
-        f"{root}/altitude_error_m",
-        indexes=times,
-        columns=rr.Scalars.columns(scalars=np.asarray(flight["altitude_error_m"], np.float64)),
-    )
+            series[f"reward/{reward_series_name(name)}"] = flight[name]
+    series["altitude_error_m"] = flight["altitude_error_m"]
+    for path, values in series.items():
+        columns = rr.Scalars.columns(scalars=np.asarray(values, np.float64))
+        recording.send_columns(f"{root}/{path}", indexes=times, columns=columns)

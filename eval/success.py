@@ -124,16 +124,13 @@ def run(args: Args) -> list[dict]:
     if args.json is not None:
         writable_file(args.json, "--json")
     if args.rerun is not None:
-        from eval.recording import require_rerun
+        from eval.recording import check_recording_path
 
-        writable_file(args.rerun, "--rerun")
-        if args.rerun.suffix != ".rrd":
-            raise UsageError(f"--rerun {args.rerun}: a Rerun recording's name ends in .rrd")
         if not 1 <= args.rerun_episodes <= args.episodes:
             raise UsageError(
                 f"--rerun-episodes must be in [1, --episodes = {args.episodes}], got {args.rerun_episodes}"
             )
-        require_rerun()
+        check_recording_path(args.rerun)
     overrides = episode_overrides(args)
     with_overrides(make_config("paper"), overrides)  # a bad value fails before any policy flies
     settings = planner_settings(args)

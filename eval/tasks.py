@@ -329,19 +329,16 @@ class Args(PlannerFlags):
 
 def check_outputs(args: Args) -> None:
     """Every output path, and what writing it needs, checked before the flight."""
-    for flag, path in (("--json", args.json), ("--plot", args.plot), ("--rerun", args.rerun)):
+    for flag, path in (("--json", args.json), ("--plot", args.plot), ("--animate", args.animate)):
         if path is not None:
             writable_file(path, flag)
     if args.rerun is not None:
-        from eval.recording import require_rerun
+        from eval.recording import check_recording_path
 
-        if args.rerun.suffix != ".rrd":
-            raise UsageError(f"--rerun {args.rerun}: a Rerun recording's name ends in .rrd")
-        require_rerun()
+        check_recording_path(args.rerun)
     if args.animate is not None:
         from eval.animation import FORMATS
 
-        writable_file(args.animate, "--animate")
         if args.animate.suffix.lower() not in FORMATS:
             raise UsageError(f"--animate {args.animate}: the animation is a .gif or an APNG .png")
         if not 2 <= args.animate_frames <= 2000:
