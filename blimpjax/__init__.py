@@ -1,6 +1,6 @@
 """blimpjax: a vectorised outdoor-blimp simulator and RL environment in JAX.
 
-Names are imported lazily, so `from blimpjax.policy import NumpyPolicy` works on a computer
+Names are imported lazily, so `from blimpjax.onboard.policy import NumpyPolicy` works on a computer
 without JAX (an onboard computer that runs an exported policy with numpy alone).
 """
 
@@ -35,18 +35,18 @@ def _prefer_xla_cpu_fusions() -> None:
 _prefer_xla_cpu_fusions()
 
 _EXPORTS = {
-    "BlimpParams": "blimpjax.params",
-    "BlimpState": "blimpjax.dynamics",
-    "rest_state": "blimpjax.dynamics",
-    "step": "blimpjax.dynamics",
-    "euler_angles": "blimpjax.dynamics",
-    "mass_matrix": "blimpjax.dynamics",
-    "BlimpEnv": "blimpjax.env",
-    "EnvConfig": "blimpjax.config",
-    "make_config": "blimpjax.config",
-    "ned_to_enu": "blimpjax.frames",
-    "enu_to_ned": "blimpjax.frames",
-    "NumpyPolicy": "blimpjax.policy",
+    "BlimpParams": "blimpjax.physics.params",
+    "BlimpState": "blimpjax.physics.dynamics",
+    "rest_state": "blimpjax.physics.dynamics",
+    "step": "blimpjax.physics.dynamics",
+    "euler_angles": "blimpjax.physics.dynamics",
+    "mass_matrix": "blimpjax.physics.dynamics",
+    "BlimpEnv": "blimpjax.envs.blimp",
+    "EnvConfig": "blimpjax.envs.config",
+    "make_config": "blimpjax.envs.config",
+    "ned_to_enu": "blimpjax.physics.frames",
+    "enu_to_ned": "blimpjax.physics.frames",
+    "NumpyPolicy": "blimpjax.onboard.policy",
 }
 
 __all__ = sorted(_EXPORTS)

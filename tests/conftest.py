@@ -7,7 +7,7 @@ caller's XLA_FLAGS choose a level (subprocesses inherit it). The HLO, and so the
 their order, are the same; only LLVM's code generation is cheaper. One program gives the same
 bits run after run, but two different programs of the same arithmetic (the gym env's packed step
 and `BlimpEnv.step`) can differ in the last float32 bit at level 0, where at the default level
-they agree exactly (tests/test_gym.py). Timings belong in `python -m eval.bench`, which runs at
+they agree exactly (tests/integrations/test_gym.py). Timings belong in `python -m eval.bench`, which runs at
 XLA's default level.
 """
 

@@ -1,0 +1,3 @@
+from eval.bench.ratios import main
+
+raise SystemExit(main())

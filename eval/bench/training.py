@@ -1,0 +1,118 @@
+"""Training throughput of `train.qrdqn` (env steps per second, learning included) per num_envs.
+
+Run by `python -m eval.bench` in a subprocess, so that it sees JAX exactly as the main job
+does, with the devices it asks for. Prints one JSON line per size.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from typing import Any
+
+
+def _chunk_seconds(args: Any, used: list) -> tuple[float, float, Any]:
+    """The compiling first chunk's seconds, the best of two timed chunks after it, and the last summary."""
+    import jax
+
+    from train.common import sweep
+    from train.common.sharding import stack
+    from train.qrdqn.trainer import compile_train
+
+    init, update, _ = compile_train(args, used)
+    configs = stack(sweep.env_configs(args.env)[:1])
+    runner = init(configs, jax.random.PRNGKey(0)[None])
+    start = time.perf_counter()
+    runner, summary = update(configs, runner)  # compile and fill the replay buffer a little
+    jax.block_until_ready(summary)
+    compile_s, best = time.perf_counter() - start, float("inf")
+    for _ in range(2):
+        start = time.perf_counter()
+        runner, summary = update(configs, runner)
+        jax.block_until_ready(summary)
+        best = min(best, time.perf_counter() - start)
+    return compile_s, best, summary
+
+
+def training_steps_per_second(
+    num_envs: int, iterations: int, devices: int = 0, profile: bool = True, **flags: Any
+) -> dict:
+    """The main job's defaults at `num_envs` (and any other `flags`, e.g. batch_size), learning
+    from the first iteration, over `devices` devices.
+
+    With `profile`, the same process also times, on the same devices: the env alone (`BlimpEnv.step`
+    with random actions, `eval.bench.kernels`), and the iteration without its gradient steps (acting, the
+    teacher, the env, the replay insert and the batch gather); the rest of an iteration is the
+    gradient steps."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from train.common import launch
+    from train.qrdqn.trainer import make_args
+
+    args = make_args(
+        num_envs=num_envs,
+        log_every=iterations,
+        learning_starts=0,
+        total_steps=num_envs * iterations,
+        devices=devices,
+        **flags,
+    )
+    used = launch.select_devices(devices, {"num-envs": num_envs, "batch-size": args.batch_size})
+    compile_s, seconds, summary = _chunk_seconds(args, used)
+    g = args.algo.gradient_steps_per_iteration()
+    row = {
+        "num_envs": num_envs,
+        "devices": len(used),
+        "gradient_steps": g,
+        "batch_size": args.batch_size,
+        "replay_ratio": g * args.batch_size / num_envs,
+        "n_step": args.n_step,
+        "env_steps_per_s": num_envs * iterations / seconds,
+        "gradient_steps_per_s": g * iterations / seconds,
+        "first_chunk_s": compile_s,
+        "loss_finite": bool(jnp.all(jnp.isfinite(summary["loss"]))),
+    }
+    if not profile:
+        return row
+    from eval.bench.kernels import env_ticks_per_second
+    from train.common import sweep
+
+    config = sweep.env_configs(args.env)[0]
+    env_alone = env_ticks_per_second(num_envs, iterations, 3, used, config) / config.ticks_per_step
+    # no gradient step: what is left is the actor's side of an iteration
+    actor = dataclasses.replace(args, algo=dataclasses.replace(args.algo, gradient_steps=0))
+    _, actor_s, _ = _chunk_seconds(actor, used)
+    return row | {
+        "env_alone_steps_per_s": env_alone,
+        "training_over_env": row["env_steps_per_s"] / env_alone,
+        "iteration_ms": 1e3 * seconds / iterations,
+        "actor_ms": 1e3 * actor_s / iterations,
+        "env_alone_ms": 1e3 * num_envs / env_alone,
+        "gradient_steps_ms": 1e3 * (seconds - actor_s) / iterations,
+    }
+
+
+def _value(text: str) -> int | float | str:
+    """A FLAG=VALUE value as the int, float or string it spells."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+if __name__ == "__main__":
+    # python -m eval.bench.training ITERATIONS DEVICES NUM_ENVS... [FLAG=VALUE...]  (DEVICES 0: all JAX sees)
+    # e.g. python -m eval.bench.training 20 1 4096 batch_size=1024 learning_rate=6e-4
+    iterations, devices = int(sys.argv[1]), int(sys.argv[2])
+    sizes = [int(a) for a in sys.argv[3:] if "=" not in a]
+    flags = {k: _value(v) for k, v in (a.split("=", 1) for a in sys.argv[3:] if "=" in a)}
+    from train.common.launch import force_host_devices
+
+    force_host_devices(devices)
+    for n in sizes:
+        print(json.dumps(training_steps_per_second(n, iterations, devices, **flags)), flush=True)

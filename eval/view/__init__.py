@@ -1,0 +1,1 @@
+"""The viewers: the paper's figures (`figures`), Rerun recordings (`recording`) and animations."""

@@ -1,0 +1,3 @@
+from train.ppo.trainer import main
+
+raise SystemExit(main())

@@ -1,0 +1,3 @@
+from train.qrdqn.trainer import main
+
+raise SystemExit(main())

@@ -1,0 +1,370 @@
+"""QR-DQN on thousands of vectorised blimps, the whole loop on device.
+
+    python -m train.qrdqn --num-envs 4096                      # the main job
+    python -m train.qrdqn --w-track 0.5 0.95 --num-seeds 2     # a sweep: every combination, in parallel
+    python -m train.qrdqn --reward paper                       # the paper's exact reward
+    python -m train.qrdqn --resume checkpoints/runs/NAME       # continue an interrupted run
+
+Read top to bottom: `make_train(config) -> (init, update, network)`, the algorithm, pure functions of
+(env config, key); where its state lives on a device mesh (`partition_specs`); and `main`, which parses
+the flags (`train.qrdqn.config`), trains every (reward configuration, seed) pair of a sweep as one member
+of a `vmap` (one compiled program, each member with its own key stream), checkpoints, evaluates and
+exports. The environment and reward flags come from `blimpjax.envs.config.EnvConfig` (`train.common.sweep`); the
+observation noise trains at 0.02 and the final evaluation flies the task's 0.05 (`--eval-obs-noise`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import flax.struct as struct
+import jax
+import jax.numpy as jnp
+import optax
+from jax.sharding import PartitionSpec as P
+
+from blimpjax.envs.blimp import OBS_SIZE, BlimpEnv
+from blimpjax.onboard import memory
+from train.common import launch, rundir, sweep
+from train.common.evaluate import finish_run
+from train.common.launch import UsageError
+from train.common.resume import resumed_config
+from train.common.sharding import AXIS, compile_stack, on_env_axis, replicated, stack, to_host
+from train.qrdqn import explore, loop, replay
+from train.qrdqn.config import Args, QRDQNConfig, check_args, make_args
+from train.qrdqn.losses import large_margin_loss, quantile_huber_loss
+from train.qrdqn.networks import QuantileNetwork, greedy_action
+
+# ----------------------------------------------------------------------------------------------
+# The algorithm: make_train(config) -> (init, update, network). Pure functions of (env config, key).
+# ----------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class RunnerState:
+    params: dict
+    target_params: dict
+    opt_state: tuple
+    buffer: replay.Buffer
+    env_state: object
+    key: jax.Array
+    window: replay.Transition  # the last n_step one-step transitions of every env, oldest first
+    window_done: jax.Array  # (n_step, num_envs) 1.0 where that step ended an episode
+    env_steps: jax.Array  # int32 env steps so far (all envs)
+    loss: jax.Array
+    # per env: the random action being repeated (ez-greedy), the teacher's PID
+    exploration: explore.Exploration
+    # (num_envs, input size): what the network reads, each env's observation or its memory (obs_stack)
+    stack: jax.Array
+
+
+def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
+    """`init(env_config, key)` builds the whole (global) training state of one agent;
+    `update(env_config, runner)` runs `log_every` iterations on one device's shard of it.
+
+    `update` is written for `shard_map` over the mesh axis `AXIS` of `num_devices` devices (one
+    device is a mesh of one): each device steps its `num_envs / num_devices` envs, writes their
+    transitions into its own part of the replay buffer, and learns on its share of every batch;
+    gradients are averaged across devices, so the parameters stay identical on all of them.
+    Random draws that span envs are drawn for all envs from the shared key and sliced, so a run
+    does not depend on the number of devices except through the order of float reductions.
+    """
+    network = QuantileNetwork(
+        num_actions, config.num_quantiles, config.hidden, config.core, config.obs_stack, config.gru_size
+    )
+    optimiser = optax.chain(
+        optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate, eps=config.adam_eps)
+    )
+    n = config.num_envs
+    n_local = n // num_devices
+    slots = config.buffer_size // n
+    k, size = config.obs_stack, memory.input_size(config.obs_stack, num_actions, OBS_SIZE)
+    decay_steps = max(1.0, config.epsilon_fraction * config.total_steps)
+
+    def epsilon(env_steps):
+        frac = jnp.clip(env_steps / decay_steps, 0.0, 1.0)
+        return config.epsilon_start + frac * (config.epsilon_end - config.epsilon_start)
+
+    def init(env_config, key) -> RunnerState:
+        env = BlimpEnv(env_config)
+        key, k_net, k_env = jax.random.split(key, 3)
+        params = network.init(k_net, jnp.zeros((1, size)))
+        k_env, k_stagger = jax.random.split(k_env)
+        env_state = jax.vmap(env.reset)(jax.random.split(k_env, n))
+        # Stagger the episode clocks so that episodes do not all end (and reset) in lockstep.
+        steps = jax.random.randint(k_stagger, (n,), 0, env_config.episode_steps)
+        env_state = env_state.replace(info={**env_state.info, "steps": steps})
+        window = jax.tree.map(
+            lambda x: jnp.zeros((config.n_step,) + x.shape[1:], x.dtype), replay.init(1, n, size).data
+        )
+        return RunnerState(
+            params=params,
+            target_params=params,
+            opt_state=optimiser.init(params),
+            buffer=replay.init(slots, n, size),
+            env_state=env_state,
+            window=window,
+            window_done=jnp.zeros((config.n_step, n)),
+            key=key,
+            env_steps=jnp.int32(0),
+            loss=jnp.float32(0.0),
+            exploration=explore.init(n),
+            stack=memory.start(env_state.obs, k, num_actions, jnp),
+        )
+
+    def loss_fn(params, target_params, batch: replay.Transition, taught: jax.Array):
+        quantiles = network.apply(params, batch.obs)  # (B, A, N)
+        taken = jnp.take_along_axis(quantiles, batch.action[:, None, None], axis=1)[:, 0]
+        next_q = network.apply(target_params, batch.next_obs)
+        best = jnp.take_along_axis(next_q, greedy_action(next_q)[:, None, None], axis=1)[:, 0]
+        # discount is gamma^k, or 0 after a ground crash: bootstrap through the time limit, not through a
+        # crash.
+        target = batch.reward[:, None] + batch.discount[:, None] * best
+        taught_loss = (
+            large_margin_loss(jnp.mean(quantiles, -1), batch.action, taught)
+            if explore.margin_on(config)
+            else 0.0
+        )
+        return quantile_huber_loss(taken, target, config.kappa) + config.teacher_margin * taught_loss
+
+    def iteration(env_config, runner: RunnerState, _):
+        env = BlimpEnv(env_config)
+        key, k_explore, k_random, k_sample = jax.random.split(runner.key, 4)
+        offset = jax.lax.axis_index(AXIS) * n_local  # this device's first env
+        mine = lambda x: jax.lax.dynamic_slice_in_dim(x, offset, n_local)  # noqa: E731
+        state = runner.env_state
+        q = network.apply(runner.params, runner.stack)
+        eps, keys = epsilon(runner.env_steps), (k_explore, k_random, jax.random.fold_in(k_random, 1))
+        scale = explore.teacher_scale(config, runner.env_steps)  # --teacher-decay
+        # own: 1.0 for the envs the agent flies, 0.0 for the teacher's
+        action, exploration, own = explore.act(
+            greedy_action(q),
+            runner.exploration,
+            eps,
+            keys,
+            state,
+            env_config,
+            config,
+            (n, num_actions),
+            offset,
+            mine,
+            scale,
+        )
+        next_state = jax.vmap(env.step)(state, action)
+        crashed = next_state.done * (1.0 - next_state.info["truncation"])
+        # The input the step ended on, before any reset; a fresh episode starts its memory afresh.
+        final = memory.push(runner.stack, next_state.info["final_obs"], action, k, num_actions, jnp)
+        next_stack = jnp.where(
+            next_state.done[:, None] > 0, memory.start(next_state.obs, k, num_actions, jnp), final
+        )
+        one_step = replay.Transition(
+            obs=runner.stack,
+            action=action.astype(jnp.int32),
+            reward=next_state.reward,
+            next_obs=final,
+            discount=config.gamma * (1.0 - crashed),
+        )
+        shift = lambda old, new: jnp.concatenate([old[1:], new[None]])  # noqa: E731
+        window = jax.tree.map(shift, runner.window, one_step)
+        window_done = shift(runner.window_done, next_state.done)
+        env_steps = runner.env_steps + n
+        # The window holds n_step real steps once n_step iterations have run.
+        buffer = replay.add(
+            runner.buffer, replay.n_step(window, window_done, config.gamma), env_steps >= n * config.n_step
+        )
+        learning = env_steps >= config.learning_starts
+
+        # Every gradient step's batch at once (the buffer does not change while they run): every
+        # device draws the same rows and fills those of its own envs; the sum, scattered, gives
+        # each device its share of each batch, in one collective per iteration.
+        batch_keys = jax.random.split(k_sample, config.gradient_steps_per_iteration())
+        slots, envs = jax.vmap(lambda k: replay.sample_rows(buffer, k, config.batch_size, n))(batch_keys)
+        batches = jax.vmap(lambda s, e: replay.gather_rows(buffer, s, e, offset))(slots, envs)
+        batches = jax.tree.map(
+            lambda x: jax.lax.psum_scatter(x, AXIS, scatter_dimension=1, tiled=True), batches
+        )
+        taught = explore.taught_rows(envs, config, n, num_devices, scale)  # 1.0: a row of the teacher's envs
+
+        def gradient_step(carry, xs):
+            (params, opt_state, _), (batch, batch_taught) = carry, xs
+            loss, grads = jax.value_and_grad(loss_fn)(params, runner.target_params, batch, batch_taught)
+            # the mean over devices' shares: the batch's
+            loss, grads = jax.lax.pmean((loss, grads), AXIS)
+            updates, new_opt_state = optimiser.update(grads, opt_state, params)
+            new_params = optax.apply_updates(params, updates)
+
+            def keep(new, old):
+                return jax.tree.map(lambda a, b: jnp.where(learning, a, b), new, old)
+
+            return (keep(new_params, params), keep(new_opt_state, opt_state), loss), None
+
+        start = (runner.params, runner.opt_state, runner.loss)
+        (params, opt_state, loss), _ = jax.lax.scan(gradient_step, start, (batches, taught))
+        # Scheduled in env steps (crossing a multiple), never `step % interval == 0`.
+        update_target = (env_steps // config.target_update_interval) > (
+            runner.env_steps // config.target_update_interval
+        )
+        target_params = jax.tree.map(
+            lambda t, p: jnp.where(update_target, config.target_tau * p + (1.0 - config.target_tau) * t, t),
+            runner.target_params,
+            params,
+        )
+        done = next_state.done * own  # the agent's own episodes, not the teacher's
+        sums = {
+            "episodes": jnp.sum(done),
+            "return_sum": jnp.sum(done * next_state.metrics["episode_return"]),
+            "reached_sum": jnp.sum(done * next_state.metrics["episode_reached"]),
+            "held_sum": jnp.sum(done * next_state.metrics["episode_held"]),
+            "crashes": jnp.sum(next_state.metrics["crashed"] * own),
+        }
+        own_reward = jax.lax.psum(jnp.sum(next_state.reward * own), AXIS) / jnp.maximum(
+            jax.lax.psum(jnp.sum(own), AXIS), 1.0
+        )
+        # the agent's own envs, as above
+        stats = jax.lax.psum(sums, AXIS) | {"reward_mean": own_reward, "loss": loss}
+        runner = runner.replace(
+            params=params,
+            target_params=target_params,
+            opt_state=opt_state,
+            buffer=buffer,
+            env_state=next_state,
+            window=window,
+            window_done=window_done,
+            key=key,
+            env_steps=env_steps,
+            loss=loss,
+            exploration=explore.after_step(exploration, next_state.done),
+            stack=next_stack,
+        )
+        return runner, stats
+
+    def update(env_config, runner: RunnerState):
+        """`log_every` iterations; returns the new state and the chunk's summed statistics."""
+        runner, stats = jax.lax.scan(
+            lambda r, x: iteration(env_config, r, x), runner, None, length=config.log_every
+        )
+        summary = {k: jnp.sum(v) if k in loop.CHUNK_SUMS else jnp.mean(v) for k, v in stats.items()}
+        summary["epsilon"] = epsilon(runner.env_steps)
+        # the divergence guard (train.qrdqn.loop.train_chunks)
+        leaves = [runner.loss, *jax.tree.leaves(runner.params)]
+        summary["finite"] = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+        return runner, summary
+
+    return init, update, network
+
+
+def partition_specs(abstract: RunnerState) -> RunnerState:
+    """Where each leaf of one agent's state goes: envs, replay buffer and n-step window split over
+    `AXIS`; parameters, optimiser, key and counters replicated."""
+    return abstract.replace(
+        params=replicated(abstract.params),
+        target_params=replicated(abstract.target_params),
+        opt_state=replicated(abstract.opt_state),
+        buffer=abstract.buffer.replace(data=on_env_axis(abstract.buffer.data, 1), position=P(), size=P()),
+        env_state=on_env_axis(abstract.env_state, 0),
+        key=P(),
+        window=on_env_axis(abstract.window, 1),
+        window_done=P(None, None, AXIS),
+        env_steps=P(),
+        loss=P(),
+        exploration=on_env_axis(abstract.exploration, 0),
+        stack=on_env_axis(abstract.stack, 0),
+    )
+
+
+def compile_train(args: Args, devices: list, donate: bool = True):
+    """`make_train` for the stack of a sweep's members, jitted, sharded over `devices`: `(start, chunk,
+    network)`."""
+    configs, algo = sweep.env_configs(args.env), explore.with_teacher_share(args.algo, args.env.preset)
+    init, update, network = make_train(algo, configs[0].num_actions, len(devices))
+    start, chunk = compile_stack(init, update, partition_specs, configs[0], devices, donate)
+    return start, chunk, network
+
+
+# ----------------------------------------------------------------------------------------------
+# The run: progress, metrics.csv, checkpoints, evaluation, export (process 0 writes the files).
+# ----------------------------------------------------------------------------------------------
+
+
+def train(args: Args, devices: list) -> Path:
+    """Train every member of the sweep, checkpoint, evaluate and export; returns the run directory."""
+    resume = args.run.resume
+    if resume is not None:
+        run_dir = resume.resolve()
+    else:
+        run_dir = rundir.run_directory(args.run.name, "qrdqn", args.run.runs_dir, args.run.overwrite)
+    if jax.process_index() == 0:
+        rundir.write_json(run_dir / "config.json", rundir.flat_fields(args, skip=rundir.NOT_SAVED))
+
+    a, grid, configs = args.algo, sweep.sweep_grid(args.env), sweep.env_configs(args.env)
+    members = [(g, s) for g in range(len(grid)) for s in range(args.run.num_seeds)]
+    stacked_config = stack([configs[g] for g, _ in members])
+    # Configurations of a grid share a seed's key: the comparison between them is paired.
+    keys = jnp.stack([jax.random.PRNGKey(args.run.seed + s) for _, s in members])
+    start, chunk, network = compile_train(args, devices)
+    runner = start(stacked_config, keys)
+
+    where = f"{a.num_envs} envs on {len(devices)} {devices[0].platform} device(s)"
+    runner, t0 = loop.train_chunks(
+        run_dir,
+        runner,
+        lambda r: chunk(stacked_config, r),
+        members,
+        args.run.seed,
+        a.num_envs * a.log_every,
+        a.total_steps,
+        args.run.checkpoint_every,
+        resume is not None,
+        where,
+    )
+    # process 0 alone writes the results and policies: the target network's averaged weights
+    if jax.process_index() == 0:
+        act = lambda p: lambda obs: greedy_action(network.apply(p, obs))  # noqa: E731
+        members_, weights = [(g, s, configs[g]) for g, s in members], to_host(runner.target_params)
+        finish_run(run_dir, act, weights, members_, args.run, a, t0)
+    return run_dir
+
+
+# The flags that may change on --resume: a run is extended, re-evaluated or checkpointed differently.
+CHANGEABLE_ON_RESUME = ("total_steps", "eval_episodes", "checkpoint_every")
+# Flags that runs from before the teacher, its decay and the residual did not save.
+OLDER_RUNS = {"teacher_share": 0.0, "teacher_margin": 0.0, "teacher_decay": 0.0, "residual": "none"}
+
+
+def load_args(run_dir: Path, argv: list[str] | None = None, asked: Args | None = None) -> Args:
+    """The Args a run was started with (its config.json), resuming into `run_dir`; with the command
+    line `argv` parsed as `asked`, the flags that may change on resume taken from it (train.common.resume)."""
+    if asked is None:
+        args = make_args(**(OLDER_RUNS | rundir.read_config(run_dir)))
+    else:
+        args = resumed_config(
+            run_dir, argv or [], asked, CHANGEABLE_ON_RESUME, sweep.ALIASES, make_args, OLDER_RUNS
+        )
+    return dataclasses.replace(args, run=dataclasses.replace(args.run, resume=run_dir))
+
+
+def main(argv: list[str] | None = None) -> int:
+    def body() -> None:
+        argv_ = sys.argv[1:] if argv is None else argv
+        args = launch.parse(Args, argv_)
+        if args.run.resume is not None:
+            args = dataclasses.replace(load_args(args.run.resume, argv_, args), placement=args.placement)
+        launch.start(args.placement)  # before anything touches a device
+        if jax.process_count() > 1 and args.run.name is None and args.run.resume is None:
+            raise UsageError("--name is required with several processes (they must write one run directory)")
+        check_args(args)
+        a = args.algo
+        train(
+            args,
+            launch.select_devices(
+                args.placement.devices, {"num-envs": a.num_envs, "batch-size": a.batch_size}
+            ),
+        )
+
+    return launch.run_cli(body)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
