@@ -154,7 +154,8 @@ def reward_terms(
 def residual_pid(config: EnvConfig) -> Any:
     """The PID a residual env (`EnvConfig.residual` "pid") adds its agent's correction to: the trainer's
     teacher (`blimpjax.envs.pid.PIDController` with `blimpjax.envs.pid.TEACHER_GAINS`), at the env's
-    tick, clipping to its preset's command ranges (`blimpjax.onboard.numpy_pid.NumpyPID` is the same in numpy)."""
+    tick, clipping to its preset's command ranges (`blimpjax.onboard.numpy_pid.NumpyPID` is the same in
+    numpy)."""
     # a concrete config, also inside a trace: the PID reads its servo range
     with jax.ensure_compile_time_eval():
         return PIDController(make_config(config.preset, dt=config.dt), TEACHER_GAINS)

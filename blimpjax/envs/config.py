@@ -29,7 +29,8 @@ PAPER_SERVO = -10.0 / 90.0
 
 
 # Each field's metadata keeps its default as a plain value too, so that a command line can read the
-# defaults without building an EnvConfig, i.e. before JAX starts its backends (train.common.sweep.task_default).
+# defaults without building an EnvConfig, i.e. before JAX starts its backends
+# (train.common.sweep.task_default).
 def _f(value: float, help: str) -> Any:
     return struct.field(default_factory=lambda: jnp.float32(value), metadata={"help": help, "default": value})
 

@@ -206,9 +206,9 @@ class BlimpGymEnv(gymnasium.Env):
         continuous: rates in [-1, 1]^k (k = 3 paper, 4 full) instead of the discrete actions.
         render_mode: None, "ansi" (a one-line text summary of the step) or "rgb_array" (a 3-D view of
             the blimp, its trail, the target with its success sphere and the wind, drawn by
-            `blimpjax.integrations.render.FlightView` with matplotlib's Agg backend: (360, 480, 3) uint8, no display
-            needed, so gymnasium's `RecordVideo` records episodes). Drawing happens in `render()` only:
-            the step costs the same in every mode. The trail is the positions at the renders so far.
+            `blimpjax.integrations.render.FlightView` with matplotlib's Agg backend: (360, 480, 3) uint8, no
+            display needed, so gymnasium's `RecordVideo` records episodes). Drawing happens in `render()`
+            only: the step costs the same in every mode. The trail is the positions at the renders so far.
         **config_overrides: `EnvConfig` fields, e.g. `w_progress=0.5, obs_noise_std=0.0`.
 
     Observation: the paper's 10 values in [-1, 1] (float32). Reward: paper eq. (5)-(9) (+ the

@@ -1,6 +1,7 @@
 """How an action becomes actuator commands, with numpy alone: the actuator order, the discrete actions'
 channels, the presets' command ranges and `Actuation` (the `EnvConfig` fields a policy file records).
-`blimpjax.onboard.loop` and `blimpjax.onboard.numpy_pid` build on it; tests/onboard/test_onboard.py proves it equal to the env's.
+`blimpjax.onboard.loop` and `blimpjax.onboard.numpy_pid` build on it; tests/onboard/test_onboard.py proves
+it equal to the env's.
 """
 
 from __future__ import annotations

@@ -244,9 +244,10 @@ class OnboardController:
         angular_velocity_body_rps: Vector,
         target_ned_m: Vector,
     ) -> np.ndarray:
-        """A residual policy's command for one tick: the PID's (`blimpjax.onboard.numpy_pid.NumpyPID`, from this
-        tick's measurements) plus the tick's correction (a row of `Decision.tick_commands`), clipped to the
-        actuators' limits, as the env's residual step sends. (8,) float32; call once per tick, in order."""
+        """A residual policy's command for one tick: the PID's (`blimpjax.onboard.numpy_pid.NumpyPID`, from
+        this tick's measurements) plus the tick's correction (a row of `Decision.tick_commands`), clipped to
+        the actuators' limits, as the env's residual step sends. (8,) float32; call once per tick, in
+        order."""
         if self.pid is None:
             raise ValueError("tick_command is for residual policies; this one moves the commands itself")
         pid_command = self.pid.tick(

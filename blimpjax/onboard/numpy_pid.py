@@ -8,8 +8,8 @@
 
 `NumpyPID.tick` is `blimpjax.control.controllers.PIDController.tick` (heading, altitude through pitch, speed
 and, where the preset's servo range allows it, thrust vectoring), and the teacher's gains
-(`blimpjax.control.teacher.TEACHER_GAINS`) are its default. `blimpjax.control.controllers` imports JAX, so its gains
-are restated here as plain floats; tests/onboard/test_numpy_pid.py proves them, the commands and the
+(`blimpjax.control.teacher.TEACHER_GAINS`) are its default. `blimpjax.control.controllers` imports JAX, so
+its gains are restated here as plain floats; tests/onboard/test_numpy_pid.py proves them, the commands and the
 integrators equal to the JAX controller's on both presets.
 
 Frames and units as inside the env: world NED in m, body FRD, velocities in m/s, rates in rad/s,

@@ -1,6 +1,6 @@
 """How far the paper preset can climb and descend: the physics limit behind the trainer's success rate.
 
-    python -m eval.score.descent SUB-COMMAND [FLAGS]   # python -m eval.score.descent SUB-COMMAND --help for its flags
+    python -m eval.score.descent SUB-COMMAND [FLAGS]   # SUB-COMMAND --help: its flags
 
 Every sub-command prints its table and, with `--json OUT`, writes its numbers; `all` runs every
 one in the order below and writes them all in one file (docs/eval/descent.json).

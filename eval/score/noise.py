@@ -1,7 +1,9 @@
 """How a task's result moves with the observation noise: hover altitude error, far-start undershoot.
 
-    python -m eval.score.noise --controller checkpoints/robust-qrdqn/policy.npz --obs-noise 0 0.01 0.02 0.03 0.05
-    python -m eval.score.noise --controller pid A/policy.npz --task far --seeds 0 1 2 --json far.json --plot far.png
+    python -m eval.score.noise --controller checkpoints/robust-qrdqn/policy.npz \
+        --obs-noise 0 0.01 0.02 0.03 0.05
+    python -m eval.score.noise --controller pid A/policy.npz --task far --seeds 0 1 2 \
+        --json far.json --plot far.png
 
 Each controller flies the task (`eval.score.tasks`, nominal conditions) once per observation-noise std
 (scaled units, the trainer's `--obs-noise`; the actuator noise stays the preset's 5 %) and noise

@@ -301,8 +301,8 @@ class Args:
     set: tuple[str, ...] = ()
     """BlimpParams overrides for every flight, FIELD=VALUE or FIELD=X,Y,Z (an ablation)."""
     integrator: str | None = None
-    """The integrator of every tick (blimpjax.physics.dynamics.INTEGRATORS; eval.bench.integrators compares them);
-    default: the model's (DEFAULT_INTEGRATOR)."""
+    """The integrator of every tick (blimpjax.physics.dynamics.INTEGRATORS; eval.bench.integrators compares
+    them); default: the model's (DEFAULT_INTEGRATOR)."""
     substeps: int = 1
     """Steps of the integrator per 0.1 s tick."""
     hull_stations: int = 16

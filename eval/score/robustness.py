@@ -1,6 +1,7 @@
 """The paper's robustness study (its Table I and wind figure) for any controllers.
 
-    python -m eval.score.robustness --controller pid checkpoints/main-qrdqn/policy.npz --out results/robustness
+    python -m eval.score.robustness --controller pid checkpoints/main-qrdqn/policy.npz \
+        --out results/robustness
 
 The square task with one condition changed at a time: buoyancy 100..80 %, trim mass
 -250..+250 g, a constant wind of 2 and 4 m/s. Every cell of one controller flies in one

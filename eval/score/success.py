@@ -1,11 +1,11 @@
 """Greedy success and held rate of exported policies on fresh random-target episodes: the trainer's
 own final evaluation (results.json), for any policy.npz, e.g. a shipped agent.
 
-    python -m eval.score.success checkpoints/main-qrdqn/policy.npz checkpoints/paper-qrdqn/policy.npz --json
-    out.json
-    python -m eval.score.success pid teacher   # the PID on the same episodes, and the PID in the agent's actions
+    python -m eval.score.success checkpoints/main-qrdqn/policy.npz checkpoints/paper-qrdqn/policy.npz \
+        --json out.json
+    python -m eval.score.success pid teacher   # the PID, and the PID in the agent's actions
     python -m eval.score.success teacher --target-altitude-range-m 5 25 --episode-steps 600   # other episodes
-    python -m eval.score.success planner --episodes 200 --planner-samples 256   # the ceiling (blimpjax.control.planner)
+    python -m eval.score.success planner --episodes 200 --planner-samples 256   # the ceiling: the planner
 
 Each policy flies its own preset with the reward settings stored in its file, under the task's
 noise (5 %, as the trainer's own evaluation does, whatever the policy trained with; `--obs-noise`

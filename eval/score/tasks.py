@@ -1,7 +1,8 @@
 """The paper's evaluation tasks for any controller: square navigation, hover and far start.
 
     python -m eval.score.tasks --controller pid --task square
-    python -m eval.score.tasks --controller pid checkpoints/main-qrdqn/policy.npz --task hover --plot hover.png
+    python -m eval.score.tasks --controller pid checkpoints/main-qrdqn/policy.npz --task hover \
+        --plot hover.png
     python -m eval.score.tasks --controller pid --task square --buoyancy 0.9 --wind 2 0 0 --json out.json
 
 Task definitions live here, once (docs/environment.md, "Evaluation tasks"), in world ENU like
@@ -220,8 +221,8 @@ def make_controllers(
 ) -> list:
     """`pid`, `teacher` (the trainer's teacher: the PID with its own gains in the paper preset's 7
     actions), `teacher-pid` (the same PID with its continuous commands, on `pid_preset`: what a residual
-    agent corrects), `planner` / `planner-full` (`blimpjax.control.planner`, with the `PlannerSettings` `planner`)
-    or PATH.npz each; the config carries the noise setting (the preset's; `obs_noise` replaces the
+    agent corrects), `planner` / `planner-full` (`blimpjax.control.planner`, with the `PlannerSettings`
+    `planner`) or PATH.npz each; the config carries the noise setting (the preset's; `obs_noise` replaces the
     observation noise's std). UsageError for bad input."""
     from blimpjax.control.controllers import PIDController, load_controller, with_noise
     from blimpjax.control.teacher import TEACHER_GAINS, TeacherController

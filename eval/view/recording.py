@@ -1,6 +1,7 @@
 """Flights as Rerun recordings (`.rrd`), to watch in the Rerun viewer: `rerun FILE.rrd`.
 
-    python -m eval.score.tasks --controller pid checkpoints/robust-qrdqn/policy.npz --task square --rerun square.rrd
+    python -m eval.score.tasks --controller pid checkpoints/robust-qrdqn/policy.npz --task square \
+        --rerun square.rrd
     python -m eval.score.success checkpoints/main-qrdqn/policy.npz pid --rerun episodes.rrd --rerun-episodes 3
 
 Needs the `viz` extra (`pip install -e ".[viz]"`, rerun-sdk). Each flight is one entity tree, named

@@ -1,4 +1,5 @@
-"""Tests of the controllers (`blimpjax.control.controllers`) flown through the paper's tasks (`eval.score.tasks`).
+"""Tests of the controllers (`blimpjax.control.controllers`) flown through the paper's tasks
+(`eval.score.tasks`).
 
 Compilation dominates the runtime: every `fly_task` call compiles its own program (a few seconds
 on a small CPU), so each flight is made once per module by a `scope="module"` fixture, and the

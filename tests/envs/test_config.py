@@ -154,7 +154,8 @@ def test_the_flags_defaults_are_the_configs_without_building_one():
 def test_importing_the_trainers_and_tools_starts_no_jax_backend():
     """`--devices N` on a CPU makes N host devices only if nothing ran on JAX before the flags are read."""
     code = (
-        "import train.qrdqn, train.ppo, train.common.export, eval.score.tasks, eval.score.success, eval.score.robustness;"
+        "import train.qrdqn.trainer, train.ppo.trainer, train.common.export;"
+        "import eval.score.tasks, eval.score.success, eval.score.robustness;"
         "from jax._src import xla_bridge; assert not xla_bridge._backends, 'a backend started at import'"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)

@@ -1,7 +1,7 @@
-"""`eval.score.descent`: its turning table, the figure behind the 0-25 m band of the paper task (docs/results.md,
-"The 0-25 m band of the paper preset"), and its command line, one sub-command per investigation.
-Turning raises the nose, so the paper preset's strongest descent sinks slower the harder it turns; a
-descent that circles (as the teacher's does) pays for it in time."""
+"""`eval.score.descent`: its turning table, the figure behind the 0-25 m band of the paper task
+(docs/results.md, "The 0-25 m band of the paper preset"), and its command line, one sub-command per
+investigation. Turning raises the nose, so the paper preset's strongest descent sinks slower the harder it
+turns; a descent that circles (as the teacher's does) pays for it in time."""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
-"""Flights people can watch: Rerun recordings (`eval.view.recording`, `--rerun` on eval.score.tasks and eval.score.success),
-read back with rerun's own reader, and the animation (`eval.score.tasks --animate`), checked frame by frame."""
+"""Flights people can watch: Rerun recordings (`eval.view.recording`, `--rerun` on eval.score.tasks and
+eval.score.success), read back with rerun's own reader, and the animation (`eval.score.tasks --animate`),
+checked frame by frame."""
 
 import sys
 
@@ -56,8 +57,8 @@ def check_tree(entities: dict, root: str, steps: int, step_s: float = 0.5) -> No
 
 @pytest.fixture(scope="module")
 def task_outputs(tmp_path_factory, compilation_cache):
-    """One eval.score.tasks run: the PID twice (two trees; the second flight compiled from the cache) through 5 s
-    of hover, recorded and animated."""
+    """One eval.score.tasks run: the PID twice (two trees; the second flight compiled from the cache)
+    through 5 s of hover, recorded and animated."""
     out = tmp_path_factory.mktemp("task")
     argv = ["--controller", "pid", "pid", "--task", "hover", "--duration", "5", "--wind", "2", "0", "0"]
     argv += ["--rerun", str(out / "hover.rrd"), "--animate", str(out / "hover.gif"), "--animate-frames", "4"]

@@ -1,5 +1,5 @@
-"""The policy's memory (`--obs-stack k`, `blimpjax.onboard.memory`): its layout, the numpy policy that keeps it
-on the blimp, the JAX controller that keeps it in the eval tasks, and the trainer that keeps it per env.
+"""The policy's memory (`--obs-stack k`, `blimpjax.onboard.memory`): its layout, the numpy policy that keeps
+it on the blimp, the JAX controller that keeps it in the eval tasks, and the trainer that keeps it per env.
 
 The numpy policy fed one observation per step must choose exactly the action of the JAX
 controller flying the same weights through the env, so that what flies onboard is what was trained and

@@ -1,4 +1,5 @@
-"""Tests of the exported numpy policy (`blimpjax.onboard.policy.NumpyPolicy`) against the JAX quantile network.
+"""Tests of the exported numpy policy (`blimpjax.onboard.policy.NumpyPolicy`) against the JAX quantile
+network.
 
 The policy runs on the blimp's onboard computer with numpy alone, so it must pick exactly the
 action the trained Flax network picks, and importing it must not pull in JAX.

@@ -157,7 +157,10 @@ def test_at_least_30_cases_over_the_five_entry_points():
 
 def test_start_up_is_quiet():
     """No "Failed to import warp" (brax's env registry) or any other line before a command's own output."""
-    code = "import train.qrdqn, train.ppo, train.common.export, eval.score.tasks, eval.score.robustness, blimpjax.envs.rollout"
+    code = (
+        "import train.qrdqn.trainer, train.ppo.trainer, train.common.export, eval.score.tasks,"
+        " eval.score.robustness, blimpjax.envs.rollout"
+    )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert done.stdout == "" and done.stderr == "", done.stdout + done.stderr

@@ -141,9 +141,9 @@ def print_table(results: list[dict], names: list[str]) -> None:
 
 def finish_run(run_dir, act, params, members: list, run: Any, algo: Any, t0: float) -> None:
     """The end of a QR-DQN run: evaluate (`act(params) -> policy` on inputs of `algo.obs_stack`
-    observations, `blimpjax.onboard.memory`, read by the network's `algo.core`; `algo` the run's `QRDQNConfig`,
-    `run` its `RunConfig`: seed, eval_episodes, eval_obs_noise) and export every member (grid point,
-    seed offset, env config) of the stacked `params`; write results.json, the TensorBoard HParams,
+    observations, `blimpjax.onboard.memory`, read by the network's `algo.core`; `algo` the run's
+    `QRDQNConfig`, `run` its `RunConfig`: seed, eval_episodes, eval_obs_noise) and export every member (grid
+    point, seed offset, env config) of the stacked `params`; write results.json, the TensorBoard HParams,
     the table and the learning curve."""
     from train.common import logs, rundir, sweep
     from train.common.plots import plot_learning_curve

@@ -1,6 +1,6 @@
 """Export a trained policy to `policy.npz` for `blimpjax.NumpyPolicy`.
 
-python -m train.common.export RUN_DIR --out policy.npz [--member K]     # a QR-DQN run, from its last checkpoint
+python -m train.common.export RUN_DIR --out policy.npz [--member K]   # a QR-DQN run's last checkpoint
 
 The writers are `train.common.policy_file` (`export_policy` for QR-DQN, format 1; `export_ppo_policy`
 for brax PPO, format 2, which `train.ppo` calls itself at every evaluation); the reader is

@@ -15,6 +15,7 @@ from blimpjax.envs.config import EnvConfig, make_config
 from blimpjax.onboard import memory
 from blimpjax.onboard.actuation import CONTINUOUS_ACTION_NAMES
 from blimpjax.onboard.contract import CORES, FORMAT_VERSION, PPO_FORMAT_VERSION
+from blimpjax.onboard.files import atomic_write
 from blimpjax.onboard.layout import OBS_NAMES, OBS_SCALE
 
 

@@ -2,8 +2,8 @@
 
 config.json      every flag of the run, flat (what --resume and train.common.export read back)
 metrics.csv      one row per chunk and member (train.qrdqn) or per evaluation (train.ppo): train.common.logs
-orbax/           checkpoints of the whole training state; only finite states are saved: train.common.checkpoints
-policy.npz       the exported policy (policy-K.npz per member of a sweep)
+orbax/           checkpoints of the whole training state; only finite states are saved:
+train.common.checkpoints policy.npz       the exported policy (policy-K.npz per member of a sweep)
 results.json     the final evaluation
 learning_curve.png
 tensorboard/     TensorBoard event files: member-K/ scalars, and each member's HParams: train.common.logs

@@ -205,8 +205,8 @@ def train_kwargs(args: Args) -> dict:
         network_factory=ppo_brax.network_factory(args),
         seed=args.seed,
         num_evals=args.num_evals,
-        # Evaluations are ours (train.common.evaluate.evaluate_policy in policy_params_fn); brax still builds an
-        # evaluator, so give it a single env to reset.
+        # Evaluations are ours (train.common.evaluate.evaluate_policy in policy_params_fn); brax still
+        # builds an evaluator, so give it a single env to reset.
         run_evals=False,
         num_eval_envs=1,
     )

@@ -9,8 +9,8 @@ Read top to bottom: `make_train(config) -> (init, update, network)`, the algorit
 (env config, key); where its state lives on a device mesh (`partition_specs`); and `main`, which parses
 the flags (`train.qrdqn.config`), trains every (reward configuration, seed) pair of a sweep as one member
 of a `vmap` (one compiled program, each member with its own key stream), checkpoints, evaluates and
-exports. The environment and reward flags come from `blimpjax.envs.config.EnvConfig` (`train.common.sweep`); the
-observation noise trains at 0.02 and the final evaluation flies the task's 0.05 (`--eval-obs-noise`).
+exports. The environment and reward flags come from `blimpjax.envs.config.EnvConfig` (`train.common.sweep`);
+the observation noise trains at 0.02 and the final evaluation flies the task's 0.05 (`--eval-obs-noise`).
 """
 
 from __future__ import annotations
