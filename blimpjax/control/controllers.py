@@ -225,26 +225,32 @@ def with_noise(config: EnvConfig, noise: bool, obs_noise_std: float | None = Non
     )
 
 
+# The PID's names, the same in every tool (as `planner` / `planner-full` and `teacher-pid` /
+# `teacher-pid-full`): the bare name flies the paper preset, `-full` the full one.
+PID_PRESETS = {"pid": "paper", "pid-full": "full"}
+
+
 def load_controller(
     spec: str,
     backend: Literal["jax", "numpy"] = "jax",
     noise: bool = True,
-    pid_preset: str = "full",
     obs_noise_std: float | None = None,
 ) -> PIDController | PolicyController:
-    """`"pid"` (on `pid_preset`) or a path to a `policy.npz` (on the preset it was trained on, with
-    continuous actions for a PPO policy).
+    """`"pid"` (the PID on the paper preset), `"pid-full"` (on the full preset) or a path to a
+    `policy.npz` (on the preset it was trained on, with continuous actions for a PPO policy).
 
     Every controller flies its preset's noise (5 %, the paper's text), whatever a policy was
     trained with, so that evaluations compare like with like; `obs_noise_std` replaces the
     observation noise's std when `noise` is on. Anything else, or a file that is not a readable
     policy, is one clear ValueError.
     """
-    if spec == "pid":
-        return PIDController(with_noise(make_config(pid_preset), noise, obs_noise_std))
+    if spec in PID_PRESETS:
+        return PIDController(with_noise(make_config(PID_PRESETS[spec]), noise, obs_noise_std))
     path = Path(spec)
     if path.suffix != ".npz":
-        raise ValueError(f"controller must be 'pid' or a path to a policy .npz file, got {spec!r}")
+        raise ValueError(
+            f"controller must be 'pid', 'pid-full' or a path to a policy .npz file, got {spec!r}"
+        )
     if not path.is_file():
         raise ValueError(f"controller file {spec} does not exist")
     policy = NumpyPolicy.load(path)  # checked: a damaged file is one ValueError naming its first problem

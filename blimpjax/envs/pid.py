@@ -95,7 +95,8 @@ class PIDController:
         self.gains = gains if gains is not None else PIDGains()
         servo = np.asarray(self.config.servo_range)
         self.vectoring = bool(servo[0] < servo[1])  # a fixed servo (the paper's) does not vector
-        self.name = "pid" if self.vectoring else f"pid-{self.config.preset}"
+        # the controller names of every tool: `pid` flies the paper preset, `pid-full` the full one
+        self.name = "pid" if self.config.preset == "paper" else f"pid-{self.config.preset}"
 
     def init(self, blimp: BlimpState) -> PIDState:
         zero = jnp.zeros((), jnp.float32)

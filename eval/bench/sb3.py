@@ -199,6 +199,9 @@ def sb3_qrdqn_throughput(
 
 if __name__ == "__main__":
     usage = "usage: python -m eval.bench.sb3 BUDGET_S [EVAL_EPISODES] [SEED] [TORCH_THREADS] | gym STEPS"
+    if sys.argv[1:] in (["-h"], ["--help"]):
+        print(usage + "\n\nRun by python -m eval.bench (the SB3 QR-DQN beside ours; needs the peers extra).")
+        sys.exit(0)
     # the gymnasium env alone, in a process of its own
     if len(sys.argv) == 3 and sys.argv[1] == "gym":
         print(
@@ -207,8 +210,11 @@ if __name__ == "__main__":
         sys.exit(0)
     if not 2 <= len(sys.argv) <= 5:
         raise SystemExit(usage)
-    budget = float(sys.argv[1])
-    episodes = int(sys.argv[2]) if len(sys.argv) > 2 else 100
-    seed = int(sys.argv[3]) if len(sys.argv) > 3 else 0
-    threads = int(sys.argv[4]) if len(sys.argv) > 4 else None
+    try:
+        budget = float(sys.argv[1])
+        episodes = int(sys.argv[2]) if len(sys.argv) > 2 else 100
+        seed = int(sys.argv[3]) if len(sys.argv) > 3 else 0
+        threads = int(sys.argv[4]) if len(sys.argv) > 4 else None
+    except ValueError as error:
+        raise SystemExit(f"error: {error}\n{usage}") from None
     print(json.dumps(sb3_qrdqn_throughput(budget, episodes, seed, threads)), flush=True)

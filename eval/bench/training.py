@@ -105,12 +105,34 @@ def _value(text: str) -> int | float | str:
     return text
 
 
+USAGE = """usage: python -m eval.bench.training ITERATIONS DEVICES NUM_ENVS... [FLAG=VALUE...]
+
+Training env steps per second of the main job's program at each NUM_ENVS (DEVICES 0: all JAX sees),
+one JSON line each; FLAG=VALUE sets a QRDQNConfig field, e.g.
+    python -m eval.bench.training 20 1 4096 batch_size=1024 learning_rate=6e-4"""
+
+
+def _parse(argv: list[str]) -> tuple[int, int, list[int], dict]:
+    try:
+        iterations, devices = int(argv[0]), int(argv[1])
+        sizes = [int(a) for a in argv[2:] if "=" not in a]
+    except (IndexError, ValueError):
+        raise SystemExit(f"error: ITERATIONS, DEVICES and NUM_ENVS are integers\n{USAGE}") from None
+    if not sizes:
+        raise SystemExit(f"error: give at least one NUM_ENVS\n{USAGE}")
+    return (
+        iterations,
+        devices,
+        sizes,
+        {k: _value(v) for k, v in (a.split("=", 1) for a in argv[2:] if "=" in a)},
+    )
+
+
 if __name__ == "__main__":
-    # python -m eval.bench.training ITERATIONS DEVICES NUM_ENVS... [FLAG=VALUE...]  (DEVICES 0: all JAX sees)
-    # e.g. python -m eval.bench.training 20 1 4096 batch_size=1024 learning_rate=6e-4
-    iterations, devices = int(sys.argv[1]), int(sys.argv[2])
-    sizes = [int(a) for a in sys.argv[3:] if "=" not in a]
-    flags = {k: _value(v) for k, v in (a.split("=", 1) for a in sys.argv[3:] if "=" in a)}
+    if sys.argv[1:] in (["-h"], ["--help"]):
+        print(USAGE)
+        sys.exit(0)
+    iterations, devices, sizes, flags = _parse(sys.argv[1:])
     from train.common.launch import force_host_devices
 
     force_host_devices(devices)

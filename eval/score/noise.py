@@ -45,7 +45,8 @@ class Args(PlannerFlags):
     """Fly controllers through a task at several observation-noise levels and seeds."""
 
     controller: tuple[str, ...] = ("pid",)
-    """pid, teacher, planner, planner-full or policy.npz files (see eval.score.tasks)."""
+    """pid, pid-full, teacher, teacher-pid(-full), planner, planner-full or policy.npz files (see
+    eval.score.tasks)."""
     task: Literal["hover", "far"] = "hover"
     """hover at (0, 0, 50) for 600 s, or the far start (0, 0, 100) -> (50, 50, 70)."""
     obs_noise: tuple[float, ...] = (0.0, 0.01, 0.02, 0.03, 0.05)
@@ -53,8 +54,6 @@ class Args(PlannerFlags):
     0.02)."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Noise seeds flown at each level."""
-    pid_preset: Literal["paper", "full"] = "full"
-    """Actuators the PID flies with (see eval.score.tasks)."""
     json: Path | None = None
     """Write every flight's metrics here."""
     plot: Path | None = None
@@ -72,9 +71,7 @@ def run(args: Args) -> list[dict]:
     settings = planner_settings(args)
     rows = []
     for std in args.obs_noise:
-        for controller in make_controllers(
-            args.controller, True, args.pid_preset, obs_noise=std, planner=settings
-        ):
+        for controller in make_controllers(args.controller, True, obs_noise=std, planner=settings):
             for seed in args.seeds:
                 metrics = task_metrics(task, fly_task(controller, task, [Condition()], seed=seed)[0])
                 rows.append({"controller": controller.name, "obs_noise_std": std, "seed": seed, **metrics})

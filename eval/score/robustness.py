@@ -184,8 +184,9 @@ class Args(PlannerFlags):
     """Fly the paper's robustness grid (square task, one condition changed at a time) for each controller."""
 
     controller: tuple[str, ...] = ("pid",)
-    """pid, teacher (the trainer's PID teacher), planner / planner-full (the privileged planner, see
-    eval.score.tasks), or a path to a policy.npz; each one flies every cell."""
+    """pid / pid-full (the PID on the paper / full preset), teacher (the trainer's PID teacher),
+    teacher-pid / teacher-pid-full, planner / planner-full (the privileged planner), or a path to a
+    policy.npz (see eval.score.tasks); each one flies every cell."""
     out: Path = Path("results/robustness")
     """Directory for robustness.md, .csv, .json and the figures."""
     buoyancy: tuple[float, ...] = (1.0, 0.95, 0.9, 0.85, 0.8)
@@ -205,8 +206,6 @@ class Args(PlannerFlags):
     on the observations); --no-noise for noise-free runs."""
     obs_noise: float | None = None
     """Observation noise std in scaled units in place of the preset's 0.05 (see eval.score.tasks)."""
-    pid_preset: Literal["paper", "full"] = "full"
-    """Actuator set the PID flies with (see eval.score.tasks)."""
     backend: Literal["jax", "numpy"] = "jax"
     """Run policies in JAX or through blimpjax.NumpyPolicy."""
     plots: bool = True
@@ -220,7 +219,7 @@ def run(args: Args) -> list[dict]:
     for cell in cells:
         check_condition(cell.flight)
     controllers = make_controllers(
-        args.controller, args.noise, args.pid_preset, args.backend, args.obs_noise, planner_settings(args)
+        args.controller, args.noise, args.backend, args.obs_noise, planner_settings(args)
     )
     writable_dir(args.out, "--out")  # before the flights, not after them
     rows, runs = [], {}

@@ -26,12 +26,12 @@ from typing import Literal
 import jax
 import tyro
 
-from blimpjax.control.controllers import PIDController, load_controller
-from blimpjax.control.teacher import TEACHER_GAINS
+from blimpjax.control.controllers import PID_PRESETS, PIDController, load_controller, with_noise
+from blimpjax.control.teacher import TEACHER_GAINS, TEACHER_PID_PRESETS
 from blimpjax.envs.config import EnvConfig, make_config
 from blimpjax.onboard.loop import ACTUATION_FIELDS
 from eval.progress import progress
-from eval.score.tasks import PLANNER_PRESETS, PlannerFlags, make_planner, planner_settings
+from eval.score.tasks import CONTROLLER_NAMES, PLANNER_PRESETS, PlannerFlags, make_planner, planner_settings
 from train.common import sweep
 from train.common.evaluate import evaluate_policy, print_bands, result_row
 from train.common.launch import UsageError, parse, run_cli
@@ -44,19 +44,24 @@ class Args(PlannerFlags):
     """Greedy success and held rate of policies on fresh random-target episodes (the trainer's evaluation)."""
 
     policy: tyro.conf.Positional[tuple[Path, ...]]
-    """policy.npz files (train.qrdqn or train.ppo); `pid`: the PID controller; `teacher`: the PID
-    in the paper preset's 7 actions, one per 0.5 s step (train.qrdqn --teacher-share); `teacher-pid`: that
-    PID with its continuous commands (on --pid-preset), what a residual agent corrects; `planner` /
-    `planner-full`: the privileged, noise-free planner in the paper / full preset's actions
-    (blimpjax.control.planner; a ceiling, not a controller for the blimp)."""
+    """policy.npz files (train.qrdqn or train.ppo); `pid` / `pid-full`: the PID controller on the paper /
+    full preset; `teacher`: the PID in the paper preset's 7 actions, one per 0.5 s step (train.qrdqn
+    --teacher-share); `teacher-pid` / `teacher-pid-full`: that PID with its continuous commands, what a
+    residual agent corrects; `planner` / `planner-full`: the privileged, noise-free planner in the paper /
+    full preset's actions (blimpjax.control.planner; a ceiling, not a controller for the blimp). The same
+    names as eval.score.tasks: a bare name flies the paper preset, `-full` the full one."""
     episodes: int = 1000
     """Fresh random-target episodes per policy."""
     seed: int = 0
     """The trainer's --seed: episodes are drawn from PRNGKey(10000 + seed), as in its results.json."""
     json: Path | None = None
     """Write one row per policy here."""
-    pid_preset: Literal["paper", "full"] = "paper"
-    """The preset `pid` flies (the main job's reward, noise on)."""
+    noise: bool = True
+    """Observation and actuator noise, the task's 5 % for every policy (whatever it trained with; the
+    trainer's final evaluation flies it); --no-noise for none (docs/environment.md#noise-settings)."""
+    backend: Literal["jax", "numpy"] = "jax"
+    """Run policy files in JAX, or through blimpjax.NumpyPolicy on the host (the exported, numpy-only code
+    the onboard computer runs; slower)."""
     target_altitude_range_m: tuple[float, float] | None = None
     """Draw the targets' altitude from this range (m) instead of each preset's."""
     target_xy_range_m: tuple[float, float] | None = None
@@ -117,9 +122,9 @@ def with_overrides(config: EnvConfig, overrides: dict) -> EnvConfig:
 
 def run(args: Args) -> list[dict]:
     if not args.policy:
-        raise UsageError(
-            "give at least one policy: a policy.npz, pid, teacher, teacher-pid, planner or planner-full"
-        )
+        raise UsageError(f"give at least one policy: a policy.npz or one of {', '.join(CONTROLLER_NAMES)}")
+    if not args.noise and args.obs_noise is not None:
+        raise UsageError("--obs-noise sets the noise's std: it cannot go with --no-noise")
     if args.episodes < 1:
         raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
     if args.json is not None:
@@ -146,18 +151,18 @@ def run(args: Args) -> list[dict]:
                 f"{settings.every} steps, {args.episodes} episodes ...",
                 flush=True,
             )
-        elif str(path) == "pid":
-            config = make_config(args.pid_preset)
+        elif str(path) in PID_PRESETS:
+            config = make_config(PID_PRESETS[str(path)])
             act = PIDController(config)
-        elif str(path) == "teacher-pid":  # what a residual agent corrects
-            config = make_config(args.pid_preset)
+        elif str(path) in TEACHER_PID_PRESETS:  # what a residual agent corrects
+            config = make_config(TEACHER_PID_PRESETS[str(path)])
             act = PIDController(config, TEACHER_GAINS)
         elif str(path) == "teacher":
             config = make_config("paper")
             act = explore.TeacherController(config)
         else:
             try:
-                controller = load_controller(str(path), backend="jax", noise=True)
+                controller = load_controller(str(path), backend=args.backend, noise=True)
             except ValueError as error:
                 raise UsageError(str(error)) from None
             saved = controller.policy.metadata.get("reward_config", {})
@@ -169,7 +174,7 @@ def run(args: Args) -> list[dict]:
             stored |= {name: getattr(controller.config, name) for name in ("integrator", *ACTUATION_FIELDS)}
             config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
             act, obs_stack = controller.policy_action, controller.obs_stack
-        config = with_overrides(config, overrides)
+        config = with_noise(with_overrides(config, overrides), args.noise)
         started = time.perf_counter()
         metrics = jax.jit(
             lambda k, a=act, cfg=config, m=obs_stack: evaluate_policy(a, cfg, k, args.episodes, obs_stack=m)
@@ -182,6 +187,10 @@ def run(args: Args) -> list[dict]:
             **overrides,
             "obs_noise_std": float(config.obs_noise_std),
         }
+        if not args.noise:
+            row["noise"] = False
+        if args.backend != "jax":
+            row["backend"] = args.backend
         if str(path) in PLANNER_PRESETS:
             row["planner"] = dataclasses.asdict(settings)
         row |= result_row(metrics)

@@ -172,6 +172,17 @@ def task_metrics(task: Task, run: dict) -> dict:
 
 # The planner's specs (blimpjax.control.planner): privileged, noise-free search through the env's own step.
 PLANNER_PRESETS = {"planner": "paper", "planner-full": "full"}
+# Every controller name the eval tools take besides a policy.npz: a bare name flies the paper preset,
+# `-full` the full one.
+CONTROLLER_NAMES = (
+    "pid",
+    "pid-full",
+    "teacher",
+    "teacher-pid",
+    "teacher-pid-full",
+    "planner",
+    "planner-full",
+)
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -214,18 +225,18 @@ def make_planner(spec: str, config, settings):
 def make_controllers(
     specs: tuple[str, ...],
     noise: bool,
-    pid_preset: str = "full",
     backend: str = "jax",
     obs_noise: float | None = None,
     planner=None,
 ) -> list:
-    """`pid`, `teacher` (the trainer's teacher: the PID with its own gains in the paper preset's 7
-    actions), `teacher-pid` (the same PID with its continuous commands, on `pid_preset`: what a residual
-    agent corrects), `planner` / `planner-full` (`blimpjax.control.planner`, with the `PlannerSettings`
-    `planner`) or PATH.npz each; the config carries the noise setting (the preset's; `obs_noise` replaces the
-    observation noise's std). UsageError for bad input."""
-    from blimpjax.control.controllers import PIDController, load_controller, with_noise
-    from blimpjax.control.teacher import TEACHER_GAINS, TeacherController
+    """`pid` / `pid-full` (the PID on the paper / full preset), `teacher` (the trainer's teacher: the PID
+    with its own gains in the paper preset's 7 actions), `teacher-pid` / `teacher-pid-full` (the same PID
+    with its continuous commands: what a residual agent corrects), `planner` / `planner-full`
+    (`blimpjax.control.planner`, with the `PlannerSettings` `planner`) or PATH.npz each; the config
+    carries the noise setting (the preset's; `obs_noise` replaces the observation noise's std).
+    UsageError for bad input."""
+    from blimpjax.control.controllers import PID_PRESETS, PIDController, load_controller, with_noise
+    from blimpjax.control.teacher import TEACHER_GAINS, TEACHER_PID_PRESETS, TeacherController
     from blimpjax.envs.config import make_config
 
     if not specs:
@@ -239,22 +250,20 @@ def make_controllers(
         if spec == "teacher":
             controllers.append(TeacherController(with_noise(make_config("paper"), noise, obs_noise)))
             continue
-        if spec == "teacher-pid":  # what a residual agent corrects: the PID with the teacher's gains
-            config = with_noise(make_config(pid_preset), noise, obs_noise)
+        if spec in TEACHER_PID_PRESETS:  # what a residual agent corrects: the PID with the teacher's gains
+            config = with_noise(make_config(TEACHER_PID_PRESETS[spec]), noise, obs_noise)
             controllers.append(PIDController(config, TEACHER_GAINS))
-            controllers[-1].name = f"teacher-pid-{pid_preset}"
+            controllers[-1].name = spec
             continue
         if spec in PLANNER_PRESETS:
             config = with_noise(make_config(PLANNER_PRESETS[spec]), noise, obs_noise)
             controllers.append(make_planner(spec, config, planner or planner_settings(PlannerFlags())))
             continue
-        if spec != "pid" and not Path(spec).is_file():
-            raise UsageError(
-                f"--controller {spec}: not pid, teacher, teacher-pid or planner(-full), and no such file"
-            )
+        if spec not in PID_PRESETS and not Path(spec).is_file():
+            raise UsageError(f"--controller {spec}: not {', '.join(CONTROLLER_NAMES)}, and no such file")
         # The preset's randomisation ranges do not apply: a task sets its conditions explicitly.
         try:
-            controllers.append(load_controller(spec, backend, noise, pid_preset, obs_noise))
+            controllers.append(load_controller(spec, backend, noise, obs_noise))
         except ValueError as error:  # a policy file's problem names the file already
             named = str(error).startswith(spec)
             raise UsageError(f"--controller {error}" if named else f"--controller {spec}: {error}") from error
@@ -283,10 +292,11 @@ class Args(PlannerFlags):
     """Fly controllers through one of the paper's tasks and report its metrics."""
 
     controller: tuple[str, ...] = ("pid",)
-    """pid, teacher (the trainer's PID teacher), teacher-pid (its PID's continuous commands, on
-    --pid-preset: what a residual agent corrects), planner / planner-full (the privileged planner on the
-    paper / full preset: a ceiling, not a controller for the blimp) or a policy.npz from train.qrdqn /
-    train.ppo; several fly side by side."""
+    """pid / pid-full (the PID on the paper / full preset), teacher (the trainer's PID teacher),
+    teacher-pid / teacher-pid-full (its PID's continuous commands: what a residual agent corrects),
+    planner / planner-full (the privileged planner: a ceiling, not a controller for the blimp) or a
+    policy.npz from train.qrdqn / train.ppo; several fly side by side. A bare name flies the paper preset,
+    `-full` the full one (thrust vectoring, up to 100 % thrust); a policy flies its own."""
     task: Literal["square", "hover", "far"] = "square"
     """square: 3 laps of the 100 m square at 50 m; hover at (0, 0, 50) for 600 s; far: (0, 0, 100) to (50,
     50, 70)."""
@@ -309,9 +319,6 @@ class Args(PlannerFlags):
     """Observation noise std in scaled units in place of the preset's 0.05 (the actuator noise stays)."""
     duration: float | None = None
     """Simulated seconds (default: the task's, 2400 s for the square = its time limit)."""
-    pid_preset: Literal["paper", "full"] = "full"
-    """Actuators the PID flies with: full (thrust vectoring, up to 100 % thrust) or paper (thrust [0, 0.5],
-    servo forward). A policy flies with its own preset."""
     backend: Literal["jax", "numpy"] = "jax"
     """Run policies in JAX, or through blimpjax.NumpyPolicy (the exported, numpy-only code)."""
     json: Path | None = None
@@ -358,7 +365,7 @@ def run(args: Args) -> list[dict]:
     check_condition(condition)
     check_outputs(args)  # before the flight, not after it
     controllers = make_controllers(
-        args.controller, args.noise, args.pid_preset, args.backend, args.obs_noise, planner_settings(args)
+        args.controller, args.noise, args.backend, args.obs_noise, planner_settings(args)
     )
     results, runs = [], {}
     for controller in controllers:

@@ -56,7 +56,7 @@ def _same(a: dict, b: dict) -> bool:
 
 @pytest.fixture(scope="module")
 def pid():
-    (controller,) = make_controllers(("pid",), noise=True, pid_preset="full")
+    (controller,) = make_controllers(("pid-full",), noise=True)
     return controller
 
 
@@ -117,7 +117,7 @@ def test_pid_commands_stay_in_the_full_presets_limits(nominal_square):
 
 @pytest.fixture(scope="module")
 def paper_pid_runs():
-    (controller,) = make_controllers(("pid",), noise=True, pid_preset="paper")
+    (controller,) = make_controllers(("pid",), noise=True)
     assert not controller.vectoring
     squares = fly_task(controller, SQUARE, [Condition(), Condition(wind_enu_mps=(2.0, 0.0, 0.0))], seed=0)
     (hover,) = fly_task(controller, HOVER, [Condition()], seed=0)
@@ -157,7 +157,7 @@ def test_paper_preset_pid_reaches_the_far_start_target(paper_pid_runs):
 @pytest.fixture(scope="module")
 def short_runs(pid):
     """Short square flights: seed 0 twice, seed 1, and noise-free with seeds 0 and 1."""
-    (quiet,) = make_controllers(("pid",), noise=False, pid_preset="full")
+    (quiet,) = make_controllers(("pid-full",), noise=False)
 
     def fly(controller, seed):
         return fly_task(controller, SQUARE, [Condition()], seed=seed, duration_s=SHORT_S)[0]
@@ -459,7 +459,8 @@ def test_robustness_cli_rejects_a_short_time_limit(capsys, tmp_path):
 @pytest.fixture(scope="module")
 def far_cli(tmp_path_factory):
     path = tmp_path_factory.mktemp("far") / "m.json"
-    status = tasks.main(["--controller", "pid", "--task", "far", "--duration", "60", "--json", str(path)])
+    argv = ["--controller", "pid-full", "--task", "far", "--duration", "60", "--json", str(path)]
+    status = tasks.main(argv)
     return status, json.loads(path.read_text())
 
 
@@ -481,7 +482,7 @@ def test_cli_flies_the_trainers_teacher_from_the_far_start(tmp_path):
 def test_cli_far_start_writes_its_metrics(far_cli):
     status, m = far_cli
     assert status == 0
-    assert m["controller"] == "pid" and m["task"] == "far"
+    assert m["controller"] == "pid-full" and m["task"] == "far"
     assert isinstance(m["completed"], bool)
     assert m["completed"] is True  # measured: reached in 35.5 s
     # From (0, 0, 100) to within 10 m of (50, 50, 70), 76.8 m away: at about 2 m/s, 25..60 s.

@@ -259,5 +259,5 @@ def test_gym_env_flies_the_residual():
 def test_eval_tools_fly_the_pid_a_residual_agent_corrects():
     from eval.score.tasks import make_controllers
 
-    (pid,) = make_controllers(("teacher-pid",), noise=True, pid_preset="paper")
+    (pid,) = make_controllers(("teacher-pid",), noise=True)
     assert pid.gains == TEACHER_GAINS and pid.config.preset == "paper" and pid.name == "teacher-pid-paper"

@@ -96,8 +96,12 @@ def sweep_labels(config: dict) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    usage = "usage: python -m train.common.plots RUN_DIR [OUT.png]   (writes RUN_DIR/learning_curve.png)"
+    if argv in (["-h"], ["--help"]):
+        print(usage)
+        return 0
     if len(argv) not in (1, 2) or argv[0].startswith("-"):
-        print("usage: python -m train.common.plots RUN_DIR [OUT.png]", file=sys.stderr)
+        print(usage, file=sys.stderr)
         return 2
     run_dir = Path(argv[0])
     if not (run_dir / "metrics.csv").exists():

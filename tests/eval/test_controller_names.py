@@ -1,0 +1,56 @@
+"""One meaning per controller name in every eval tool: a bare name flies the paper preset, `-full` the
+full one; eval.score.success takes --no-noise and --backend like the other eval tools."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from blimpjax.control.controllers import PIDController, load_controller
+from eval.score import success
+from eval.score.tasks import CONTROLLER_NAMES, make_controllers
+
+ROOT = Path(__file__).resolve().parents[2]
+POLICY = ROOT / "checkpoints" / "main-qrdqn" / "policy.npz"
+PRESETS = {"pid": "paper", "pid-full": "full", "teacher-pid": "paper", "teacher-pid-full": "full"}
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_eval_tasks_flies_each_pid_name_on_its_preset(name):
+    (controller,) = make_controllers((name,), noise=True)
+    assert isinstance(controller, PIDController)
+    assert controller.config.preset == PRESETS[name] and controller.name == name
+    assert set(PRESETS) <= set(CONTROLLER_NAMES)
+
+
+def test_load_controller_knows_the_same_pid_names():
+    assert load_controller("pid").config.preset == "paper"
+    assert load_controller("pid-full").config.preset == "full"
+    with pytest.raises(ValueError, match="pid-full"):
+        load_controller("pid-paper")
+
+
+def test_eval_success_flies_the_same_names_on_the_same_presets(tmp_path):
+    out = tmp_path / "rows.json"
+    names = ["pid", "pid-full", "teacher-pid-full"]
+    flags = ["--episodes", "2", "--episode-steps", "2", "--json", str(out)]
+    assert success.main([*names, *flags]) == 0
+    rows = json.loads(out.read_text())
+    assert [(r["policy"], r["preset"]) for r in rows] == [(n, PRESETS[n]) for n in names]
+
+
+def test_eval_success_no_noise_and_the_numpy_backend(tmp_path):
+    """--no-noise flies without noise (recorded in the row); --backend numpy runs the exported numpy code
+    and, noise-free, takes the same decisions as JAX on the same episodes."""
+    rows = {}
+    for backend in ("jax", "numpy"):
+        out = tmp_path / f"{backend}.json"
+        argv = [str(POLICY), "--episodes", "2", "--episode-steps", "6", "--no-noise", "--backend", backend]
+        assert success.main([*argv, "--json", str(out)]) == 0
+        (rows[backend],) = json.loads(out.read_text())
+    assert rows["jax"]["noise"] is False and rows["jax"]["obs_noise_std"] == 0.0
+    assert rows["numpy"]["backend"] == "numpy" and "backend" not in rows["jax"]
+    assert rows["numpy"]["return_mean"] == pytest.approx(rows["jax"]["return_mean"], abs=1e-3)
+    assert success.main([str(POLICY), "--no-noise", "--obs-noise", "0.02"]) == 2
