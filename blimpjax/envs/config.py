@@ -121,8 +121,12 @@ class EnvConfig:
     )
 
     # --- noise: std in scaled units, on every observation and actuator command ---
-    obs_noise_std: jax.Array = _f(0.05, "Observation noise std (scaled units).")
-    action_noise_std: jax.Array = _f(0.05, "Actuator command noise std (normalised units).")
+    obs_noise_std: jax.Array = _f(
+        0.05, "Observation noise std (scaled units; docs/environment.md#noise-settings)."
+    )
+    action_noise_std: jax.Array = _f(
+        0.05, "Actuator command noise std (normalised units; docs/environment.md#noise-settings)."
+    )
 
     # --- actions: command change per tick (normalised units) and command ranges ---
     thrust_increment: jax.Array = _f(0.01, "Thrust command change per tick of a THRUST action.")

@@ -172,12 +172,15 @@ class FlightView:
         waypoints_enu: Any = None,
     ) -> np.ndarray:
         """One panel's frame (height, width, 3) uint8; see `draw_panels` for its arguments."""
-        return self.draw_panels(
-            [dict(position_enu=position_enu, body_to_enu_matrix=body_to_enu_matrix, trail_enu=trail_enu,
-                  target_enu=target_enu, wind_enu_mps=wind_enu_mps, title=title)],
-            limits=limits,
-            waypoints_enu=waypoints_enu,
-        )  # fmt: skip
+        panel = {
+            "position_enu": position_enu,
+            "body_to_enu_matrix": body_to_enu_matrix,
+            "trail_enu": trail_enu,
+            "target_enu": target_enu,
+            "wind_enu_mps": wind_enu_mps,
+            "title": title,
+        }
+        return self.draw_panels([panel], limits=limits, waypoints_enu=waypoints_enu)
 
     def draw_panels(
         self,

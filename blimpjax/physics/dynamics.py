@@ -1,10 +1,11 @@
-"""6-DOF blimp dynamics about the centre of volume, integrated with RK4 (model spec).
+"""6-DOF blimp dynamics about the centre of volume, integrated with RK2 by default (RK4, semi-implicit
+Euler and "rk4-held" selectable: `INTEGRATORS`).
 
     (M_RB + M_A) dnu/dt = -C_RB(nu) nu - C_A(nu_r) nu_r + tau_restoring + tau_hull + tau_fins + tau_prop
 
 `step(params, state, command, dt)` advances one blimp by one tick; `jax.vmap` makes it
 thousands. Frames: world NED, body FRD, origin at the CV. Actuators are advanced exactly
-(first-order lag, rate limits) and held constant inside the RK4 step, as are the wind and the
+(first-order lag, rate limits) and held constant inside the integrator's step, as are the wind and the
 air density. The 3x3 inverses, cross products and matrix-vector products are written out
 (`matvec`): elementwise code that XLA fuses, where each `@` was a kernel of its own
 (docs/history.md, "The throughput work"; broadcasts and sums instead measured 3x slower).
@@ -257,9 +258,9 @@ def advance_gust(params: BlimpParams, state: BlimpState, dt: float, noise: jax.A
 
 
 # The integrators a tick may use (`step`'s `integrator`, each in `substeps` equal steps of the tick):
-# RK4, the default; RK2 (midpoint); semi-implicit Euler (velocities first, then the pose from the new
-# velocities); RK4 with the hull's and actuators' forces evaluated once per step, at its start, and
-# held across its four stages. eval.bench.integrators measures them against RK4 at 1 ms.
+# RK4; RK2 (midpoint), the default (`DEFAULT_INTEGRATOR`); semi-implicit Euler (velocities first, then
+# the pose from the new velocities); RK4 with the hull's and actuators' forces evaluated once per step,
+# at its start, and held across its four stages. eval.bench.integrators measures them against RK4 at 1 ms.
 INTEGRATORS = ("rk4", "rk2", "euler", "rk4-held")
 # The scheme `step`, `advance` and `EnvConfig` use unless told otherwise (docs/physics.md, "Numerics").
 DEFAULT_INTEGRATOR = "rk2"

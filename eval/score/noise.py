@@ -51,7 +51,7 @@ class Args(PlannerFlags):
     """hover at (0, 0, 50) for 600 s, or the far start (0, 0, 100) -> (50, 50, 70)."""
     obs_noise: tuple[float, ...] = (0.0, 0.01, 0.02, 0.03, 0.05)
     """Observation noise stds in scaled units (0.05: the paper's text and the task's; train.qrdqn trains at
-    0.02)."""
+    0.02; docs/environment.md#noise-settings)."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Noise seeds flown at each level."""
     json: Path | None = None

@@ -205,7 +205,8 @@ class Args(PlannerFlags):
     """Observation and actuator noise, the task's 5 % for every controller (train.qrdqn trains at 0.02
     on the observations); --no-noise for noise-free runs."""
     obs_noise: float | None = None
-    """Observation noise std in scaled units in place of the preset's 0.05 (see eval.score.tasks)."""
+    """Observation noise std in scaled units in place of the task's 0.05
+    (docs/environment.md#noise-settings)."""
     backend: Literal["jax", "numpy"] = "jax"
     """Run policies in JAX or through blimpjax.NumpyPolicy."""
     plots: bool = True

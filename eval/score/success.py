@@ -69,7 +69,8 @@ class Args(PlannerFlags):
     episode_steps: int | None = None
     """Policy steps per episode (0.5 s each) instead of 400 (200 s)."""
     obs_noise: float | None = None
-    """Observation noise std (scaled units) instead of the task's 0.05 (the trainer's --eval-obs-noise)."""
+    """Observation noise std (scaled units) instead of the task's 0.05 (the trainer's --eval-obs-noise;
+    docs/environment.md#noise-settings)."""
     rerun: Path | None = None
     """Write the first --rerun-episodes episodes of every policy here as a Rerun recording (.rrd; the viz
     extra), one entity tree per policy and episode: open it with `rerun FILE`."""

@@ -316,7 +316,8 @@ class Args(PlannerFlags):
     """Observation and actuator noise, the task's 5 % for every controller (whatever a policy was
     trained with: train.qrdqn trains at 0.02 on the observations); --no-noise for none."""
     obs_noise: float | None = None
-    """Observation noise std in scaled units in place of the preset's 0.05 (the actuator noise stays)."""
+    """Observation noise std in scaled units in place of the task's 0.05 (the actuator noise stays;
+    docs/environment.md#noise-settings)."""
     duration: float | None = None
     """Simulated seconds (default: the task's, 2400 s for the square = its time limit)."""
     backend: Literal["jax", "numpy"] = "jax"

@@ -37,7 +37,9 @@ class ExportArgs:
     out: Path = Path("policy.npz")
     """Where to write the policy."""
     member: int = 0
-    """Which agent of a sweep (row of results.json) to export."""
+    """Which agent of a sweep (row K of results.json, the run's policy-K.npz) to export: members are
+    config-major, K = grid point x --num-seeds + seed index, and the grid varies its first swept field
+    (in EnvConfig's order) slowest (docs/training.md#sweeps)."""
 
 
 def main(argv: list[str] | None = None) -> int:

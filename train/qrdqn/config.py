@@ -118,7 +118,7 @@ class RunConfig:
     """Fresh random-target episodes (noise on, greedy) to evaluate the final policy."""
     eval_obs_noise: float = sweep.task_default("obs_noise_std")
     """Observation noise std (scaled units) of that evaluation: the task's, whatever --obs-noise trained
-    with."""
+    with (docs/environment.md#noise-settings)."""
 
 
 EnvFlags = sweep.env_flags(sweep=True, trainer_defaults=sweep.QRDQN_TRAINING_DEFAULTS)
