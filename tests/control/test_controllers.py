@@ -19,7 +19,8 @@ import pytest
 from blimpjax.control.controllers import PIDController, PolicyController, load_controller
 from blimpjax.envs.blimp import ACTION_NAMES, OBS_SIZE, action_table, command_limits, idle_command, observe
 from blimpjax.envs.config import PAPER_SERVO, make_config
-from blimpjax.onboard.policy import FORMAT_VERSION, NumpyPolicy
+from blimpjax.onboard.contract import FORMAT_VERSION
+from blimpjax.onboard.policy import NumpyPolicy
 from blimpjax.physics import dynamics
 from blimpjax.physics.frames import enu_to_ned
 from eval.score import robustness, tasks

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _no_jax import BLOCK_JAX
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = sorted((ROOT / "checkpoints").glob("*/policy.npz"))
@@ -51,31 +52,11 @@ _FLIGHT = textwrap.dedent(
 )
 
 _SCRIPT = (
-    textwrap.dedent(
+    BLOCK_JAX
+    + textwrap.dedent(
         """
-    import importlib
-    import importlib.abc
     import json
     import pkgutil
-    import sys
-
-    BLOCKED = {"jax", "jaxlib", "flax", "optax", "orbax", "brax", "chex", "mujoco"}
-
-
-    class Block(importlib.abc.MetaPathFinder):
-        def find_spec(self, name, path=None, target=None):
-            if name.split(".")[0] in BLOCKED:
-                raise ImportError(f"{name} cannot be imported here")
-            return None
-
-
-    sys.meta_path.insert(0, Block())
-    for name in ("jax", "flax", "brax", "optax"):
-        try:
-            importlib.import_module(name)
-        except ImportError:
-            continue
-        raise SystemExit(f"the blocker let {name} through")
 
     import blimpjax.onboard
 

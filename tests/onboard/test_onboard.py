@@ -23,14 +23,12 @@ from blimpjax.envs import blimp as env
 from blimpjax.envs.config import PAPER_SERVO, PRESETS, make_config
 from blimpjax.onboard.loop import (
     ACTION_NAMES,
-    CONTINUOUS_ACTION_NAMES,
     OBS_NAMES,
     Actuation,
     ActuatorModel,
     OnboardController,
     observation,
 )
-from blimpjax.onboard.policy import CONTINUOUS_ACTION_NAMES as POLICY_CONTINUOUS_NAMES
 from blimpjax.physics import dynamics
 from blimpjax.physics.dynamics import BlimpState
 from blimpjax.physics.frames import body_to_ned
@@ -86,7 +84,6 @@ def test_actuation_numbers_equal_the_presets_config(preset):
 def test_layout_and_names_equal_the_envs():
     # The observation layout is blimpjax.onboard.layout's in both (one source); the names restated here:
     assert ACTION_NAMES == env.ACTION_NAMES
-    assert CONTINUOUS_ACTION_NAMES == POLICY_CONTINUOUS_NAMES
     assert PAPER_SERVO == Actuation.for_preset("paper").servo_range[0]
 
 

@@ -16,10 +16,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _no_jax import BLOCK_JAX
 
 from blimpjax.envs.blimp import ACTION_NAMES
+from blimpjax.onboard.contract import FORMAT_VERSION
 from blimpjax.onboard.layout import OBS_NAMES, OBS_SIZE
-from blimpjax.onboard.policy import FORMAT_VERSION, NumpyPolicy
+from blimpjax.onboard.policy import NumpyPolicy
 from train.common.policy_file import export_policy
 from train.qrdqn.networks import QuantileNetwork, greedy_action
 
@@ -129,27 +131,8 @@ def test_load_rejects_other_format_version(tmp_path, policy_path):
 
 
 # Runs in a fresh interpreter where JAX, Flax (and the rest of the training stack) cannot be imported.
-_NO_JAX_SCRIPT = textwrap.dedent(
+_NO_JAX_SCRIPT = BLOCK_JAX + textwrap.dedent(
     """
-    import importlib.abc
-    import sys
-
-    BLOCKED = {"jax", "jaxlib", "flax", "optax", "orbax", "brax", "chex", "mujoco"}
-
-    class Block(importlib.abc.MetaPathFinder):
-        def find_spec(self, name, path=None, target=None):
-            if name.split(".")[0] in BLOCKED:
-                raise ImportError(f"{name} is blocked in this test")
-            return None
-
-    sys.meta_path.insert(0, Block())
-    try:
-        import jax  # noqa: F401
-    except ImportError:
-        pass
-    else:
-        raise SystemExit("the import blocker did not work")
-
     import numpy as np
 
     from blimpjax.onboard.policy import NumpyPolicy

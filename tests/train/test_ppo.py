@@ -28,7 +28,8 @@ import blimpjax.envs.blimp  # noqa: F401
 from blimpjax.control.controllers import PolicyController, load_controller
 from blimpjax.envs.blimp import OBS_SIZE, BlimpEnv, command_limits, continuous_basis, idle_command, observe
 from blimpjax.envs.config import make_config
-from blimpjax.onboard.policy import FORMAT_VERSION, PPO_FORMAT_VERSION, NumpyPolicy
+from blimpjax.onboard.contract import FORMAT_VERSION, PPO_FORMAT_VERSION
+from blimpjax.onboard.policy import NumpyPolicy
 from blimpjax.physics import dynamics
 from eval.score import tasks
 from eval.score.tasks import FAR, Condition, fly_task, make_controllers
