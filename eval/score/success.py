@@ -21,7 +21,7 @@ import dataclasses
 import sys
 import time
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import jax
 import tyro
@@ -121,6 +121,39 @@ def with_overrides(config: EnvConfig, overrides: dict) -> EnvConfig:
         raise UsageError(str(error)) from None
 
 
+def resolve(spec: str, args: Args, overrides: dict, settings: Any) -> tuple[EnvConfig, Any, int]:
+    """What `spec` (a controller name or a policy file) flies: its config (the episode flags' fields
+    and the noise setting applied), its action function and its memory depth (`obs_stack`)."""
+    obs_stack = 1
+    if spec in PLANNER_PRESETS:
+        config = with_overrides(make_config(PLANNER_PRESETS[spec]), overrides)
+        act = make_planner(spec, config, settings)
+    elif spec in PID_PRESETS:
+        config = make_config(PID_PRESETS[spec])
+        act = PIDController(config)
+    elif spec in TEACHER_PID_PRESETS:  # what a residual agent corrects
+        config = make_config(TEACHER_PID_PRESETS[spec])
+        act = PIDController(config, TEACHER_GAINS)
+    elif spec == "teacher":
+        config = make_config("paper")
+        act = explore.TeacherController(config)
+    else:
+        try:
+            controller = load_controller(spec, backend=args.backend, noise=True)
+        except ValueError as error:
+            raise UsageError(str(error)) from None
+        saved = controller.policy.metadata.get("reward_config", {})
+        # old spellings ("eps") included
+        stored = sweep.from_saved(saved, sweep.env_flags(sweep=False))
+        # the task's, as the trainer's evaluation flies (--eval-obs-noise)
+        stored.pop("obs_noise_std", None)
+        # the scheme and actuation it was trained with, as load_controller read them from the file
+        stored |= {name: getattr(controller.config, name) for name in ("integrator", *ACTUATION_FIELDS)}
+        config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
+        act, obs_stack = controller.policy_action, controller.obs_stack
+    return with_noise(with_overrides(config, overrides), args.noise), act, obs_stack
+
+
 def run(args: Args) -> list[dict]:
     if not args.policy:
         raise UsageError(f"give at least one policy: a policy.npz or one of {', '.join(CONTROLLER_NAMES)}")
@@ -143,39 +176,13 @@ def run(args: Args) -> list[dict]:
     settings = planner_settings(args)
     rows, flights = [], {}
     for path in progress(args.policy, "policies"):
-        obs_stack = 1
+        config, act, obs_stack = resolve(str(path), args, overrides, settings)
         if str(path) in PLANNER_PRESETS:
-            config = with_overrides(make_config(PLANNER_PRESETS[str(path)]), overrides)
-            act = make_planner(str(path), config, settings)
             print(
                 f"{path}: {settings.samples} sequences of {settings.horizon} steps every "
                 f"{settings.every} steps, {args.episodes} episodes ...",
                 flush=True,
             )
-        elif str(path) in PID_PRESETS:
-            config = make_config(PID_PRESETS[str(path)])
-            act = PIDController(config)
-        elif str(path) in TEACHER_PID_PRESETS:  # what a residual agent corrects
-            config = make_config(TEACHER_PID_PRESETS[str(path)])
-            act = PIDController(config, TEACHER_GAINS)
-        elif str(path) == "teacher":
-            config = make_config("paper")
-            act = explore.TeacherController(config)
-        else:
-            try:
-                controller = load_controller(str(path), backend=args.backend, noise=True)
-            except ValueError as error:
-                raise UsageError(str(error)) from None
-            saved = controller.policy.metadata.get("reward_config", {})
-            # old spellings ("eps") included
-            stored = sweep.from_saved(saved, sweep.env_flags(sweep=False))
-            # the task's, as the trainer's evaluation flies (--eval-obs-noise)
-            stored.pop("obs_noise_std", None)
-            # the scheme and actuation it was trained with, as load_controller read them from the file
-            stored |= {name: getattr(controller.config, name) for name in ("integrator", *ACTUATION_FIELDS)}
-            config = make_config(controller.config.preset, continuous=controller.config.continuous, **stored)
-            act, obs_stack = controller.policy_action, controller.obs_stack
-        config = with_noise(with_overrides(config, overrides), args.noise)
         started = time.perf_counter()
         metrics = jax.jit(
             lambda k, a=act, cfg=config, m=obs_stack: evaluate_policy(a, cfg, k, args.episodes, obs_stack=m)

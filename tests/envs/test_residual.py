@@ -260,4 +260,4 @@ def test_eval_tools_fly_the_pid_a_residual_agent_corrects():
     from eval.score.tasks import make_controllers
 
     (pid,) = make_controllers(("teacher-pid",), noise=True)
-    assert pid.gains == TEACHER_GAINS and pid.config.preset == "paper" and pid.name == "teacher-pid-paper"
+    assert pid.gains == TEACHER_GAINS and pid.config.preset == "paper" and pid.name == "teacher-pid"

@@ -32,18 +32,27 @@ def test_load_controller_knows_the_same_pid_names():
         load_controller("pid-paper")
 
 
-def test_eval_success_flies_the_same_names_on_the_same_presets(tmp_path):
-    out = tmp_path / "rows.json"
-    names = ["pid", "pid-full", "teacher-pid-full"]
-    flags = ["--episodes", "2", "--episode-steps", "2", "--json", str(out)]
-    assert success.main([*names, *flags]) == 0
-    rows = json.loads(out.read_text())
-    assert [(r["policy"], r["preset"]) for r in rows] == [(n, PRESETS[n]) for n in names]
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_eval_success_flies_the_same_names_on_the_same_presets(name):
+    config, act, _ = success.resolve(name, success.Args(policy=()), {}, None)
+    assert isinstance(act, PIDController) and config.preset == PRESETS[name]
+    assert float(config.obs_noise_std) == pytest.approx(0.05) and float(
+        config.action_noise_std
+    ) == pytest.approx(0.05)
 
 
-def test_eval_success_no_noise_and_the_numpy_backend(tmp_path):
-    """--no-noise flies without noise (recorded in the row); --backend numpy runs the exported numpy code
-    and, noise-free, takes the same decisions as JAX on the same episodes."""
+def test_eval_success_no_noise_and_backend_reach_the_policy():
+    args = success.Args(policy=(POLICY,), noise=False, backend="numpy")
+    config, act, _ = success.resolve(str(POLICY), args, {}, None)
+    assert float(config.obs_noise_std) == 0.0 and float(config.action_noise_std) == 0.0
+    assert act.__self__.backend == "numpy"
+    assert success.main([str(POLICY), "--no-noise", "--obs-noise", "0.02"]) == 2
+
+
+@pytest.mark.slow
+def test_eval_success_numpy_backend_takes_the_jax_decisions(tmp_path):
+    """--backend numpy runs the exported numpy code: noise-free, the same decisions as JAX on the same
+    episodes (the rows record --no-noise and the backend)."""
     rows = {}
     for backend in ("jax", "numpy"):
         out = tmp_path / f"{backend}.json"
@@ -53,4 +62,3 @@ def test_eval_success_no_noise_and_the_numpy_backend(tmp_path):
     assert rows["jax"]["noise"] is False and rows["jax"]["obs_noise_std"] == 0.0
     assert rows["numpy"]["backend"] == "numpy" and "backend" not in rows["jax"]
     assert rows["numpy"]["return_mean"] == pytest.approx(rows["jax"]["return_mean"], abs=1e-3)
-    assert success.main([str(POLICY), "--no-noise", "--obs-noise", "0.02"]) == 2

@@ -17,7 +17,7 @@ PAGES = [ROOT / "README.md", ROOT / "checkpoints" / "README.md"] + sorted(
     p for p in (ROOT / "docs").glob("*.md") if p.name != "history.md"
 )
 OURS = ("blimpjax", "train", "eval")
-COMMAND = re.compile(r"python3? -m ([A-Za-z_][\w.]*)")
+COMMAND = re.compile(r"python3? -m ([A-Za-z_](?:[\w.]*\w)?)")
 
 
 def documented_modules() -> dict[str, list[str]]:
@@ -50,7 +50,7 @@ _HELP = textwrap.dedent(
             code = done.code if isinstance(done.code, int) else (0 if done.code is None else 1)
         except BaseException as error:
             code, text = 1, io.StringIO(f"{type(error).__name__}: {error}")
-        out[module] = [code, text.getvalue()[-600:]]
+        out[module] = [code, text.getvalue()[:600]]
     print(json.dumps(out))
     """
 )
