@@ -8,9 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from blimpjax.control.controllers import PIDController, load_controller
+from blimpjax.control.controllers import PID_PRESETS, PIDController, load_controller
+from blimpjax.control.teacher import TEACHER_PID_PRESETS
 from eval.score import success
-from eval.score.tasks import CONTROLLER_NAMES, make_controllers
+from eval.score.tasks import CONTROLLER_NAMES, PLANNER_PRESETS, make_controllers
 
 ROOT = Path(__file__).resolve().parents[2]
 POLICY = ROOT / "checkpoints" / "main-qrdqn" / "policy.npz"
@@ -22,7 +23,11 @@ def test_eval_tasks_flies_each_pid_name_on_its_preset(name):
     (controller,) = make_controllers((name,), noise=True)
     assert isinstance(controller, PIDController)
     assert controller.config.preset == PRESETS[name] and controller.name == name
-    assert set(PRESETS) <= set(CONTROLLER_NAMES)
+
+
+def test_the_tools_list_every_name_there_is():
+    every = {*PID_PRESETS, *TEACHER_PID_PRESETS, *PLANNER_PRESETS, "teacher"}
+    assert set(CONTROLLER_NAMES) == every and len(CONTROLLER_NAMES) == len(every)
 
 
 def test_load_controller_knows_the_same_pid_names():
