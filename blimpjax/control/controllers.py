@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from blimpjax.control.names import PID_PRESETS
 from blimpjax.envs.actions import command_delta
 from blimpjax.envs.config import EnvConfig, make_config
 from blimpjax.envs.pid import PIDController as PIDController
@@ -223,11 +224,6 @@ def with_noise(config: EnvConfig, noise: bool, obs_noise_std: float | None = Non
     return config.replace(
         obs_noise_std=config.obs_noise_std * noise, action_noise_std=config.action_noise_std * noise
     )
-
-
-# The PID's names, the same in every tool (as `planner` / `planner-full` and `teacher-pid` /
-# `teacher-pid-full`): the bare name flies the paper preset, `-full` the full one.
-PID_PRESETS = {"pid": "paper", "pid-full": "full"}
 
 
 def load_controller(

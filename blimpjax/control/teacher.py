@@ -18,10 +18,6 @@ from blimpjax.envs.pid import TEACHER_GAINS as TEACHER_GAINS
 from blimpjax.envs.pid import PIDController, PIDGains, PIDState
 from blimpjax.physics.dynamics import F0, F2, M0, SERVO
 
-# The teacher's PID with its continuous commands, what a residual agent corrects: `teacher-pid` on the
-# paper preset, `teacher-pid-full` on the full one (the same pattern as `pid` / `pid-full`).
-TEACHER_PID_PRESETS = {"teacher-pid": "paper", "teacher-pid-full": "full"}
-
 
 def teacher_action(
     pid: PIDController, pid_state: PIDState, blimp: Any, target_ned: jax.Array

@@ -26,12 +26,13 @@ from typing import Any, Literal
 import jax
 import tyro
 
-from blimpjax.control.controllers import PID_PRESETS, PIDController, load_controller, with_noise
-from blimpjax.control.teacher import TEACHER_GAINS, TEACHER_PID_PRESETS
+from blimpjax.control.controllers import PIDController, load_controller, with_noise
+from blimpjax.control.names import CONTROLLER_NAMES, PID_PRESETS, PLANNER_PRESETS, TEACHER_PID_PRESETS
+from blimpjax.control.teacher import TEACHER_GAINS
 from blimpjax.envs.config import EnvConfig, make_config
 from blimpjax.onboard.loop import ACTUATION_FIELDS
 from eval.progress import progress
-from eval.score.tasks import CONTROLLER_NAMES, PLANNER_PRESETS, PlannerFlags, make_planner, planner_settings
+from eval.score.tasks import PlannerFlags, make_planner, planner_settings
 from train.common import sweep
 from train.common.evaluate import evaluate_policy, print_bands, result_row
 from train.common.launch import UsageError, parse, run_cli

@@ -20,6 +20,7 @@ from typing import Literal
 
 import numpy as np
 
+from blimpjax.control.names import CONTROLLER_NAMES, PID_PRESETS, PLANNER_PRESETS, TEACHER_PID_PRESETS
 from train.common.launch import UsageError, parse, run_cli
 from train.common.rundir import writable_file, write_json
 
@@ -171,18 +172,6 @@ def task_metrics(task: Task, run: dict) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 # The planner's specs (blimpjax.control.planner): privileged, noise-free search through the env's own step.
-PLANNER_PRESETS = {"planner": "paper", "planner-full": "full"}
-# Every controller name the eval tools take besides a policy.npz: a bare name flies the paper preset,
-# `-full` the full one.
-CONTROLLER_NAMES = (
-    "pid",
-    "pid-full",
-    "teacher",
-    "teacher-pid",
-    "teacher-pid-full",
-    "planner",
-    "planner-full",
-)
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -235,8 +224,8 @@ def make_controllers(
     (`blimpjax.control.planner`, with the `PlannerSettings` `planner`) or PATH.npz each; the config
     carries the noise setting (the preset's; `obs_noise` replaces the observation noise's std).
     UsageError for bad input."""
-    from blimpjax.control.controllers import PID_PRESETS, PIDController, load_controller, with_noise
-    from blimpjax.control.teacher import TEACHER_GAINS, TEACHER_PID_PRESETS, TeacherController
+    from blimpjax.control.controllers import PIDController, load_controller, with_noise
+    from blimpjax.control.teacher import TEACHER_GAINS, TeacherController
     from blimpjax.envs.config import make_config
 
     if not specs:

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from blimpjax.control.controllers import PID_PRESETS, PIDController, load_controller
-from blimpjax.control.teacher import TEACHER_PID_PRESETS
+from blimpjax.control.controllers import PIDController, load_controller
+from blimpjax.control.names import CONTROLLER_NAMES, PID_PRESETS, PLANNER_PRESETS, TEACHER_PID_PRESETS
 from eval.score import success
-from eval.score.tasks import CONTROLLER_NAMES, PLANNER_PRESETS, make_controllers
+from eval.score.tasks import make_controllers
 
 ROOT = Path(__file__).resolve().parents[2]
 POLICY = ROOT / "checkpoints" / "main-qrdqn" / "policy.npz"

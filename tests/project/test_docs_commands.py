@@ -32,6 +32,8 @@ def documented_modules() -> dict[str, list[str]]:
     return found
 
 
+DOCUMENTED = documented_modules()
+
 # One interpreter runs every module's --help in turn (runpy, as `python -m` does): a module that
 # cannot be found, fails to import or answers --help with another status shows up by name.
 _HELP = textwrap.dedent(
@@ -57,14 +59,13 @@ _HELP = textwrap.dedent(
 
 
 def test_the_pages_name_the_main_commands():
-    modules = documented_modules()
     main = {"train.qrdqn", "train.ppo", "eval.score.success", "eval.score.tasks", "eval.bench"}
-    assert main <= set(modules)
+    assert main <= set(DOCUMENTED)
 
 
 @pytest.fixture(scope="module")
 def helps():
-    modules = sorted(documented_modules())
+    modules = sorted(DOCUMENTED)
     done = subprocess.run(
         [sys.executable, "-c", _HELP, *modules], capture_output=True, text=True, timeout=600, cwd=ROOT
     )
@@ -72,9 +73,9 @@ def helps():
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.parametrize("module", sorted(documented_modules()))
+@pytest.mark.parametrize("module", sorted(DOCUMENTED))
 def test_every_documented_command_answers_help(helps, module):
     code, text = helps[module]
-    where = ", ".join(documented_modules()[module])
+    where = ", ".join(DOCUMENTED[module])
     assert code == 0, f"python -m {module} --help (named in {where}) exits {code}: {text}"
     assert "usage" in text.lower(), f"python -m {module} --help (named in {where}) prints no usage: {text}"

@@ -1,0 +1,12 @@
+"""The controller names every eval tool takes besides a policy file, each with the preset it flies: a
+bare name flies the paper preset, `-full` the full one. Plain data, so that a tool can list the names
+before anything imports JAX."""
+
+# the PID (`blimpjax.envs.pid.PIDController`, its own gains)
+PID_PRESETS = {"pid": "paper", "pid-full": "full"}
+# the teacher's PID with its continuous commands: what a residual agent corrects
+TEACHER_PID_PRESETS = {"teacher-pid": "paper", "teacher-pid-full": "full"}
+# the privileged planner (`blimpjax.control.planner`): a ceiling, not a controller for the blimp
+PLANNER_PRESETS = {"planner": "paper", "planner-full": "full"}
+# `teacher`: the PID in the paper preset's 7 discrete actions (the trainer's teacher)
+CONTROLLER_NAMES = (*PID_PRESETS, "teacher", *TEACHER_PID_PRESETS, *PLANNER_PRESETS)
