@@ -206,6 +206,32 @@ class PolicyController(ActionController):
         return jnp.argmax(quantiles.mean(-1), axis=-1).astype(dtype)
 
 
+class OwnAltitude:
+    """A tick controller flown toward its target's planar position at the blimp's own altitude: the
+    lazy controller of the reward check (`eval.score.reward_check`), which never climbs or descends to a
+    target. `lazy-pid` is the PID so (`blimpjax.control.names.LAZY_PRESETS`)."""
+
+    def __init__(self, inner: Any, name: str) -> None:
+        self.inner = inner
+        self.config = inner.config
+        self.name = name
+
+    @staticmethod
+    def target(blimp: BlimpState, target_ned: jax.Array) -> jax.Array:
+        return target_ned.at[2].set(blimp.position_ned[2])
+
+    def init(self, blimp: BlimpState) -> Any:
+        return self.inner.init(blimp)
+
+    def decide(self, carry: Any, obs: jax.Array, blimp: BlimpState, target_ned: jax.Array) -> Any:
+        return self.inner.decide(carry, obs, blimp, self.target(blimp, target_ned))
+
+    def tick(
+        self, carry: Any, blimp: BlimpState, target_ned: jax.Array, command: jax.Array
+    ) -> tuple[Any, jax.Array]:
+        return self.inner.tick(carry, blimp, self.target(blimp, target_ned), command)
+
+
 def policy_name(path: str | Path) -> str:
     """A policy's display name: the directory holding its policy.npz (the run's name), or the
     file's own name when it has one (`robust-trained-at-005.npz`)."""

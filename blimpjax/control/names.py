@@ -8,5 +8,8 @@ PID_PRESETS = {"pid": "paper", "pid-full": "full"}
 TEACHER_PID_PRESETS = {"teacher-pid": "paper", "teacher-pid-full": "full"}
 # the privileged planner (`blimpjax.control.planner`): a ceiling, not a controller for the blimp
 PLANNER_PRESETS = {"planner": "paper", "planner-full": "full"}
+# the PID flown at the blimp's own altitude (`blimpjax.control.controllers.OwnAltitude`): the reward check's
+# lazy controller, which reaches a target only where it lies at the altitude already flown
+LAZY_PRESETS = {"lazy-pid": "paper"}
 # `teacher`: the PID in the paper preset's 7 discrete actions (the trainer's teacher)
-CONTROLLER_NAMES = (*PID_PRESETS, "teacher", *TEACHER_PID_PRESETS, *PLANNER_PRESETS)
+CONTROLLER_NAMES = (*PID_PRESETS, "teacher", *TEACHER_PID_PRESETS, *PLANNER_PRESETS, *LAZY_PRESETS)

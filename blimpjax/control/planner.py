@@ -56,8 +56,8 @@ from blimpjax.control.teacher import TEACHER_GAINS, teacher_action
 from blimpjax.envs.blimp import BlimpEnv, State
 from blimpjax.envs.config import EnvConfig
 from blimpjax.envs.lanes import where_computed
+from blimpjax.envs.time_to_go import Speeds, time_to_go_s
 from blimpjax.physics.dynamics import BlimpState
-from blimpjax.physics.params import neutral_structure_mass
 
 # The key stream of the planner's samples, folded into the env's per-step key (whose own splits the
 # env uses for its noise).
@@ -73,10 +73,10 @@ class PlannerSettings:
     every: int = 2  # search every this many policy steps; in between, fly the plan
     tail_steps: int = 0  # after each sequence the teacher flies this many steps before the tail
     block_steps: int = 5  # a random change holds one action for this many steps
-    cruise_mps: float = 4.0  # planar speed of the time to go (the paper preset's cruise at the cap)
-    descent_mps: float = 0.9  # descent rate of the time to go (the paper preset's best is 0.96 m/s)
-    climb_mps: float = 1.5  # climb rate of the time to go
-    spin_up_s: float = 60.0  # added to it against the drift, times the share of cruise speed still to gain
+    cruise_mps: float = Speeds.cruise_mps  # the time to go's rates (blimpjax.envs.time_to_go.Speeds)
+    descent_mps: float = Speeds.descent_mps
+    climb_mps: float = Speeds.climb_mps
+    spin_up_s: float = Speeds.spin_up_s
     centre_s: float = 1.0  # the pull toward the centre of the success sphere, s per s
     crash_cost_s: float = 1000.0  # per step on or after touching the ground
 
@@ -203,23 +203,17 @@ class Planner(IncrementController):
         return actions
 
     def time_to_go_s(self, state: State) -> tuple[jax.Array, jax.Array]:
-        """(the time to go in s, the share of the success radius from the centre) of a planned state."""
+        """(the time to go in s, the share of the success radius from the centre) of a planned state
+        (`blimpjax.envs.time_to_go`, at the settings' speeds)."""
         st = self.settings
-        radius = self.config.success_radius_m
-        metrics = state.metrics
-        distance, altitude = metrics["distance_m"], metrics["altitude_error_m"]  # + = above the target
-        planar = jnp.sqrt(jnp.maximum(distance**2 - altitude**2, 0.0))
-        vertical = jnp.abs(altitude) / jnp.where(altitude > 0, st.descent_mps, st.climb_mps)
-        # Against the blimp's own drift (a light blimp descending, a heavy one climbing) the paper preset
-        # gains altitude or loses it only at speed: from a slow flight, the time to speed up first.
-        blimp, params = state.pipeline_state, state.info["params"]
-        light = neutral_structure_mass(params, -blimp.position_ned[2]) > params.structure_mass_kg
-        against = jnp.where(altitude > 0, light, ~light) & (jnp.abs(altitude) > radius)
-        slow = jnp.clip(1.0 - blimp.velocity_body[0] / st.cruise_mps, 0.0, 1.0)
-        vertical = vertical + jnp.where(against, st.spin_up_s * slow, 0.0)
-        slowest = jnp.maximum(planar / st.cruise_mps, vertical)
-        outside = jnp.maximum(distance - radius, 0.0) / jnp.maximum(distance, 1e-3)
-        return slowest * outside, jnp.minimum(distance / radius, 1.0)
+        speeds = Speeds(st.cruise_mps, st.descent_mps, st.climb_mps, st.spin_up_s)
+        return time_to_go_s(
+            state.pipeline_state,
+            state.info["params"],
+            state.info["target_ned"],
+            self.config.success_radius_m,
+            speeds,
+        )
 
     def cost_s(self, state: State, actions: jax.Array, teacher: PIDState) -> jax.Array:
         """The cost in seconds of flying `actions` (H,) from `state` in the planning model, then the teacher

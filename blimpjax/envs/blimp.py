@@ -29,6 +29,7 @@ from blimpjax.envs.base import Env, State
 from blimpjax.envs.config import EnvConfig, make_config
 from blimpjax.envs.lanes import where, where_computed
 from blimpjax.envs.pid import TEACHER_GAINS, PIDController
+from blimpjax.envs.time_to_go import time_to_go_s
 from blimpjax.onboard.layout import OBS_SCALE, OBS_SIZE
 from blimpjax.physics import dynamics
 from blimpjax.physics.dynamics import F0, F2, M0, M2, SERVO, BlimpState
@@ -46,10 +47,11 @@ REWARD_TERMS = (
     "reward_progress",
     "reward_crash",
     "reward_altitude_hold",
+    "reward_time_to_go",
 )
 # The flight: 3-D distance to the target, altitude error (+ = above the target), 1.0 on the step that touches
-# the ground.
-FLIGHT_METRICS = ("distance_m", "altitude_error_m", "crashed")
+# the ground, and the time to go (`blimpjax.envs.time_to_go`; privileged: the reward's, no agent's).
+FLIGHT_METRICS = ("distance_m", "altitude_error_m", "crashed", "time_to_go_s")
 # Valid where `done`: the statistics of the episode that just ended (so far, elsewhere).
 EPISODE_METRICS = ("episode_return", "episode_reached", "episode_held", "episode_steps")
 METRICS = ("reward", *REWARD_TERMS, *FLIGHT_METRICS, *EPISODE_METRICS)
@@ -90,6 +92,7 @@ def reward_terms(
     crashed: jax.Array | bool = False,
     altitude_error_m: jax.Array | float | None = None,
     planar_distance_m: jax.Array | float | None = None,
+    time_to_go_s: tuple[jax.Array, jax.Array] | tuple[float, float] = (0.0, 0.0),
 ) -> dict[str, jax.Array]:
     """Paper eq. (5)-(9) from a (scaled) observation, plus our optional progress and crash terms; every term
     and the total.
@@ -117,6 +120,13 @@ def reward_terms(
     the paper's reward. With `altitude_hold_planar_m` R > 0 the term is also weighted by
     `exp(-(planar_distance_m / R)^2)` (the true planar distance to the target, as the altitude
     error), so that holding the altitude pays most at the target and never outbids reaching it.
+
+    `w_time_to_go * (time_to_go_s[0] - shaping_gamma * time_to_go_s[1])` is potential-based shaping
+    (Ng, Harada and Russell 1999), `gamma * phi(s') - phi(s)` with `phi = -w_time_to_go * time to go`, from
+    the time to go before and after the step (`blimpjax.envs.time_to_go`), after the clip. With
+    `shaping_gamma` equal to the learner's discount it leaves every policy's ranking under the
+    discounted return unchanged; it tells the learner at once which way the target lies, in time,
+    as the planner counts it. `w_time_to_go = 0` is the paper's reward.
     """
     z_r, l_r, psi_r = jnp.abs(obs[7]), jnp.abs(obs[5]), jnp.abs(obs[6])
     inside = distance_m <= config.success_radius_m
@@ -146,8 +156,21 @@ def reward_terms(
     radius = jnp.maximum(config.altitude_hold_planar_m, 1e-6)
     near = jnp.exp(-((jnp.asarray(planar_distance_m, jnp.float32) / radius) ** 2))
     r_altitude_hold = r_altitude_hold * jnp.where(config.altitude_hold_planar_m > 0, near, 1.0)
+    before_s, after_s = (jnp.asarray(t, jnp.float32) for t in time_to_go_s)
+    r_time_to_go = before_s - config.shaping_gamma * after_s
     total = total + config.crash_penalty * r_crash + config.w_altitude_hold * r_altitude_hold
-    terms = (r_success, r_track, r_navigate, r_hover, r_act, r_progress, r_crash, r_altitude_hold)
+    total = total + config.w_time_to_go * r_time_to_go
+    terms = (
+        r_success,
+        r_track,
+        r_navigate,
+        r_hover,
+        r_act,
+        r_progress,
+        r_crash,
+        r_altitude_hold,
+        r_time_to_go,
+    )
     return {"reward": total, **dict(zip(REWARD_TERMS, terms, strict=True))}
 
 
@@ -366,8 +389,19 @@ class BlimpEnv(Env):
         obs_for_reward = noisy_obs if cfg.reward_from_noisy_obs else true_obs
         altitude_error_m = target_ned[2] - blimp.position_ned[2]  # + = above the target
         planar_m = jnp.sqrt(jnp.sum((target_ned[:2] - blimp.position_ned[:2]) ** 2))
+        radius = cfg.success_radius_m
+        before_s, _ = time_to_go_s(state.pipeline_state, params, target_ned, radius)
+        after_s, _ = time_to_go_s(blimp, params, target_ned, radius)
         terms = reward_terms(
-            cfg, obs_for_reward, distance_m, command, approach_mps, crashed, altitude_error_m, planar_m
+            cfg,
+            obs_for_reward,
+            distance_m,
+            command,
+            approach_mps,
+            crashed,
+            altitude_error_m,
+            planar_m,
+            (before_s, after_s),
         )
         reward = terms["reward"]
 
@@ -381,7 +415,7 @@ class BlimpEnv(Env):
         # touching the ground inside the radius is not holding
         inside = terms["reward_success"] * (1.0 - crashed)
         held = info["episode_held"] + (steps > cfg.episode_steps - hold_steps) * inside / hold_steps
-        flight = (distance_m, altitude_error_m, crashed.astype(jnp.float32))
+        flight = (distance_m, altitude_error_m, crashed.astype(jnp.float32), after_s)
         episode = (episode_return, reached, held, steps.astype(jnp.float32))
         metrics = terms | dict(zip(FLIGHT_METRICS + EPISODE_METRICS, flight + episode, strict=True))
         new_info = {

@@ -116,6 +116,15 @@ class EnvConfig:
         "(0: everywhere).",
     )
 
+    w_time_to_go: jax.Array = _f(
+        0.0,
+        "Weight of our potential shaping, time to go before the step - shaping_gamma x time to go after "
+        "(s; the planner's, privileged), outside the clip (paper 0).",
+    )
+    shaping_gamma: jax.Array = _f(
+        0.995, "The discount of the time-to-go shaping: the learner's own (train.qrdqn's --gamma)."
+    )
+
     correction_limit: jax.Array = _f(
         0.25, "With --residual pid: the bound of the correction on every actuator (normalised units)."
     )
@@ -187,6 +196,8 @@ _RANGES: dict[str, tuple[float, float]] = {
     "w_altitude_hold": (0.0, 100.0),
     "altitude_hold_scale_m": (0.1, 100.0),
     "altitude_hold_planar_m": (0.0, 1000.0),
+    "w_time_to_go": (0.0, 100.0),
+    "shaping_gamma": (0.0, 1.0),
     "correction_limit": (0.0, 2.0),
     "obs_noise_std": (0.0, 1.0),
     "action_noise_std": (0.0, 1.0),
@@ -254,8 +265,16 @@ PRESET_FIELDS: dict[str, dict[str, Any]] = {
 # actions"). Under "ours" an agent that the teacher does not hold flies to its own altitude and stays there.
 REWARDS: dict[str, dict[str, Any]] = {
     "ours": {},
-    "paper": {"w_progress": 0.0, "crash_penalty": 0.0, "w_altitude_hold": 0.0},
+    "paper": {"w_progress": 0.0, "crash_penalty": 0.0, "w_altitude_hold": 0.0, "w_time_to_go": 0.0},
     "altitude": {"navigate_z": 1.0, "hover_z": 1.0, "crash_penalty": 50.0, "w_success": 2.0},
+    "task": {
+        "w_track": 0.0,
+        "w_act": 0.0,
+        "w_progress": 0.0,
+        "w_success": 1.0,
+        "crash_penalty": 50.0,
+        "w_time_to_go": 0.1,
+    },
 }
 
 

@@ -26,8 +26,14 @@ from typing import Any, Literal
 import jax
 import tyro
 
-from blimpjax.control.controllers import PIDController, load_controller, with_noise
-from blimpjax.control.names import CONTROLLER_NAMES, PID_PRESETS, PLANNER_PRESETS, TEACHER_PID_PRESETS
+from blimpjax.control.controllers import OwnAltitude, PIDController, load_controller, with_noise
+from blimpjax.control.names import (
+    CONTROLLER_NAMES,
+    LAZY_PRESETS,
+    PID_PRESETS,
+    PLANNER_PRESETS,
+    TEACHER_PID_PRESETS,
+)
 from blimpjax.control.teacher import TEACHER_GAINS
 from blimpjax.envs.config import EnvConfig, make_config
 from blimpjax.onboard.loop import ACTUATION_FIELDS
@@ -49,7 +55,8 @@ class Args(PlannerFlags):
     full preset; `teacher`: the PID in the paper preset's 7 actions, one per 0.5 s step (train.qrdqn
     --teacher-share); `teacher-pid` / `teacher-pid-full`: that PID with its continuous commands, what a
     residual agent corrects; `planner` / `planner-full`: the privileged, noise-free planner in the paper /
-    full preset's actions (blimpjax.control.planner; a ceiling, not a controller for the blimp). The same
+    full preset's actions (blimpjax.control.planner; a ceiling, not a controller for the blimp); `lazy-pid`:
+    the PID at the blimp's own altitude (the reward check's lazy controller). The same
     names as eval.score.tasks: a bare name flies the paper preset, `-full` the full one."""
     episodes: int = 1000
     """Fresh random-target episodes per policy."""
@@ -135,6 +142,9 @@ def resolve(spec: str, args: Args, overrides: dict, settings: Any) -> tuple[EnvC
     elif spec in TEACHER_PID_PRESETS:  # what a residual agent corrects
         config = make_config(TEACHER_PID_PRESETS[spec])
         act = PIDController(config, TEACHER_GAINS)
+    elif spec in LAZY_PRESETS:  # the PID at the blimp's own altitude
+        config = make_config(LAZY_PRESETS[spec])
+        act = OwnAltitude(PIDController(config), spec)
     elif spec == "teacher":
         config = make_config("paper")
         act = explore.TeacherController(config)

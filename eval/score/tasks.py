@@ -20,7 +20,13 @@ from typing import Literal
 
 import numpy as np
 
-from blimpjax.control.names import CONTROLLER_NAMES, PID_PRESETS, PLANNER_PRESETS, TEACHER_PID_PRESETS
+from blimpjax.control.names import (
+    CONTROLLER_NAMES,
+    LAZY_PRESETS,
+    PID_PRESETS,
+    PLANNER_PRESETS,
+    TEACHER_PID_PRESETS,
+)
 from train.common.launch import UsageError, parse, run_cli
 from train.common.rundir import writable_file, write_json
 
@@ -221,10 +227,11 @@ def make_controllers(
     """`pid` / `pid-full` (the PID on the paper / full preset), `teacher` (the trainer's teacher: the PID
     with its own gains in the paper preset's 7 actions), `teacher-pid` / `teacher-pid-full` (the same PID
     with its continuous commands: what a residual agent corrects), `planner` / `planner-full`
-    (`blimpjax.control.planner`, with the `PlannerSettings` `planner`) or PATH.npz each; the config
+    (`blimpjax.control.planner`, with the `PlannerSettings` `planner`), `lazy-pid` (the PID at the blimp's own
+    altitude, `OwnAltitude`) or PATH.npz each; the config
     carries the noise setting (the preset's; `obs_noise` replaces the observation noise's std).
     UsageError for bad input."""
-    from blimpjax.control.controllers import PIDController, load_controller, with_noise
+    from blimpjax.control.controllers import OwnAltitude, PIDController, load_controller, with_noise
     from blimpjax.control.teacher import TEACHER_GAINS, TeacherController
     from blimpjax.envs.config import make_config
 
@@ -243,6 +250,10 @@ def make_controllers(
             config = with_noise(make_config(TEACHER_PID_PRESETS[spec]), noise, obs_noise)
             controllers.append(PIDController(config, TEACHER_GAINS))
             controllers[-1].name = spec
+            continue
+        if spec in LAZY_PRESETS:  # the PID at the blimp's own altitude
+            config = with_noise(make_config(LAZY_PRESETS[spec]), noise, obs_noise)
+            controllers.append(OwnAltitude(PIDController(config), spec))
             continue
         if spec in PLANNER_PRESETS:
             config = with_noise(make_config(PLANNER_PRESETS[spec]), noise, obs_noise)

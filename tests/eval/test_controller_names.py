@@ -9,7 +9,13 @@ from pathlib import Path
 import pytest
 
 from blimpjax.control.controllers import PIDController, load_controller
-from blimpjax.control.names import CONTROLLER_NAMES, PID_PRESETS, PLANNER_PRESETS, TEACHER_PID_PRESETS
+from blimpjax.control.names import (
+    CONTROLLER_NAMES,
+    LAZY_PRESETS,
+    PID_PRESETS,
+    PLANNER_PRESETS,
+    TEACHER_PID_PRESETS,
+)
 from eval.score import success
 from eval.score.tasks import make_controllers
 
@@ -26,7 +32,7 @@ def test_eval_tasks_flies_each_pid_name_on_its_preset(name):
 
 
 def test_the_tools_list_every_name_there_is():
-    every = {*PID_PRESETS, *TEACHER_PID_PRESETS, *PLANNER_PRESETS, "teacher"}
+    every = {*PID_PRESETS, *TEACHER_PID_PRESETS, *PLANNER_PRESETS, *LAZY_PRESETS, "teacher"}
     assert set(CONTROLLER_NAMES) == every and len(CONTROLLER_NAMES) == len(every)
 
 

@@ -1,0 +1,150 @@
+"""The reward check (eval.score.reward_check) and the task reward's terms: the time to go and its
+potential shaping, each against a value computed by hand; a check's returns equal the env's own; the
+task reward ranks the teacher above the PID and the lazy PID where the main job's old reward ("ours")
+does not."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from blimpjax.control.controllers import OwnAltitude, PIDController
+from blimpjax.control.teacher import TeacherController
+from blimpjax.envs.blimp import reward_terms
+from blimpjax.envs.config import EnvConfig, make_config
+from blimpjax.envs.time_to_go import Speeds, time_to_go_s
+from blimpjax.physics.dynamics import rest_state
+from blimpjax.physics.params import BlimpParams, neutral_structure_mass
+from eval.score import reward_check
+
+EPISODES = 8
+
+
+def _blimp(altitude_m: float, forward_mps: float = 0.0):
+    blimp = rest_state(jnp.array([0.0, 0.0, -altitude_m]), 0.0)
+    return blimp.replace(velocity_body=jnp.array([forward_mps, 0.0, 0.0]))
+
+
+def test_time_to_go_planar_is_distance_over_cruise_times_the_share_outside():
+    # a target 40 m ahead at the blimp's altitude: 40 / 4 m/s = 10 s, of which (40 - 10) / 40 lies outside
+    ttg, share = time_to_go_s(_blimp(100.0), BlimpParams(), jnp.array([40.0, 0.0, -100.0]), 10.0)
+    assert float(ttg) == pytest.approx(7.5, rel=1e-5) and float(share) == 1.0
+    inside, share = time_to_go_s(_blimp(100.0), BlimpParams(), jnp.array([6.0, 0.0, -100.0]), 10.0)
+    assert float(inside) == 0.0 and float(share) == pytest.approx(0.6)
+
+
+def test_time_to_go_against_the_drift_adds_the_spin_up():
+    light = BlimpParams(buoyancy=1.05)
+    assert float(neutral_structure_mass(light, 100.0)) > float(light.structure_mass_kg)
+    below = jnp.array([0.0, 0.0, -50.0])  # 50 m straight down: against a light blimp's drift
+    # at rest: 50 / 0.9 m/s + 60 s, times (50 - 10) / 50 outside
+    ttg, _ = time_to_go_s(_blimp(100.0), light, below, 10.0)
+    assert float(ttg) == pytest.approx((50.0 / 0.9 + 60.0) * 0.8, rel=1e-5)
+    # at half the cruise speed, half the spin-up
+    ttg, _ = time_to_go_s(_blimp(100.0, 2.0), light, below, 10.0)
+    assert float(ttg) == pytest.approx((50.0 / 0.9 + 30.0) * 0.8, rel=1e-5)
+    # climbing to a target above a light blimp goes with the drift: 50 / 1.5 m/s, no spin-up
+    ttg, _ = time_to_go_s(_blimp(100.0), light, jnp.array([0.0, 0.0, -150.0]), 10.0, Speeds())
+    assert float(ttg) == pytest.approx(50.0 / 1.5 * 0.8, rel=1e-5)
+
+
+def test_the_shaping_term_is_gamma_phi_next_minus_phi():
+    config = EnvConfig(w_time_to_go=0.1, shaping_gamma=0.99, w_success=0.0, w_track=0.0, w_act=0.0)
+    config = config.replace(w_progress=0.0)
+    terms = reward_terms(
+        config, jnp.zeros(10), jnp.float32(50.0), jnp.zeros(8), 0.0, False, 0.0, 0.0, (20.0, 19.5)
+    )
+    # phi = -0.1 * time to go: 0.99 * (-1.95) - (-2.0) = 0.0695
+    assert float(terms["reward_time_to_go"]) == pytest.approx(20.0 - 0.99 * 19.5)
+    assert float(terms["reward"]) == pytest.approx(0.1 * (20.0 - 0.99 * 19.5), rel=1e-5)
+    # outside the clip: a large potential step is paid whole
+    big = reward_terms(
+        config, jnp.zeros(10), jnp.float32(50.0), jnp.zeros(8), 0.0, False, 0.0, 0.0, (100.0, 0.0)
+    )
+    assert float(big["reward"]) == pytest.approx(10.0)
+
+
+def test_the_task_reward_pays_time_inside_and_charges_a_crash():
+    config = make_config("paper", reward="task")
+    inside = reward_terms(config, jnp.full(10, 0.5), jnp.float32(5.0), jnp.full(8, 0.3), 2.0, False, 3.0, 3.0)
+    assert float(inside["reward"]) == pytest.approx(1.0)  # w_success alone: no tracking, action or progress
+    crash = reward_terms(config, jnp.full(10, 0.5), jnp.float32(50.0), jnp.zeros(8), 0.0, True, 3.0, 3.0)
+    assert float(crash["reward"]) == pytest.approx(-50.0)
+    assert float(make_config("paper", reward="paper").w_time_to_go) == 0.0
+
+
+@pytest.fixture(scope="module")
+def flights():
+    """The teacher, the PID and the lazy PID on the same 8 episodes, flown under the task reward."""
+    config = make_config("paper", reward="task")
+    key = jax.random.PRNGKey(10_000)
+    controllers = {
+        "teacher": TeacherController(config),
+        "pid": PIDController(config),
+        "lazy-pid": OwnAltitude(PIDController(config), "lazy-pid"),
+    }
+    return config, {name: reward_check.fly(c, config, key, EPISODES) for name, c in controllers.items()}
+
+
+def test_the_check_recomputes_the_envs_own_rewards(flights):
+    config, flown = flights
+    for flight in flown.values():
+        np.testing.assert_allclose(
+            reward_check.step_rewards(config, flight), flight["reward"] * flight["alive"], atol=2e-5
+        )
+
+
+def test_the_lazy_pid_flies_at_its_own_altitude(flights):
+    _, flown = flights
+
+    def altitude_change_m(flight):  # how far each episode's altitude moved from its start, at the end
+        last = flight["alive"].sum(1).astype(int) - 1
+        error = flight["altitude_error_m"]
+        return np.abs(error[np.arange(len(error)), last] - error[:, 0])
+
+    lazy, pid = altitude_change_m(flown["lazy-pid"]), altitude_change_m(flown["pid"])
+    assert np.all(lazy < 15.0) and np.mean(pid) > 3 * np.mean(lazy)
+
+
+def _rows(config, flown):
+    return [
+        {
+            "controller": name,
+            **reward_check.task_measures(config, f),
+            **reward_check.returns(config, f, 0.995),
+        }
+        for name, f in flown.items()
+    ]
+
+
+def test_the_task_reward_ranks_as_the_task_and_ours_does_not(flights):
+    _, flown = flights
+    task = _rows(make_config("paper", reward="task"), flown)
+    ours = _rows(make_config("paper", reward="ours"), flown)
+    by = {r["controller"]: r for r in task}
+    assert by["teacher"]["success_rate"] > by["lazy-pid"]["success_rate"]
+    assert reward_check.violations(task, "return_discounted") == []
+    assert reward_check.violations(ours, "return_discounted") != []
+
+
+def test_violations_name_each_pair_and_the_required_order():
+    rows = [
+        {"controller": "planner", "success_rate": 0.9, "held_rate": 0.5, "r": 1.0},
+        {"controller": "teacher", "success_rate": 0.8, "held_rate": 0.1, "r": 2.0},
+        {"controller": "lazy-pid", "success_rate": 0.1, "held_rate": 0.0, "r": 0.5},
+    ]
+    found = reward_check.violations(rows, "r")
+    assert found == ["planner beats teacher at the task but returns 1.0 <= 2.0"]
+    rows[0]["held_rate"] = 0.05  # no longer better at both: only the required order is broken
+    assert reward_check.violations(rows, "r") == ["planner must return more than teacher: 1.0 <= 2.0"]
+
+
+def test_bad_flags_are_one_line_errors(capsys):
+    assert reward_check.main(["--rewards", "nope"]) == 2
+    assert reward_check.main(["--set", "w_time_to_go"]) == 2
+    assert reward_check.main(["--set", "w_time_to_go=-1", "--rewards", "task"]) == 2
+    assert reward_check.main(["--episodes", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "w_time_to_go" in err
