@@ -112,6 +112,7 @@ class PlanState:
     steps: jax.Array  # int32: decisions made this episode
     cost_s: jax.Array  # the cost of the plan in force when it was chosen
     teacher_cost_s: jax.Array  # the teacher's plan's cost at that search
+    action: jax.Array  # int32: the action of the last decision (a demonstration's label)
 
 
 def _planning_config(config: EnvConfig) -> EnvConfig:
@@ -146,6 +147,7 @@ class Planner(IncrementController):
             steps=jnp.int32(0),
             cost_s=zero,
             teacher_cost_s=zero,
+            action=jnp.int32(0),
         )
 
     def choose(self, decider: Any, obs: jax.Array, blimp: BlimpState, target_ned: jax.Array):
@@ -169,6 +171,7 @@ class Planner(IncrementController):
             steps=ps.steps + 1,
             cost_s=cost_s,
             teacher_cost_s=teacher_cost_s,
+            action=action.astype(jnp.int32),
         )
         return self.start_action(action, decider)
 

@@ -8,7 +8,8 @@ reward's return is then computed from the recorded flights, beside the task's ow
 The controllers (default: the planner, the teacher, the PID, the lazy PID, which flies to the target's
 planar position at its own altitude, and the shipped main job's agent) fly the paper preset under the
 task's noise on `--episodes` episodes from `PRNGKey(10_000 + --seed)`, the trainers' evaluation
-episodes. A reward is `blimpjax.envs.blimp.reward_terms` itself, applied to every recorded step, so a
+episodes. A reward is `blimpjax.envs.blimp.reward_terms` itself, applied to every recorded step
+(`blimpjax.envs.reward_replay`), so a
 controller's return under the reward it flew equals the env's own.
 
 **The rule.** A controller with both a higher success rate and a higher held rate than another must
@@ -26,13 +27,13 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from blimpjax.envs.blimp import BlimpEnv, held_window_steps, reward_terms
+from blimpjax.envs import reward_replay
+from blimpjax.envs.blimp import BlimpEnv, held_window_steps
 from blimpjax.envs.config import REWARDS, EnvConfig, make_config
+from blimpjax.envs.reward_replay import record_start, record_step
 from blimpjax.envs.rollout import rollout
-from blimpjax.envs.time_to_go import time_to_go_s
 from eval.progress import progress
 from eval.score.tasks import PlannerFlags, make_controllers, planner_settings
 from train.common.evaluate import episode_starts
@@ -64,75 +65,26 @@ class Args(PlannerFlags):
     """Write the table and each reward's verdict here."""
 
 
-def record_flight(state: Any, extra: Any, alive: jax.Array) -> dict:
-    """What `reward_terms` reads of one step, and the task's measures (a `rollout` record)."""
-    blimp, target = state.pipeline_state, state.info["target_ned"]
-    m = state.metrics
-    return {
-        "obs": state.obs,
-        "command": state.info["command"],
-        "distance_m": m["distance_m"],
-        "altitude_error_m": m["altitude_error_m"],
-        "planar_m": jnp.sqrt(jnp.sum((target[:2] - blimp.position_ned[:2]) ** 2)),
-        "crashed": m["crashed"],
-        "time_to_go_s": m["time_to_go_s"],
-        "inside": m["reward_success"] * (1.0 - m["crashed"]),
-        "alive": alive,
-        "reward": state.reward,
-    }
-
-
 def fly(controller: Any, config: EnvConfig, key: jax.Array, episodes: int) -> dict:
-    """The recorded flights (episodes, steps) of `controller` on the evaluation's episodes, and their
-    starts' distance and time to go."""
-    env = BlimpEnv(config.replace(auto_reset=False))
+    """The recorded flights (episodes, steps) of `controller` on the evaluation's episodes
+    (`blimpjax.envs.reward_replay.record_step`), and their starts' distance and time to go."""
     from train.common.evaluate import as_controller
 
+    env = BlimpEnv(config.replace(auto_reset=False))
     controller = as_controller(controller, env.config)
 
     def run(key):
         start = episode_starts(env, key, episodes)
-        samples = jax.vmap(lambda s: rollout(env, controller, s, config.episode_steps, record_flight)[1])(
-            start
-        )
-        radius = config.success_radius_m
-        blimp, params, target = start.pipeline_state, start.info["params"], start.info["target_ned"]
-        samples["start_distance_m"] = jnp.sqrt(jnp.sum((target - blimp.position_ned) ** 2, -1))
-        samples["start_time_to_go_s"] = jax.vmap(lambda b, p, t: time_to_go_s(b, p, t, radius)[0])(
-            blimp, params, target
-        )
-        return samples
+        fly_one = lambda s: rollout(env, controller, s, config.episode_steps, record_step)[1]  # noqa: E731
+        samples = jax.vmap(fly_one)(start)
+        return samples | jax.vmap(lambda s: record_start(s, config.success_radius_m))(start)
 
     return jax.tree.map(np.asarray, jax.jit(run)(key))
 
 
 def step_rewards(config: EnvConfig, flight: dict) -> np.ndarray:
-    """(episodes, steps): every step's reward under `config`, from the recorded flight."""
-    step_s = config.ticks_per_step * config.dt
-    distance = flight["distance_m"]
-    before = np.concatenate([flight["start_distance_m"][:, None], distance[:, :-1]], axis=1)
-    ttg = flight["time_to_go_s"]
-    ttg_before = np.concatenate([flight["start_time_to_go_s"][:, None], ttg[:, :-1]], axis=1)
-
-    def one(obs, command, d, d_before, alt, planar, crashed, t_before, t_after):
-        terms = reward_terms(
-            config, obs, d, command, (d_before - d) / step_s, crashed > 0, alt, planar, (t_before, t_after)
-        )
-        return terms["reward"]
-
-    args = (
-        flight["obs"],
-        flight["command"],
-        distance,
-        before,
-        flight["altitude_error_m"],
-        flight["planar_m"],
-        flight["crashed"],
-        ttg_before,
-        ttg,
-    )
-    rewards = jax.jit(jax.vmap(jax.vmap(one)))(*args)
-    return np.asarray(rewards) * flight["alive"]
+    """(episodes, steps): every step's reward under `config`, from the recorded flights."""
+    return np.asarray(jax.jit(reward_replay.step_rewards)(config, flight))
 
 
 def returns(config: EnvConfig, flight: dict, gamma: float) -> dict[str, float]:

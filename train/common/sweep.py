@@ -229,3 +229,13 @@ def from_saved(saved: dict[str, Any], cls: type) -> dict[str, Any]:
             continue
         values[name] = tuple(value) if isinstance(value, list) else value
     return values
+
+
+def check_shaping_gamma(configs: list[EnvConfig], gamma: float, flag: str) -> None:
+    """The time-to-go shaping leaves the optimal policy unchanged only at the learner's own discount."""
+    for config in configs:
+        if float(config.w_time_to_go) > 0 and abs(float(config.shaping_gamma) - gamma) > 1e-6:
+            raise UsageError(
+                f"--shaping-gamma {float(config.shaping_gamma):g} must equal {flag} {gamma:g} where "
+                f"--w-time-to-go > 0 (potential shaping is policy-invariant at the learner's discount)"
+            )

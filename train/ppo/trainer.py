@@ -160,7 +160,8 @@ def check_args(args: Args) -> None:
             raise UsageError(
                 f"--{name.replace('_', '-')} needs one or more widths >= 1, got {list(getattr(args, name))}"
             )
-    env_config(args)  # EnvConfig validates every weight, noise and radius
+    # EnvConfig validates every weight, noise and radius
+    sweep.check_shaping_gamma([env_config(args)], args.discounting, "--discounting")
 
 
 def env_config(args: Args) -> EnvConfig:

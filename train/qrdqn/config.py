@@ -74,6 +74,17 @@ class QRDQNConfig:
     """The teacher's share and margin weight fall linearly to 0 over this last share of training, so that
     the final agent flies on its own returns (0.5: over the last half; 0: the teacher stays to the end)
     [no teacher]."""
+    demo_episodes: int = 0
+    """Demonstrations: episodes the privileged planner flies once before training, kept beside the replay
+    with the margin loss on their actions (DQfD; train/qrdqn/demos.py; 0: none) [0]."""
+    demo_share: float = 0.25
+    """Share of every batch drawn from the demonstrations (--demo-episodes)."""
+    demo_planner_samples: int = 16
+    """The demonstrations' planner: sequences per search."""
+    demo_planner_horizon: int = 40
+    """The demonstrations' planner: policy steps per sequence."""
+    demo_planner_every: int = 2
+    """The demonstrations' planner: a search every this many policy steps."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip [0.5]."""
     hidden: int = 64
@@ -116,6 +127,9 @@ class RunConfig:
     """Chunks between orbax checkpoints of the whole training state."""
     eval_episodes: int = 1000
     """Fresh random-target episodes (noise on, greedy) to evaluate the final policy."""
+    demo_cache: Path | None = None
+    """Where the planner's demonstration flights are cached, shared by every run of the same episodes
+    (default: --runs-dir/demos)."""
     eval_obs_noise: float = sweep.task_default("obs_noise_std")
     """Observation noise std (scaled units) of that evaluation: the task's, whatever --obs-noise trained
     with (docs/environment.md#noise-settings)."""
@@ -186,5 +200,28 @@ def check_args(args: Args) -> None:
     check_flags(args.run, ["eval_episodes"], lambda v: v >= 0, ">= 0")
     check_flags(args.run, ["eval_obs_noise"], lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
     explore.check_teacher(a.teacher_share, a.teacher_margin, args.env.preset, args.env.residual)
+    check_demos(args)
     # every swept flag has a value; EnvConfig validates every weight, radius and range
-    sweep.env_configs(args.env)
+    sweep.check_shaping_gamma(sweep.env_configs(args.env), a.gamma, "--gamma")
+
+
+def check_demos(args: Args) -> None:
+    """--demo-episodes: the planner flies the preset's discrete actions, to one observation per decision."""
+    a = args.algo
+    check_flags(a, ["demo_episodes"], lambda v: 0 <= v <= 100_000, "in [0, 100000]")
+    if not a.demo_episodes:
+        return
+    check_flags(a, ["demo_share"], lambda v: 0.0 < v < 1.0, "in (0, 1) with --demo-episodes")
+    rows = explore.demo_rows(a)
+    if not 1 <= rows < a.batch_size:
+        raise UsageError(
+            f"--demo-share {a.demo_share} of --batch-size {a.batch_size}: at least one row, and one left"
+        )
+    if args.env.residual != "none" or a.obs_stack != 1:
+        raise UsageError(
+            "--demo-episodes needs --residual none and --obs-stack 1 (the planner's actions, one observation)"
+        )
+    try:
+        explore.demo_planner(a).check()
+    except ValueError as error:
+        raise UsageError(f"--demo-{str(error).replace('planner ', 'planner-', 1)}") from None

@@ -150,8 +150,23 @@ def check_teacher(share: float, margin: float, preset: str, residual: str = "non
 
 
 def margin_on(algo: Any) -> bool:
-    """Whether the trainer's margin loss runs: a margin weight and a teacher that flies."""
-    return algo.teacher_margin > 0 and algo.teacher_share > 0
+    """Whether the trainer's margin loss runs: a margin weight, and a teacher that flies or the planner's
+    demonstrations."""
+    return algo.teacher_margin > 0 and (algo.teacher_share > 0 or getattr(algo, "demo_episodes", 0) > 0)
+
+
+def demo_rows(algo: Any) -> int:
+    """Rows of each batch drawn from the planner's demonstrations (--demo-share of --batch-size)."""
+    return int(round(algo.demo_share * algo.batch_size)) if algo.demo_episodes else 0
+
+
+def demo_planner(algo: Any) -> Any:
+    """The demonstrations' planner budget (--demo-planner-samples, -horizon, -every)."""
+    from blimpjax.control.planner import PlannerSettings
+
+    return PlannerSettings(
+        samples=algo.demo_planner_samples, horizon=algo.demo_planner_horizon, every=algo.demo_planner_every
+    )
 
 
 def taught_rows(
@@ -161,7 +176,7 @@ def taught_rows(
     trainer scatters each batch over the devices) whose env, `rows_env` (batches, batch_size) counted
     over all envs, is one of the teacher's (its share times `scale`, `teacher_scale`); zeros where the
     margin loss is off (`margin_on`)."""
-    size = algo.batch_size // devices
+    size = rows_env.shape[1] // devices
     if not margin_on(algo):
         return jnp.zeros((rows_env.shape[0], size))
     flown = scale * flown_by_teacher(rows_env, num_envs, algo.teacher_share * scale)

@@ -32,7 +32,7 @@ from train.common.evaluate import finish_run
 from train.common.launch import UsageError
 from train.common.resume import resumed_config
 from train.common.sharding import AXIS, compile_stack, on_env_axis, replicated, stack, to_host
-from train.qrdqn import explore, loop, replay
+from train.qrdqn import demos, explore, loop, replay
 from train.qrdqn.config import Args, QRDQNConfig, check_args, make_args
 from train.qrdqn.losses import large_margin_loss, quantile_huber_loss
 from train.qrdqn.networks import QuantileNetwork, greedy_action
@@ -58,11 +58,14 @@ class RunnerState:
     exploration: explore.Exploration
     # (num_envs, input size): what the network reads, each env's observation or its memory (obs_stack)
     stack: jax.Array
+    # the planner's demonstrations under this member's reward (train.qrdqn.demos), (rows,); None without
+    demos: replay.Transition | None = None
 
 
-def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
+def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flights: dict | None = None):
     """`init(env_config, key)` builds the whole (global) training state of one agent;
-    `update(env_config, runner)` runs `log_every` iterations on one device's shard of it.
+    `update(env_config, runner)` runs `log_every` iterations on one device's shard of it. `flights`:
+    the planner's demonstration flights (`train.qrdqn.demos.load_or_fly`), or None.
 
     `update` is written for `shard_map` over the mesh axis `AXIS` of `num_devices` devices (one
     device is a mesh of one): each device steps its `num_envs / num_devices` envs, writes their
@@ -82,6 +85,8 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
     slots = config.buffer_size // n
     k, size = config.obs_stack, memory.input_size(config.obs_stack, num_actions, OBS_SIZE)
     decay_steps = max(1.0, config.epsilon_fraction * config.total_steps)
+    # rows of each batch drawn from the demonstrations (each device its share), the rest from the replay
+    demo_rows = explore.demo_rows(config) if flights is not None else 0
 
     def epsilon(env_steps):
         frac = jnp.clip(env_steps / decay_steps, 0.0, 1.0)
@@ -112,6 +117,9 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
             loss=jnp.float32(0.0),
             exploration=explore.init(n),
             stack=memory.start(env_state.obs, k, num_actions, jnp),
+            demos=None
+            if flights is None
+            else demos.transitions(env_config, flights, config.gamma, config.n_step),
         )
 
     def loss_fn(params, target_params, batch: replay.Transition, taught: jax.Array):
@@ -179,13 +187,24 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1):
         # Every gradient step's batch at once (the buffer does not change while they run): every
         # device draws the same rows and fills those of its own envs; the sum, scattered, gives
         # each device its share of each batch, in one collective per iteration.
-        batch_keys = jax.random.split(k_sample, config.gradient_steps_per_iteration())
-        slots, envs = jax.vmap(lambda k: replay.sample_rows(buffer, k, config.batch_size, n))(batch_keys)
+        gradient_steps = config.gradient_steps_per_iteration()
+        batch_keys = jax.random.split(k_sample, gradient_steps)
+        rows = config.batch_size - demo_rows
+        slots, envs = jax.vmap(lambda k: replay.sample_rows(buffer, k, rows, n))(batch_keys)
         batches = jax.vmap(lambda s, e: replay.gather_rows(buffer, s, e, offset))(slots, envs)
         batches = jax.tree.map(
             lambda x: jax.lax.psum_scatter(x, AXIS, scatter_dimension=1, tiled=True), batches
         )
         taught = explore.taught_rows(envs, config, n, num_devices, scale)  # 1.0: a row of the teacher's envs
+        if demo_rows:  # every device draws the same demonstration rows and keeps its share
+            pick = jax.random.randint(
+                jax.random.fold_in(k_sample, 1), (gradient_steps, demo_rows), 0, runner.demos.reward.shape[0]
+            )
+            local = demo_rows // num_devices
+            pick = jax.lax.dynamic_slice_in_dim(pick, jax.lax.axis_index(AXIS) * local, local, 1)
+            shown = jax.tree.map(lambda x: x[pick], runner.demos)
+            batches = jax.tree.map(lambda a, b: jnp.concatenate([a, b], 1), batches, shown)
+            taught = jnp.concatenate([taught, jnp.full((gradient_steps, local), scale)], 1)
 
         def gradient_step(carry, xs):
             (params, opt_state, _), (batch, batch_taught) = carry, xs
@@ -271,6 +290,7 @@ def partition_specs(abstract: RunnerState) -> RunnerState:
         loss=P(),
         exploration=on_env_axis(abstract.exploration, 0),
         stack=on_env_axis(abstract.stack, 0),
+        demos=replicated(abstract.demos),
     )
 
 
@@ -278,7 +298,13 @@ def compile_train(args: Args, devices: list, donate: bool = True):
     """`make_train` for the stack of a sweep's members, jitted, sharded over `devices`: `(start, chunk,
     network)`."""
     configs, algo = sweep.env_configs(args.env), explore.with_teacher_share(args.algo, args.env.preset)
-    init, update, network = make_train(algo, configs[0].num_actions, len(devices))
+    flights = None
+    if algo.demo_episodes:  # flown once for every member: the flights do not depend on the reward
+        cache = Path(args.run.demo_cache or Path(args.run.runs_dir) / "demos")
+        flights = demos.load_or_fly(
+            configs[0], explore.demo_planner(algo), algo.demo_episodes, args.run.seed, cache
+        )
+    init, update, network = make_train(algo, configs[0].num_actions, len(devices), flights)
     start, chunk = compile_stack(init, update, partition_specs, configs[0], devices, donate)
     return start, chunk, network
 

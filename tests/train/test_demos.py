@@ -1,0 +1,117 @@
+"""The planner's demonstrations (train/qrdqn/demos.py): their n-step transitions against a sum written
+out by hand, the cache, and a trainer whose batches hold them."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from blimpjax.control.planner import PlannerSettings
+from blimpjax.envs.config import make_config
+from train.common.sharding import stack
+from train.qrdqn import demos, explore
+from train.qrdqn.config import check_args
+from train.qrdqn.trainer import compile_train, make_args
+
+SETTINGS = PlannerSettings(samples=2, horizon=4, every=2)
+# the trainer's own training config (its observation noise 0.02), so that its run finds these flights cached
+CONFIG = make_config(
+    "paper", reward="task", episode_steps=12, target_xy_range_m=(-15.0, 15.0), obs_noise_std=0.02
+)
+
+
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("runs") / "demos"
+    flown = demos.load_or_fly(CONFIG, SETTINGS, 3, 0, cache)
+    return flown, cache
+
+
+def test_transitions_are_the_n_step_sums_of_the_flights(flights):
+    flown, _ = flights
+    gamma, n = 0.9, 3
+    rows = demos.transitions(CONFIG, flown, gamma, n)
+    rewards = np.asarray(demos.step_rewards(CONFIG, flown))
+    alive, crashed = flown["alive"], flown["crashed"]
+    episodes, steps = rewards.shape
+    i = 0
+    for e in range(episodes):
+        for t in range(steps):
+            if not alive[e, t]:
+                continue
+            total, discount, last = 0.0, 0.0, t
+            for k in range(n):  # the sum stops at the episode's end: a crash or the time limit
+                s = t + k
+                total += gamma**k * rewards[e, s]
+                last = s
+                if crashed[e, s] or s == steps - 1:
+                    discount = 0.0 if crashed[e, s] else gamma ** (k + 1)
+                    break
+            else:
+                discount = gamma**n
+            assert float(rows.reward[i]) == pytest.approx(total, rel=1e-5, abs=1e-5)
+            assert float(rows.discount[i]) == pytest.approx(discount, rel=1e-6)
+            np.testing.assert_allclose(rows.next_obs[i], flown["obs"][e, last], atol=1e-6)
+            np.testing.assert_allclose(rows.obs[i], flown["obs_before"][e, t])
+            assert int(rows.action[i]) == int(flown["action"][e, t])
+            i += 1
+    assert i == rows.reward.shape[0] == int(alive.sum())
+
+
+def test_the_flights_are_cached_and_keyed_by_what_changes_them(flights, capsys):
+    flown, cache = flights
+    again = demos.load_or_fly(CONFIG, SETTINGS, 3, 0, cache)
+    assert "from" in capsys.readouterr().out
+    for name in flown:
+        np.testing.assert_array_equal(again[name], flown[name])
+    key = demos.cache_key(CONFIG, SETTINGS, 3, 0)
+    assert demos.cache_key(CONFIG.replace(w_success=2.0), SETTINGS, 3, 0) == key  # the reward: no
+    assert demos.cache_key(CONFIG.replace(obs_noise_std=0.05), SETTINGS, 3, 0) != key
+    assert demos.cache_key(CONFIG, PlannerSettings(samples=4, horizon=4, every=2), 3, 0) != key
+    assert demos.cache_key(CONFIG, SETTINGS, 3, 1) != key
+
+
+def test_the_planner_labels_are_actions_of_the_preset(flights):
+    flown, _ = flights
+    assert flown["action"].dtype == np.int32
+    assert set(np.unique(flown["action"])) <= set(range(CONFIG.num_actions))
+
+
+def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flights, capsys):
+    _, cache = flights
+    args = make_args(
+        num_envs=16,
+        total_steps=16 * 4,
+        log_every=4,
+        batch_size=8,
+        gradient_steps=1,
+        learning_starts=0,
+        buffer_size=256,
+        demo_episodes=3,
+        demo_share=0.25,
+        demo_planner_samples=2,
+        demo_planner_horizon=4,
+        demo_planner_every=2,
+        episode_steps=12,
+        target_xy_range_m=(-15.0, 15.0),
+        reward="task",
+        runs_dir=str(cache.parent),
+    )
+    check_args(args)
+    assert explore.demo_rows(args.algo) == 2 and explore.margin_on(
+        explore.with_teacher_share(args.algo, "paper")
+    )
+    start, chunk, _ = compile_train(args, jax.devices()[:1], donate=False)
+    assert "from" in capsys.readouterr().out  # the flights the fixture flew, from the cache
+    configs = stack([CONFIG])
+    runner = start(configs, jax.random.PRNGKey(0)[None])
+    flown, _ = flights
+    assert runner.demos.reward.shape == (1, int(flown["alive"].sum()))
+    np.testing.assert_allclose(  # this member's reward, as transitions() computes it
+        runner.demos.reward[0],
+        demos.transitions(CONFIG, flown, args.algo.gamma, args.algo.n_step).reward,
+        rtol=1e-5,
+    )
+    runner, summary = chunk(configs, runner)
+    assert bool(np.all(summary["finite"])) and np.isfinite(float(summary["loss"][0]))
