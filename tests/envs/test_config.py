@@ -84,10 +84,23 @@ def test_every_env_field_has_a_flag_whose_default_is_envconfigs():
 def test_help_states_the_envconfig_defaults():
     text = _help(qrdqn.main)
     for flag, shown in [
-        ("--w-track", "(default: 0.95)"),
-        ("--navigate-z", "(default: --reward ours 0.1; --reward paper 0.1; --reward altitude 1)"),
+        (
+            "--w-track",
+            "(default: --reward ours 0.95; --reward paper 0.95; --reward altitude 0.95; --reward task 0)",
+        ),
+        (
+            "--navigate-z",
+            "(default: --reward ours 0.1; --reward paper 0.1; --reward altitude 1; --reward task 0.1)",
+        ),
         ("--success-radius-m", "(default: 10.0)"),
-        ("--w-progress", "(default: --reward ours 0.5; --reward paper 0; --reward altitude 0.5)"),
+        (
+            "--w-progress",
+            "(default: --reward ours 0.5; --reward paper 0; --reward altitude 0.5; --reward task 0)",
+        ),
+        (
+            "--w-time-to-go",
+            "(default: --reward ours 0; --reward paper 0; --reward altitude 0; --reward task 0.1)",
+        ),
         ("--buoyancy-range", "(default: --preset paper 1 1; --preset full 0.8 1.05)"),
     ]:
         start = text.index(flag)

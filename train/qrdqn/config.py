@@ -79,6 +79,9 @@ class QRDQNConfig:
     with the margin loss on their actions (DQfD; train/qrdqn/demos.py; 0: none) [0]."""
     demo_share: float = 0.25
     """Share of every batch drawn from the demonstrations (--demo-episodes)."""
+    demo_margin: float | None = None
+    """Weight of the margin loss on the demonstrations' rows (default: --teacher-margin; 0: their
+    transitions train the returns only)."""
     demo_planner_samples: int = 16
     """The demonstrations' planner: sequences per search."""
     demo_planner_horizon: int = 40
@@ -212,6 +215,7 @@ def check_demos(args: Args) -> None:
     if not a.demo_episodes:
         return
     check_flags(a, ["demo_share"], lambda v: 0.0 < v < 1.0, "in (0, 1) with --demo-episodes")
+    check_flags(a, ["demo_margin"], lambda v: v is None or v >= 0, ">= 0")
     rows = explore.demo_rows(a)
     if not 1 <= rows < a.batch_size:
         raise UsageError(

@@ -152,7 +152,14 @@ def check_teacher(share: float, margin: float, preset: str, residual: str = "non
 def margin_on(algo: Any) -> bool:
     """Whether the trainer's margin loss runs: a margin weight, and a teacher that flies or the planner's
     demonstrations."""
-    return algo.teacher_margin > 0 and (algo.teacher_share > 0 or getattr(algo, "demo_episodes", 0) > 0)
+    teacher = algo.teacher_margin > 0 and algo.teacher_share > 0
+    return teacher or (getattr(algo, "demo_episodes", 0) > 0 and demo_margin(algo) > 0)
+
+
+def demo_margin(algo: Any) -> float:
+    """The margin loss's weight on the demonstrations' rows (--demo-margin; default: --teacher-margin)."""
+    margin = getattr(algo, "demo_margin", None)
+    return algo.teacher_margin if margin is None else margin
 
 
 def demo_rows(algo: Any) -> int:

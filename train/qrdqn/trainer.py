@@ -87,6 +87,8 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
     decay_steps = max(1.0, config.epsilon_fraction * config.total_steps)
     # rows of each batch drawn from the demonstrations (each device its share), the rest from the replay
     demo_rows = explore.demo_rows(config) if flights is not None else 0
+    # the margin loss's weight: a row's weight is this times its `taught` value
+    margin_unit = config.teacher_margin if config.teacher_margin > 0 else 1.0
 
     def epsilon(env_steps):
         frac = jnp.clip(env_steps / decay_steps, 0.0, 1.0)
@@ -135,7 +137,9 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             if explore.margin_on(config)
             else 0.0
         )
-        return quantile_huber_loss(taken, target, config.kappa) + config.teacher_margin * taught_loss
+        # `taught` holds each row's margin weight over `margin_unit`: --teacher-margin on the teacher's rows,
+        # --demo-margin on a demonstration's, times the decay's scale
+        return quantile_huber_loss(taken, target, config.kappa) + margin_unit * taught_loss
 
     def iteration(env_config, runner: RunnerState, _):
         env = BlimpEnv(env_config)
@@ -195,7 +199,8 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
         batches = jax.tree.map(
             lambda x: jax.lax.psum_scatter(x, AXIS, scatter_dimension=1, tiled=True), batches
         )
-        taught = explore.taught_rows(envs, config, n, num_devices, scale)  # 1.0: a row of the teacher's envs
+        # 1.0 on a row of the teacher's envs (with its margin weight, margin_unit)
+        taught = explore.taught_rows(envs, config, n, num_devices, scale) * (config.teacher_margin > 0)
         if demo_rows:  # every device draws the same demonstration rows and keeps its share
             pick = jax.random.randint(
                 jax.random.fold_in(k_sample, 1), (gradient_steps, demo_rows), 0, runner.demos.reward.shape[0]
@@ -204,7 +209,8 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             pick = jax.lax.dynamic_slice_in_dim(pick, jax.lax.axis_index(AXIS) * local, local, 1)
             shown = jax.tree.map(lambda x: x[pick], runner.demos)
             batches = jax.tree.map(lambda a, b: jnp.concatenate([a, b], 1), batches, shown)
-            taught = jnp.concatenate([taught, jnp.full((gradient_steps, local), scale)], 1)
+            weight = scale * explore.demo_margin(config) / margin_unit
+            taught = jnp.concatenate([taught, jnp.full((gradient_steps, local), weight)], 1)
 
         def gradient_step(carry, xs):
             (params, opt_state, _), (batch, batch_taught) = carry, xs
