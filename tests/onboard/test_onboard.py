@@ -299,7 +299,8 @@ def test_controller_step_matches_jax_network(qrdqn_policy, jax_observe):
     expected = np.asarray(greedy_action(jax.jit(network.apply)(params, jax_observe(blimp, target))))
     assert len(np.unique(expected)) >= 3  # the random network does not answer one action everywhere
     velocity = velocity_ned(blimp)
-    commands = _random_commands(rng, 300, low, high)
+    # within the limits (at them too): a command held so far beyond its range is a fault (test_failsafe.py)
+    commands = np.clip(_random_commands(rng, 300, low, high), low, high)
     for i in range(300):
         decision = controller.step(
             blimp.position_ned[i],
