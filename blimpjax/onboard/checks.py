@@ -97,13 +97,13 @@ def attitude(name: str, array: np.ndarray, tolerance: float) -> tuple[np.ndarray
     if array.shape == (4,):
         norm = float(np.linalg.norm(array))
         if abs(norm - 1.0) > tolerance:
-            return None, f"{name} has norm {norm:.3g}, not 1 +- {tolerance:g}"
+            return None, f"{name} not of unit norm (norm {norm:.3g}, tolerance {tolerance:g})"
         return array / norm, None
     return array, None
 
 
 def within(name: str, value: float, bound: float, unit: str, what: str) -> str | None:
-    """A fault reason if `value` exceeds `bound`."""
+    """A fault reason if `value` exceeds `bound`: the measurement, what is wrong, the numbers in brackets."""
     if value > bound:
-        return f"{name} {what} {value:.3g} {unit}, beyond {bound:g} {unit}"
+        return f"{name} {what} ({value:.3g} {unit} > {bound:g} {unit})"
     return None

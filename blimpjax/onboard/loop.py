@@ -425,11 +425,11 @@ class OnboardController:
             elif value is None:
                 since, last = self._good.get(name, (None, None))
                 if last is None or self.clock_s - since > fs.dead_reckoning_s + 1e-9:
-                    gone = "" if last is None else f" for {self.clock_s - since:.1f} s"
+                    gone = "" if last is None else f" (for {self.clock_s - since:.1f} s)"
                     faults.append(f"{name} missing{gone}")
                 else:
                     estimates[name] = since
-                    notes.append(f"{name} missing: dead-reckoned {self.clock_s - since:.1f} s")
+                    notes.append(f"{name} missing: dead-reckoned ({self.clock_s - since:.1f} s)")
         if not faults:
             if "velocity_ned_mps" in estimates:
                 velocity = self._good["velocity_ned_mps"][1]
@@ -496,11 +496,12 @@ class OnboardController:
         fs, faults = self.failsafe, []
         if position is not None:
             distance = float(np.linalg.norm(target - position))
-            reason = checks.within("position_ned_m", distance, fs.max_target_distance_m, "m", "is")
-            faults += [reason + " from the target"] if reason else []
+            what = "too far from the target"
+            reason = checks.within("position_ned_m", distance, fs.max_target_distance_m, "m", what)
+            faults += [reason] if reason else []
         if velocity is not None:
             reason = checks.within(
-                "velocity_ned_mps", float(np.linalg.norm(velocity)), fs.max_speed_mps, "m/s", "speed"
+                "velocity_ned_mps", float(np.linalg.norm(velocity)), fs.max_speed_mps, "m/s", "too fast"
             )
             faults += [reason] if reason else []
         return faults
@@ -514,5 +515,5 @@ class OnboardController:
             return []
         unchanged = self.clock_s - self._frozen[0]
         if unchanged >= self.failsafe.frozen_s - 1e-9:
-            return [f"attitude unchanged for {unchanged:.1f} s (frozen IMU)"]
+            return [f"attitude frozen (unchanged for {unchanged:.1f} s)"]
         return []

@@ -62,11 +62,17 @@ def fly_good(c: OnboardController, steps: int):
 FAULTS = {
     "position with a NaN": ({"position_ned_m": [np.nan, 0.0, -50.0]}, "position_ned_m holds NaN"),
     "velocity with an inf": ({"velocity_ned_mps": [np.inf, 0.0, 0.0]}, "velocity_ned_mps holds inf"),
-    "quaternion all zeros": ({"attitude": [0.0, 0.0, 0.0, 0.0]}, "attitude has norm 0"),
+    "quaternion all zeros": ({"attitude": [0.0, 0.0, 0.0, 0.0]}, "attitude not of unit norm (norm 0"),
     "target with a NaN": ({"target_ned_m": [np.nan, 0.0, -50.0]}, "target_ned_m holds NaN"),
     "command with a NaN": ({"command": [np.nan] * 8}, "command holds NaN"),
-    "position 1e30 m away": ({"position_ned_m": [1e30, 0.0, -50.0]}, "from the target"),
-    "a speed of 100 m/s": ({"velocity_ned_mps": [100.0, 0.0, 0.0]}, "velocity_ned_mps speed 100"),
+    "position 1e30 m away": (
+        {"position_ned_m": [1e30, 0.0, -50.0]},
+        "position_ned_m too far from the target (1e+30 m > 2000 m)",
+    ),
+    "a speed of 100 m/s": (
+        {"velocity_ned_mps": [100.0, 0.0, 0.0]},
+        "velocity_ned_mps too fast (100 m/s > 30 m/s)",
+    ),
     "command out of range": ({"command": [0.9, 0, 0, 0, 0, 0, 0, 0]}, "command outside its range"),
 }
 
@@ -166,7 +172,7 @@ def test_a_missing_position_is_dead_reckoned_then_a_fault(controller):
     assert modes[:reckoned] == ["dead-reckoning"] * reckoned
     assert modes[reckoned:] == ["hold"] * 4, modes
     # the first step past 5 s (5.5 s after the last good position), and the velocity too
-    assert faults[reckoned] == "position_ned_m missing for 5.5 s; velocity_ned_mps missing for 5.5 s"
+    assert faults[reckoned] == "position_ned_m missing (for 5.5 s); velocity_ned_mps missing (for 5.5 s)"
 
 
 def test_a_missing_position_at_the_start_is_a_fault(controller):
@@ -222,7 +228,7 @@ def test_a_frozen_imu_is_a_fault_when_asked_for():
         decisions.append(good_step(c, command, k))  # the same quaternion, bit for bit, every step
         command = decisions[-1].command
     assert [d.mode for d in decisions] == ["policy"] * 4 + ["hold"] * 4
-    assert decisions[4].fault == "attitude unchanged for 2.0 s (frozen IMU)"
+    assert decisions[4].fault == "attitude frozen (unchanged for 2.0 s)"
     # an attitude that moves by one bit is a live IMU
     moved = good_step(c, command, 8, attitude=np.nextafter(QUATERNION, 2.0))
     assert moved.mode == "policy"
