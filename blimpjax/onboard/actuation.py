@@ -1,5 +1,6 @@
 """How an action becomes actuator commands, with numpy alone: the actuator order, the discrete actions'
-channels, the presets' command ranges and `Actuation` (the `EnvConfig` fields a policy file records).
+channels, the presets' command ranges, `Actuation` (the `EnvConfig` fields a policy file records), that
+record's reader and writer, and `ActuatorModel` (the simulator's actuator lag, to estimate positions).
 `blimpjax.onboard.loop` and `blimpjax.onboard.numpy_pid` build on it; tests/onboard/test_onboard.py proves
 it equal to the env's.
 """
@@ -7,8 +8,10 @@ it equal to the env's.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
-from typing import Any
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -162,3 +165,58 @@ class Actuation:
 
 # The `Actuation` fields a policy file records (its training EnvConfig's, under "actuation").
 ACTUATION_FIELDS = tuple(f.name for f in dataclasses.fields(Actuation) if f.name != "preset")
+
+
+def actuation_record(config: Any) -> dict[str, Any]:
+    """A training `EnvConfig`'s actuation as plain JSON values, for a policy file's metadata."""
+
+    def plain(value: Any) -> Any:
+        if isinstance(value, bool | int | float | str):
+            return value
+        array = np.asarray(value, np.float64)
+        return [float(x) for x in array] if array.ndim else float(array)
+
+    return {name: plain(getattr(config, name)) for name in ACTUATION_FIELDS}
+
+
+def recorded_actuation(metadata: dict, path: str | Path = "policy.npz", note: bool = False) -> dict[str, Any]:
+    """The actuation a policy file records, as `Actuation` / `EnvConfig` fields. A file written before the
+    record existed gives the increments of its "reward_config" (a sweep point's) and leaves the rest to
+    the preset; with `note`, one line on stderr says so."""
+    if "actuation" in metadata:
+        values = dict(metadata["actuation"])
+    else:
+        import sys
+
+        recorded = metadata.get("reward_config", {})
+        values = {name: recorded[name] for name in ACTUATION_FIELDS if name in recorded}
+        if note:
+            print(f"note: {path} records no actuation: its preset's, with its increments", file=sys.stderr)
+    unknown = set(values) - set(ACTUATION_FIELDS)
+    if unknown:
+        raise ValueError(f"{path}: unknown actuation fields {sorted(unknown)}")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+
+
+class ActuatorModel(NamedTuple):
+    """The simulator's actuators (dynamics.advance_actuators, BlimpParams' defaults), to estimate the
+    positions the observation holds where the flight controller does not measure them: motors
+    follow the command with a first-order lag, servo and fins move at a limited rate."""
+
+    motor_time_constant_s: float = 1.0
+    servo_rate_rad_s: float = 2.0
+    servo_max_rad: float = math.pi / 2
+    fin_rate_rad_s: float = 2.0
+    fin_max_deflection_rad: float = math.radians(45.0)
+
+    def advance(self, actuators: Vector, command: Vector, dt: float) -> np.ndarray:
+        """(8,) float32 actuator positions after holding `command` (normalised, clipped to [-1, 1]) for dt
+        s."""
+        actuators = np.asarray(actuators, np.float32)
+        target = np.clip(np.asarray(command, np.float32), -1.0, 1.0)
+        alpha = 1.0 - math.exp(-dt / self.motor_time_constant_s)
+        rate = np.full(NUM_ACTUATORS, dt * self.fin_rate_rad_s / self.fin_max_deflection_rad, np.float32)
+        rate[SERVO] = dt * self.servo_rate_rad_s / self.servo_max_rad
+        moved = actuators + np.clip(target - actuators, -rate, rate)
+        moved[:3] = actuators[:3] + np.float32(alpha) * (target[:3] - actuators[:3])
+        return moved
