@@ -7,7 +7,7 @@ Two kinds of bad input, told apart here:
   unit norm, a position or speed beyond what the blimp can reach, a command outside its range): a short
   reason naming the measurement, which the controller answers with its failsafe (`Failsafe`).
 
-The bounds are `Failsafe`'s fields; docs/environment.md ("The onboard loop's failsafe") states them with
+The bounds are `Failsafe`'s fields; docs/onboard.md states them with
 the physics behind each.
 """
 
