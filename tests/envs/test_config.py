@@ -58,7 +58,9 @@ def test_the_main_jobs_flags_build_envconfig_defaults():
 def test_ppo_flags_build_envconfig_defaults_with_continuous_actions():
     config = ppo.env_config(tyro.cli(ppo.Args, args=[]))
     assert config.continuous
-    assert _fields_equal(config, EnvConfig(), skip=("continuous",)) == []
+    # the time-to-go shaping's discount is PPO's own (--discounting 0.97), not the task's 0.995
+    assert float(config.shaping_gamma) == pytest.approx(ppo.Args().discounting)
+    assert _fields_equal(config, EnvConfig(), skip=("continuous", "shaping_gamma")) == []
 
 
 def test_every_env_field_has_a_flag_whose_default_is_envconfigs():

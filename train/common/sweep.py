@@ -101,9 +101,13 @@ def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None) -> 
     paper_reward = ", ".join(f"{k} {v:g}" for k, v in REWARDS["paper"].items())
     altitude_reward = ", ".join(f"{k} {v:g}" for k, v in REWARDS["altitude"].items())
     preset_help = tyro.conf.arg(help=EnvConfig.__dataclass_fields__["preset"].metadata["help"])
+    task_reward = ", ".join(f"{k} {v:g}" for k, v in REWARDS["task"].items())
     reward_help = tyro.conf.arg(
         help=f"ours: the paper's eq. (5)-(9) plus our progress term; paper: the paper's reward "
-        f"exactly ({paper_reward}); altitude: ours with {altitude_reward} (the residual recipe's)."
+        f"exactly ({paper_reward}); altitude: ours with {altitude_reward} (the residual recipe's); "
+        f"task: time inside the sphere, a crash penalty and the time-to-go shaping ({task_reward}; "
+        "--shaping-gamma must be the learner's discount), the one whose order is the task's "
+        "(python -m eval.score.reward_check)."
     )
     specs: list[tuple[str, Any, dataclasses.Field]] = [
         ("preset", Annotated[Literal["paper", "full"], preset_help], dataclasses.field(default="paper")),

@@ -56,7 +56,8 @@ from train.common.policy_file import export_ppo_policy
 from train.common.resume import resumed_config
 from train.ppo import brax_env as ppo_brax
 
-EnvFlag = sweep.env_flags(sweep=False)
+# the time-to-go shaping at PPO's own discount (--discounting 0.97), so that --reward task needs no flag more
+EnvFlag = sweep.env_flags(sweep=False, trainer_defaults={"shaping_gamma": 0.97})
 
 
 @dataclasses.dataclass
