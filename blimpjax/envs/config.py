@@ -258,8 +258,10 @@ PRESET_FIELDS: dict[str, dict[str, Any]] = {
         "target_altitude_range_m": (20.0, 150.0),
     },
 }
-# Where a reward departs from `EnvConfig()`'s: "ours" is the main job's (the paper's eq. (5)-(9)
-# plus the progress term, which the trainer's reward sweep chose), "paper" the paper's exactly.
+# Where a reward departs from `EnvConfig()`'s: "ours" is EnvConfig()'s and the shipped agents' before
+# "task" (the paper's eq. (5)-(9) plus the progress term, which the trainer's reward sweep chose), "paper"
+# the paper's exactly. "task", train.qrdqn's default, pays time inside the sphere, charges a crash and shapes
+# with the time to go: the only one whose returns rank controllers as the task does (eval.score.reward_check).
 # "altitude" is ours with the altitude error weighed as much as the planar distance (navigate_z, hover_z
 # 1), a crash penalty and the success term doubled: the residual recipe's (docs/training.md, "Residual
 # actions"). Under "ours" an agent that the teacher does not hold flies to its own altitude and stays there.

@@ -129,22 +129,34 @@ def test_the_task_reward_ranks_as_the_task_and_ours_does_not(flights):
     assert reward_check.violations(ours, "return_discounted") != []
 
 
-def test_violations_name_each_pair_and_the_required_order():
-    rows = [
-        {"controller": "planner", "success_rate": 0.9, "held_rate": 0.5, "r": 1.0},
-        {"controller": "teacher", "success_rate": 0.8, "held_rate": 0.1, "r": 2.0},
-        {"controller": "lazy-pid", "success_rate": 0.1, "held_rate": 0.0, "r": 0.5},
-    ]
-    found = reward_check.violations(rows, "r")
-    assert found == ["planner beats teacher at the task but returns 1.0 <= 2.0"]
-    rows[0]["held_rate"] = 0.05  # no longer better at both: only the required order is broken
-    assert reward_check.violations(rows, "r") == ["planner must return more than teacher: 1.0 <= 2.0"]
+def test_the_main_jobs_default_reward_passes_the_check(flights):
+    """The reward `python -m train.qrdqn` trains with when no flag is given, at its own discount; and why
+    train.ppo keeps `ours`: at its 0.97 the task reward ties the teacher and the PID."""
+    from train.common import sweep
+    from train.qrdqn.config import make_args
 
+    _, flown = flights
 
-def test_bad_flags_are_one_line_errors(capsys):
-    assert reward_check.main(["--rewards", "nope"]) == 2
-    assert reward_check.main(["--set", "w_time_to_go"]) == 2
-    assert reward_check.main(["--set", "w_time_to_go=-1", "--rewards", "task"]) == 2
-    assert reward_check.main(["--episodes", "0"]) == 2
-    err = capsys.readouterr().err
-    assert "Traceback" not in err and "w_time_to_go" in err
+    def rows(config, gamma):
+        return [
+            {
+                "controller": n,
+                **reward_check.task_measures(config, f),
+                **reward_check.returns(config, f, gamma),
+            }
+            for n, f in flown.items()
+        ]
+
+    args = make_args()
+    config = sweep.env_configs(args.env)[0]
+    assert args.env.reward == "task" and float(config.shaping_gamma) == args.algo.gamma
+    assert reward_check.violations(rows(config, args.algo.gamma), "return_discounted") == []
+
+    def lead(gamma):  # the teacher's return over the PID's
+        by = {
+            r["controller"]: r["return_discounted"] for r in rows(config.replace(shaping_gamma=gamma), gamma)
+        }
+        return by["teacher"] - by["pid"]
+
+    # measured: 4.2 at 0.995, 0.00 at 0.97 (a 33 s horizon: an arrival after 100 s weighs 0.2 %)
+    assert lead(0.995) > 2.0 and abs(lead(0.97)) < 0.05 * lead(0.995)

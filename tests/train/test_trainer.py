@@ -187,6 +187,8 @@ TINY = dict(
 TINY |= dict(
     n_step=1, target_update_interval=100_000, epsilon_end=0.02, epsilon_fraction=0.2, gradient_steps=1
 )
+# The reward these mechanics were written for (w_track 0.95 by default), not the main job's `task`.
+TINY |= dict(reward="ours")
 
 
 def _stack(configs):
@@ -480,7 +482,10 @@ def test_tiny_run_results_and_policy(tiny_run):
     args = tyro.cli(Args, args=E2E_FLAGS)
     assert member["member"] == 0 and member["seed"] == 0
     assert member["config"] == point_values(env_configs(args)[0])
-    assert member["config"]["w_progress"] == 0.5 and member["config"]["success_radius_m"] == 10.0
+    # the main job's default reward, `task`: no progress term, the time-to-go shaping at the learner's gamma
+    assert member["config"]["w_progress"] == 0.0 and member["config"]["success_radius_m"] == 10.0
+    assert member["config"]["w_time_to_go"] == pytest.approx(0.1)
+    assert member["config"]["shaping_gamma"] == 0.995
     assert 0.0 <= member["success_rate"] <= 1.0
     # 8 evaluation episodes
     assert member["success_rate"] * 8 == pytest.approx(round(member["success_rate"] * 8))

@@ -92,11 +92,12 @@ def varying_defaults(name: str) -> dict[str, Any] | None:
     return values or None
 
 
-def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None) -> type:
+def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None, reward: str = "task") -> type:
     """A dataclass of the env flags for tyro: preset, reward and one field per numeric EnvConfig field.
 
     `trainer_defaults` gives a scalar field a training default of the trainer's own in place of
-    EnvConfig's (which stays the task's, what the evaluations fly); its help names both."""
+    EnvConfig's (which stays the task's, what the evaluations fly); its help names both. `reward` is the
+    trainer's default `--reward`."""
     trainer_defaults = trainer_defaults or {}
     paper_reward = ", ".join(f"{k} {v:g}" for k, v in REWARDS["paper"].items())
     altitude_reward = ", ".join(f"{k} {v:g}" for k, v in REWARDS["altitude"].items())
@@ -111,7 +112,7 @@ def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None) -> 
     )
     specs: list[tuple[str, Any, dataclasses.Field]] = [
         ("preset", Annotated[Literal["paper", "full"], preset_help], dataclasses.field(default="paper")),
-        ("reward", Annotated[Literal[tuple(REWARDS)], reward_help], dataclasses.field(default="ours")),
+        ("reward", Annotated[Literal[tuple(REWARDS)], reward_help], dataclasses.field(default=reward)),
     ]
     for field in _fields():
         name, help_text = field.name, field.metadata.get("help", "")

@@ -56,8 +56,10 @@ from train.common.policy_file import export_ppo_policy
 from train.common.resume import resumed_config
 from train.ppo import brax_env as ppo_brax
 
-# the time-to-go shaping at PPO's own discount (--discounting 0.97), so that --reward task needs no flag more
-EnvFlag = sweep.env_flags(sweep=False, trainer_defaults={"shaping_gamma": 0.97})
+# PPO keeps the reward `ours`: at its discount 0.97 (a 33 s horizon in a 200 s episode) the task reward's
+# returns barely tell controllers apart (docs/training.md, "PPO on the task reward"); with --reward task the
+# time-to-go shaping defaults to that discount, as its policy invariance needs.
+EnvFlag = sweep.env_flags(sweep=False, trainer_defaults={"shaping_gamma": 0.97}, reward="ours")
 
 
 @dataclasses.dataclass
