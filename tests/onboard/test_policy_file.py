@@ -21,6 +21,8 @@ import pytest
 from blimpjax.onboard.policy import NumpyPolicy
 
 SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "main-qrdqn" / "policy.npz"
+# a shipped file written before the actuation was recorded
+UNRECORDED = SHIPPED.parents[1] / "paper-qrdqn" / "policy.npz"
 
 
 def _parts() -> tuple[dict, dict]:
@@ -163,11 +165,11 @@ def test_a_policy_flies_the_actuation_it_was_trained_with(tmp_path, monkeypatch,
         assert float(getattr(config, name)) == pytest.approx(value), name
     assert tuple(onboard.thrust_range) == (0.0, 0.5) and onboard.dt == 0.1 and onboard.increment_per_tick
     assert "records no actuation" not in capsys.readouterr().err
-    old = OnboardController.from_npz(SHIPPED).actuation
+    old = OnboardController.from_npz(UNRECORDED).actuation
     assert old.ticks_per_step == 5 and old.thrust_increment == pytest.approx(0.01)
     assert (
         capsys.readouterr().err.strip()
-        == f"note: {SHIPPED} records no actuation: its preset's, with its increments"
+        == f"note: {UNRECORDED} records no actuation: its preset's, with its increments"
     )
 
 
