@@ -402,7 +402,8 @@ def test_cli_unknown_preset_is_one_line_and_exit_2(capsys):
 
 BASE_FLAGS = "--num-envs 16 --log-every 2 --batch-size 32 --buffer-size 256 --learning-starts 0".split()
 BASE_FLAGS += "--checkpoint-every 1 --target-update-interval 48 --n-step 2 --epsilon-end 0.02".split()
-E2E_FLAGS = BASE_FLAGS + [
+BASE_FLAGS += ["--num-evals", "0"]  # the runs below resume and compare; the tiny run has the curve
+E2E_FLAGS = [*BASE_FLAGS[:-2], "--num-evals", "2", "--curve-episodes", "8"] + [
     "--total-steps",
     str(16 * 2 * 2),
     "--epsilon-fraction",
@@ -414,7 +415,7 @@ E2E_FLAGS = BASE_FLAGS + [
 ]
 CSV_HEADER = (
     "member,config,seed,chunk,env_steps,wall_s,steps_per_s,episodes,success_rate,held_rate,return_mean,"
-    "crashes,loss,epsilon"
+    "crashes,loss,epsilon,greedy_success_rate,greedy_held_rate,eval_s"
 )
 
 
@@ -474,6 +475,13 @@ def test_tiny_run_metrics_csv(tiny_run):
         assert float(r["epsilon"]) == pytest.approx(0.02)  # decayed over 12.8 env steps
         assert 0.0 <= float(r["held_rate"]) <= float(r["success_rate"]) <= 1.0  # held implies reached
         assert int(r["episodes"]) >= 0 and int(r["crashes"]) >= 0
+        # --num-evals 2 over 2 chunks: a greedy evaluation after each, its time counted apart
+        assert 0.0 <= float(r["greedy_held_rate"]) <= float(r["greedy_success_rate"]) <= 1.0
+        assert 0.0 < float(r["eval_s"]) < float(r["wall_s"])
+        # 8 curve episodes
+        greedy = float(r["greedy_success_rate"])
+        assert greedy * 8 == pytest.approx(round(greedy * 8))
+    assert float(rows[1]["eval_s"]) > float(rows[0]["eval_s"])
 
 
 def test_tiny_run_results_and_policy(tiny_run):
@@ -491,6 +499,10 @@ def test_tiny_run_results_and_policy(tiny_run):
     assert member["success_rate"] * 8 == pytest.approx(round(member["success_rate"] * 8))
     assert math.isfinite(member["return_mean"])
     assert results["wall_s"] > 0.0
+    # where the greedy curve first reached 50 / 80 / 90 % (a tiny run: nowhere, or at one of its 2 chunks)
+    first = member["greedy_success_first"]
+    assert set(first) == {"0.5", "0.8", "0.9"}
+    assert all(hit is None or hit["env_steps"] in (32, 64) for hit in first.values())
     # Trained with the trainer's observation noise, evaluated under the task's.
     assert member["config"]["obs_noise_std"] == 0.02 and results["eval_obs_noise_std"] == 0.05
     policy = NumpyPolicy.load(tiny_run.run_dir / "policy.npz")
@@ -589,7 +601,7 @@ def test_resume_is_bit_exact(resume_runs):
 
 
 def test_resumed_log_rows_match_the_uninterrupted_run(resume_runs):
-    timing = ("wall_s", "steps_per_s")
+    timing = ("wall_s", "steps_per_s", "eval_s")
     rows_a = {
         r["chunk"]: {k: v for k, v in r.items() if k not in timing}
         for r in _rows(resume_runs.a / "metrics.csv")
@@ -706,7 +718,7 @@ def test_resume_extends_a_run_from_its_newest_intact_checkpoint(damaged_run, res
     assert [r["chunk"] for r in rows] == ["1", "2", "3", "4", "5", "6"]
     # Chunk 4 trained again from checkpoint 3 is the uninterrupted run's chunk 4 (epsilon has decayed in
     # both).
-    timing = ("wall_s", "steps_per_s")
+    timing = ("wall_s", "steps_per_s", "eval_s")
     again = {k: v for k, v in rows[3].items() if k not in timing}
     assert again == {k: v for k, v in _rows(resume_runs.a / "metrics.csv")[3].items() if k not in timing}
 

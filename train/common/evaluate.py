@@ -7,6 +7,7 @@ own step, noise and reward, the same code `eval.score.tasks` flies.
 
 from __future__ import annotations
 
+import csv
 import time
 from collections.abc import Callable
 from typing import Any
@@ -91,6 +92,35 @@ def evaluate_policy(
     }
 
 
+def curve_evaluator(
+    act: Callable[[Any], Callable[[jax.Array], jax.Array]],
+    stacked_config: EnvConfig,
+    seed: int,
+    episodes: int,
+    obs_noise_std: float,
+    obs_stack: int = 1,
+) -> Callable[[Any], dict[str, jax.Array]]:
+    """The learning curve's greedy evaluation (train.qrdqn --num-evals): `evaluate(params)` flies every
+    member's `act(params_i)` at once, in its own env config of `stacked_config` (stacked along the
+    members) at `obs_noise_std`, on the same `episodes` episodes each time (drawn from the final
+    evaluation's key, `PRNGKey(10000 + seed)`). Returns per member its `success_rate` and `held_rate`."""
+    config = stacked_config.replace(obs_noise_std=jnp.full_like(stacked_config.obs_noise_std, obs_noise_std))
+    key = jax.random.PRNGKey(10_000 + seed)
+
+    def one(params, env_config):
+        metrics = evaluate_policy(act(params), env_config, key, episodes, obs_stack=obs_stack)
+        return {k: metrics[k] for k in ("success_rate", "held_rate")}
+
+    fly = jax.jit(jax.vmap(one))
+    return lambda params: fly(params, config)
+
+
+def eval_chunks(num_evals: int, num_chunks: int) -> list[int]:
+    """The chunks (1-based) after which --num-evals evaluates: evenly spaced, the last after the last
+    chunk, at most one per chunk."""
+    return sorted({max(1, round(k * num_chunks / num_evals)) for k in range(1, num_evals + 1)})
+
+
 def success_by_altitude(
     reached: np.ndarray, altitude_m: np.ndarray, band_m: float = 25.0
 ) -> dict[str, float]:
@@ -137,6 +167,25 @@ def print_table(results: list[dict], names: list[str]) -> None:
         )
     for r in results:
         print_bands(r["member"], r)
+    for r in results:
+        member, first = r["member"] if len(results) > 1 else None, r.get("greedy_success_first")
+        print_first_reached(member, first, "training time, evaluations excluded")
+
+
+def print_first_reached(member: int | None, first: dict | None, clock: str = "training time") -> None:
+    """One line: where the greedy curve first reached each success threshold (`logs.first_reached`),
+    in env steps and in seconds of `clock` (the hit's `training_s` where it has one, else `wall_s`)."""
+    if not first:
+        return
+    cells = []
+    for threshold, hit in first.items():
+        if hit is None:
+            cells.append(f"{float(threshold):.0%} not reached")
+        else:
+            seconds = hit.get("training_s", hit["wall_s"])
+            cells.append(f"{float(threshold):.0%} at {hit['env_steps'] / 1e6:.1f} M steps, {seconds:.0f} s")
+    who = "" if member is None else f"member {member} "
+    print(f"{who}greedy success first reached: {'; '.join(cells)} ({clock})")
 
 
 def finish_run(run_dir, act, params, members: list, run: Any, algo: Any, t0: float) -> None:
@@ -171,6 +220,11 @@ def finish_run(run_dir, act, params, members: list, run: Any, algo: Any, t0: flo
             actuation_record(config),
         )
         results.append(row)
+    curve = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    for row in results:
+        mine = [r for r in curve if int(r["member"]) == row["member"]]
+        if any(r.get("greedy_success_rate") for r in mine):
+            row["greedy_success_first"] = logs.first_reached(mine, "greedy_success_rate")
     summary = {
         "wall_s": time.perf_counter() - t0,
         "eval_obs_noise_std": run.eval_obs_noise,

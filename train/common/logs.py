@@ -26,7 +26,12 @@ TRAINING_COLUMNS = {
     "loss": ".5f",
     "epsilon": ".3f",
 }
-CSV_HEADER = ",".join((*POSITION_COLUMNS, *TRAINING_COLUMNS))
+# The greedy evaluation of --num-evals (empty on the chunks without one), and the seconds spent in those
+# evaluations so far: `wall_s - eval_s` is the training's own time.
+GREEDY_COLUMNS = {"greedy_success_rate": ".4f", "greedy_held_rate": ".4f", "eval_s": ".1f"}
+CSV_HEADER = ",".join((*POSITION_COLUMNS, *TRAINING_COLUMNS, *GREEDY_COLUMNS))
+# The greedy success rates whose first crossing results.json records (`first_reached`).
+SUCCESS_THRESHOLDS = (0.5, 0.8, 0.9)
 
 
 def csv_cells(values: dict[str, Any]) -> list[str]:
@@ -37,6 +42,32 @@ def csv_cells(values: dict[str, Any]) -> list[str]:
     ]
 
 
+def greedy_cells(greedy: dict[str, Any] | None, eval_s: float) -> list[str]:
+    """The `GREEDY_COLUMNS` cells of one member's row: its greedy evaluation, or empty cells without one."""
+    rates = ("", "") if greedy is None else (f"{greedy['success_rate']:.4f}", f"{greedy['held_rate']:.4f}")
+    return [*rates, f"{eval_s:.1f}"]
+
+
+def first_reached(
+    rows: list[dict[str, str]], column: str, thresholds: tuple[float, ...] = SUCCESS_THRESHOLDS
+) -> dict[str, dict[str, float] | None]:
+    """Where a metrics.csv curve (one member's rows, in order) first reached each threshold: per threshold
+    ("0.9") its env steps, its `wall_s` and, where the log has `eval_s`, the training's own seconds
+    (`wall_s - eval_s`); None where the curve never got there."""
+    out: dict[str, dict[str, float] | None] = {}
+    for threshold in thresholds:
+        out[f"{threshold:g}"] = None
+        for row in rows:
+            if row.get(column) not in (None, "") and float(row[column]) >= threshold:
+                wall = float(row["wall_s"])
+                hit = {"env_steps": int(row["env_steps"]), "wall_s": wall}
+                if row.get("eval_s") not in (None, ""):
+                    hit["training_s"] = round(wall - float(row["eval_s"]), 1)
+                out[f"{threshold:g}"] = hit
+                break
+    return out
+
+
 class MetricsLog:
     """metrics.csv: a header, then rows; on resume, the rows after the restored chunk are dropped."""
 
@@ -44,6 +75,8 @@ class MetricsLog:
         self.path = path
         if resume_from > 0 and path.exists() and chunk_column is not None:
             head, *rows = path.read_text().splitlines(keepends=True)
+            if header.startswith(head.rstrip("\n") + ","):  # a run from before the newer columns
+                head = header.rstrip("\n") + "\n"
             text = head + "".join(r for r in rows if int(r.split(",")[chunk_column]) <= resume_from)
         else:
             text = header.rstrip("\n") + "\n"
@@ -80,12 +113,12 @@ class Board:
             self.writers[member] = SummaryWriter(logdir, purge_step=self.purge_step, filename_suffix=suffix)
         return self.writers[member]
 
-    def scalars(self, member: int, step: int, values: dict[str, float]) -> None:
+    def scalars(self, member: int, step: int, values: dict[str, float], group: str = "train") -> None:
         if not self.enabled:
             return
         writer = self._writer(member)
         for name, value in values.items():
-            writer.add_scalar(f"train/{name}", float(value), step)
+            writer.add_scalar(f"{group}/{name}", float(value), step)
         writer.flush()
 
     def hparams(self, member: int, hparams: dict[str, Any], metrics: dict[str, float]) -> None:

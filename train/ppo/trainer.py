@@ -36,6 +36,7 @@ Usage, logged metrics and the defaults: docs/training.md ("PPO").
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import sys
 import time
@@ -49,7 +50,7 @@ import blimpjax.envs.blimp
 from blimpjax.envs.config import EnvConfig
 from blimpjax.onboard.loop import actuation_record
 from train.common import checkpoints, launch, logs, rundir, sweep
-from train.common.evaluate import evaluate_policy, print_bands, result_row
+from train.common.evaluate import evaluate_policy, print_bands, print_first_reached, result_row
 from train.common.launch import UsageError, check_flags, parse, run_cli
 from train.common.plots import plot_learning_curve
 from train.common.policy_file import export_ppo_policy
@@ -389,6 +390,9 @@ def run(args: Args, devices: list) -> Path:
         else:
             metrics = jax.tree.map(np.asarray, evaluate(params, eval_key, args.eval_episodes))
         row |= final_metrics(metrics, args.eval_episodes)
+    row["greedy_success_first"] = logs.first_reached(
+        list(csv.DictReader((run_dir / "metrics.csv").open())), "success_rate"
+    )
     results = {"algorithm": "ppo", "wall_s": time.perf_counter() - t0, "members": [row]}
     rundir.write_json(run_dir / "results.json", results)
     board.close()
@@ -467,6 +471,7 @@ def print_results(row: dict) -> None:
         f"|alt err| {row['altitude_error_m']:.1f} m  crashes {row['crash_rate']:.3f}"
     )
     print_bands(None, row)
+    print_first_reached(None, row.get("greedy_success_first"), "wall time, evaluations included")
 
 
 def main(argv: list[str] | None = None) -> int:

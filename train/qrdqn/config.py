@@ -130,6 +130,12 @@ class RunConfig:
     """Chunks between orbax checkpoints of the whole training state."""
     eval_episodes: int = 1000
     """Fresh random-target episodes (noise on, greedy) to evaluate the final policy."""
+    num_evals: int = 24
+    """Greedy evaluations during training, evenly spaced, the last after the last chunk: the learning
+    curve's solid line, metrics.csv's greedy columns and results.json's greedy_success_first (0: none)."""
+    curve_episodes: int = 128
+    """Fresh random-target episodes per evaluation during training (the same ones each time; greedy,
+    under --eval-obs-noise)."""
     demo_cache: Path | None = None
     """Where the planner's demonstration flights are cached, shared by every run of the same episodes
     (default: --runs-dir/demos)."""
@@ -200,7 +206,8 @@ def check_args(args: Args) -> None:
     if args.placement.devices < 0:
         raise UsageError(f"--devices must be >= 0 (0: all), got {args.placement.devices}")
     check_flags(a, ["learning_starts"], lambda v: v >= 0, ">= 0")
-    check_flags(args.run, ["eval_episodes"], lambda v: v >= 0, ">= 0")
+    check_flags(args.run, ["eval_episodes", "num_evals"], lambda v: v >= 0, ">= 0")
+    check_flags(args.run, ["curve_episodes"], lambda v: v >= 1, ">= 1")
     check_flags(args.run, ["eval_obs_noise"], lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
     explore.check_teacher(a.teacher_share, a.teacher_margin, args.env.preset, args.env.residual)
     check_demos(args)

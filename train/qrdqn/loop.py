@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable, Collection
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,8 @@ def train_chunks(
     checkpoint_every: int,
     resume: bool,
     where: str,
+    evaluate: Callable[[Any], dict[str, Any]] | None = None,
+    eval_chunks: Collection[int] = (),
 ) -> tuple[Any, float]:
     """The host loop of a chunked run: `runner, summary = chunk(runner)` until `total_steps`, a
     progress line and one metrics.csv row per member and chunk, an orbax checkpoint every
@@ -54,6 +57,10 @@ def train_chunks(
     (a chunk whose loss or parameters are not finite stops the run: a RunError). Every process of a
     multi-host run calls it (orbax saves from all of them); process 0 alone logs. Returns the
     last state and the `time.perf_counter()` at which the loop began.
+
+    `evaluate(runner)`, after each chunk numbered in `eval_chunks` (1-based), is the greedy evaluation of
+    --num-evals: per member its `success_rate` and `held_rate`, logged in metrics.csv's greedy columns
+    and TensorBoard's `greedy/`; its seconds are counted apart (`eval_s`) from the training's.
     """
     import jax
     import numpy as np
@@ -77,7 +84,7 @@ def train_chunks(
     board = logs.Board(run_dir, purge_step=purge_step, enabled=lead)
     where += f" on {jax.process_count()} processes" if jax.process_count() > 1 else ""
     say(f"training {len(members)} agent(s) x {where}, {total_steps:,} env steps each -> {run_dir}")
-    t0 = time.perf_counter()
+    t0, eval_s, eval_chunks = time.perf_counter(), 0.0, set(eval_chunks) if evaluate and lead else set()
     for c in range(first, num_chunks):
         tc = time.perf_counter()
         runner, summary = chunk(runner)
@@ -85,19 +92,30 @@ def train_chunks(
         wall, rate = time.perf_counter() - t0, chunk_steps * len(members) / (time.perf_counter() - tc)
         env_steps = (c + 1) * chunk_steps
         stats = training_statistics(summary)
+        greedy = None
+        if c + 1 in eval_chunks:
+            te = time.perf_counter()
+            greedy = to_host(evaluate(runner))
+            eval_s += time.perf_counter() - te
+            wall = time.perf_counter() - t0
         rows = []
         for i, (g, s) in enumerate(members):
             values = {name: column[i] for name, column in stats.items()}
+            mine = None if greedy is None else {k: float(v[i]) for k, v in greedy.items()}
             rows.append(
                 [i, g, seed + s, c + 1, env_steps, f"{wall:.1f}", f"{rate:.0f}", *logs.csv_cells(values)]
+                + logs.greedy_cells(mine, eval_s)
             )
             board.scalars(i, env_steps, values | {"env_steps_per_s": rate})
+            if mine is not None:
+                board.scalars(i, env_steps, mine, group="greedy")
         log.write(rows)
+        shown = "" if greedy is None else f"  greedy {np.mean(greedy['success_rate']):.2f}"
         say(
             f"[{env_steps / total_steps:6.1%}] {env_steps:>12,} steps  {rate:>9,.0f} steps/s  "
             f"success {stats['success_rate'].mean():.2f}  held {stats['held_rate'].mean():.2f}  "
             f"return {stats['return_mean'].mean():8.2f}  eps {summary['epsilon'].mean():.2f}  "
-            f"loss {summary['loss'].mean():.4f}  {wall:6.0f} s",
+            f"loss {summary['loss'].mean():.4f}  {wall:6.0f} s{shown}",
             flush=True,
         )
         if "finite" in summary and not np.all(summary["finite"]):
