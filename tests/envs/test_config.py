@@ -45,13 +45,16 @@ def _help(main) -> str:
 def test_the_main_jobs_flags_build_envconfig_defaults():
     args = tyro.cli(qrdqn.Args, args=[])
     (config,) = sweep.env_configs(args.env)
-    # The trainer's own training default: less observation noise than the task's, which it evaluates under.
-    assert _fields_equal(config, EnvConfig()) == ["obs_noise_std"]
+    # The trainer's own training default: less observation noise than the task's, which it evaluates under;
+    # its reward is `task` (the library's EnvConfig() keeps `ours`)
+    assert _fields_equal(config, make_config(reward="task")) == ["obs_noise_std"]
+    differ = sorted(k for k, v in REWARDS["task"].items() if v != getattr(EnvConfig(), k))
+    assert sorted(_fields_equal(make_config(reward="task"), EnvConfig())) == differ
     assert float(config.obs_noise_std) == pytest.approx(0.02) and sweep.QRDQN_TRAINING_DEFAULTS == {
         "obs_noise_std": 0.02
     }
     assert args.run.eval_obs_noise == pytest.approx(float(EnvConfig().obs_noise_std)) == pytest.approx(0.05)
-    # the main job's reward: the paper's plus our progress term
+    # the library's default reward, ours: the paper's plus our progress term
     assert float(EnvConfig().w_progress) == 0.5
 
 
@@ -110,7 +113,7 @@ def test_help_states_the_envconfig_defaults():
 
 
 def test_reward_paper_is_the_papers_reward_and_one_switch_away():
-    (ours,) = sweep.env_configs(tyro.cli(qrdqn.Args, args=[]).env)
+    (ours,) = sweep.env_configs(tyro.cli(qrdqn.Args, args=["--reward", "ours"]).env)
     (paper,) = sweep.env_configs(tyro.cli(qrdqn.Args, args=["--reward", "paper"]).env)
     assert float(paper.w_progress) == 0.0 and float(paper.crash_penalty) == 0.0
     assert sorted(_fields_equal(ours, paper)) == sorted(
