@@ -57,6 +57,17 @@ def test_transitions_are_the_n_step_sums_of_the_flights(flights):
             assert int(rows.action[i]) == int(flown["action"][e, t])
             i += 1
     assert i == rows.reward.shape[0] == int(alive.sum())
+    # --demo-radius-m: only the decisions taken within the radius, the same rows otherwise
+    start = flown["start_distance_m"][:, None]
+    distance_before = np.concatenate([start, flown["distance_m"][:, :-1]], axis=1)
+    radius = float(np.median(distance_before[alive > 0]))
+    near = demos.transitions(CONFIG, flown, gamma, n, radius)
+    keep = (distance_before <= radius)[alive > 0]  # in the rows' order: episode, then step
+    assert 0 < near.reward.shape[0] == int(keep.sum()) < i
+    np.testing.assert_array_equal(near.obs, np.asarray(rows.obs)[keep])
+    np.testing.assert_array_equal(near.reward, np.asarray(rows.reward)[keep])
+    with pytest.raises(ValueError, match="no demonstrated decision within --demo-radius-m 1e-09"):
+        demos.transitions(CONFIG, flown, gamma, n, 1e-9)
 
 
 def test_the_flights_are_cached_and_keyed_by_what_changes_them(flights, capsys):

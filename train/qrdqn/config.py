@@ -82,6 +82,9 @@ class QRDQNConfig:
     demo_margin: float | None = None
     """Weight of the margin loss on the demonstrations' rows (default: --teacher-margin; 0: their
     transitions train the returns only)."""
+    demo_radius_m: float | None = None
+    """Keep only the demonstrated decisions taken within this distance of the target (m; the planner's
+    hovering, while the PID teacher teaches the approach; default: every decision)."""
     demo_planner_samples: int = 16
     """The demonstrations' planner: sequences per search."""
     demo_planner_horizon: int = 40
@@ -223,6 +226,7 @@ def check_demos(args: Args) -> None:
         return
     check_flags(a, ["demo_share"], lambda v: 0.0 < v < 1.0, "in (0, 1) with --demo-episodes")
     check_flags(a, ["demo_margin"], lambda v: v is None or v >= 0, ">= 0")
+    check_flags(a, ["demo_radius_m"], lambda v: v is None or v > 0, "> 0")
     rows = explore.demo_rows(a)
     if not 1 <= rows < a.batch_size:
         raise UsageError(

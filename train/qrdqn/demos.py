@@ -112,15 +112,27 @@ def load_or_fly(
     return flights
 
 
-def valid_rows(flights: dict[str, np.ndarray]) -> np.ndarray:
-    """The flat (episode * steps + step) indices of the steps flown (before an episode ended)."""
-    return np.flatnonzero(np.asarray(flights["alive"]).reshape(-1) > 0)
+def valid_rows(flights: dict[str, np.ndarray], radius_m: float | None = None) -> np.ndarray:
+    """The flat (episode * steps + step) indices of the steps flown (before an episode ended); with
+    `radius_m`, only those whose decision was taken within that distance of the target."""
+    keep = np.asarray(flights["alive"]) > 0
+    if radius_m is not None:
+        distance = np.asarray(flights["distance_m"])  # after each step: before it, the previous step's
+        before = np.concatenate([np.asarray(flights["start_distance_m"])[:, None], distance[:, :-1]], axis=1)
+        keep &= before <= radius_m
+    rows = np.flatnonzero(keep.reshape(-1))
+    if rows.size == 0:
+        raise ValueError(f"no demonstrated decision within --demo-radius-m {radius_m} of its target")
+    return rows
 
 
-def transitions(config: EnvConfig, flights: dict[str, Any], gamma: float, n: int) -> replay.Transition:
+def transitions(
+    config: EnvConfig, flights: dict[str, Any], gamma: float, n: int, radius_m: float | None = None
+) -> replay.Transition:
     """The demonstrations' n-step transitions under `config`'s reward (traceable in `config`), one row per
-    step flown, as the trainer's replay holds them: the return stops at an episode's end and bootstraps
-    from its last observation at the time limit, not after a crash."""
+    step flown (within `radius_m` of the target, where given), as the trainer's replay holds them: the
+    return stops at an episode's end and bootstraps from its last observation at the time limit, not
+    after a crash."""
     rewards = step_rewards(config, flights)  # (E, T)
     steps = rewards.shape[1]
     crashed = jnp.asarray(flights["crashed"])
@@ -139,6 +151,6 @@ def transitions(config: EnvConfig, flights: dict[str, Any], gamma: float, n: int
 
     window = jax.tree.map(lambda x: jnp.stack([shifted(x, k, 0) for k in range(n)]), one)
     dones = jnp.stack([shifted(done, k, 1.0) for k in range(n)])
-    rows = valid_rows(flights)
+    rows = valid_rows(flights, radius_m)
     flat = lambda x: x.reshape((-1,) + x.shape[2:])[rows]  # noqa: E731
     return jax.tree.map(flat, replay.n_step(window, dones, gamma))

@@ -121,7 +121,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             stack=memory.start(env_state.obs, k, num_actions, jnp),
             demos=None
             if flights is None
-            else demos.transitions(env_config, flights, config.gamma, config.n_step),
+            else demos.transitions(env_config, flights, config.gamma, config.n_step, config.demo_radius_m),
         )
 
     def loss_fn(params, target_params, batch: replay.Transition, taught: jax.Array):
@@ -310,6 +310,10 @@ def compile_train(args: Args, devices: list, donate: bool = True):
         flights = demos.load_or_fly(
             configs[0], explore.demo_planner(algo), algo.demo_episodes, args.run.seed, cache
         )
+        try:
+            demos.valid_rows(flights, algo.demo_radius_m)
+        except ValueError as error:
+            raise UsageError(str(error)) from None
     init, update, network = make_train(algo, configs[0].num_actions, len(devices), flights)
     start, chunk = compile_stack(init, update, partition_specs, configs[0], devices, donate)
     return start, chunk, network
