@@ -76,7 +76,7 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.set_ylim(0, 100)
-    axes[0].legend(loc="upper left", fontsize=8)
+    axes[0].legend(loc="center right", fontsize=8)
     fig.suptitle(f"{title} learning curve: {run_dir.name}")
     fig.tight_layout()
     out = Path(out) if out is not None else run_dir / "learning_curve.png"
