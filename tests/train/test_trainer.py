@@ -511,6 +511,23 @@ def test_tiny_run_results_and_policy(tiny_run):
     assert 0 <= policy.act(np.zeros(10, np.float32)) < 7
 
 
+def test_the_greedy_curve_leaves_the_training_as_it_is(tiny_run, tmp_path, monkeypatch):
+    """--num-evals draws nothing from the training: without it the run ends on the same weights, with
+    the same training columns in metrics.csv."""
+    monkeypatch.chdir(tmp_path)
+    flags = list(E2E_FLAGS)
+    flags[flags.index("--name") + 1], flags[flags.index("--num-evals") + 1] = "plain", "0"
+    rc, _ = _main_quietly(flags)
+    assert rc == 0
+    plain = tmp_path / "checkpoints" / "runs" / "plain"
+    _assert_same_npz(plain / "policy.npz", tiny_run.run_dir / "policy.npz")
+    training = ("chunk", "env_steps", "episodes", "success_rate", "held_rate", "return_mean", "loss")
+    with_curve, without = _rows(tiny_run.run_dir / "metrics.csv"), _rows(plain / "metrics.csv")
+    assert [[r[k] for k in training] for r in without] == [[r[k] for k in training] for r in with_curve]
+    assert all(r["greedy_success_rate"] == "" and r["eval_s"] == "0.0" for r in without)
+    assert "greedy_success_first" not in json.loads((plain / "results.json").read_text())["members"][0]
+
+
 def test_export_writes_the_runs_final_policy(tiny_run, tmp_path, capsys):
     out = tmp_path / "p.npz"
     assert export.main([str(tiny_run.run_dir), "--out", str(out)]) == 0
