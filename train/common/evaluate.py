@@ -7,7 +7,6 @@ own step, noise and reward, the same code `eval.score.tasks` flies.
 
 from __future__ import annotations
 
-import csv
 import time
 from collections.abc import Callable
 from typing import Any
@@ -220,7 +219,7 @@ def finish_run(run_dir, act, params, members: list, run: Any, algo: Any, t0: flo
             actuation_record(config),
         )
         results.append(row)
-    curve = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    curve = logs.read_rows(run_dir)
     for row in results:
         mine = [r for r in curve if int(r["member"]) == row["member"]]
         if any(r.get("greedy_success_rate") for r in mine):

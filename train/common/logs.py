@@ -7,6 +7,7 @@ their CSV formats; the CSV header and the TensorBoard scalars are both made from
 
 from __future__ import annotations
 
+import csv
 import logging
 import time
 from pathlib import Path
@@ -46,6 +47,12 @@ def greedy_cells(greedy: dict[str, Any] | None, eval_s: float) -> list[str]:
     """The `GREEDY_COLUMNS` cells of one member's row: its greedy evaluation, or empty cells without one."""
     rates = ("", "") if greedy is None else (f"{greedy['success_rate']:.4f}", f"{greedy['held_rate']:.4f}")
     return [*rates, f"{eval_s:.1f}"]
+
+
+def read_rows(run_dir: Path) -> list[dict[str, str]]:
+    """A run's metrics.csv rows, as dicts of their cells."""
+    with (Path(run_dir) / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
 
 
 def first_reached(

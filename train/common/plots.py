@@ -12,12 +12,11 @@ evaluation from `results.json`.
 
 from __future__ import annotations
 
-import csv
 import json
 import sys
 from pathlib import Path
 
-from train.common import sweep
+from train.common import logs, sweep
 
 
 def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
@@ -27,7 +26,7 @@ def plot_learning_curve(run_dir: Path, out: Path | None = None) -> Path:
     import matplotlib.pyplot as plt
 
     run_dir = Path(run_dir)
-    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    rows = logs.read_rows(run_dir)
     if not rows:
         raise ValueError(f"{run_dir / 'metrics.csv'} has no rows yet")
     members = sorted({int(r["member"]) for r in rows})

@@ -36,7 +36,6 @@ Usage, logged metrics and the defaults: docs/training.md ("PPO").
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import sys
 import time
@@ -390,9 +389,7 @@ def run(args: Args, devices: list) -> Path:
         else:
             metrics = jax.tree.map(np.asarray, evaluate(params, eval_key, args.eval_episodes))
         row |= final_metrics(metrics, args.eval_episodes)
-    row["greedy_success_first"] = logs.first_reached(
-        list(csv.DictReader((run_dir / "metrics.csv").open())), "success_rate"
-    )
+    row["greedy_success_first"] = logs.first_reached(logs.read_rows(run_dir), "success_rate")
     results = {"algorithm": "ppo", "wall_s": time.perf_counter() - t0, "members": [row]}
     rundir.write_json(run_dir / "results.json", results)
     board.close()
