@@ -15,6 +15,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from blimpjax.envs.blimp import State, reward_terms
 from blimpjax.envs.config import EnvConfig
@@ -49,14 +50,20 @@ def record_start(state: State, success_radius_m: jax.Array | float) -> dict[str,
     }
 
 
+def before_each_step(start: Any, after: Any) -> Any:
+    """(..., steps): a recorded value before each step, from `record_start`'s value and `record_step`'s
+    after each step (numpy in, numpy out; JAX in, JAX out)."""
+    xp = jnp if isinstance(after, jax.Array) else np
+    return xp.concatenate([xp.asarray(start)[..., None], after[..., :-1]], -1)
+
+
 def step_rewards(config: EnvConfig, flight: dict[str, Any]) -> jax.Array:
     """(..., steps): every step's reward under `config` from recorded flights (`record_step` stacked over
     the last axis of steps, with `record_start`'s values), zero where the episode had ended."""
     step_s = config.ticks_per_step * config.dt
     distance, ttg = jnp.asarray(flight["distance_m"]), jnp.asarray(flight["time_to_go_s"])
-    first = lambda start, x: jnp.concatenate([jnp.asarray(start)[..., None], x[..., :-1]], -1)  # noqa: E731
-    before = first(flight["start_distance_m"], distance)
-    ttg_before = first(flight["start_time_to_go_s"], ttg)
+    before = before_each_step(flight["start_distance_m"], distance)
+    ttg_before = before_each_step(flight["start_time_to_go_s"], ttg)
 
     def one(obs, command, d, d_before, alt, planar, crashed, t_before, t_after):
         terms = reward_terms(

@@ -26,7 +26,7 @@ import numpy as np
 from blimpjax.control.planner import Planner, PlannerSettings
 from blimpjax.envs.blimp import BlimpEnv
 from blimpjax.envs.config import EnvConfig
-from blimpjax.envs.reward_replay import record_start, record_step, step_rewards
+from blimpjax.envs.reward_replay import before_each_step, record_start, record_step, step_rewards
 from train.qrdqn import replay
 
 # The demonstrations' episodes come from PRNGKey(DEMO_KEY + --seed): not the evaluation's (10_000 + seed).
@@ -117,8 +117,7 @@ def valid_rows(flights: dict[str, np.ndarray], radius_m: float | None = None) ->
     `radius_m`, only those whose decision was taken within that distance of the target."""
     keep = np.asarray(flights["alive"]) > 0
     if radius_m is not None:
-        distance = np.asarray(flights["distance_m"])  # after each step: before it, the previous step's
-        before = np.concatenate([np.asarray(flights["start_distance_m"])[:, None], distance[:, :-1]], axis=1)
+        before = before_each_step(flights["start_distance_m"], np.asarray(flights["distance_m"]))
         keep &= before <= radius_m
     rows = np.flatnonzero(keep.reshape(-1))
     if rows.size == 0:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable, Collection
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +46,7 @@ def train_chunks(
     resume: bool,
     where: str,
     evaluate: Callable[[Any], dict[str, Any]] | None = None,
-    eval_chunks: Collection[int] = (),
+    num_evals: int = 0,
 ) -> tuple[Any, float]:
     """The host loop of a chunked run: `runner, summary = chunk(runner)` until `total_steps`, a
     progress line and one metrics.csv row per member and chunk, an orbax checkpoint every
@@ -58,13 +58,14 @@ def train_chunks(
     multi-host run calls it (orbax saves from all of them); process 0 alone logs. Returns the
     last state and the `time.perf_counter()` at which the loop began.
 
-    `evaluate(runner)`, after each chunk numbered in `eval_chunks` (1-based), is the greedy evaluation of
+    `evaluate(runner)`, `num_evals` times (`train.common.evaluate.eval_chunks`), is the greedy evaluation of
     --num-evals: per member its `success_rate` and `held_rate`, logged in metrics.csv's greedy columns
     and TensorBoard's `greedy/`; its seconds are counted apart (`eval_s`) from the training's.
     """
     import jax
     import numpy as np
 
+    from train.common.evaluate import eval_chunks
     from train.common.sharding import to_host
 
     lead = jax.process_index() == 0
@@ -84,7 +85,8 @@ def train_chunks(
     board = logs.Board(run_dir, purge_step=purge_step, enabled=lead)
     where += f" on {jax.process_count()} processes" if jax.process_count() > 1 else ""
     say(f"training {len(members)} agent(s) x {where}, {total_steps:,} env steps each -> {run_dir}")
-    t0, eval_s, eval_chunks = time.perf_counter(), 0.0, set(eval_chunks) if evaluate and lead else set()
+    eval_at = set(eval_chunks(num_evals, num_chunks)) if evaluate and lead else set()
+    t0, eval_s = time.perf_counter(), 0.0
     for c in range(first, num_chunks):
         tc = time.perf_counter()
         runner, summary = chunk(runner)
@@ -93,7 +95,7 @@ def train_chunks(
         env_steps = (c + 1) * chunk_steps
         stats = training_statistics(summary)
         greedy = None
-        if c + 1 in eval_chunks:
+        if c + 1 in eval_at:
             te = time.perf_counter()
             greedy = to_host(evaluate(runner))
             eval_s += time.perf_counter() - te

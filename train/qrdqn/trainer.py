@@ -28,7 +28,7 @@ from jax.sharding import PartitionSpec as P
 from blimpjax.envs.blimp import OBS_SIZE, BlimpEnv
 from blimpjax.onboard import memory
 from train.common import launch, rundir, sweep
-from train.common.evaluate import curve_evaluator, eval_chunks, finish_run
+from train.common.evaluate import curve_evaluator, finish_run
 from train.common.launch import UsageError
 from train.common.resume import resumed_config
 from train.common.sharding import AXIS, compile_stack, on_env_axis, replicated, stack, to_host
@@ -344,7 +344,7 @@ def train(args: Args, devices: list) -> Path:
 
     where = f"{a.num_envs} envs on {len(devices)} {devices[0].platform} device(s)"
     act = lambda p: lambda obs: greedy_action(network.apply(p, obs))  # noqa: E731
-    num_chunks, evaluate = a.total_steps // (a.num_envs * a.log_every), None
+    evaluate = None
     if args.run.num_evals:  # the exported weights (the target network's), on the host's default device
         r = args.run
         fly = curve_evaluator(act, stacked_config, r.seed, r.curve_episodes, r.eval_obs_noise, a.obs_stack)
@@ -361,7 +361,7 @@ def train(args: Args, devices: list) -> Path:
         resume is not None,
         where,
         evaluate,
-        eval_chunks(args.run.num_evals, num_chunks),
+        args.run.num_evals,
     )
     # process 0 alone writes the results and policies: the target network's averaged weights
     if jax.process_index() == 0:
