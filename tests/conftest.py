@@ -9,6 +9,14 @@ bits run after run, but two different programs of the same arithmetic (the gym e
 and `BlimpEnv.step`) can differ in the last float32 bit at level 0, where at the default level
 they agree exactly (tests/integrations/test_gym.py). Timings belong in `python -m eval.bench`, which runs at
 XLA's default level.
+
+The suite also compiles with XLA's legacy CPU emitters (`xla_cpu_use_fusion_emitters=false`, added to
+every compilation by `_codegen_switch` below), which compile the suite's programs in about half the
+time of the fusion emitters: XLA's backend compile took 1119 s of the suite's 2100 test-seconds with
+them. They fuse differently, so two programs of the same arithmetic can differ in the last float32
+bit where the fusion emitters agree; the tests that compare two programs bit for bit carry
+`@pytest.mark.exact_codegen` and compile with XLA's own emitters. A caller's XLA_FLAGS that name
+`xla_cpu_use_fusion_emitters` turn the switch off.
 """
 
 import os
@@ -18,6 +26,46 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
+
+_LEGACY_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
+_codegen = {"legacy": False}
+
+
+def _codegen_switch() -> bool:
+    """Add the legacy emitters to every compilation's options while `_codegen["legacy"]` holds, as
+    `jax.jit(..., compiler_options=...)` would for one function (JAX's private compile-options builder;
+    where a JAX version has another one, the suite compiles with XLA's defaults, slower)."""
+    try:
+        from jax._src import compiler
+    except ImportError:
+        return False
+    build = getattr(compiler, "get_compile_options", None)
+    if build is None or "env_options_overrides" not in build.__code__.co_varnames:
+        return False
+
+    def get_compile_options(*args, env_options_overrides=None, **kwargs):
+        if _codegen["legacy"]:
+            env_options_overrides = {**_LEGACY_EMITTERS, **(env_options_overrides or {})}
+        return build(*args, env_options_overrides=env_options_overrides, **kwargs)
+
+    compiler.get_compile_options = get_compile_options
+    return True
+
+
+# The switch exists where the caller's XLA_FLAGS leave the emitters to the suite and JAX has the builder.
+_SWITCH = "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", "") and _codegen_switch()
+_codegen["legacy"] = _SWITCH
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """Each test (its fixtures' set-up included) compiles with the emitters it asks for; switching
+    clears JAX's caches, so that no program compiled with the other emitters is reused."""
+    legacy = _SWITCH and item.get_closest_marker("exact_codegen") is None
+    if legacy != _codegen["legacy"]:
+        jax.clear_caches()
+        _codegen["legacy"] = legacy
+    yield
 
 
 @pytest.fixture(scope="module")

@@ -248,6 +248,7 @@ def backend_runs(policy_path):
     return runs
 
 
+@pytest.mark.exact_codegen  # two programs compared bit for bit (tests/conftest.py)
 def test_policy_backends_fly_identical_trajectories(backend_runs):
     for jax_run, numpy_run in zip(backend_runs["jax"], backend_runs["numpy"], strict=True):
         assert _same(jax_run, numpy_run)

@@ -35,6 +35,7 @@ def flights():
     return {r: _flight(r) for r in (1, 4, 1000)}
 
 
+@pytest.mark.exact_codegen  # two programs compared bit for bit (tests/conftest.py)
 def test_the_numbers_do_not_depend_on_when_the_episodes_are_drawn(flights):
     # 1000: no refill in the flight, so every episode after the first comes from the in-step draw
     reference = flights[1][2][1]
@@ -44,6 +45,7 @@ def test_the_numbers_do_not_depend_on_when_the_episodes_are_drawn(flights):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.exact_codegen  # two programs compared bit for bit (tests/conftest.py)
 def test_episode_k_of_an_env_comes_from_its_episode_key_folded_with_k(flights):
     env, start, (final, (_, _, targets, params, done)) = flights[4]
     done = np.asarray(done) > 0

@@ -88,6 +88,7 @@ def test_reset_and_steps_are_deterministic_for_a_seed(paper_env):
 ULPS = 0 if "xla_backend_optimization_level=0" not in os.environ.get("XLA_FLAGS", "") else 2
 
 
+@pytest.mark.exact_codegen  # two programs compared bit for bit (tests/conftest.py)
 def test_trajectory_equals_blimpenv_step_exactly(paper_env):
     """Same key, same actions: the gym env returns what jitted BlimpEnv.step computes, to the last bit
     at XLA's default optimisation level. The packed gym step is another XLA program, and at the

@@ -198,6 +198,7 @@ def test_a_recurrent_core_without_a_stack_or_units_is_a_usage_error():
         check_args(make_args(core="gru", obs_stack=4, gru_size=0))
 
 
+@pytest.mark.exact_codegen  # two programs compared bit for bit (tests/conftest.py)
 def test_trainer_keeps_each_envs_memory_across_steps_and_resets():
     args = make_args(
         num_envs=8,
