@@ -151,6 +151,7 @@ def test_a_policy_flies_the_actuation_it_was_trained_with(tmp_path, monkeypatch,
         "--num-envs 16 --log-every 2 --batch-size 32 --buffer-size 256 --learning-starts 0 --total-steps 64"
     )
     flags += " --eval-episodes 4 --thrust-increment 0.02 --fin-increment 0.05 --ticks-per-step 4 --name a"
+    flags += " --num-evals 0"  # no greedy curve: its 128-episode flights are not what this test reads
     monkeypatch.chdir(tmp_path)
     with contextlib.redirect_stdout(io.StringIO()):
         assert qrdqn.main(flags.split()) == 0
