@@ -12,11 +12,11 @@ XLA's default level.
 
 The suite also compiles with XLA's legacy CPU emitters (`xla_cpu_use_fusion_emitters=false`, added to
 every compilation by `_codegen_switch` below), which compile the suite's programs in about half the
-time of the fusion emitters: XLA's backend compile took 1119 s of the suite's 2100 test-seconds with
-them. They fuse differently, so two programs of the same arithmetic can differ in the last float32
-bit where the fusion emitters agree; the tests that compare two programs bit for bit carry
-`@pytest.mark.exact_codegen` and compile with XLA's own emitters. A caller's XLA_FLAGS that name
-`xla_cpu_use_fusion_emitters` turn the switch off.
+time of the fusion emitters: XLA's backend compile took 1119 s of the suite's 1978 test-seconds with
+them (docs/performance.md, "Test suite"). They fuse differently, so two programs of the same
+arithmetic can differ in the last float32 bit where the fusion emitters agree; the tests that
+compare two programs bit for bit carry `@pytest.mark.exact_codegen` and compile with XLA's own
+emitters. A caller's XLA_FLAGS that name `xla_cpu_use_fusion_emitters` turn the switch off.
 """
 
 import os
