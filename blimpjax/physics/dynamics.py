@@ -344,7 +344,12 @@ def _components_first(plain):
     the trailing axis, (3, n), runs the same code (each component a contiguous row) and moves it
     back: 1.6x the ticks per second at 4096 blimps (docs/history.md, "The throughput work"), the same numbers
     up to float32 rounding. Unbatched arguments (one set of params for many blimps) are broadcast.
+
+    `plain` is traced once per shape (an inlined `jax.jit`: the same operations in the caller's
+    program): a rule that `jax.vmap` applies again, as a scan's batching does until its carry settles,
+    reuses that trace instead of tracing the physics again.
     """
+    plain = jax.jit(plain, inline=True)
 
     @jax.custom_batching.custom_vmap
     def one(params, state, command, gust_noise):
