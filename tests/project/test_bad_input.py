@@ -63,6 +63,7 @@ CASES = [
     (qrdqn, ["--teacher-share", "1"], "and a share < 1"),
     (qrdqn, ["--teacher-margin", "-1"], "--teacher-margin must be >= 0"),
     (qrdqn, ["--teacher-decay", "2"], "--teacher-decay must be in [0, 1]"),
+    (qrdqn, ["--teacher-radius-m", "0.5"], "--teacher-radius-m must be in [1, 100] m"),
     (qrdqn, ["--residual", "lqr"], "'--residual'. Expected one of ('none', 'pid')"),
     (qrdqn, ["--correction-limit", "3"], "--correction-limit must be in"),
     (ppo, ["--residual", "lqr"], "invalid choice 'lqr' for argument '--residual'"),

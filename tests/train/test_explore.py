@@ -172,3 +172,17 @@ def test_with_the_margin_loss_the_agent_takes_the_teachers_actions_on_the_teache
     greedy = np.asarray(greedy_action(network.apply(params, jnp.asarray(obs))))
     # 0.73 with the margin; 0.14 (about chance among 7 actions) with --teacher-margin 0.
     assert np.mean(greedy == taught) > 0.5, np.mean(greedy == taught)
+
+
+def test_teacher_radius_keeps_the_margin_only_beyond_the_observed_distance():
+    """--teacher-radius-m: 3-D distance from the scaled planar distance (141.42 m) and altitude
+    difference (100 m), hand-computed; a memory's newest observation is its first ten values."""
+    obs = np.zeros((4, 10 + 10 + 7), np.float32)  # a stack of two observations and one action
+    obs[0, 5], obs[0, 7] = 20.0 / 141.42136, 10.0 / 100.0  # 22.4 m: beyond 20 m, within 25 m
+    obs[1, 5], obs[1, 7] = 0.0, -0.3  # 30 m straight up
+    obs[2, 5] = 1.0  # clipped planar distance: 141 m at least
+    obs[3, 15], obs[3, 17] = 1.0, 1.0  # far only in the older observation: near now
+    for radius, expected in ((20.0, [1, 1, 1, 0]), (25.0, [0, 1, 1, 0]), (35.0, [0, 0, 1, 0])):
+        got = explore.beyond_radius(jnp.asarray(obs), radius)
+        np.testing.assert_array_equal(np.asarray(got), expected, err_msg=str(radius))
+    np.testing.assert_array_equal(np.asarray(explore.beyond_radius(jnp.asarray(obs), None)), [1, 1, 1, 1])

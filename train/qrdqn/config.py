@@ -74,6 +74,10 @@ class QRDQNConfig:
     """The teacher's share and margin weight fall linearly to 0 over this last share of training, so that
     the final agent flies on its own returns (0.5: over the last half; 0: the teacher stays to the end)
     [no teacher]."""
+    teacher_radius_m: float | None = None
+    """The margin loss teaches the teacher's actions only where the observed target is farther than this (m,
+    3-D, 1-100): the PID teaches the approach and, within the radius, the agent learns to hold the target on
+    its own returns; the teacher still flies its envs everywhere (default: the margin everywhere)."""
     demo_episodes: int = 0
     """Demonstrations: episodes the privileged planner flies once before training, kept beside the replay
     with the margin loss on their actions (DQfD; train/qrdqn/demos.py; 0: none) [0]."""
@@ -213,6 +217,7 @@ def check_args(args: Args) -> None:
     check_flags(args.run, ["curve_episodes"], lambda v: v >= 1, ">= 1")
     check_flags(args.run, ["eval_obs_noise"], lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
     explore.check_teacher(a.teacher_share, a.teacher_margin, args.env.preset, args.env.residual)
+    check_flags(a, ["teacher_radius_m"], lambda v: v is None or 1.0 <= v <= 100.0, "in [1, 100] m")
     check_demos(args)
     # every swept flag has a value; EnvConfig validates every weight, radius and range
     sweep.check_shaping_gamma(sweep.env_configs(args.env), a.gamma, "--gamma")

@@ -29,6 +29,7 @@ from blimpjax.control.teacher import TeacherController as TeacherController
 from blimpjax.control.teacher import residual_teacher_action
 from blimpjax.control.teacher import teacher_action as teacher_action
 from blimpjax.envs.config import make_config
+from blimpjax.onboard.layout import OBS_NAMES, OBS_SCALE
 from train.common.launch import UsageError
 from train.common.sharding import AXIS
 
@@ -188,6 +189,21 @@ def taught_rows(
         return jnp.zeros((rows_env.shape[0], size))
     flown = scale * flown_by_teacher(rows_env, num_envs, algo.teacher_share * scale)
     return jax.lax.dynamic_slice_in_dim(flown, jax.lax.axis_index(AXIS) * size, size, 1)
+
+
+_PLANAR, _ALTITUDE = OBS_NAMES.index("planar_distance"), OBS_NAMES.index("altitude_difference")
+
+
+def beyond_radius(obs: jax.Array, radius_m: float | None) -> jax.Array:
+    """(...): 1.0 where the observation `obs` (..., input size; a memory's newest observation comes first)
+    puts the target farther than `radius_m` (3-D, from the scaled planar distance and altitude difference,
+    which the observation clips at 141 m and 100 m), 0.0 within it; all ones without a radius
+    (--teacher-radius-m)."""
+    if radius_m is None:
+        return jnp.ones(obs.shape[:-1], obs.dtype)
+    planar_m = obs[..., _PLANAR] * OBS_SCALE[_PLANAR]
+    altitude_m = obs[..., _ALTITUDE] * OBS_SCALE[_ALTITUDE]
+    return (planar_m**2 + altitude_m**2 > radius_m**2).astype(obs.dtype)
 
 
 def act(

@@ -201,6 +201,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
         )
         # 1.0 on a row of the teacher's envs (with its margin weight, margin_unit)
         taught = explore.taught_rows(envs, config, n, num_devices, scale) * (config.teacher_margin > 0)
+        taught = taught * explore.beyond_radius(batches.obs, config.teacher_radius_m)  # --teacher-radius-m
         if demo_rows:  # every device draws the same demonstration rows and keeps its share
             pick = jax.random.randint(
                 jax.random.fold_in(k_sample, 1), (gradient_steps, demo_rows), 0, runner.demos.reward.shape[0]
