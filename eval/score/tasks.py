@@ -114,6 +114,34 @@ def fly_task(
     crashed.
     """
     import jax
+
+    duration_s = task.duration_s if duration_s is None else duration_s
+    base = controller.config
+    steps = max(1, round(duration_s / (base.ticks_per_step * base.dt)))
+    cfg = base.replace(auto_reset=False, episode_steps=steps)
+    fly = _flight_program(controller, task, steps)
+    out = jax.tree.map(np.asarray, fly(stack_params(conditions), jax.random.PRNGKey(seed), cfg))
+    time_s = (np.arange(steps) + 1) * cfg.ticks_per_step * cfg.dt
+    return [
+        {"time_s": time_s, **{name: value[i] for name, value in out.items()}} for i in range(len(conditions))
+    ]
+
+
+# The last few flight programs, by (controller, task, steps): a flight that differs from one of them only in
+# its seed, its conditions' values or its env config's numbers (the noise) calls the same jitted function,
+# which neither traces the controller and the env again nor compiles again. Each entry holds its controller,
+# so that the id in its key is not reused while it is kept.
+_FLIGHTS: dict[tuple, tuple] = {}
+_FLIGHTS_KEPT = 8
+
+
+def _flight_program(controller, task: Task, steps: int):
+    """`fly(params, key, cfg)`: `task` flown by `controller` for `steps` policy steps, vmapped over the
+    conditions' `params`, jitted (`fly_task`)."""
+    cached = _FLIGHTS.get((id(controller), task, steps))
+    if cached is not None and cached[0] is controller:
+        return cached[1]
+    import jax
     import jax.numpy as jnp
 
     from blimpjax.envs.blimp import BlimpEnv, idle_command
@@ -123,15 +151,12 @@ def fly_task(
     from eval.score.metrics import advance_waypoint, target_index
     from eval.view.recording import flight_samples
 
-    duration_s = task.duration_s if duration_s is None else duration_s
-    base = controller.config
-    steps = max(1, round(duration_s / (base.ticks_per_step * base.dt)))
     waypoints_ned = jnp.stack([enu_to_ned(jnp.asarray(w, jnp.float32)) for w in task.waypoints_enu])
     spawn_ned = enu_to_ned(jnp.asarray(task.spawn_enu, jnp.float32))
     total, k = task.total_registrations, len(task.waypoints_enu)
 
     # The env config and the seed are arguments, not constants: flights that differ only in them
-    # (noise, seeds) are one program, which XLA's compilation cache then compiles once.
+    # (noise, seeds) are one program.
     def one(params, key, cfg):
         env = BlimpEnv(cfg)
 
@@ -152,13 +177,11 @@ def fly_task(
         _, samples = rollout(env, controller, state, steps, record, next_waypoint, jnp.int32(0))
         return samples
 
-    cfg = base.replace(auto_reset=False, episode_steps=steps)
     fly = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
-    out = jax.tree.map(np.asarray, fly(stack_params(conditions), jax.random.PRNGKey(seed), cfg))
-    time_s = (np.arange(steps) + 1) * cfg.ticks_per_step * cfg.dt
-    return [
-        {"time_s": time_s, **{name: value[i] for name, value in out.items()}} for i in range(len(conditions))
-    ]
+    if len(_FLIGHTS) >= _FLIGHTS_KEPT:
+        del _FLIGHTS[next(iter(_FLIGHTS))]
+    _FLIGHTS[(id(controller), task, steps)] = (controller, fly)
+    return fly
 
 
 def task_metrics(task: Task, run: dict) -> dict:

@@ -177,6 +177,22 @@ def test_same_seed_gives_bit_identical_trajectories(short_runs):
     assert _same(short_runs.a, short_runs.b)
 
 
+def test_a_flight_of_another_seed_is_neither_traced_nor_compiled_again(pid, short_runs):
+    """`fly_task` keeps its jitted flight by (controller, task, steps): a new seed reuses it."""
+    events = []
+
+    def listen(event, duration, **_):
+        events.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        run = fly_task(pid, SQUARE, [Condition()], seed=5, duration_s=SHORT_S)[0]
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert not [e for e in events if e.endswith(("jaxpr_trace_duration", "backend_compile_duration"))], events
+    assert not _same(run, short_runs.a)  # and it is the other seed's flight
+
+
 def test_different_seed_gives_a_different_trajectory_with_noise(short_runs):
     difference = np.abs(short_runs.a["position_enu"] - short_runs.other_seed["position_enu"]).max()
     assert difference > 1e-2  # measured: 0.45 m after 60 s
