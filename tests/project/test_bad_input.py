@@ -16,6 +16,7 @@ import pytest
 import blimpjax.envs.blimp  # noqa: F401  (import-time work happens here, outside the captured calls)
 from eval.bench import commits as bench_commits
 from eval.bench import ratios as bench
+from eval.bench import startup as bench_startup
 from eval.score import robustness, success, tasks
 from train.common import export, rundir
 from train.ppo import trainer as ppo
@@ -103,6 +104,8 @@ CASES = [
     (bench_commits, ["no-such-revision"], "git rev-parse --verify no-such-revision"),
     (bench, ["--residual", "lqr"], "--residual must be one of ('none', 'pid'), got 'lqr'"),
     (bench, ["--sizes", "0"], "--sizes must be positive integers"),
+    (bench_startup, ["--only", "bogus"], "--only must be one of ('env_step'"),
+    (bench_startup, ["--num-envs", "0"], "--num-envs and --log-every must be >= 1"),
     (bench_commits, ["HEAD", "--rounds", "0"], "--rounds, --blimps and --devices must be >= 1"),
     (
         success,
