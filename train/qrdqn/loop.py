@@ -86,6 +86,8 @@ def train_chunks(
     where += f" on {jax.process_count()} processes" if jax.process_count() > 1 else ""
     say(f"training {len(members)} agent(s) x {where}, {total_steps:,} env steps each -> {run_dir}")
     eval_at = set(eval_chunks(num_evals, num_chunks)) if evaluate and lead else set()
+    # a sweep's progress: the steps of each member, the rate of all of them together
+    each, every = (" each", f" (all {len(members)})") if len(members) > 1 else ("", "")
     t0, eval_s = time.perf_counter(), 0.0
     for c in range(first, num_chunks):
         tc = time.perf_counter()
@@ -114,7 +116,7 @@ def train_chunks(
         log.write(rows)
         shown = "" if greedy is None else f"  greedy {np.mean(greedy['success_rate']):.2f}"
         say(
-            f"[{env_steps / total_steps:6.1%}] {env_steps:>12,} steps  {rate:>9,.0f} steps/s  "
+            f"[{env_steps / total_steps:6.1%}] {env_steps:>12,} steps{each}  {rate:>9,.0f} steps/s{every}  "
             f"success {stats['success_rate'].mean():.2f}  held {stats['held_rate'].mean():.2f}  "
             f"return {stats['return_mean'].mean():8.2f}  eps {summary['epsilon'].mean():.2f}  "
             f"loss {summary['loss'].mean():.4f}  {wall:6.0f} s{shown}",
