@@ -1,7 +1,9 @@
 """Fixtures shared by the test modules, and the XLA setting of the suite.
 
-The suite is bound by compilation, not by running: most tests compile a program (a vmapped env
-step, a task flight, a training chunk) and run it briefly. XLA's CPU backend at optimisation
+The suite is bound by building programs, not by running them: most tests trace, lower and compile a
+program (a vmapped env step, a task flight, a training chunk) and run it briefly (JAX's tracing, its
+lowering and XLA's compile took 272 s, 152 s and 597 s of the suite's 1324 test-seconds:
+docs/performance.md, "Test suite"). XLA's CPU backend at optimisation
 level 0 compiles those programs in about half the time, so the suite runs with it unless the
 caller's XLA_FLAGS choose a level (subprocesses inherit it). The HLO, and so the operations and
 their order, are the same; only LLVM's code generation is cheaper. One program gives the same
