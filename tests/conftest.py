@@ -21,6 +21,7 @@ compare two programs bit for bit carry `@pytest.mark.exact_codegen` and compile 
 emitters. A caller's XLA_FLAGS that name `xla_cpu_use_fusion_emitters` turn the switch off.
 """
 
+import collections
 import os
 
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
@@ -68,6 +69,64 @@ def pytest_runtest_protocol(item, nextitem):
         jax.clear_caches()
         _codegen["legacy"] = legacy
     yield
+
+
+# `pytest --jax-stages`: the seconds JAX spent tracing, lowering and compiling, by test (its own events,
+# `jax.monitoring`), summed over the run and printed for the slowest tests at its end.
+_STAGES = {
+    "/jax/core/compile/jaxpr_trace_duration": "trace",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+    "/jax/core/compile/backend_compile_duration": "compile",
+}
+_spent: collections.Counter = collections.Counter()
+_by_test: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+
+
+def pytest_addoption(parser):
+    parser.addoption(
+        "--jax-stages",
+        action="store_true",
+        help="print the seconds JAX spent tracing, lowering and compiling, in all and for the slowest tests",
+    )
+
+
+def _listen(event, duration, **_):
+    if event in _STAGES:
+        _spent[_STAGES[event]] += duration
+
+
+def pytest_configure(config):
+    if config.getoption("--jax-stages"):
+        jax.monitoring.register_event_duration_secs_listener(_listen)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Each phase's report carries what JAX spent in it (to the main process, under xdist)."""
+    report = (yield).get_result()
+    if item.config.getoption("--jax-stages"):
+        report.user_properties.append(("jax_stages", dict(_spent)))
+        _spent.clear()
+
+
+def pytest_runtest_logreport(report):
+    for name, value in report.user_properties:
+        if name == "jax_stages":
+            _by_test[report.nodeid].update(value)
+            _by_test[report.nodeid]["test"] += report.duration
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    if not config.getoption("--jax-stages") or not _by_test:
+        return
+    total = sum(_by_test.values(), collections.Counter())
+    write = terminalreporter.write_line
+    terminalreporter.section("JAX's tracing, lowering and compiling (s)")
+    columns = ("test", "trace", "lower", "compile")
+    write(" ".join(f"{c:>8}" for c in columns) + "   (test: set-up, call and teardown)")
+    write(" ".join(f"{total[c]:8.1f}" for c in columns) + "   all tests")
+    for nodeid, spent in sorted(_by_test.items(), key=lambda kv: -kv[1]["test"])[:25]:
+        write(" ".join(f"{spent[c]:8.1f}" for c in columns) + f"   {nodeid}")
 
 
 @pytest.fixture(scope="module")
