@@ -102,9 +102,14 @@ def _training(args: Args) -> dict:
     start, chunk, _ = compile_train(train_args, jax.devices()[:1])
     configs = stack([sweep.env_configs(train_args.env)[0]])
     keys = jax.numpy.stack([jax.random.PRNGKey(0)])
-    runner = []
-    out = {"training_start": stages(lambda: runner.append(start(configs, keys)) or runner[0])}
-    out["training_chunk"] = stages(lambda: chunk(configs, runner[0]))
+    started = {}
+
+    def begin():
+        started["runner"] = start(configs, keys)
+        return started["runner"]
+
+    out = {"training_start": stages(begin)}
+    out["training_chunk"] = stages(lambda: chunk(configs, started["runner"]))
     return out
 
 
