@@ -30,6 +30,8 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
+from eval.bench.startup import STAGES  # noqa: E402
+
 _LEGACY_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
 _codegen = {"legacy": False}
 
@@ -73,11 +75,6 @@ def pytest_runtest_protocol(item, nextitem):
 
 # `pytest --jax-stages`: the seconds JAX spent tracing, lowering and compiling, by test (its own events,
 # `jax.monitoring`), summed over the run and printed for the slowest tests at its end.
-_STAGES = {
-    "/jax/core/compile/jaxpr_trace_duration": "trace",
-    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
-    "/jax/core/compile/backend_compile_duration": "compile",
-}
 _spent: collections.Counter = collections.Counter()
 _by_test: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
 
@@ -91,8 +88,8 @@ def pytest_addoption(parser):
 
 
 def _listen(event, duration, **_):
-    if event in _STAGES:
-        _spent[_STAGES[event]] += duration
+    if event in STAGES:
+        _spent[STAGES[event].removesuffix("_s")] += duration
 
 
 def pytest_configure(config):

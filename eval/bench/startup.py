@@ -29,7 +29,8 @@ from pathlib import Path
 from train.common.launch import RunError, UsageError, parse, run_cli
 from train.common.rundir import write_json
 
-_STAGES = {
+# JAX's events for the stages of building a program, and the name each is reported by
+STAGES = {
     "/jax/core/compile/jaxpr_trace_duration": "trace_s",
     "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
     "/jax/core/compile/backend_compile_duration": "compile_s",
@@ -58,8 +59,8 @@ def stages(fn: Callable[[], object]) -> dict[str, float]:
     seconds: collections.Counter = collections.Counter()
 
     def listen(event: str, duration: float, **_) -> None:
-        if event in _STAGES:
-            seconds[_STAGES[event]] += duration
+        if event in STAGES:
+            seconds[STAGES[event]] += duration
 
     jax.monitoring.register_event_duration_secs_listener(listen)
     start = time.perf_counter()
@@ -67,7 +68,7 @@ def stages(fn: Callable[[], object]) -> dict[str, float]:
         jax.block_until_ready(fn())
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
-    return {**{name: seconds[name] for name in _STAGES.values()}, "wall_s": time.perf_counter() - start}
+    return {**{name: seconds[name] for name in STAGES.values()}, "wall_s": time.perf_counter() - start}
 
 
 def _env_step(args: Args) -> dict:
