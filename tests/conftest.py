@@ -23,9 +23,20 @@ emitters. A caller's XLA_FLAGS that name `xla_cpu_use_fusion_emitters` turn the 
 
 import collections
 import os
+import shutil
+import tempfile
 
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+
+# One persistent compilation cache for the whole run, made here by the first process (pytest's, or
+# xdist's controller) and inherited by its workers and by every subprocess a test starts: a program
+# that two modules, two workers or a test's subprocess build alike is compiled once. A caller's
+# JAX_COMPILATION_CACHE_DIR is used as it is and kept; the run's own is removed at its end.
+_CACHE_OWNED = "JAX_COMPILATION_CACHE_DIR" not in os.environ
+if _CACHE_OWNED:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="blimpjax-tests-jax-cache-")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -93,8 +104,14 @@ def _listen(event, duration, **_):
 
 
 def pytest_configure(config):
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
     if config.getoption("--jax-stages"):
         jax.monitoring.register_event_duration_secs_listener(_listen)
+
+
+def pytest_unconfigure(config):
+    if _CACHE_OWNED:
+        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 
 
 @pytest.hookimpl(hookwrapper=True)
@@ -124,34 +141,3 @@ def pytest_terminal_summary(terminalreporter, config):
     write(" ".join(f"{total[c]:8.1f}" for c in columns) + "   all tests")
     for nodeid, spent in sorted(_by_test.items(), key=lambda kv: -kv[1]["test"])[:25]:
         write(" ".join(f"{spent[c]:8.1f}" for c in columns) + f"   {nodeid}")
-
-
-@pytest.fixture(scope="module")
-def compilation_cache(tmp_path_factory):
-    """JAX's persistent compilation cache in a fresh directory for one module, so a program the
-    module compiles twice (a resumed run, a repeated same-seed flight) is compiled once."""
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    previous = jax.config.jax_compilation_cache_dir
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax-cache")))
-    cc.reset_cache()
-    yield
-    jax.config.update("jax_compilation_cache_dir", previous)
-    cc.reset_cache()
-
-
-# The modules that take longest (compile-bound), first: with `-n 2 --dist loadfile` (pyproject's
-# addopts) each module runs whole on one worker, so the longest ones must not start last.
-LONGEST_FIRST = (
-    "test_trainer.py",
-    "test_controllers.py",
-    "test_learning.py",
-    "test_ppo.py",
-    "test_planner.py",
-    "test_residual.py",
-)
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(LONGEST_FIRST)))

@@ -379,9 +379,12 @@ class BlimpEnv(Env):
         target_ned = jnp.concatenate([target_xy, -target_alt[None]])
         yaw = uniform((-jnp.pi, jnp.pi))
         spawn_alt = uniform(cfg.spawn_altitude_range_m)
-        blimp = dynamics.rest_state(jnp.stack([0.0, 0.0, -spawn_alt]), yaw).replace(
-            actuators=idle_command(cfg)
-        )
+        spawn_ned = jnp.stack([0.0, 0.0, -spawn_alt])
+        # A share of the episodes start on their target, from a draw of their own (the 12 above stay
+        # as they were, and at share 0 every episode is the same).
+        on_target = jax.random.uniform(jax.random.fold_in(key, 1)) < cfg.on_target_share
+        target_ned = jnp.where(on_target, spawn_ned, target_ned)
+        blimp = dynamics.rest_state(spawn_ned, yaw).replace(actuators=idle_command(cfg))
         return blimp, params, target_ned
 
     def _draw(self, episode_key: jax.Array, index: jax.Array) -> dict[str, Any]:

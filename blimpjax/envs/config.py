@@ -154,6 +154,11 @@ class EnvConfig:
     )
     target_xy_range_m: jax.Array = _pair(-100.0, 100.0, "Target x and y in m drawn per episode.")
     target_altitude_range_m: jax.Array = _pair(5.0, 200.0, "Target altitude in m drawn per episode.")
+    on_target_share: jax.Array = _f(
+        0.0,
+        "Share of the episodes that start on their target (the target at the spawn: the hover task's start); "
+        "the trainers evaluate on the task's episodes (0) whatever they train with.",
+    )
 
     # --- domain randomisation, drawn afresh at every reset: [low, high] ---
     buoyancy_range: jax.Array = _pair(1.0, 1.0, "Buoyancy fraction drawn per episode.")
@@ -209,6 +214,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "spawn_altitude_range_m": (1.0, 5000.0),
     "target_xy_range_m": (-10000.0, 10000.0),
     "target_altitude_range_m": (1.0, 5000.0),
+    "on_target_share": (0.0, 1.0),
     "buoyancy_range": (0.0, 2.0),
     "trim_mass_range_kg": (-3.0, 3.0),
     "temperature_offset_range_k": (-60.0, 60.0),

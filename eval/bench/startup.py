@@ -20,6 +20,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 import time
@@ -129,6 +130,13 @@ def _cpu() -> str:
 _ONE = {"env_step": _env_step, "task_flight": _task_flight, "training": _training}
 
 
+def _uncached_env() -> dict[str, str]:
+    """This process's environment without JAX's persistent compilation cache (a caller's
+    JAX_COMPILATION_CACHE_DIR would let a program be read back instead of compiled)."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    return env | {"JAX_ENABLE_COMPILATION_CACHE": "false"}
+
+
 def benchmark(args: Args) -> dict:
     if args.num_envs < 1 or args.log_every < 1:
         raise UsageError("--num-envs and --log-every must be >= 1")
@@ -143,7 +151,7 @@ def benchmark(args: Args) -> dict:
     for name in _ONE:
         command = [sys.executable, "-m", "eval.bench.startup", "--only", name]
         command += ["--num-envs", str(args.num_envs), "--log-every", str(args.log_every)]
-        done = subprocess.run(command, capture_output=True, text=True)
+        done = subprocess.run(command, capture_output=True, text=True, env=_uncached_env())
         if done.returncode != 0:
             last = done.stderr.strip().splitlines()[-1:] or ["failed"]
             raise RunError(f"{name}: {last[0]}")

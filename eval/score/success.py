@@ -96,9 +96,9 @@ def record_episodes(
     from blimpjax.envs.blimp import BlimpEnv
     from blimpjax.envs.rollout import rollout
     from eval.view.recording import flight_samples
-    from train.common.evaluate import as_controller, episode_starts
+    from train.common.evaluate import as_controller, episode_starts, task_episodes
 
-    env = BlimpEnv(config.replace(auto_reset=False))
+    env = BlimpEnv(task_episodes(config))
     controller = as_controller(act, env.config, obs_stack)
     steps = config.episode_steps
 

@@ -41,10 +41,6 @@ from train.qrdqn.networks import QuantileNetwork
 SHORT_S = 60.0  # simulated seconds of the short flights: 120 policy steps, 600 physics ticks
 
 
-# A program this module compiles twice is compiled once (tests/conftest.py).
-pytestmark = pytest.mark.usefixtures("compilation_cache")
-
-
 def _same(a: dict, b: dict) -> bool:
     """Bit-identical runs: every array of the two dicts equal."""
     return sorted(a) == sorted(b) and all(np.array_equal(a[k], b[k]) for k in a)

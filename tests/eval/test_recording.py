@@ -56,8 +56,8 @@ def check_tree(entities: dict, root: str, steps: int, step_s: float = 0.5) -> No
 
 
 @pytest.fixture(scope="module")
-def task_outputs(tmp_path_factory, compilation_cache):
-    """One eval.score.tasks run: the PID twice (two trees; the second flight compiled from the cache)
+def task_outputs(tmp_path_factory):
+    """One eval.score.tasks run: the PID twice (two trees; the second flight the first's program)
     through 5 s of hover, recorded and animated."""
     out = tmp_path_factory.mktemp("task")
     argv = ["--controller", "pid", "pid", "--task", "hover", "--duration", "5", "--wind", "2", "0", "0"]

@@ -13,8 +13,6 @@ from train.common import logs
 from train.common.evaluate import curve_evaluator, eval_chunks, evaluate_policy
 from train.common.sharding import stack
 
-pytestmark = pytest.mark.usefixtures("compilation_cache")
-
 
 def test_eval_chunks_are_spread_evenly_and_end_on_the_last_chunk():
     # the main job: 24 M steps in chunks of 4096 x 50

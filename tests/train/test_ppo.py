@@ -39,8 +39,6 @@ from train.ppo import brax_env as ppo_brax
 from train.ppo import trainer as ppo
 from train.ppo.trainer import Args, UsageError, check_args
 
-pytestmark = pytest.mark.usefixtures("compilation_cache")
-
 TINY = "--num-envs 16 --batch-size 8 --num-minibatches 2 --unroll-length 4 --total-steps 64".split()
 # --num-evals 3 asks for more evaluations than the 64 steps' one iteration gives: the run still ends at 64
 TINY += ["--num-evals", "3", "--curve-episodes", "8", "--eval-episodes", "8", "--policy-hidden", "16", "16"]

@@ -52,10 +52,6 @@ def sweep_grid(args):
     return _sweep_grid(args.env)
 
 
-# A program this module compiles twice is compiled once (tests/conftest.py).
-pytestmark = pytest.mark.usefixtures("compilation_cache")
-
-
 def _tree_equal(a, b) -> bool:
     la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
     return jax.tree.structure(a) == jax.tree.structure(b) and all(
@@ -355,6 +351,7 @@ def test_sweep_member_does_not_depend_on_the_other_members(sweep_result, seeds_r
         (["--spawn-altitude-range", "120", "40"], "--spawn-altitude-range-m must be [low, high]"),
         (["--target-altitude-range-m", "0", "50"], "--target-altitude-range-m must be in"),
         (["--crash-penalty", "-5"], "--crash-penalty must be in"),
+        (["--on-target-share", "1.5"], "--on-target-share must be in"),
         (["--resume", "no/such/run"], "--resume no/such/run: no config.json there"),
     ],
 )

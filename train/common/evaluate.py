@@ -38,6 +38,13 @@ def episode_starts(env: BlimpEnv, key: jax.Array, episodes: int, first: int | No
     return jax.vmap(env.reset)(keys if first is None else keys[:first])
 
 
+def task_episodes(env_config: EnvConfig) -> EnvConfig:
+    """`env_config` for an evaluation: no auto-reset, and the task's episodes (none starts on its target,
+    whatever share of them a policy trained with: `on_target_share` 0)."""
+    on_target_share = jnp.zeros_like(jnp.asarray(env_config.on_target_share))
+    return env_config.replace(auto_reset=False, on_target_share=on_target_share)
+
+
 def evaluate_policy(
     act: Callable[[jax.Array], jax.Array] | Any,
     env_config: EnvConfig,
@@ -51,11 +58,12 @@ def evaluate_policy(
     (`BlimpEnv.start`) when given. A policy with memory reads the stack of its last `obs_stack`
     observations and actions (`blimpjax.onboard.memory`) instead of one observation.
 
-    An episode lasts until its first `done` (no auto-reset). Returns the success rate, mean
+    The episodes are the task's: none starts on its target (`on_target_share` 0). An episode lasts
+    until its first `done` (no auto-reset). Returns the success rate, mean
     return, mean |altitude error| while flying, crash rate, and per episode whether it reached
     the target and the target's altitude.
     """
-    env = BlimpEnv(env_config.replace(auto_reset=False))
+    env = BlimpEnv(task_episodes(env_config))
     controller = as_controller(act, env.config, obs_stack)
     if start is None:
         start = episode_starts(env, key, episodes)
