@@ -15,6 +15,7 @@ import pytest
 
 import blimpjax.envs.blimp  # noqa: F401  (import-time work happens here, outside the captured calls)
 from eval.bench import commits as bench_commits
+from eval.bench import noise as bench_noise
 from eval.bench import ratios as bench
 from eval.bench import startup as bench_startup
 from eval.score import robustness, success, tasks
@@ -106,6 +107,8 @@ CASES = [
     (bench, ["--sizes", "0"], "--sizes must be positive integers"),
     (bench_startup, ["--only", "bogus"], "--only must be one of ('env_step'"),
     (bench_startup, ["--num-envs", "0"], "--num-envs and --log-every must be >= 1"),
+    (bench_noise, ["--only", "bogus"], "--only must be one of ('threefry2x32'"),
+    (bench_noise, ["--repeats", "0"], "--num-envs, --steps and --repeats must be >= 1"),
     (bench_commits, ["HEAD", "--rounds", "0"], "--rounds, --blimps and --devices must be >= 1"),
     (
         success,

@@ -1,0 +1,130 @@
+"""What the env step's random draws cost: env steps per second under each of JAX's PRNG implementations, and
+with the step's normal draws replaced by zeros (the most that any cheaper noise could save).
+
+    python -m eval.bench.noise [--num-envs 4096] [--steps 100] [--repeats 5] [--json OUT]
+
+Each case runs in a fresh process of its own (JAX reads `JAX_DEFAULT_PRNG_IMPL` when it starts): the
+paper preset's `BlimpEnv.step` vmapped over `--num-envs` envs, `--steps` steps in one `lax.scan`, the best
+of `--repeats` runs after a first (compiling) one. The cases:
+
+- `threefry2x32`: JAX's default, the env's as shipped;
+- `rbg`, `unsafe_rbg`: XLA's RngBitGenerator for the bits (`unsafe_rbg` also for splitting keys);
+- `no_draws`: threefry, with `jax.random.normal` returning zeros while the step is traced. The noise's
+  arithmetic stays in the program, but XLA may fold what multiplies a zero: an upper bound.
+
+Prints one JSON object: the CPU, and per case its env steps/s and its ratio to `threefry2x32`'s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from eval.bench.startup import _cpu
+from train.common.launch import RunError, UsageError, parse, run_cli
+from train.common.rundir import write_json
+
+CASES = ("threefry2x32", "rbg", "unsafe_rbg", "no_draws")
+
+
+@dataclasses.dataclass
+class Args:
+    """Env steps/s under each PRNG implementation and without the normal draws."""
+
+    num_envs: int = 4096
+    """Envs stepped at once."""
+    steps: int = 100
+    """Env steps per timed run (one lax.scan)."""
+    repeats: int = 5
+    """Timed runs per case, after one that compiles; the best is reported."""
+    only: str | None = None
+    """One case, in this process (what each subprocess runs): one of CASES."""
+    json: Path | None = None
+    """Write the results here as JSON."""
+
+
+def steps_per_second(num_envs: int, steps: int, repeats: int, draws: bool = True) -> float:
+    """The paper preset's vmapped env step, `steps` steps in a scan: the best env steps/s of `repeats` runs,
+    under this process's PRNG implementation; `draws=False` traces it with zeros for `jax.random.normal`."""
+    import jax
+    import jax.numpy as jnp
+
+    from blimpjax.envs.blimp import BlimpEnv
+    from blimpjax.envs.config import make_config
+
+    env = BlimpEnv(make_config("paper", reward="task"))
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
+    # every action in turn, so that each env flies
+    every = jnp.arange(num_envs, dtype=jnp.int32) % env.config.num_actions
+    actions = jnp.broadcast_to(every, (steps, num_envs))
+
+    def body(state, action):
+        state = jax.vmap(env.step)(state, action)
+        return state, state.reward.sum()
+
+    program = jax.jit(lambda s: jax.lax.scan(body, s, actions))
+    normal = jax.random.normal
+    if not draws:
+        jax.random.normal = lambda key, shape=(), dtype=jnp.float32: jnp.zeros(shape, dtype)
+    try:
+        jax.block_until_ready(program(states))  # traced (with the zeros, where asked) and compiled
+    finally:
+        jax.random.normal = normal
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(program(states))
+        best = min(best, time.perf_counter() - start)
+    return num_envs * steps / best
+
+
+def _check(args: Args) -> None:
+    if args.num_envs < 1 or args.steps < 1 or args.repeats < 1:
+        raise UsageError("--num-envs, --steps and --repeats must be >= 1")
+    if args.only is not None and args.only not in CASES:
+        raise UsageError(f"--only must be one of {CASES}, got {args.only!r}")
+
+
+def benchmark(args: Args) -> dict:
+    _check(args)
+    if args.only is not None:
+        rate = steps_per_second(args.num_envs, args.steps, args.repeats, draws=args.only != "no_draws")
+        print(json.dumps({"steps_per_s": rate}))
+        return {}
+    import platform
+
+    result: dict = {"cpu": _cpu(), "python": platform.python_version(), "num_envs": args.num_envs}
+    for case in CASES:
+        impl = "threefry2x32" if case == "no_draws" else case
+        env = {k: v for k, v in os.environ.items() if k != "JAX_DEFAULT_PRNG_IMPL"}
+        command = [sys.executable, "-m", "eval.bench.noise", "--only", case, "--num-envs", str(args.num_envs)]
+        command += ["--steps", str(args.steps), "--repeats", str(args.repeats)]
+        print(f"{case} ...", file=sys.stderr, flush=True)
+        env["JAX_DEFAULT_PRNG_IMPL"] = impl
+        done = subprocess.run(command, capture_output=True, text=True, env=env)
+        if done.returncode != 0:
+            last = done.stderr.strip().splitlines()[-1:] or ["failed"]
+            raise RunError(f"{case}: {last[0]}")
+        rate = json.loads(done.stdout.strip().splitlines()[-1])["steps_per_s"]
+        result[case] = {"steps_per_s": round(rate)}
+    threefry = result["threefry2x32"]["steps_per_s"]
+    for case in CASES:
+        result[case]["over_threefry"] = round(result[case]["steps_per_s"] / threefry, 3)
+    print(json.dumps(result, indent=2))
+    if args.json is not None:
+        write_json(args.json, result)
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m eval.bench.noise`."""
+    return run_cli(lambda: benchmark(parse(Args, argv)))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
