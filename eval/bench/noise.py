@@ -20,13 +20,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-from eval.bench.startup import _cpu
-from train.common.launch import RunError, UsageError, parse, run_cli
+from eval.bench.fresh import machine, run_case
+from train.common.launch import UsageError, parse, run_cli
 from train.common.rundir import write_json
 
 CASES = ("threefry2x32", "rbg", "unsafe_rbg", "no_draws")
@@ -96,22 +95,13 @@ def benchmark(args: Args) -> dict:
         rate = steps_per_second(args.num_envs, args.steps, args.repeats, draws=args.only != "no_draws")
         print(json.dumps({"steps_per_s": rate}))
         return {}
-    import platform
-
-    result: dict = {"cpu": _cpu(), "python": platform.python_version(), "num_envs": args.num_envs}
+    result: dict = {**machine(), "num_envs": args.num_envs}
+    flags = ["--num-envs", str(args.num_envs), "--steps", str(args.steps), "--repeats", str(args.repeats)]
     for case in CASES:
-        impl = "threefry2x32" if case == "no_draws" else case
         env = {k: v for k, v in os.environ.items() if k != "JAX_DEFAULT_PRNG_IMPL"}
-        command = [sys.executable, "-m", "eval.bench.noise", "--only", case, "--num-envs", str(args.num_envs)]
-        command += ["--steps", str(args.steps), "--repeats", str(args.repeats)]
+        env["JAX_DEFAULT_PRNG_IMPL"] = "threefry2x32" if case == "no_draws" else case
         print(f"{case} ...", file=sys.stderr, flush=True)
-        env["JAX_DEFAULT_PRNG_IMPL"] = impl
-        done = subprocess.run(command, capture_output=True, text=True, env=env)
-        if done.returncode != 0:
-            last = done.stderr.strip().splitlines()[-1:] or ["failed"]
-            raise RunError(f"{case}: {last[0]}")
-        rate = json.loads(done.stdout.strip().splitlines()[-1])["steps_per_s"]
-        result[case] = {"steps_per_s": round(rate)}
+        result[case] = {"steps_per_s": round(run_case("eval.bench.noise", case, flags, env)["steps_per_s"])}
     threefry = result["threefry2x32"]["steps_per_s"]
     for case in CASES:
         result[case]["over_threefry"] = round(result[case]["steps_per_s"] / threefry, 3)

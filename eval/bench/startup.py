@@ -21,13 +21,12 @@ import collections
 import dataclasses
 import json
 import os
-import subprocess
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-from train.common.launch import RunError, UsageError, parse, run_cli
+from eval.bench.fresh import machine, run_case
+from train.common.launch import UsageError, parse, run_cli
 from train.common.rundir import write_json
 
 # JAX's events for the stages of building a program, and the name each is reported by
@@ -115,18 +114,6 @@ def _training(args: Args) -> dict:
     return out
 
 
-def _cpu() -> str:
-    """The CPU's model name (Linux), or the platform's word for it."""
-    import platform
-
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        return platform.processor() or platform.machine()
-    names = [line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")]
-    return f"{names[0]}, {len(names)} logical CPUs" if names else platform.machine()
-
-
 _ONE = {"env_step": _env_step, "task_flight": _task_flight, "training": _training}
 
 
@@ -145,17 +132,10 @@ def benchmark(args: Args) -> dict:
             raise UsageError(f"--only must be one of {tuple(_ONE)}, got {args.only!r}")
         print(json.dumps(_ONE[args.only](args)))
         return {}
-    import platform
-
-    result = {"cpu": _cpu(), "python": platform.python_version(), "num_envs": args.num_envs}
+    result = {**machine(), "num_envs": args.num_envs}
+    flags = ["--num-envs", str(args.num_envs), "--log-every", str(args.log_every)]
     for name in _ONE:
-        command = [sys.executable, "-m", "eval.bench.startup", "--only", name]
-        command += ["--num-envs", str(args.num_envs), "--log-every", str(args.log_every)]
-        done = subprocess.run(command, capture_output=True, text=True, env=_uncached_env())
-        if done.returncode != 0:
-            last = done.stderr.strip().splitlines()[-1:] or ["failed"]
-            raise RunError(f"{name}: {last[0]}")
-        for program, seconds in json.loads(done.stdout.strip().splitlines()[-1]).items():
+        for program, seconds in run_case("eval.bench.startup", name, flags, _uncached_env()).items():
             result[program] = {stage: round(value, 2) for stage, value in seconds.items()}
     print(json.dumps(result, indent=2))
     if args.json is not None:
