@@ -353,7 +353,8 @@ class BlimpEnv(Env):
 
     # ----- pieces -----
     def sample_episode(self, key: jax.Array) -> tuple[BlimpState, BlimpParams, jax.Array]:
-        """A fresh episode: spawn at rest with random heading, random target, random conditions."""
+        """A fresh episode: spawn at rest with random heading, random target (on the spawn for a share
+        `on_target_share` of the episodes), random conditions."""
         cfg = self.config
         # Every draw of the episode in one call (one uniform in [0, 1) each, scaled to its range):
         # a fixed range (a zero-width one) leaves every other draw as it was.
