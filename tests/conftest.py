@@ -141,3 +141,20 @@ def pytest_terminal_summary(terminalreporter, config):
     write(" ".join(f"{total[c]:8.1f}" for c in columns) + "   all tests")
     for nodeid, spent in sorted(_by_test.items(), key=lambda kv: -kv[1]["test"])[:25]:
         write(" ".join(f"{spent[c]:8.1f}" for c in columns) + f"   {nodeid}")
+
+
+# The modules that take longest (compile-bound), first: with `-n 2 --dist loadfile` (pyproject's
+# addopts) each module runs whole on one worker, so the longest ones must not start last.
+LONGEST_FIRST = (
+    "test_trainer.py",
+    "test_controllers.py",
+    "test_learning.py",
+    "test_ppo.py",
+    "test_planner.py",
+    "test_residual.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONGEST_FIRST)))

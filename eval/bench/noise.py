@@ -98,8 +98,7 @@ def benchmark(args: Args) -> dict:
     result: dict = {**machine(), "num_envs": args.num_envs}
     flags = ["--num-envs", str(args.num_envs), "--steps", str(args.steps), "--repeats", str(args.repeats)]
     for case in CASES:
-        env = {k: v for k, v in os.environ.items() if k != "JAX_DEFAULT_PRNG_IMPL"}
-        env["JAX_DEFAULT_PRNG_IMPL"] = "threefry2x32" if case == "no_draws" else case
+        env = {**os.environ, "JAX_DEFAULT_PRNG_IMPL": "threefry2x32" if case == "no_draws" else case}
         print(f"{case} ...", file=sys.stderr, flush=True)
         result[case] = {"steps_per_s": round(run_case("eval.bench.noise", case, flags, env)["steps_per_s"])}
     threefry = result["threefry2x32"]["steps_per_s"]
