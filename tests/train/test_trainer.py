@@ -40,7 +40,7 @@ from train.common.sweep import env_configs as _env_configs
 from train.common.sweep import point_values
 from train.common.sweep import sweep_grid as _sweep_grid
 from train.qrdqn import trainer as qrdqn
-from train.qrdqn.losses import quantile_huber_loss, quantile_midpoints
+from train.qrdqn.losses import bootstrap_targets, quantile_huber_loss, quantile_midpoints
 from train.qrdqn.trainer import Args, check_args, compile_train, make_args
 
 
@@ -163,6 +163,28 @@ def test_minimising_the_loss_recovers_the_target_quantiles():
 
     fitted = np.asarray(descend(jnp.zeros((1, 4), jnp.float32)))[0]
     np.testing.assert_allclose(fitted, [1.25, 3.75, 6.25, 8.75], atol=0.05)
+
+
+def test_bootstrap_targets_hand_computed():
+    # Two actions, three quantiles at s'. Row 0: means 2 (action 0) and 1 (action 1) -> action 0;
+    # r + d * Z = 1 + 0.5 * (1, 2, 3) = (1.5, 2, 2.5). Row 1: means 0 and 3 -> action 1; a crash
+    # (discount 0) leaves the reward alone: (-50, -50, -50).
+    next_q = jnp.float32([[[1, 2, 3], [0, 1, 2]], [[-1, 0, 1], [2, 3, 4]]])
+    targets = bootstrap_targets(next_q, jnp.float32([1.0, -50.0]), jnp.float32([0.5, 0.0]))
+    np.testing.assert_allclose(np.asarray(targets), [[1.5, 2.0, 2.5], [-50.0, -50.0, -50.0]])
+
+
+def test_bootstrap_targets_over_every_step_at_once_equal_each_step_alone():
+    # The trainer computes every gradient step's targets in one call over (steps, batch); each step's
+    # slice must be what that step's batch alone gives, bit for bit.
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(3), 3)
+    next_q = jax.random.normal(k1, (4, 8, 7, 13))
+    reward, discount = jax.random.normal(k2, (4, 8)), jax.random.uniform(k3, (4, 8))
+    at_once = np.asarray(bootstrap_targets(next_q, reward, discount))
+    assert at_once.shape == (4, 8, 13)
+    for step in range(4):
+        alone = bootstrap_targets(next_q[step], reward[step], discount[step])
+        np.testing.assert_array_equal(at_once[step], np.asarray(alone))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -5,10 +5,25 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from train.qrdqn.networks import greedy_action
+
 
 def quantile_midpoints(num_quantiles: int) -> jax.Array:
     """tau_i = (i + 0.5) / N."""
     return (jnp.arange(num_quantiles, dtype=jnp.float32) + 0.5) / num_quantiles
+
+
+def bootstrap_targets(next_quantiles: jax.Array, reward: jax.Array, discount: jax.Array) -> jax.Array:
+    """QR-DQN's target quantiles r + discount * Z(s', a*), a* = argmax_a mean_j Z_j(s', a), over any
+    leading axes.
+
+    next_quantiles: (..., A, N) the target network's quantiles at s'; reward, discount: (...). The
+    discount is gamma^k after a k-step return, or 0 after a ground crash: the target bootstraps through
+    the time limit, not through a crash.
+    """
+    best_action = greedy_action(next_quantiles)[..., None, None]
+    best = jnp.take_along_axis(next_quantiles, best_action, axis=-2)[..., 0, :]
+    return reward[..., None] + discount[..., None] * best
 
 
 def quantile_huber_loss(predicted: jax.Array, target: jax.Array, kappa: float = 1.0) -> jax.Array:

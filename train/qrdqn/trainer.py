@@ -34,7 +34,7 @@ from train.common.resume import resumed_config
 from train.common.sharding import AXIS, compile_stack, on_env_axis, replicated, stack, to_host
 from train.qrdqn import demos, explore, loop, replay
 from train.qrdqn.config import Args, QRDQNConfig, check_args, make_args
-from train.qrdqn.losses import large_margin_loss, quantile_huber_loss
+from train.qrdqn.losses import bootstrap_targets, large_margin_loss, quantile_huber_loss
 from train.qrdqn.networks import QuantileNetwork, greedy_action
 
 # ----------------------------------------------------------------------------------------------
@@ -124,18 +124,11 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             else demos.transitions(env_config, flights, config.gamma, config.n_step, config.demo_radius_m),
         )
 
-    def loss_fn(params, target_params, batch: replay.Transition, taught: jax.Array):
-        quantiles = network.apply(params, batch.obs)  # (B, A, N)
-        taken = jnp.take_along_axis(quantiles, batch.action[:, None, None], axis=1)[:, 0]
-        next_q = network.apply(target_params, batch.next_obs)
-        best = jnp.take_along_axis(next_q, greedy_action(next_q)[:, None, None], axis=1)[:, 0]
-        # discount is gamma^k, or 0 after a ground crash: bootstrap through the time limit, not through a
-        # crash.
-        target = batch.reward[:, None] + batch.discount[:, None] * best
+    def loss_fn(params, obs: jax.Array, action: jax.Array, target: jax.Array, taught: jax.Array):
+        quantiles = network.apply(params, obs)  # (B, A, N)
+        taken = jnp.take_along_axis(quantiles, action[:, None, None], axis=1)[:, 0]
         taught_loss = (
-            large_margin_loss(jnp.mean(quantiles, -1), batch.action, taught)
-            if explore.margin_on(config)
-            else 0.0
+            large_margin_loss(jnp.mean(quantiles, -1), action, taught) if explore.margin_on(config) else 0.0
         )
         # `taught` holds each row's margin weight over `margin_unit`: --teacher-margin on the teacher's rows,
         # --demo-margin on a demonstration's, times the decay's scale
@@ -214,8 +207,8 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             taught = jnp.concatenate([taught, jnp.full((gradient_steps, local), weight)], 1)
 
         def gradient_step(carry, xs):
-            (params, opt_state, _), (batch, batch_taught) = carry, xs
-            loss, grads = jax.value_and_grad(loss_fn)(params, runner.target_params, batch, batch_taught)
+            (params, opt_state, _), (obs, action, target, batch_taught) = carry, xs
+            loss, grads = jax.value_and_grad(loss_fn)(params, obs, action, target, batch_taught)
             # the mean over devices' shares: the batch's
             loss, grads = jax.lax.pmean((loss, grads), AXIS)
             updates, new_opt_state = optimiser.update(grads, opt_state, params)
@@ -227,7 +220,12 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             return (keep(new_params, params), keep(new_opt_state, opt_state), loss), None
 
         start = (runner.params, runner.opt_state, runner.loss)
-        (params, opt_state, loss), _ = jax.lax.scan(gradient_step, start, (batches, taught))
+        # the target network does not change within an iteration: every gradient step's targets in one
+        # forward pass over all their rows (docs/performance.md#training-throughput)
+        next_q = network.apply(runner.target_params, batches.next_obs)  # (gradient_steps, B, A, N)
+        targets = bootstrap_targets(next_q, batches.reward, batches.discount)
+        xs = (batches.obs, batches.action, targets, taught)
+        (params, opt_state, loss), _ = jax.lax.scan(gradient_step, start, xs)
         # Scheduled in env steps (crossing a multiple), never `step % interval == 0`.
         update_target = (env_steps // config.target_update_interval) > (
             runner.env_steps // config.target_update_interval
