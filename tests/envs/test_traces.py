@@ -20,7 +20,7 @@ from train.qrdqn import trainer as qrdqn
 from train.qrdqn.trainer import compile_train, make_args
 
 TINY = dict(num_envs=16, log_every=2, batch_size=32, buffer_size=256, learning_starts=0)
-TINY |= dict(total_steps=16 * 2 * 2, eval_episodes=0, gradient_steps=1, n_step=2, demo_episodes=0)
+TINY |= dict(total_steps=16 * 2 * 2, eval_episodes=0, gradient_steps=1, n_step=2)
 
 
 @pytest.fixture

@@ -1,5 +1,5 @@
 """eval.score.faults: the fault grammar, the fault model on a hand-made history, the onboard flight without
-faults equal to the env's, and a 5 s GPS dropout in the middle of the square that the earlier main-qrdqn still
+faults equal to the env's, and a 5 s GPS dropout in the middle of the square that main-qrdqn still
 completes with finite commands."""
 
 from __future__ import annotations
@@ -20,10 +20,7 @@ from eval.score.tasks import Condition
 from train.common.launch import UsageError
 
 ROOT = Path(__file__).resolve().parents[2]
-# The PID-taught main job of the fault study (docs/results.md), kept beside the re-shipped one: the onboard flight
-# equals the env's only while no decision sits on a float32 near-tie. The re-shipped main-qrdqn's 120 s of the
-# square differ by 0.15 mm from the env's at XLA's default level, but by 5.8 m under the suite's level 0.
-MAIN = ROOT / "docs" / "eval" / "main-qrdqn-4ffed39.npz"
+MAIN = ROOT / "checkpoints" / "main-qrdqn" / "policy.npz"
 RESIDUAL = ROOT / "checkpoints" / "residual-qrdqn" / "policy.npz"
 
 

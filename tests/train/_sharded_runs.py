@@ -26,7 +26,7 @@ TINY = dict(
     total_steps=16 * 3 * 2,
     eval_episodes=0,
 )
-TINY |= dict(n_step=2, target_update_interval=32, gradient_steps=2, w_track=(0.5, 0.95), demo_episodes=0)
+TINY |= dict(n_step=2, target_update_interval=32, gradient_steps=2, w_track=(0.5, 0.95))
 
 
 def train(devices: list, chunks: int):

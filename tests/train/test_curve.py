@@ -60,7 +60,7 @@ def test_the_curves_evaluation_is_the_trainers_on_the_same_episodes():
     got = jax.tree.map(lambda x: x.tolist(), fly(jnp.zeros(2)))
     noisy = controller.config.replace(obs_noise_std=0.05)
     want = evaluate_policy(controller, noisy, jax.random.PRNGKey(10_003), 16)
-    assert 0.05 < float(want["held_rate"]) < 0.95  # the check below can tell episodes apart
+    assert 0.5 < float(want["success_rate"]) < 1.0  # the check below can tell episodes apart
     for i in range(2):
         assert got["success_rate"][i] == pytest.approx(float(want["success_rate"]))
         assert got["held_rate"][i] == pytest.approx(float(want["held_rate"]), abs=1e-6)

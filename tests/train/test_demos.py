@@ -101,7 +101,6 @@ def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flight
         buffer_size=256,
         demo_episodes=3,
         demo_share=0.25,
-        demo_radius_m=None,  # every decision (the default keeps those within 15 m)
         demo_planner_samples=2,
         demo_planner_horizon=4,
         demo_planner_every=2,
@@ -111,7 +110,9 @@ def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flight
         runs_dir=str(cache.parent),
     )
     check_args(args)
-    assert explore.demo_rows(args.algo) == 2 and explore.margin_on(explore.with_defaults(args.algo, "paper"))
+    assert explore.demo_rows(args.algo) == 2 and explore.margin_on(
+        explore.with_teacher_share(args.algo, "paper")
+    )
     start, chunk, _ = compile_train(args, jax.devices()[:1], donate=False)
     assert "from" in capsys.readouterr().out  # the flights the fixture flew, from the cache
     configs = stack([CONFIG])
@@ -125,34 +126,3 @@ def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flight
     )
     runner, summary = chunk(configs, runner)
     assert bool(np.all(summary["finite"])) and np.isfinite(float(summary["loss"][0]))
-
-
-@pytest.mark.parametrize(
-    "flags, episodes",
-    [
-        ({}, explore.DEMO_EPISODES),  # the main job: the paper preset, one observation, its own actions
-        ({"preset": "full"}, 0),  # no PID teacher there, and the full preset's servo actions
-        ({"residual": "pid", "reward": "altitude"}, 0),  # the agent's actions are corrections
-        ({"obs_stack": 4}, 0),  # a decision reads four observations
-        ({"demo_episodes": 8}, 8),  # a given value is kept
-        ({"demo_episodes": 0}, 0),
-    ],
-)
-def test_the_demonstrations_default_to_the_main_jobs_where_they_can_be_flown(flags, episodes):
-    args = make_args(**flags)
-    check_args(args)  # the default never turns a valid command into a usage error
-    algo = explore.with_defaults(args.algo, args.env.preset, args.env.residual)
-    assert algo.demo_episodes == episodes
-    assert args.algo.teacher_radius_m == 15.0 and args.algo.demo_radius_m == 15.0
-
-
-def test_a_run_saved_before_the_demonstrations_loads_with_none():
-    # checkpoints/paper-qrdqn was trained before the teacher's radius and the demonstrations existed: its
-    # saved config names neither, and must not gain today's defaults when loaded (export, resume).
-    from pathlib import Path
-
-    from train.qrdqn.trainer import load_args
-
-    args = load_args(Path(__file__).resolve().parents[2] / "checkpoints" / "paper-qrdqn")
-    algo = explore.with_defaults(args.algo, args.env.preset, args.env.residual)
-    assert algo.demo_episodes == 0 and algo.teacher_radius_m is None and algo.demo_radius_m is None

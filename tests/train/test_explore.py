@@ -110,7 +110,6 @@ def test_in_the_trainer_the_teacher_acts_for_its_envs_and_its_episodes_stay_out_
     tiny |= dict(
         n_step=1, eval_episodes=0, gradient_steps=1, epsilon_start=1.0, epsilon_end=1.0, episode_steps=3
     )
-    tiny |= dict(demo_episodes=0)
     args = make_args(**tiny, teacher_share=0.5)
     check_args(args)
     init, update, _ = compile_train(args, jax.devices()[:1], donate=False)
@@ -158,7 +157,6 @@ def test_with_the_margin_loss_the_agent_takes_the_teachers_actions_on_the_teache
     tiny |= dict(
         n_step=1, eval_episodes=0, gradient_steps=8, epsilon_start=1.0, epsilon_end=1.0, episode_steps=20
     )
-    tiny |= dict(demo_episodes=0, teacher_radius_m=None)  # the margin on every teacher row, no planner
     args = make_args(**tiny, teacher_share=0.5, teacher_margin=5.0, learning_rate=1e-3)
     check_args(args)
     init, update, network = compile_train(args, jax.devices()[:1], donate=False)

@@ -45,7 +45,6 @@ ARGS = make_args(
     target_tau=0.05,
     epsilon_fraction=0.3,
     eval_episodes=0,
-    demo_episodes=0,
 )
 
 

@@ -104,7 +104,6 @@ def test_bad_device_flags_are_one_line_errors(flags, message, capsys):
 
 TINY_FLAGS = "--num-envs 16 --log-every 3 --batch-size 32 --buffer-size 256 --learning-starts 0".split()
 TINY_FLAGS += ["--total-steps", "96", "--eval-episodes", "20", "--checkpoint-every", "1"]
-TINY_FLAGS += ["--demo-episodes", "0"]
 
 
 def _free_port() -> int:

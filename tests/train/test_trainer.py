@@ -205,9 +205,8 @@ TINY = dict(
 TINY |= dict(
     n_step=1, target_update_interval=100_000, epsilon_end=0.02, epsilon_fraction=0.2, gradient_steps=1
 )
-# The reward these mechanics were written for (w_track 0.95 by default), not the main job's `task`; no
-# planner demonstrations (the main job flies 64 episodes first: tests/train/test_demos.py tests them).
-TINY |= dict(reward="ours", demo_episodes=0)
+# The reward these mechanics were written for (w_track 0.95 by default), not the main job's `task`.
+TINY |= dict(reward="ours")
 
 
 def _stack(configs):
@@ -422,7 +421,6 @@ def test_cli_unknown_preset_is_one_line_and_exit_2(capsys):
 
 BASE_FLAGS = "--num-envs 16 --log-every 2 --batch-size 32 --buffer-size 256 --learning-starts 0".split()
 BASE_FLAGS += "--checkpoint-every 1 --target-update-interval 48 --n-step 2 --epsilon-end 0.02".split()
-BASE_FLAGS += ["--demo-episodes", "0"]  # no planner flights (tests/train/test_demos.py)
 BASE_FLAGS += ["--num-evals", "0"]  # the runs below resume and compare; the tiny run has the curve
 E2E_FLAGS = [*BASE_FLAGS[:-2], "--num-evals", "2", "--curve-episodes", "8"] + [
     "--total-steps",

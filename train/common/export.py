@@ -65,7 +65,7 @@ def export(cli: ExportArgs) -> None:
     if manager is None or manager.latest_step() is None:
         raise UsageError(f"{cli.run_dir} has no checkpoint yet")
     init, _, _ = qrdqn.make_train(
-        explore.with_defaults(args.algo, args.env.preset, args.env.residual), configs[0].num_actions
+        explore.with_teacher_share(args.algo, args.env.preset), configs[0].num_actions
     )
     keys = jax.numpy.stack([jax.random.PRNGKey(0)] * len(members))
     abstract = jax.eval_shape(jax.vmap(init), stack(members), keys)

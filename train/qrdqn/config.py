@@ -74,23 +74,21 @@ class QRDQNConfig:
     """The teacher's share and margin weight fall linearly to 0 over this last share of training, so that
     the final agent flies on its own returns (0.5: over the last half; 0: the teacher stays to the end)
     [no teacher]."""
-    teacher_radius_m: float | None = 15.0
+    teacher_radius_m: float | None = None
     """The margin loss teaches the teacher's actions only where the observed target is farther than this (m,
-    3-D, 1-100): the PID teaches the approach and, within the radius, the planner's demonstrations
-    (--demo-radius-m) and the agent's own returns the hold; the teacher still flies its envs everywhere
-    (None: the margin everywhere) [no teacher]."""
-    demo_episodes: int | None = None
-    """Demonstrations: episodes the privileged planner flies once before training (cached), kept beside the
-    replay with the margin loss on their actions (DQfD; train/qrdqn/demos.py; 0: none; default: 64 on the
-    paper preset with --residual none and --obs-stack 1, 0 elsewhere) [0]."""
-    demo_share: float = 0.1
+    3-D, 1-100): the PID teaches the approach and, within the radius, the agent learns to hold the target on
+    its own returns; the teacher still flies its envs everywhere (default: the margin everywhere)."""
+    demo_episodes: int = 0
+    """Demonstrations: episodes the privileged planner flies once before training, kept beside the replay
+    with the margin loss on their actions (DQfD; train/qrdqn/demos.py; 0: none) [0]."""
+    demo_share: float = 0.25
     """Share of every batch drawn from the demonstrations (--demo-episodes)."""
     demo_margin: float | None = None
     """Weight of the margin loss on the demonstrations' rows (default: --teacher-margin; 0: their
     transitions train the returns only)."""
-    demo_radius_m: float | None = 15.0
+    demo_radius_m: float | None = None
     """Keep only the demonstrated decisions taken within this distance of the target (m; the planner's
-    hovering, while the PID teacher teaches the approach; None: every decision)."""
+    hovering, while the PID teacher teaches the approach; default: every decision)."""
     demo_planner_samples: int = 16
     """The demonstrations' planner: sequences per search."""
     demo_planner_horizon: int = 40
@@ -176,7 +174,7 @@ def make_args(**flags: Any) -> Args:
 
 
 def check_args(args: Args) -> None:
-    a = explore.with_defaults(args.algo, args.env.preset, args.env.residual)
+    a = explore.with_teacher_share(args.algo, args.env.preset)
     positive = [
         "num_envs",
         "total_steps",
@@ -220,14 +218,14 @@ def check_args(args: Args) -> None:
     check_flags(args.run, ["eval_obs_noise"], lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
     explore.check_teacher(a.teacher_share, a.teacher_margin, args.env.preset, args.env.residual)
     check_flags(a, ["teacher_radius_m"], lambda v: v is None or 1.0 <= v <= 100.0, "in [1, 100] m")
-    check_demos(args, a)
+    check_demos(args)
     # every swept flag has a value; EnvConfig validates every weight, radius and range
     sweep.check_shaping_gamma(sweep.env_configs(args.env), a.gamma, "--gamma")
 
 
-def check_demos(args: Args, a: QRDQNConfig) -> None:
-    """--demo-episodes (`a`: the algorithm's flags with their defaults resolved): the planner flies the
-    preset's discrete actions, to one observation per decision."""
+def check_demos(args: Args) -> None:
+    """--demo-episodes: the planner flies the preset's discrete actions, to one observation per decision."""
+    a = args.algo
     check_flags(a, ["demo_episodes"], lambda v: 0 <= v <= 100_000, "in [0, 100000]")
     if not a.demo_episodes:
         return

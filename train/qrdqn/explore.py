@@ -128,25 +128,14 @@ def teacher_scale(algo: Any, env_steps: jax.Array) -> jax.Array:
 # The teacher's share of the envs where --teacher-share is not given (the teacher flies the paper's actuators
 # only).
 PRESET_TEACHER_SHARE = {"paper": 0.5, "full": 0.0}
-# The planner's demonstrations where --demo-episodes is not given: the main job's, wherever they can be flown
-# (the paper preset's discrete actions, one observation per decision: `demo_default`).
-DEMO_EPISODES = 64
 
 
-def with_defaults(algo: Any, preset: str, residual: str = "none") -> Any:
-    """The trainer's config (`QRDQNConfig`) with the preset's defaults where a flag was not given: the
-    teacher's share (--teacher-share) and the planner's demonstrations (--demo-episodes, `demo_default`)."""
-    if algo.teacher_share is None:
-        algo = dataclasses.replace(algo, teacher_share=PRESET_TEACHER_SHARE[preset])
-    if algo.demo_episodes is None:
-        algo = dataclasses.replace(algo, demo_episodes=demo_default(algo, preset, residual))
-    return algo
-
-
-def demo_default(algo: Any, preset: str, residual: str) -> int:
-    """DEMO_EPISODES on the paper preset with --residual none and --obs-stack 1, where the planner's
-    actions are the agent's and a decision is one observation; 0 elsewhere."""
-    return DEMO_EPISODES if (preset, residual, algo.obs_stack) == ("paper", "none", 1) else 0
+def with_teacher_share(algo: Any, preset: str) -> Any:
+    """The trainer's config (`QRDQNConfig`) with the preset's teacher share where --teacher-share was not
+    given."""
+    if algo.teacher_share is not None:
+        return algo
+    return dataclasses.replace(algo, teacher_share=PRESET_TEACHER_SHARE[preset])
 
 
 def check_teacher(share: float, margin: float, preset: str, residual: str = "none") -> None:

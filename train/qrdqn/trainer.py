@@ -302,8 +302,7 @@ def partition_specs(abstract: RunnerState) -> RunnerState:
 def compile_train(args: Args, devices: list, donate: bool = True):
     """`make_train` for the stack of a sweep's members, jitted, sharded over `devices`: `(start, chunk,
     network)`."""
-    configs = sweep.env_configs(args.env)
-    algo = explore.with_defaults(args.algo, args.env.preset, args.env.residual)
+    configs, algo = sweep.env_configs(args.env), explore.with_teacher_share(args.algo, args.env.preset)
     flights = None
     if algo.demo_episodes:  # flown once for every member: the flights do not depend on the reward
         cache = Path(args.run.demo_cache or Path(args.run.runs_dir) / "demos")
@@ -374,8 +373,6 @@ def train(args: Args, devices: list) -> Path:
 CHANGEABLE_ON_RESUME = ("total_steps", "eval_episodes", "checkpoint_every")
 # Flags that runs from before the teacher, its decay and the residual did not save.
 OLDER_RUNS = {"teacher_share": 0.0, "teacher_margin": 0.0, "teacher_decay": 0.0, "residual": "none"}
-# Runs from before the teacher's radius and the demonstrations were saved with neither: they had none.
-OLDER_RUNS |= {"teacher_radius_m": None, "demo_episodes": 0, "demo_share": 0.25, "demo_radius_m": None}
 
 
 def load_args(run_dir: Path, argv: list[str] | None = None, asked: Args | None = None) -> Args:
