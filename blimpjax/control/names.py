@@ -11,5 +11,7 @@ PLANNER_PRESETS = {"planner": "paper", "planner-full": "full"}
 # the PID flown at the blimp's own altitude (`blimpjax.control.controllers.OwnAltitude`): the reward check's
 # lazy controller, which reaches a target only where it lies at the altitude already flown
 LAZY_PRESETS = {"lazy-pid": "paper"}
-# `teacher`: the PID in the paper preset's 7 discrete actions (the trainer's teacher)
-CONTROLLER_NAMES = (*PID_PRESETS, "teacher", *TEACHER_PID_PRESETS, *PLANNER_PRESETS, *LAZY_PRESETS)
+# `teacher`: the PID in the paper preset's 7 discrete actions (the trainer's teacher); `teacher-swift`: the
+# same with `train.qrdqn --teacher-gains swift`'s gains
+TEACHERS = ("teacher", "teacher-swift")
+CONTROLLER_NAMES = (*PID_PRESETS, *TEACHERS, *TEACHER_PID_PRESETS, *PLANNER_PRESETS, *LAZY_PRESETS)

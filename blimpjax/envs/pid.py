@@ -8,6 +8,8 @@ can build it. `blimpjax.onboard.loop.NumpyPID` is the same in numpy (tests/onboa
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -194,3 +196,20 @@ TEACHER_GAINS = PIDGains(
     pitch_max_rad=0.52,
     descent_turn_share=0.3,
 )
+
+# The teacher retuned again for the same task (`python -m train.qrdqn --teacher-gains swift`): a 4 m/s speed
+# reference (3; the paper preset's thrust cap holds about 4), a yaw-rate limit of 0.15 rad/s (0.12), its
+# cut over the target spread over 10 m of altitude (6), and a stiffer altitude loop (altitude gain 0.5 for
+# 0.3, climb-rate gain 1.0 for 0.6). On the main job's 1000 evaluation episodes 97.1 % success against
+# TEACHER_GAINS' 93.4 %, held 12.6 % against 9.3 %, every band of target altitude at 98-100 % but 0-25 m
+# (81 %, 66 %); on 1000 other episodes 97.4 % against 92.8 % (docs/training.md, "The teacher").
+SWIFT_TEACHER_GAINS = dataclasses.replace(
+    TEACHER_GAINS,
+    speed_mps=4.0,
+    yaw_rate_max_rps=0.15,
+    descent_turn_span_m=10.0,
+    altitude_p=0.5,
+    climb_rate_p=1.0,
+)
+# the trainer's teacher, by `--teacher-gains` name
+TEACHER_GAIN_SETS = {"teacher": TEACHER_GAINS, "swift": SWIFT_TEACHER_GAINS}

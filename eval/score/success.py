@@ -33,9 +33,11 @@ from blimpjax.control.names import (
     PID_PRESETS,
     PLANNER_PRESETS,
     TEACHER_PID_PRESETS,
+    TEACHERS,
 )
 from blimpjax.control.teacher import TEACHER_GAINS
 from blimpjax.envs.config import EnvConfig, make_config
+from blimpjax.envs.pid import TEACHER_GAIN_SETS
 from blimpjax.onboard.loop import ACTUATION_FIELDS
 from eval.progress import progress
 from eval.score.tasks import PlannerFlags, make_planner, planner_settings
@@ -145,9 +147,9 @@ def resolve(spec: str, args: Args, overrides: dict, settings: Any) -> tuple[EnvC
     elif spec in LAZY_PRESETS:  # the PID at the blimp's own altitude
         config = make_config(LAZY_PRESETS[spec])
         act = OwnAltitude(PIDController(config), spec)
-    elif spec == "teacher":
+    elif spec in TEACHERS:
         config = make_config("paper")
-        act = explore.TeacherController(config)
+        act = explore.TeacherController(config, TEACHER_GAIN_SETS[spec.removeprefix("teacher-") or "teacher"])
     else:
         try:
             controller = load_controller(spec, backend=args.backend, noise=True)

@@ -26,6 +26,7 @@ from blimpjax.control.names import (
     PID_PRESETS,
     PLANNER_PRESETS,
     TEACHER_PID_PRESETS,
+    TEACHERS,
 )
 from train.common.launch import UsageError, parse, run_cli
 from train.common.rundir import writable_file, write_json
@@ -257,6 +258,7 @@ def make_controllers(
     from blimpjax.control.controllers import OwnAltitude, PIDController, load_controller, with_noise
     from blimpjax.control.teacher import TEACHER_GAINS, TeacherController
     from blimpjax.envs.config import make_config
+    from blimpjax.envs.pid import TEACHER_GAIN_SETS
 
     if not specs:
         raise UsageError("give at least one --controller (pid, teacher, planner or a path to a policy .npz)")
@@ -266,8 +268,10 @@ def make_controllers(
         raise UsageError(str(error).replace("EnvConfig.obs_noise_std", "--obs-noise")) from None
     controllers = []
     for spec in specs:
-        if spec == "teacher":
-            controllers.append(TeacherController(with_noise(make_config("paper"), noise, obs_noise)))
+        if spec in TEACHERS:
+            gains = TEACHER_GAIN_SETS[spec.removeprefix("teacher-") or "teacher"]
+            controllers.append(TeacherController(with_noise(make_config("paper"), noise, obs_noise), gains))
+            controllers[-1].name = spec
             continue
         if spec in TEACHER_PID_PRESETS:  # what a residual agent corrects: the PID with the teacher's gains
             config = with_noise(make_config(TEACHER_PID_PRESETS[spec]), noise, obs_noise)

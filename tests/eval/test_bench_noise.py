@@ -2,7 +2,7 @@
 
 import jax
 
-from eval.bench.noise import steps_per_second
+from eval.bench.noise import draws_per_second, steps_per_second
 
 
 def test_the_step_without_draws_runs_and_leaves_jax_random_normal_as_it_was():
@@ -10,3 +10,7 @@ def test_the_step_without_draws_runs_and_leaves_jax_random_normal_as_it_was():
     assert steps_per_second(num_envs=4, steps=2, repeats=1, draws=False) > 0.0
     assert jax.random.normal is normal
     assert float(jax.numpy.abs(jax.random.normal(jax.random.PRNGKey(0), (64,))).sum()) > 0.0
+
+
+def test_the_draws_alone_run():
+    assert draws_per_second(num_envs=4, steps=2, repeats=1) > 0.0

@@ -29,6 +29,7 @@ from blimpjax.control.teacher import TeacherController as TeacherController
 from blimpjax.control.teacher import residual_teacher_action
 from blimpjax.control.teacher import teacher_action as teacher_action
 from blimpjax.envs.config import make_config
+from blimpjax.envs.pid import TEACHER_GAIN_SETS, PIDGains
 from blimpjax.onboard.layout import OBS_NAMES, OBS_SCALE
 from train.common.launch import UsageError
 from train.common.sharding import AXIS
@@ -226,7 +227,8 @@ def act(
     action, exploration = choose(
         greedy, exploration, epsilon, keys, num_envs, num_actions, algo.explore_repeat, 2.0, mine
     )
-    return teach(env_config, state, action, exploration, algo.teacher_share, num_envs, offset, scale)
+    gains = TEACHER_GAIN_SETS[algo.teacher_gains]
+    return teach(env_config, state, action, exploration, algo.teacher_share, num_envs, offset, scale, gains)
 
 
 def teach(
@@ -238,6 +240,7 @@ def teach(
     num_envs: int,
     offset: jax.Array,
     scale: jax.Array | float = 1.0,
+    gains: PIDGains = TEACHER_GAINS,
 ) -> tuple[jax.Array, Exploration, jax.Array]:
     """The actions with the teacher's in place for its envs (the first `share * scale`), the new
     exploration state, and the 0/1 mask of the envs the agent itself flies (for the training
@@ -253,7 +256,7 @@ def teach(
         # a concrete config, also when traced: the PID reads its servo range
         with jax.ensure_compile_time_eval():
             # the preset's limits: the paper's actuators
-            pid = PIDController(make_config(env_config.preset), TEACHER_GAINS)
+            pid = PIDController(make_config(env_config.preset), gains)
         taught, teacher = jax.vmap(lambda p, b, t: teacher_action(pid, p, b, t))(
             exploration.teacher, state.pipeline_state, state.info["target_ned"]
         )
