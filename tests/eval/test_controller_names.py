@@ -15,6 +15,7 @@ from blimpjax.control.names import (
     PID_PRESETS,
     PLANNER_PRESETS,
     TEACHER_PID_PRESETS,
+    TEACHERS,
 )
 from eval.score import success
 from eval.score.tasks import make_controllers
@@ -32,7 +33,7 @@ def test_eval_tasks_flies_each_pid_name_on_its_preset(name):
 
 
 def test_the_tools_list_every_name_there_is():
-    every = {*PID_PRESETS, *TEACHER_PID_PRESETS, *PLANNER_PRESETS, *LAZY_PRESETS, "teacher"}
+    every = {*PID_PRESETS, *TEACHER_PID_PRESETS, *PLANNER_PRESETS, *LAZY_PRESETS, *TEACHERS}
     assert set(CONTROLLER_NAMES) == every and len(CONTROLLER_NAMES) == len(every)
 
 

@@ -186,3 +186,36 @@ def test_teacher_radius_keeps_the_margin_only_beyond_the_observed_distance():
         got = explore.beyond_radius(jnp.asarray(obs), radius)
         np.testing.assert_array_equal(np.asarray(got), expected, err_msg=str(radius))
     np.testing.assert_array_equal(np.asarray(explore.beyond_radius(jnp.asarray(obs), None)), [1, 1, 1, 1])
+
+
+def test_the_teachers_envs_fly_the_gains_asked_for():
+    """`--teacher-gains`: the teacher's envs take `teacher_action` of a PID with those gains, and the two
+    named sets choose differently somewhere (one flies 4 m/s and turns faster)."""
+    from blimpjax.control.controllers import PIDController
+    from blimpjax.envs.blimp import BlimpEnv
+    from blimpjax.envs.config import make_config
+    from blimpjax.envs.pid import TEACHER_GAIN_SETS
+
+    config = make_config("paper")
+    env = BlimpEnv(config)
+    state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(4), 64))
+    # mid-flight: at 3.5 m/s ahead, the targets where they were drawn
+    state = state.replace(
+        pipeline_state=state.pipeline_state.replace(
+            velocity_body=jnp.tile(jnp.array([3.5, 0.0, 0.0]), (64, 1))
+        )
+    )
+    agent = jnp.zeros(64, jnp.int32)
+    chosen = {}
+    for name, gains in TEACHER_GAIN_SETS.items():
+        action, _, own = explore.teach(
+            config, state, agent, explore.init(64), 1.0, 64, jnp.int32(0), gains=gains
+        )
+        pid = PIDController(config, gains)
+        want, _ = jax.vmap(lambda p, b, t, pid=pid: explore.teacher_action(pid, p, b, t))(
+            explore.init(64).teacher, state.pipeline_state, state.info["target_ned"]
+        )
+        np.testing.assert_array_equal(action, want)
+        np.testing.assert_array_equal(own, np.zeros(64))
+        chosen[name] = np.asarray(action)
+    assert (chosen["teacher"] != chosen["swift"]).any()
