@@ -109,9 +109,12 @@ def calm_flight():
 
 def test_without_faults_the_onboard_flight_is_the_envs(calm_flight):
     assert calm_flight["modes"] == ["policy"] * 240 and calm_flight["non_finite_commands"] == 0
-    # test_residual.py's onboard tolerance: 1e-4 m (positions are float32 at ~100 m: 1e-5 m a step)
+    # Positions are float32 at ~100 m (7.6e-6 m a bit), and numpy and XLA round apart over 240 steps: the
+    # shipped agent's two flights differ by 3.2e-5 m at XLA's default level and 1.4e-4 m at the suite's
+    # level 0 (tests/conftest.py). An agent whose onboard flight took another action at a near-tie ended
+    # 5.8 m from its env flight.
     difference = faults.env_difference_m(str(MAIN), "square", calm_flight, Condition(), 0)
-    assert difference < 1e-4
+    assert difference < 1e-3
     # Meaningful: the blimp flew (the first waypoint, 70 m away, registered within 120 s)
     assert calm_flight["run"]["waypoint_index"][-1] >= 1
 
