@@ -27,7 +27,9 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from eval.bench.fresh import machine, run_case
 from train.common.launch import UsageError, parse, run_cli
@@ -79,12 +81,19 @@ def steps_per_second(num_envs: int, steps: int, repeats: int, draws: bool = True
         jax.block_until_ready(program(states))  # traced (with the zeros, where asked) and compiled
     finally:
         jax.random.normal = normal
+    return num_envs * steps / _best_seconds(lambda: program(states), repeats)
+
+
+def _best_seconds(run: Callable[[], Any], repeats: int) -> float:
+    """The least wall time of `repeats` runs of `run` (a compiled program's call), each waited for."""
+    import jax
+
     best = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()
-        jax.block_until_ready(program(states))
+        jax.block_until_ready(run())
         best = min(best, time.perf_counter() - start)
-    return num_envs * steps / best
+    return best
 
 
 def draws_per_second(num_envs: int, steps: int, repeats: int) -> float:
@@ -110,13 +119,8 @@ def draws_per_second(num_envs: int, steps: int, repeats: int) -> float:
 
     keys = jax.random.split(jax.random.PRNGKey(0), num_envs)
     program = jax.jit(lambda k: jax.lax.scan(body, k, None, length=steps))
-    jax.block_until_ready(program(keys))
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(program(keys))
-        best = min(best, time.perf_counter() - start)
-    return num_envs * steps / best
+    jax.block_until_ready(program(keys))  # compiled
+    return num_envs * steps / _best_seconds(lambda: program(keys), repeats)
 
 
 def _check(args: Args) -> None:
