@@ -11,7 +11,7 @@ PLANNER_PRESETS = {"planner": "paper", "planner-full": "full"}
 # the PID flown at the blimp's own altitude (`blimpjax.control.controllers.OwnAltitude`): the reward check's
 # lazy controller, which reaches a target only where it lies at the altitude already flown
 LAZY_PRESETS = {"lazy-pid": "paper"}
-# `teacher`: the PID in the paper preset's 7 discrete actions (the trainer's teacher); `teacher-swift`: the
-# same with `train.qrdqn --teacher-gains swift`'s gains
-TEACHERS = ("teacher", "teacher-swift")
+# the PID in the paper preset's 7 discrete actions as the trainer's teacher flies it, by its `--teacher-gains`
+# set: `teacher-swift` the main job's, `teacher` the earlier gains
+TEACHERS = {"teacher": "teacher", "teacher-swift": "swift"}
 CONTROLLER_NAMES = (*PID_PRESETS, *TEACHERS, *TEACHER_PID_PRESETS, *PLANNER_PRESETS, *LAZY_PRESETS)

@@ -149,7 +149,7 @@ def resolve(spec: str, args: Args, overrides: dict, settings: Any) -> tuple[EnvC
         act = OwnAltitude(PIDController(config), spec)
     elif spec in TEACHERS:
         config = make_config("paper")
-        act = explore.TeacherController(config, TEACHER_GAIN_SETS[spec.removeprefix("teacher-") or "teacher"])
+        act = explore.TeacherController(config, TEACHER_GAIN_SETS[TEACHERS[spec]])
     else:
         try:
             controller = load_controller(spec, backend=args.backend, noise=True)

@@ -269,7 +269,7 @@ def make_controllers(
     controllers = []
     for spec in specs:
         if spec in TEACHERS:
-            gains = TEACHER_GAIN_SETS[spec.removeprefix("teacher-") or "teacher"]
+            gains = TEACHER_GAIN_SETS[TEACHERS[spec]]
             controllers.append(TeacherController(with_noise(make_config("paper"), noise, obs_noise), gains))
             controllers[-1].name = spec
             continue
