@@ -54,9 +54,9 @@ class TeacherController(IncrementController):
     """The teacher as a tick controller (`python -m eval.score.success teacher`): the trainer's teacher
     envs fly exactly this, one `teacher_action` per 0.5 s step through the env's increments."""
 
-    def __init__(self, config: Any, gains: PIDGains = TEACHER_GAINS) -> None:
+    def __init__(self, config: Any, gains: PIDGains = TEACHER_GAINS, name: str = "teacher") -> None:
         self.config = config
-        self.name = "teacher"
+        self.name = name
         self.pid = PIDController(config, gains)
 
     def init_decider(self, blimp: Any) -> PIDState:

@@ -269,9 +269,8 @@ def make_controllers(
     controllers = []
     for spec in specs:
         if spec in TEACHERS:
-            gains = TEACHER_GAIN_SETS[TEACHERS[spec]]
-            controllers.append(TeacherController(with_noise(make_config("paper"), noise, obs_noise), gains))
-            controllers[-1].name = spec
+            config = with_noise(make_config("paper"), noise, obs_noise)
+            controllers.append(TeacherController(config, TEACHER_GAIN_SETS[TEACHERS[spec]], spec))
             continue
         if spec in TEACHER_PID_PRESETS:  # what a residual agent corrects: the PID with the teacher's gains
             config = with_noise(make_config(TEACHER_PID_PRESETS[spec]), noise, obs_noise)
