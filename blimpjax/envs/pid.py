@@ -3,7 +3,7 @@
 `PIDController` is the eval tools' `pid`, the trainer's teacher (`blimpjax.control.teacher`, with
 `TEACHER_GAINS`) and the PID a residual env adds its agent's correction to (`BlimpEnv`,
 `EnvConfig.residual`); `blimpjax.control.controllers` re-exports it. It imports nothing of the env, so the env
-can build it. `blimpjax.onboard.loop.NumpyPID` is the same in numpy (tests/onboard/test_numpy_pid.py).
+can build it. `blimpjax.onboard.numpy_pid.NumpyPID` is the same in numpy (tests/onboard/test_numpy_pid.py).
 """
 
 from __future__ import annotations
@@ -40,6 +40,13 @@ class PIDGains:
     descent_turn_margin_m: float = 3.0
     descent_turn_span_m: float = 6.0
     descent_turn_share: float = 0.55
+    # Above a target below it, aim this much higher while far from it (planar), by a share rising from 0
+    # at `descent_aim_near_m` to 1 at `descent_aim_near_m + descent_aim_span_m`: the descent ends at the
+    # success sphere's top, which it reaches sooner than the centre, and finishes over the target
+    # (0: off, the baseline).
+    descent_aim_m: float = 0.0
+    descent_aim_near_m: float = 10.0
+    descent_aim_span_m: float = 30.0
     yaw_rate_p: float = 6.0
     yaw_rate_i: float = 1.0
     # altitude error (m) -> climb-rate reference (m/s) -> pitch reference (rad) -> elevators f0 = f1
@@ -116,6 +123,8 @@ class PIDController:
         q_rps, r_rps = blimp.angular_velocity_body[1], blimp.angular_velocity_body[2]
         delta_ned = target_ned - blimp.position_ned
         planar_m = jnp.sqrt(delta_ned[0] ** 2 + delta_ned[1] ** 2 + 1e-12)
+        far = jnp.clip((planar_m - g.descent_aim_near_m) / g.descent_aim_span_m, 0.0, 1.0)
+        delta_ned = delta_ned.at[2].add(-g.descent_aim_m * far * (delta_ned[2] > 0.0))
 
         def pi(error, integral, p, i, limit):
             # Anti-windup: the integral term alone never exceeds `limit` (in output units).
@@ -211,5 +220,10 @@ SWIFT_TEACHER_GAINS = dataclasses.replace(
     altitude_p=0.5,
     climb_rate_p=1.0,
 )
+# The swift teacher aiming 5 m above a target below while 40 m or more from it (planar; from 10 m in, its
+# altitude): it flew low targets to their altitude first and then, out of time, circled it 15-50 m away.
+# On the main job's 1000 evaluation episodes 98.1 % success against 97.1 %, the 0-25 m band 95 % (81 %),
+# every band >= 97 %; on 1000 other episodes 98.5 % against 97.4 % (docs/training.md, "The teacher").
+SPHERE_TEACHER_GAINS = dataclasses.replace(SWIFT_TEACHER_GAINS, descent_aim_m=5.0)
 # the trainer's teacher, by `--teacher-gains` name
-TEACHER_GAIN_SETS = {"teacher": TEACHER_GAINS, "swift": SWIFT_TEACHER_GAINS}
+TEACHER_GAIN_SETS = {"teacher": TEACHER_GAINS, "swift": SWIFT_TEACHER_GAINS, "sphere": SPHERE_TEACHER_GAINS}

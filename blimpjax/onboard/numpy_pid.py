@@ -33,6 +33,9 @@ DEFAULT_GAIN_VALUES: dict[str, float] = {
     "descent_turn_margin_m": 3.0,
     "descent_turn_span_m": 6.0,
     "descent_turn_share": 0.55,
+    "descent_aim_m": 0.0,
+    "descent_aim_near_m": 10.0,
+    "descent_aim_span_m": 30.0,
     "yaw_rate_p": 6.0,
     "yaw_rate_i": 1.0,
     "altitude_p": 0.15,
@@ -77,6 +80,9 @@ class _Gains:
     descent_turn_margin_m: float
     descent_turn_span_m: float
     descent_turn_share: float
+    descent_aim_m: float
+    descent_aim_near_m: float
+    descent_aim_span_m: float
     yaw_rate_p: float
     yaw_rate_i: float
     altitude_p: float
@@ -180,6 +186,9 @@ class NumpyPID:
         q_rps, r_rps = float(rates[1]), float(rates[2])
         delta = target - position
         planar_m = math.sqrt(delta[0] ** 2 + delta[1] ** 2 + 1e-12)
+        if delta[2] > 0.0:  # above a target below, aim higher while far from it (planar)
+            far = min(max((planar_m - g.descent_aim_near_m) / g.descent_aim_span_m, 0.0), 1.0)
+            delta[2] -= g.descent_aim_m * far
 
         # Heading -> yaw-rate reference -> rudders and tail motor (positive rudder: nose left).
         if self.vectoring:

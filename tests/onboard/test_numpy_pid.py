@@ -20,11 +20,11 @@ import pytest
 from blimpjax.control.controllers import PIDController, PIDGains, PIDState
 from blimpjax.control.teacher import TEACHER_GAINS
 from blimpjax.envs.config import make_config
+from blimpjax.envs.pid import SPHERE_TEACHER_GAINS
 from blimpjax.onboard.loop import Actuation
 from blimpjax.onboard.numpy_pid import DEFAULT_GAIN_VALUES, TEACHER_GAIN_VALUES, NumpyPID
 from blimpjax.physics.dynamics import NUM_ACTUATORS, rest_state
 
-GAINS = {"default": (PIDGains(), DEFAULT_GAIN_VALUES), "teacher": (TEACHER_GAINS, TEACHER_GAIN_VALUES)}
 PRESETS = ("paper", "full")
 TICKS = 40
 # Each mode's sequence: fresh random states every tick; "up" and "down" hold large errors of one sign
@@ -34,6 +34,14 @@ MODES = ("random", "near", "up", "down")
 
 def _as_dict(gains: PIDGains) -> dict[str, float]:
     return {f.name: getattr(gains, f.name) for f in dataclasses.fields(gains)}
+
+
+GAINS = {
+    "default": (PIDGains(), DEFAULT_GAIN_VALUES),
+    "teacher": (TEACHER_GAINS, TEACHER_GAIN_VALUES),
+    # the trainer's teacher descending to the sphere's top: the aim above a target below
+    "sphere": (SPHERE_TEACHER_GAINS, _as_dict(SPHERE_TEACHER_GAINS)),
+}
 
 
 def test_gain_values_equal_pid_gains():

@@ -219,3 +219,4 @@ def test_the_teachers_envs_fly_the_gains_asked_for():
         np.testing.assert_array_equal(own, np.zeros(64))
         chosen[name] = np.asarray(action)
     assert (chosen["teacher"] != chosen["swift"]).any()
+    assert (chosen["swift"] != chosen["sphere"]).any()

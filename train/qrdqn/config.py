@@ -67,9 +67,10 @@ class QRDQNConfig:
     teacher_share: float | None = None
     """Share of the envs the PID flies in the agent's actions, learnt from (default: the preset's: paper 0.5,
     full 0) [0]."""
-    teacher_gains: Literal["teacher", "swift"] = "swift"
+    teacher_gains: Literal["teacher", "swift", "sphere"] = "swift"
     """The teacher's PID gains: swift (blimpjax.envs.pid.SWIFT_TEACHER_GAINS: 4 m/s, faster turns, a stiffer
-    altitude loop; docs/training.md "The teacher"), teacher (TEACHER_GAINS, the main job's before)."""
+    altitude loop; docs/training.md "The teacher"), sphere (SPHERE_TEACHER_GAINS: swift, descending to the
+    success sphere's top while far from a target below), teacher (TEACHER_GAINS, the main job's before)."""
     teacher_margin: float = 5.0
     """Weight of DQfD's margin loss: on the teacher's rows its action must win by 0.8 (0: off-policy only)
     [0]."""
