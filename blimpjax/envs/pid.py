@@ -40,11 +40,12 @@ class PIDGains:
     descent_turn_margin_m: float = 3.0
     descent_turn_span_m: float = 6.0
     descent_turn_share: float = 0.55
-    # Above a target below it, aim this much higher while far from it (planar), by a share rising from 0
-    # at `descent_aim_near_m` to 1 at `descent_aim_near_m + descent_aim_span_m`: the descent ends at the
-    # success sphere's top, which it reaches sooner than the centre, and finishes over the target
-    # (0: off, the baseline).
+    # Above a target less than `descent_aim_below_m` above the ground (NED z 0), aim this much higher while
+    # far from it (planar), by a share rising from 0 at `descent_aim_near_m` to 1 at `descent_aim_near_m +
+    # descent_aim_span_m`: a long descent to a low target ends at the success sphere's top, which it
+    # reaches sooner than the centre, clear of the ground (0: off, the baseline).
     descent_aim_m: float = 0.0
+    descent_aim_below_m: float = 30.0
     descent_aim_near_m: float = 10.0
     descent_aim_span_m: float = 30.0
     yaw_rate_p: float = 6.0
@@ -124,7 +125,8 @@ class PIDController:
         delta_ned = target_ned - blimp.position_ned
         planar_m = jnp.sqrt(delta_ned[0] ** 2 + delta_ned[1] ** 2 + 1e-12)
         far = jnp.clip((planar_m - g.descent_aim_near_m) / g.descent_aim_span_m, 0.0, 1.0)
-        delta_ned = delta_ned.at[2].add(-g.descent_aim_m * far * (delta_ned[2] > 0.0))
+        low = (delta_ned[2] > 0.0) & (-target_ned[2] < g.descent_aim_below_m)
+        delta_ned = delta_ned.at[2].add(-g.descent_aim_m * far * low)
 
         def pi(error, integral, p, i, limit):
             # Anti-windup: the integral term alone never exceeds `limit` (in output units).
@@ -220,10 +222,11 @@ SWIFT_TEACHER_GAINS = dataclasses.replace(
     altitude_p=0.5,
     climb_rate_p=1.0,
 )
-# The swift teacher aiming 5 m above a target below while 40 m or more from it (planar; from 10 m in, its
-# altitude): it flew low targets to their altitude first and then, out of time, circled it 15-50 m away.
-# On the main job's 1000 evaluation episodes 98.1 % success against 97.1 %, the 0-25 m band 95 % (81 %),
-# every band >= 97 %; on 1000 other episodes 98.5 % against 97.4 % (docs/training.md, "The teacher").
+# The swift teacher aiming 5 m above a target below it and less than 30 m above the ground while 40 m or
+# more from it (planar; from 10 m in, its altitude): it flew low targets to their altitude first and then,
+# out of time, circled them 15-50 m away. On the main job's 1000 evaluation episodes 98.6 % success against
+# 97.1 %, the 0-25 m band 95 % (81 %), held 12.8 % (12.6 %); on 1000 other episodes 98.3 % against 97.4 %
+# (docs/training.md, "The teacher"). The nominal tasks (at 50 m) fly as the swift teacher's.
 SPHERE_TEACHER_GAINS = dataclasses.replace(SWIFT_TEACHER_GAINS, descent_aim_m=5.0)
 # the trainer's teacher, by `--teacher-gains` name
 TEACHER_GAIN_SETS = {"teacher": TEACHER_GAINS, "swift": SWIFT_TEACHER_GAINS, "sphere": SPHERE_TEACHER_GAINS}

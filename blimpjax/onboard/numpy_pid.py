@@ -34,6 +34,7 @@ DEFAULT_GAIN_VALUES: dict[str, float] = {
     "descent_turn_span_m": 6.0,
     "descent_turn_share": 0.55,
     "descent_aim_m": 0.0,
+    "descent_aim_below_m": 30.0,
     "descent_aim_near_m": 10.0,
     "descent_aim_span_m": 30.0,
     "yaw_rate_p": 6.0,
@@ -81,6 +82,7 @@ class _Gains:
     descent_turn_span_m: float
     descent_turn_share: float
     descent_aim_m: float
+    descent_aim_below_m: float
     descent_aim_near_m: float
     descent_aim_span_m: float
     yaw_rate_p: float
@@ -186,7 +188,7 @@ class NumpyPID:
         q_rps, r_rps = float(rates[1]), float(rates[2])
         delta = target - position
         planar_m = math.sqrt(delta[0] ** 2 + delta[1] ** 2 + 1e-12)
-        if delta[2] > 0.0:  # above a target below, aim higher while far from it (planar)
+        if delta[2] > 0.0 and -target[2] < g.descent_aim_below_m:  # above a low target: aim higher while far
             far = min(max((planar_m - g.descent_aim_near_m) / g.descent_aim_span_m, 0.0), 1.0)
             delta[2] -= g.descent_aim_m * far
 
