@@ -12,7 +12,12 @@ PLANNER_PRESETS = {"planner": "paper", "planner-full": "full"}
 # lazy controller, which reaches a target only where it lies at the altitude already flown
 LAZY_PRESETS = {"lazy-pid": "paper"}
 # the PID in the paper preset's 7 discrete actions as the trainer's teacher flies it, by its `--teacher-gains`
-# set: `teacher-swift` the main job's, `teacher-sphere` the swift one descending to the sphere's top,
-# `teacher` the earlier gains
-TEACHERS = {"teacher": "teacher", "teacher-swift": "swift", "teacher-sphere": "sphere"}
+# set: `teacher-sphere` the main job's, `teacher-hold` it slowing down from 50 m, `teacher-swift` it aiming at
+# low targets themselves, `teacher` the earlier gains
+TEACHERS = {
+    "teacher": "teacher",
+    "teacher-swift": "swift",
+    "teacher-sphere": "sphere",
+    "teacher-hold": "hold",
+}
 CONTROLLER_NAMES = (*PID_PRESETS, *TEACHERS, *TEACHER_PID_PRESETS, *PLANNER_PRESETS, *LAZY_PRESETS)

@@ -228,5 +228,16 @@ SWIFT_TEACHER_GAINS = dataclasses.replace(
 # 97.1 %, the 0-25 m band 95 % (81 %), held 12.8 % (12.6 %); on 1000 other episodes 98.3 % against 97.4 %
 # (docs/training.md, "The teacher"). The nominal tasks (at 50 m) fly as the swift teacher's.
 SPHERE_TEACHER_GAINS = dataclasses.replace(SWIFT_TEACHER_GAINS, descent_aim_m=5.0)
+# The sphere teacher slowing down from 50 m of planar distance (20): at cruise speed it circled every target
+# about 26 m away, wider than its slow-down radius, so it never slowed; from 50 m it closes in at 1-2 m/s and
+# stays near. On the main job's 1000 evaluation episodes 99.6 % success and held 50.5 % against 98.6 % and
+# 12.8 %; on 1000 other episodes 99.0 % and 48.4 %. Slower, the elevators hold the light blimp down less: it
+# hovers 3.6 m above the point (0.5 m) and flies the square in 127.7 s (120.0 s; docs/training.md).
+HOLD_TEACHER_GAINS = dataclasses.replace(SPHERE_TEACHER_GAINS, slow_down_radius_m=50.0)
 # the trainer's teacher, by `--teacher-gains` name
-TEACHER_GAIN_SETS = {"teacher": TEACHER_GAINS, "swift": SWIFT_TEACHER_GAINS, "sphere": SPHERE_TEACHER_GAINS}
+TEACHER_GAIN_SETS = {
+    "teacher": TEACHER_GAINS,
+    "swift": SWIFT_TEACHER_GAINS,
+    "sphere": SPHERE_TEACHER_GAINS,
+    "hold": HOLD_TEACHER_GAINS,
+}

@@ -5,13 +5,12 @@ reward's return is then computed from the recorded flights, beside the task's ow
     python -m eval.score.reward_check --rewards ours task --episodes 200 --json out.json
     python -m eval.score.reward_check --rewards task --set w_time_to_go=0.5 crash_penalty=20
 
-The controllers (default: the planner, the main job's teacher `teacher-swift` and the earlier `teacher`, the
-PID, the lazy PID, which flies to the target's planar position at its own altitude, and the shipped main job's
-agent) fly the paper preset under the
-task's noise on `--episodes` episodes from `PRNGKey(10_000 + --seed)`, the trainers' evaluation
-episodes. A reward is `blimpjax.envs.blimp.reward_terms` itself, applied to every recorded step
-(`blimpjax.envs.reward_replay`), so a
-controller's return under the reward it flew equals the env's own.
+The controllers (default: the planner, the main job's teacher `teacher-sphere`, the earlier `teacher-swift`
+and `teacher`, the PID, the lazy PID, which flies to the target's planar position at its own altitude, and
+the shipped main job's agent) fly the paper preset under the task's noise on `--episodes` episodes from
+`PRNGKey(10_000 + --seed)`, the trainers' evaluation episodes. A reward is `blimpjax.envs.blimp.reward_terms`
+itself, applied to every recorded step (`blimpjax.envs.reward_replay`), so a controller's return under the
+reward it flew equals the env's own.
 
 **The rule.** A controller with both a higher success rate and a higher held rate than another must
 have the higher return; and the planner must rank above the teacher, the teacher above the lazy PID.
@@ -43,13 +42,14 @@ from train.common.rundir import writable_file, write_json
 
 DEFAULT_CONTROLLERS = (
     "planner",
+    "teacher-sphere",
     "teacher-swift",
     "teacher",
     "pid",
     "lazy-pid",
     "checkpoints/main-qrdqn/policy.npz",
 )
-# the order the task asks for, at least: planner > teacher > lazy (teacher-swift, the main job's teacher, is
+# the order the task asks for, at least: planner > teacher > lazy (teacher-sphere, the main job's teacher, is
 # held to the pairwise rule like every controller)
 REQUIRED_ORDER = ("planner", "teacher", "lazy-pid")
 

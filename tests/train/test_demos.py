@@ -101,6 +101,7 @@ def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flight
         buffer_size=256,
         demo_episodes=3,
         demo_share=0.25,
+        obs_stack=1,  # the planner's actions on one observation
         demo_planner_samples=2,
         demo_planner_horizon=4,
         demo_planner_every=2,

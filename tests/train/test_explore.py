@@ -165,8 +165,9 @@ def test_with_the_margin_loss_the_agent_takes_the_teachers_actions_on_the_teache
     for _ in range(8):
         runner, summary = update(stacked, runner)
     filled = int(runner.buffer.size[0])
-    # the teacher's envs are the first 8
-    obs = np.asarray(runner.buffer.data.obs[0])[:filled, :8].reshape(-1, 10)
+    # the teacher's envs are the first 8; each row what the network reads (with the default memory, a stack)
+    obs = np.asarray(runner.buffer.data.obs[0])[:filled, :8]
+    obs = obs.reshape(-1, obs.shape[-1])
     taught = np.asarray(runner.buffer.data.action[0])[:filled, :8].reshape(-1)
     params = jax.tree.map(lambda x: x[0], runner.params)
     greedy = np.asarray(greedy_action(network.apply(params, jnp.asarray(obs))))
@@ -189,34 +190,50 @@ def test_teacher_radius_keeps_the_margin_only_beyond_the_observed_distance():
 
 
 def test_the_teachers_envs_fly_the_gains_asked_for():
-    """`--teacher-gains`: the teacher's envs take `teacher_action` of a PID with those gains, and the two
-    named sets choose differently somewhere (one flies 4 m/s and turns faster)."""
+    """`--teacher-gains`: the teacher's envs take `teacher_action` of a PID with those gains, and the named
+    sets choose differently somewhere (swift flies 4 m/s and turns faster than teacher; sphere aims above a
+    low target while far from it, where swift aims at it)."""
     from blimpjax.control.controllers import PIDController
     from blimpjax.envs.blimp import BlimpEnv
     from blimpjax.envs.config import make_config
     from blimpjax.envs.pid import TEACHER_GAIN_SETS
+    from blimpjax.physics.dynamics import F0, F1
+    from blimpjax.physics.frames import euler_from_quat
+    from blimpjax.physics.params import FLAP_STALL_COMMAND
 
     config = make_config("paper")
     env = BlimpEnv(config)
     state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(4), 64))
+    blimp = state.pipeline_state
     # mid-flight: at 3.5 m/s ahead, the targets where they were drawn
-    state = state.replace(
-        pipeline_state=state.pipeline_state.replace(
-            velocity_body=jnp.tile(jnp.array([3.5, 0.0, 0.0]), (64, 1))
-        )
+    cruising = state.replace(
+        pipeline_state=blimp.replace(velocity_body=jnp.tile(jnp.array([3.5, 0.0, 0.0]), (64, 1)))
+    )
+    # ... and with the elevators full down, 4 m above a low target (20 m above the ground)
+    # 20-80 m ahead: swift pitches on down, sphere (aiming above it) eases the elevators
+    yaw = jax.vmap(euler_from_quat)(blimp.quaternion)[2]
+    ahead_m = jnp.linspace(20.0, 80.0, 64)
+    target_ned = jnp.stack([ahead_m * jnp.cos(yaw), ahead_m * jnp.sin(yaw), jnp.full(64, -20.0)], axis=1)
+    actuators = blimp.actuators.at[:, :2].set(0.45).at[:, F0 : F1 + 1].set(-FLAP_STALL_COMMAND)
+    descending = cruising.replace(
+        pipeline_state=cruising.pipeline_state.replace(
+            position_ned=blimp.position_ned.at[:, 2].set(-24.0), actuators=actuators
+        ),
+        info=state.info | {"target_ned": target_ned},
     )
     agent = jnp.zeros(64, jnp.int32)
     chosen = {}
-    for name, gains in TEACHER_GAIN_SETS.items():
-        action, _, own = explore.teach(
-            config, state, agent, explore.init(64), 1.0, 64, jnp.int32(0), gains=gains
-        )
-        pid = PIDController(config, gains)
-        want, _ = jax.vmap(lambda p, b, t, pid=pid: explore.teacher_action(pid, p, b, t))(
-            explore.init(64).teacher, state.pipeline_state, state.info["target_ned"]
-        )
-        np.testing.assert_array_equal(action, want)
-        np.testing.assert_array_equal(own, np.zeros(64))
-        chosen[name] = np.asarray(action)
-    assert (chosen["teacher"] != chosen["swift"]).any()
-    assert (chosen["swift"] != chosen["sphere"]).any()
+    for where, state in (("cruising", cruising), ("descending", descending)):
+        for name, gains in TEACHER_GAIN_SETS.items():
+            action, _, own = explore.teach(
+                config, state, agent, explore.init(64), 1.0, 64, jnp.int32(0), gains=gains
+            )
+            pid = PIDController(config, gains)
+            want, _ = jax.vmap(lambda p, b, t, pid=pid: explore.teacher_action(pid, p, b, t))(
+                explore.init(64).teacher, state.pipeline_state, state.info["target_ned"]
+            )
+            np.testing.assert_array_equal(action, want)
+            np.testing.assert_array_equal(own, np.zeros(64))
+            chosen[where, name] = np.asarray(action)
+    assert (chosen["cruising", "teacher"] != chosen["cruising", "swift"]).any()
+    assert (chosen["descending", "swift"] != chosen["descending", "sphere"]).any()

@@ -56,7 +56,8 @@ def easy_config(**overrides):
 def make_greedy_eval(network, config, episodes=500):
     """`greedy_eval(params, key) -> (success, return)`, compiled once for any parameters."""
     act = lambda p: lambda obs: greedy_action(network.apply(p, obs))  # noqa: E731
-    evaluate = jax.jit(lambda p, k: evaluate_policy(act(p), config, k, episodes))
+    stack = ARGS.algo.obs_stack  # the default memory: the policy reads the stack of its last observations
+    evaluate = jax.jit(lambda p, k: evaluate_policy(act(p), config, k, episodes, obs_stack=stack))
 
     def greedy_eval(params, key) -> tuple[float, float]:
         out = evaluate(params, key)

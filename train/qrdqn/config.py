@@ -67,10 +67,12 @@ class QRDQNConfig:
     teacher_share: float | None = None
     """Share of the envs the PID flies in the agent's actions, learnt from (default: the preset's: paper 0.5,
     full 0) [0]."""
-    teacher_gains: Literal["teacher", "swift", "sphere"] = "swift"
-    """The teacher's PID gains: swift (blimpjax.envs.pid.SWIFT_TEACHER_GAINS: 4 m/s, faster turns, a stiffer
-    altitude loop; docs/training.md "The teacher"), sphere (SPHERE_TEACHER_GAINS: swift, descending to the
-    success sphere's top while far from a target below), teacher (TEACHER_GAINS, the main job's before)."""
+    teacher_gains: Literal["teacher", "swift", "sphere", "hold"] = "sphere"
+    """The teacher's PID gains: sphere (blimpjax.envs.pid.SPHERE_TEACHER_GAINS: 4 m/s, faster turns, a stiffer
+    altitude loop, and the descent to a low target ending at the success sphere's top; docs/training.md
+    "The teacher"), hold (HOLD_TEACHER_GAINS: sphere slowing down from 50 m, to stay near the target),
+    swift (SWIFT_TEACHER_GAINS: sphere aiming at the target itself), teacher (TEACHER_GAINS, the main job's
+    before)."""
     teacher_margin: float = 5.0
     """Weight of DQfD's margin loss: on the teacher's rows its action must win by 0.8 (0: off-policy only)
     [0]."""
@@ -103,9 +105,9 @@ class QRDQNConfig:
     """Gradient-norm clip [0.5]."""
     hidden: int = 64
     """Width of the two hidden layers [64]."""
-    obs_stack: int = 1
+    obs_stack: int = 4
     """Memory: the network reads the last k observations and the k - 1 actions between them
-    (blimpjax.onboard.memory), 1-32 [1]."""
+    (blimpjax.onboard.memory), 1-32 (1: the observation alone) [1]."""
     core: Literal["mlp", "gru"] = "mlp"
     """What reads the input first: a Dense layer and a ReLU, or a GRU over the stack, oldest first
     (--obs-stack >= 2) [mlp]."""
@@ -243,7 +245,9 @@ def check_demos(args: Args) -> None:
         )
     if args.env.residual != "none" or a.obs_stack != 1:
         raise UsageError(
-            "--demo-episodes needs --residual none and --obs-stack 1 (the planner's actions, one observation)"
+            "--demo-episodes needs --residual none and --obs-stack 1 (the planner's actions, one "
+            f"observation); got --residual {args.env.residual} --obs-stack {a.obs_stack} (the default "
+            f"--obs-stack is {QRDQNConfig.obs_stack})"
         )
     try:
         explore.demo_planner(a).check()
