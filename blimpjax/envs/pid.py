@@ -124,9 +124,12 @@ class PIDController:
         q_rps, r_rps = blimp.angular_velocity_body[1], blimp.angular_velocity_body[2]
         delta_ned = target_ned - blimp.position_ned
         planar_m = jnp.sqrt(delta_ned[0] ** 2 + delta_ned[1] ** 2 + 1e-12)
-        far = jnp.clip((planar_m - g.descent_aim_near_m) / g.descent_aim_span_m, 0.0, 1.0)
-        low = (delta_ned[2] > 0.0) & (-target_ned[2] < g.descent_aim_below_m)
-        delta_ned = delta_ned.at[2].add(-g.descent_aim_m * far * low)
+        # gains without the aim trace the program they traced before it existed (XLA fuses an added zero
+        # differently, which moves batched flights by float rounding)
+        if not isinstance(g.descent_aim_m, (int, float)) or g.descent_aim_m != 0.0:
+            far = jnp.clip((planar_m - g.descent_aim_near_m) / g.descent_aim_span_m, 0.0, 1.0)
+            low = (delta_ned[2] > 0.0) & (-target_ned[2] < g.descent_aim_below_m)
+            delta_ned = delta_ned.at[2].add(-g.descent_aim_m * far * low)
 
         def pi(error, integral, p, i, limit):
             # Anti-windup: the integral term alone never exceeds `limit` (in output units).

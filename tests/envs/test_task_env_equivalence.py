@@ -48,9 +48,11 @@ def flights():
         for b, c in (("jax", jax_controller), ("numpy", numpy_controller))
     }
 
-    # The trainer's path: its network and its greedy action, from the task's start state.
+    # The trainer's path: its network and its greedy action, from the task's start state (on the stack of
+    # its last observations and actions where the policy has memory).
     policy = NumpyPolicy.load(POLICY)
-    network = QuantileNetwork(policy.num_actions, policy.num_quantiles)
+    network = QuantileNetwork(policy.num_actions, policy.num_quantiles, obs_stack=policy.obs_stack)
+    stack = policy.obs_stack
     params = _flax_params(policy)
     act = lambda obs: greedy_action(network.apply(params, obs))  # noqa: E731
     cfg = jax_controller.config.replace(auto_reset=False, episode_steps=STEPS)
@@ -63,8 +65,9 @@ def flights():
     def position(state, extra, alive):
         return state.pipeline_state.position_ned
 
-    _, trainer_ned = jax.jit(lambda s: rollout(env, ActionController(act, cfg), s, STEPS, position))(start)
-    evaluation = jax.jit(lambda s: evaluate_policy(act, cfg, None, 1, s))(
+    controller = ActionController(act, cfg, obs_stack=stack)
+    _, trainer_ned = jax.jit(lambda s: rollout(env, controller, s, STEPS, position))(start)
+    evaluation = jax.jit(lambda s: evaluate_policy(act, cfg, None, 1, s, obs_stack=stack))(
         jax.tree.map(lambda x: x[None], start)
     )
     return by_task, np.asarray(trainer_ned), evaluation

@@ -83,18 +83,19 @@ def _damaged(kind: str, path: Path) -> Path:
     return _write(path, metadata, weights)
 
 
-# kind -> a fragment of the one-line error
+# kind -> a fragment of the one-line error; the shipped main job reads 61 inputs (4 observations of 10 and
+# 3 actions of 7)
 CASES = {
     "truncated": "not a readable policy file",
     "empty": "not a readable policy file",
     "missing bias": "dense_0/bias is missing",
-    "kernel a column short": "dense_0/kernel is (10, 63), the metadata implies (10, 64)",
-    "every weight NaN": "dense_0/kernel has 640 non-finite values",
+    "kernel a column short": "dense_0/kernel is (61, 63), the metadata implies (61, 64)",
+    "every weight NaN": "dense_0/kernel has 3904 non-finite values",
     "inf biases": "dense_0/bias has 64 non-finite values",
     "an extra array": "extra is not an array this policy uses",
     "an integer kernel": "dense_1/kernel is int32, not a float array",
     "a transposed kernel": "dense_2/kernel is (91, 64), the metadata implies (64, 91)",
-    "obs stack not the kernel's": "dense_0/kernel is (10, 64), the metadata implies (27, 64)",
+    "obs stack not the kernel's": "dense_0/kernel is (61, 64), the metadata implies (27, 64)",
     "unknown preset": "unknown preset 'zeppelin'",
     "actions not the preset's": "num_actions is 9; the paper preset has 7 actions",
     "obs stack 0": "obs_stack is 0, not a positive integer",
