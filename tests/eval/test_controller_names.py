@@ -37,6 +37,18 @@ def test_the_tools_list_every_name_there_is():
     assert set(CONTROLLER_NAMES) == every and len(CONTROLLER_NAMES) == len(every)
 
 
+def test_every_teacher_gain_set_has_one_name_in_the_tools_and_one_in_the_trainers_flag():
+    """The gain sets are listed three times (`blimpjax.envs.pid.TEACHER_GAIN_SETS`, the JAX-free
+    `TEACHERS` of the tools, the choices of `train.qrdqn --teacher-gains`): the three agree."""
+    import typing
+
+    from blimpjax.envs.pid import TEACHER_GAIN_SETS
+    from train.qrdqn.config import QRDQNConfig
+
+    flag = typing.get_type_hints(QRDQNConfig)["teacher_gains"]
+    assert sorted(TEACHERS.values()) == sorted(TEACHER_GAIN_SETS) == sorted(typing.get_args(flag))
+
+
 def test_load_controller_knows_the_same_pid_names():
     assert load_controller("pid").config.preset == "paper"
     assert load_controller("pid-full").config.preset == "full"
