@@ -266,8 +266,11 @@ PRESET_FIELDS: dict[str, dict[str, Any]] = {
 }
 # Where a reward departs from `EnvConfig()`'s: "ours" is EnvConfig()'s and the shipped agents' before
 # "task" (the paper's eq. (5)-(9) plus the progress term, which the trainer's reward sweep chose), "paper"
-# the paper's exactly. "task", train.qrdqn's default, pays time inside the sphere, charges a crash and shapes
-# with the time to go: the only one whose returns rank controllers as the task does (eval.score.reward_check).
+# the paper's exactly. "task", train.qrdqn's default, pays time inside the sphere and the target's altitude
+# held near it (within 2 m, weighted by exp(-(planar distance / 10 m)^2)), charges a crash and shapes with
+# the time to go: the only one whose returns rank controllers as the task does (eval.score.reward_check).
+# Without the altitude term a controller that enters the sphere sooner and holds less outranks one that
+# reaches more targets and holds more of the last minute (the discount pays for sooner).
 # "altitude" is ours with the altitude error weighed as much as the planar distance (navigate_z, hover_z
 # 1), a crash penalty and the success term doubled: the residual recipe's (docs/training.md, "Residual
 # actions"). Under "ours" an agent that the teacher does not hold flies to its own altitude and stays there.
@@ -282,6 +285,8 @@ REWARDS: dict[str, dict[str, Any]] = {
         "w_success": 1.0,
         "crash_penalty": 50.0,
         "w_time_to_go": 0.1,
+        "w_altitude_hold": 0.5,
+        "altitude_hold_planar_m": 10.0,
     },
 }
 

@@ -66,13 +66,72 @@ def test_the_shaping_term_is_gamma_phi_next_minus_phi():
     assert float(big["reward"]) == pytest.approx(10.0)
 
 
-def test_the_task_reward_pays_time_inside_and_charges_a_crash():
+def test_the_task_reward_pays_time_inside_the_altitude_near_the_target_and_charges_a_crash():
     config = make_config("paper", reward="task")
-    inside = reward_terms(config, jnp.full(10, 0.5), jnp.float32(5.0), jnp.full(8, 0.3), 2.0, False, 3.0, 3.0)
-    assert float(inside["reward"]) == pytest.approx(1.0)  # w_success alone: no tracking, action or progress
-    crash = reward_terms(config, jnp.full(10, 0.5), jnp.float32(50.0), jnp.zeros(8), 0.0, True, 3.0, 3.0)
+    obs, command = jnp.full(10, 0.5), jnp.full(8, 0.3)
+    # inside, 3 m above the target and 3 m from it: 1 + 0.5 exp(-(3 / 2)^2) exp(-(3 / 10)^2); no tracking,
+    # action or progress
+    inside = reward_terms(config, obs, jnp.float32(5.0), command, 2.0, False, 3.0, 3.0)
+    assert float(inside["reward"]) == pytest.approx(1.0 + 0.5 * np.exp(-2.25) * np.exp(-0.09), rel=1e-5)
+    at_target = reward_terms(config, obs, jnp.float32(0.0), command, 2.0, False, 0.0, 0.0)
+    assert float(at_target["reward"]) == pytest.approx(1.5)
+    # at the target's altitude 40 m from it: exp(-16), nothing; 8 m off the altitude inside: exp(-16) too
+    far = reward_terms(config, obs, jnp.float32(40.0), command, 2.0, False, 0.0, 40.0)
+    assert float(far["reward"]) == pytest.approx(0.0, abs=1e-6)
+    rim = reward_terms(config, obs, jnp.float32(9.0), command, 2.0, False, 8.0, 4.0)
+    assert float(rim["reward"]) == pytest.approx(1.0, abs=1e-6)
+    crash = reward_terms(config, obs, jnp.float32(50.0), jnp.zeros(8), 0.0, True, 3.0, 50.0)
     assert float(crash["reward"]) == pytest.approx(-50.0)
     assert float(make_config("paper", reward="paper").w_time_to_go) == 0.0
+    assert float(make_config("paper", reward="paper").w_altitude_hold) == 0.0
+
+
+def _flight(enter: int, leave: int, altitude_error_m: float, steps: int = 400) -> dict[str, np.ndarray]:
+    """One recorded episode (reward_replay's record) inside the sphere from step `enter` to `leave`, at
+    `altitude_error_m` and 2 m from the target's point there, 30 m out before and after; no time to go."""
+    inside = (np.arange(steps) >= enter) & (np.arange(steps) < leave)
+    distance = np.where(inside, np.hypot(2.0, altitude_error_m), 30.0).astype(np.float32)
+    zeros = np.zeros((1, steps), np.float32)
+    return {
+        "obs": np.zeros((1, steps, 10), np.float32),
+        "command": np.zeros((1, steps, 8), np.float32),
+        "distance_m": distance[None],
+        "altitude_error_m": np.where(inside, altitude_error_m, 0.0).astype(np.float32)[None],
+        "planar_m": np.where(inside, 2.0, 30.0).astype(np.float32)[None],
+        "crashed": zeros,
+        "time_to_go_s": zeros,
+        "inside": inside.astype(np.float32)[None],
+        "alive": zeros + 1.0,
+        "start_distance_m": np.full(1, 30.0, np.float32),
+        "start_time_to_go_s": np.zeros(1, np.float32),
+    }
+
+
+def test_the_task_reward_ranks_holding_the_target_above_entering_sooner_at_the_rim():
+    """Inside from step 100 to 340, 8 m off the altitude (held 50 % of the last minute), against inside from
+    step 130 to the end at the target's altitude (held 100 %). Time inside alone, discounted, ranks the
+    early rim first (84.8 against 77.2 at 0.995); the altitude term pays the hold 0.5 exp(-(2 / 10)^2)
+    x 77.2 more."""
+    rim, hold = _flight(100, 340, 8.0), _flight(130, 400, 0.0)
+    config = make_config("paper", reward="task")
+    assert (
+        reward_check.task_measures(config, hold)["held_rate"]
+        > reward_check.task_measures(config, rim)["held_rate"]
+    )
+    task = {
+        n: reward_check.returns(config, f, 0.995)["return_discounted"]
+        for n, f in (("rim", rim), ("hold", hold))
+    }
+    inside_only = config.replace(w_altitude_hold=0.0)
+    old = {
+        n: reward_check.returns(inside_only, f, 0.995)["return_discounted"]
+        for n, f in (("rim", rim), ("hold", hold))
+    }
+    assert old["rim"] == pytest.approx((0.995**100 - 0.995**340) / 0.005, rel=1e-3)
+    assert old["hold"] == pytest.approx((0.995**130 - 0.995**400) / 0.005, rel=1e-3)
+    assert old["rim"] > old["hold"]
+    assert task["hold"] == pytest.approx((1.0 + 0.5 * np.exp(-0.04)) * old["hold"], rel=1e-3)
+    assert task["hold"] > task["rim"]
 
 
 @pytest.fixture(scope="module")

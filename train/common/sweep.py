@@ -106,7 +106,8 @@ def env_flags(sweep: bool, trainer_defaults: dict[str, float] | None = None, rew
     reward_help = tyro.conf.arg(
         help=f"ours: the paper's eq. (5)-(9) plus our progress term; paper: the paper's reward "
         f"exactly ({paper_reward}); altitude: ours with {altitude_reward} (the residual recipe's); "
-        f"task: time inside the sphere, a crash penalty and the time-to-go shaping ({task_reward}; "
+        f"task: time inside the sphere, the target's altitude held near it, a crash penalty and the "
+        f"time-to-go shaping ({task_reward}; "
         "--shaping-gamma must be the learner's discount), the one whose order is the task's "
         "(python -m eval.score.reward_check)."
     )
