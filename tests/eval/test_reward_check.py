@@ -219,3 +219,39 @@ def test_the_main_jobs_default_reward_passes_the_check(flights):
 
     # measured: 4.2 at 0.995, 0.00 at 0.97 (a 33 s horizon: an arrival after 100 s weighs 0.2 %)
     assert lead(0.995) > 2.0 and abs(lead(0.97)) < 0.05 * lead(0.995)
+
+
+def test_the_main_jobs_reward_ranks_the_agents_against_their_teacher_as_the_task():
+    """The pair the altitude term settles, on the check's 200 episodes: the agent of `edf1e6a`
+    (`docs/eval/main-qrdqn-edf1e6a.npz`) reaches and holds less than its teacher `teacher-sphere` (97.5 % and
+    11.6 % against 98.5 % and 12.8 %) but, entering the sphere sooner, returned more under time inside alone
+    (the term off); under the task reward it returns less. The shipped agent is held to the same rule."""
+    from eval.score.tasks import make_controllers
+
+    config = make_config("paper", reward="task")
+    names = ("teacher-sphere", "docs/eval/main-qrdqn-edf1e6a.npz", "checkpoints/main-qrdqn/policy.npz")
+    flights = {
+        c.name: reward_check.fly(c, c.config, jax.random.PRNGKey(10_000), 200)
+        for c in make_controllers(names, noise=True)
+    }
+
+    def rows(reward_config):
+        return [
+            {
+                "controller": name,
+                **reward_check.task_measures(reward_config, f),
+                **reward_check.returns(reward_config, f, 0.995),
+            }
+            for name, f in flights.items()
+        ]
+
+    task = rows(config)
+    by = {r["controller"]: r for r in task}
+    teacher, old = by["teacher-sphere"], by["main-qrdqn-edf1e6a"]
+    assert teacher["success_rate"] > old["success_rate"] and teacher["held_rate"] > old["held_rate"]
+    assert reward_check.violations(task, "return_discounted") == []
+    inside_only = {r["controller"]: r for r in rows(config.replace(w_altitude_hold=0.0))}
+    assert (
+        inside_only["main-qrdqn-edf1e6a"]["return_discounted"]
+        > inside_only["teacher-sphere"]["return_discounted"]
+    )
