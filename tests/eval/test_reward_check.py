@@ -235,22 +235,12 @@ def test_the_main_jobs_reward_ranks_the_agents_against_their_teacher_as_the_task
         for c in make_controllers(names, noise=True)
     }
 
-    def rows(reward_config):
-        return [
-            {
-                "controller": name,
-                **reward_check.task_measures(reward_config, f),
-                **reward_check.returns(reward_config, f, 0.995),
-            }
-            for name, f in flights.items()
-        ]
-
-    task = rows(config)
+    task = _rows(config, flights)
     by = {r["controller"]: r for r in task}
     teacher, old = by["teacher-sphere"], by["main-qrdqn-edf1e6a"]
     assert teacher["success_rate"] > old["success_rate"] and teacher["held_rate"] > old["held_rate"]
     assert reward_check.violations(task, "return_discounted") == []
-    inside_only = {r["controller"]: r for r in rows(config.replace(w_altitude_hold=0.0))}
+    inside_only = {r["controller"]: r for r in _rows(config.replace(w_altitude_hold=0.0), flights)}
     assert (
         inside_only["main-qrdqn-edf1e6a"]["return_discounted"]
         > inside_only["teacher-sphere"]["return_discounted"]
