@@ -112,21 +112,12 @@ def test_the_task_reward_ranks_holding_the_target_above_entering_sooner_at_the_r
     step 130 to the end at the target's altitude (held 100 %). Time inside alone, discounted, ranks the
     early rim first (84.8 against 77.2 at 0.995); the altitude term pays the hold 0.5 exp(-(2 / 10)^2)
     x 77.2 more."""
-    rim, hold = _flight(100, 340, 8.0), _flight(130, 400, 0.0)
+    flown = {"rim": _flight(100, 340, 8.0), "hold": _flight(130, 400, 0.0)}
     config = make_config("paper", reward="task")
-    assert (
-        reward_check.task_measures(config, hold)["held_rate"]
-        > reward_check.task_measures(config, rim)["held_rate"]
-    )
-    task = {
-        n: reward_check.returns(config, f, 0.995)["return_discounted"]
-        for n, f in (("rim", rim), ("hold", hold))
-    }
-    inside_only = config.replace(w_altitude_hold=0.0)
-    old = {
-        n: reward_check.returns(inside_only, f, 0.995)["return_discounted"]
-        for n, f in (("rim", rim), ("hold", hold))
-    }
+    rows = {r["controller"]: r for r in _rows(config, flown)}
+    assert rows["hold"]["held_rate"] > rows["rim"]["held_rate"]
+    task = {name: r["return_discounted"] for name, r in rows.items()}
+    old = {r["controller"]: r["return_discounted"] for r in _rows(config.replace(w_altitude_hold=0.0), flown)}
     assert old["rim"] == pytest.approx((0.995**100 - 0.995**340) / 0.005, rel=1e-3)
     assert old["hold"] == pytest.approx((0.995**130 - 0.995**400) / 0.005, rel=1e-3)
     assert old["rim"] > old["hold"]
@@ -167,12 +158,12 @@ def test_the_lazy_pid_flies_at_its_own_altitude(flights):
     assert np.all(lazy < 15.0) and np.mean(pid) > 3 * np.mean(lazy)
 
 
-def _rows(config, flown):
+def _rows(config, flown, gamma=0.995):
     return [
         {
             "controller": name,
             **reward_check.task_measures(config, f),
-            **reward_check.returns(config, f, 0.995),
+            **reward_check.returns(config, f, gamma),
         }
         for name, f in flown.items()
     ]
@@ -195,25 +186,15 @@ def test_the_main_jobs_default_reward_passes_the_check(flights):
     from train.qrdqn.config import make_args
 
     _, flown = flights
-
-    def rows(config, gamma):
-        return [
-            {
-                "controller": n,
-                **reward_check.task_measures(config, f),
-                **reward_check.returns(config, f, gamma),
-            }
-            for n, f in flown.items()
-        ]
-
     args = make_args()
     config = sweep.env_configs(args.env)[0]
     assert args.env.reward == "task" and float(config.shaping_gamma) == args.algo.gamma
-    assert reward_check.violations(rows(config, args.algo.gamma), "return_discounted") == []
+    assert reward_check.violations(_rows(config, flown, args.algo.gamma), "return_discounted") == []
 
     def lead(gamma):  # the teacher's return over the PID's
         by = {
-            r["controller"]: r["return_discounted"] for r in rows(config.replace(shaping_gamma=gamma), gamma)
+            r["controller"]: r["return_discounted"]
+            for r in _rows(config.replace(shaping_gamma=gamma), flown, gamma)
         }
         return by["teacher"] - by["pid"]
 
