@@ -70,6 +70,36 @@ def test_transitions_are_the_n_step_sums_of_the_flights(flights):
         demos.transitions(CONFIG, flown, gamma, n, 1e-9)
 
 
+def test_a_memory_reads_the_demonstrations_as_the_trainer_builds_it(flights):
+    """--obs-stack k: each row holds the last k observations (the first repeated before it) and the
+    one-hot planner actions between them, newest first, the stack its step ended on as next_obs."""
+    flown, _ = flights
+    k, actions = 3, CONFIG.num_actions
+    before, action, alive = flown["obs_before"], flown["action"], flown["alive"]
+    read, ended = (np.asarray(x) for x in demos.stacks(flown, k, actions))
+    episodes, steps = action.shape
+    rows = demos.transitions(CONFIG, flown, 0.9, 1, obs_stack=k)
+    i = 0
+    for e in range(episodes):
+        for t in range(steps):
+            past = [before[e, max(t - j, 0)] for j in range(k)]
+            one_hot = [
+                np.eye(actions)[action[e, t - j]] if t >= j else np.zeros(actions) for j in range(1, k)
+            ]
+            np.testing.assert_allclose(read[e, t], np.concatenate(past + one_hot), atol=1e-7)
+            if t + 1 < steps and alive[e, t + 1]:  # the stack a step ended on is the next one's
+                np.testing.assert_allclose(ended[e, t], read[e, t + 1], atol=1e-7)
+            if alive[e, t]:
+                np.testing.assert_allclose(rows.obs[i], read[e, t], atol=1e-7)
+                np.testing.assert_allclose(rows.next_obs[i], ended[e, t], atol=1e-7)  # n = 1
+                i += 1
+    assert i == rows.reward.shape[0]
+    assert read.shape[-1] == k * before.shape[-1] + (k - 1) * actions
+    one = demos.stacks(flown, 1, actions)  # k = 1: the observations themselves
+    np.testing.assert_array_equal(one[0], before)
+    np.testing.assert_array_equal(one[1], flown["obs"])
+
+
 def test_the_flights_are_cached_and_keyed_by_what_changes_them(flights, capsys):
     flown, cache = flights
     again = demos.load_or_fly(CONFIG, SETTINGS, 3, 0, cache)
@@ -101,7 +131,7 @@ def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flight
         buffer_size=256,
         demo_episodes=3,
         demo_share=0.25,
-        obs_stack=1,  # the planner's actions on one observation
+        obs_stack=2,  # a memory, rebuilt from the flights
         demo_planner_samples=2,
         demo_planner_horizon=4,
         demo_planner_every=2,
@@ -125,5 +155,14 @@ def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flight
         demos.transitions(CONFIG, flown, args.algo.gamma, args.algo.n_step).reward,
         rtol=1e-5,
     )
+    assert runner.demos.obs.shape[-1] == runner.stack.shape[-1]  # the network's input, with memory
     runner, summary = chunk(configs, runner)
     assert bool(np.all(summary["finite"])) and np.isfinite(float(summary["loss"][0]))
+
+
+def test_demonstrations_refuse_a_residual_action_space():
+    from train.common.launch import UsageError
+
+    with pytest.raises(UsageError, match="--demo-episodes needs --residual none"):
+        check_args(make_args(demo_episodes=3, residual="pid", reward="altitude", teacher_decay=0.5))
+    check_args(make_args(demo_episodes=3, obs_stack=4))  # memory: allowed

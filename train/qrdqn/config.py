@@ -230,7 +230,8 @@ def check_args(args: Args) -> None:
 
 
 def check_demos(args: Args) -> None:
-    """--demo-episodes: the planner flies the preset's discrete actions, to one observation per decision."""
+    """--demo-episodes: the planner flies the preset's discrete actions (any --obs-stack: the memory is
+    rebuilt from the flights, train.qrdqn.demos.stacks)."""
     a = args.algo
     check_flags(a, ["demo_episodes"], lambda v: 0 <= v <= 100_000, "in [0, 100000]")
     if not a.demo_episodes:
@@ -243,11 +244,10 @@ def check_demos(args: Args) -> None:
         raise UsageError(
             f"--demo-share {a.demo_share} of --batch-size {a.batch_size}: at least one row, and one left"
         )
-    if args.env.residual != "none" or a.obs_stack != 1:
+    if args.env.residual != "none":
         raise UsageError(
-            "--demo-episodes needs --residual none and --obs-stack 1 (the planner's actions, one "
-            f"observation); got --residual {args.env.residual} --obs-stack {a.obs_stack} (the default "
-            f"--obs-stack is {QRDQNConfig.obs_stack})"
+            "--demo-episodes needs --residual none (the planner flies the preset's own actions, not "
+            f"corrections on a PID's); got --residual {args.env.residual}"
         )
     try:
         explore.demo_planner(a).check()

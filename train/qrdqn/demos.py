@@ -27,6 +27,7 @@ from blimpjax.control.planner import Planner, PlannerSettings
 from blimpjax.envs.blimp import BlimpEnv
 from blimpjax.envs.config import EnvConfig
 from blimpjax.envs.reward_replay import before_each_step, record_start, record_step, step_rewards
+from blimpjax.onboard import memory
 from train.qrdqn import replay
 
 # The demonstrations' episodes come from PRNGKey(DEMO_KEY + --seed): not the evaluation's (10_000 + seed).
@@ -125,22 +126,49 @@ def valid_rows(flights: dict[str, np.ndarray], radius_m: float | None = None) ->
     return rows
 
 
+def stacks(flights: dict[str, Any], obs_stack: int, num_actions: int) -> tuple[jax.Array, jax.Array]:
+    """What a network with memory (`--obs-stack k`) reads before and after each demonstrated step,
+    (E, T, input size) each: the stacks the trainer builds for its own envs (`blimpjax.onboard.memory`),
+    an episode's first observation repeated k times and no action, then each step's observation and the
+    planner's action pushed in. k = 1: the observations themselves."""
+    before, after = jnp.asarray(flights["obs_before"]), jnp.asarray(flights["obs"])
+    if obs_stack == 1:
+        return before, after
+    actions = jnp.asarray(flights["action"], jnp.int32)
+
+    def body(stack, step):  # the stack a decision read, and the one its step ended on
+        obs_after, action = step
+        pushed = memory.push(stack, obs_after, action, obs_stack, num_actions, jnp)
+        return pushed, (stack, pushed)
+
+    first = memory.start(before[:, 0], obs_stack, num_actions, jnp)
+    over_time = (jnp.swapaxes(after, 0, 1), jnp.swapaxes(actions, 0, 1))
+    _, (read, ended) = jax.lax.scan(body, first, over_time)
+    return jnp.swapaxes(read, 0, 1), jnp.swapaxes(ended, 0, 1)
+
+
 def transitions(
-    config: EnvConfig, flights: dict[str, Any], gamma: float, n: int, radius_m: float | None = None
+    config: EnvConfig,
+    flights: dict[str, Any],
+    gamma: float,
+    n: int,
+    radius_m: float | None = None,
+    obs_stack: int = 1,
 ) -> replay.Transition:
     """The demonstrations' n-step transitions under `config`'s reward (traceable in `config`), one row per
     step flown (within `radius_m` of the target, where given), as the trainer's replay holds them: the
     return stops at an episode's end and bootstraps from its last observation at the time limit, not
-    after a crash."""
+    after a crash. With `obs_stack` k > 1 each row holds the memory (`stacks`) instead of the observation."""
     rewards = step_rewards(config, flights)  # (E, T)
     steps = rewards.shape[1]
     crashed = jnp.asarray(flights["crashed"])
     done = jnp.maximum(crashed, (jnp.arange(steps) == steps - 1).astype(jnp.float32))
+    obs, next_obs = stacks(flights, obs_stack, config.num_actions)
     one = replay.Transition(
-        obs=jnp.asarray(flights["obs_before"]),
+        obs=obs,
         action=jnp.asarray(flights["action"], jnp.int32),
         reward=rewards,
-        next_obs=jnp.asarray(flights["obs"]),
+        next_obs=next_obs,
         discount=gamma * (1.0 - crashed),
     )
 

@@ -121,7 +121,9 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             stack=memory.start(env_state.obs, k, num_actions, jnp),
             demos=None
             if flights is None
-            else demos.transitions(env_config, flights, config.gamma, config.n_step, config.demo_radius_m),
+            else demos.transitions(
+                env_config, flights, config.gamma, config.n_step, config.demo_radius_m, config.obs_stack
+            ),
         )
 
     def loss_fn(params, obs: jax.Array, action: jax.Array, target: jax.Array, taught: jax.Array):
