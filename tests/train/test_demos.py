@@ -9,6 +9,7 @@ import pytest
 
 from blimpjax.control.planner import PlannerSettings
 from blimpjax.envs.config import make_config
+from train.common.launch import UsageError
 from train.common.sharding import stack
 from train.qrdqn import demos, explore
 from train.qrdqn.config import check_args
@@ -161,8 +162,45 @@ def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flight
 
 
 def test_demonstrations_refuse_a_residual_action_space():
-    from train.common.launch import UsageError
-
     with pytest.raises(UsageError, match="--demo-episodes needs --residual none"):
         check_args(make_args(demo_episodes=3, residual="pid", reward="altitude", teacher_decay=0.5))
     check_args(make_args(demo_episodes=3, obs_stack=4))  # memory: allowed
+
+
+def test_advisor_weighs_the_demonstrations_margin_by_the_imitation_network(flights):
+    """--demo-advisor-alpha: an imitation network learns the planner's actions beside the agent, and the
+    demonstrated rows' margin is scaled by exp(-alpha * its cross-entropy), a weight in (0, 1)."""
+    _, cache = flights
+    args = make_args(
+        num_envs=16,
+        total_steps=16 * 8,
+        log_every=4,
+        batch_size=8,
+        gradient_steps=1,
+        learning_starts=0,
+        buffer_size=256,
+        demo_episodes=3,
+        demo_share=0.25,
+        demo_advisor_alpha=1.0,
+        obs_stack=1,
+        demo_planner_samples=2,
+        demo_planner_horizon=4,
+        demo_planner_every=2,
+        episode_steps=12,
+        target_xy_range_m=(-15.0, 15.0),
+        reward="task",
+        runs_dir=str(cache.parent),
+    )
+    check_args(args)
+    start, chunk, _ = compile_train(args, jax.devices()[:1], donate=False)
+    configs = stack([CONFIG])
+    runner = start(configs, jax.random.PRNGKey(0)[None])
+    before = jax.tree.leaves(runner.imitator)
+    runner, summary = chunk(configs, runner)
+    weight = float(summary["demo_weight"][0])
+    # 7 actions: an untrained imitator's cross-entropy is near log 7, its weight near 1/7
+    assert 0.05 < weight < 1.0 and bool(np.all(summary["finite"]))
+    after = jax.tree.leaves(runner.imitator)
+    assert any(not np.allclose(a, b) for a, b in zip(after, before, strict=True))  # it learns
+    with pytest.raises(UsageError, match="needs --demo-margin > 0"):
+        check_args(make_args(demo_episodes=3, demo_advisor_alpha=1.0, demo_margin=0.0))

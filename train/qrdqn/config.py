@@ -95,6 +95,11 @@ class QRDQNConfig:
     demo_radius_m: float | None = None
     """Keep only the demonstrated decisions taken within this distance of the target (m; the planner's
     hovering, while the PID teacher teaches the approach; default: every decision)."""
+    demo_advisor_alpha: float = 0.0
+    """ADVISOR's weight on the demonstrations (Weihs et al. 2021, arXiv 2007.12173): a small imitation
+    network, trained by cross-entropy on the planner's actions from what the agent sees, scales each
+    demonstrated row's margin by exp(-alpha * its cross-entropy), so that the margin fades where the
+    planner's decision cannot be told from the agent's input (0: off)."""
     demo_planner_samples: int = 16
     """The demonstrations' planner: sequences per search."""
     demo_planner_horizon: int = 40
@@ -239,6 +244,9 @@ def check_demos(args: Args) -> None:
     check_flags(a, ["demo_share"], lambda v: 0.0 < v < 1.0, "in (0, 1) with --demo-episodes")
     check_flags(a, ["demo_margin"], lambda v: v is None or v >= 0, ">= 0")
     check_flags(a, ["demo_radius_m"], lambda v: v is None or v > 0, "> 0")
+    check_flags(a, ["demo_advisor_alpha"], lambda v: 0.0 <= v <= 100.0, "in [0, 100]")
+    if a.demo_advisor_alpha > 0 and explore.demo_margin(a) == 0:
+        raise UsageError("--demo-advisor-alpha weighs the demonstrations' margin: it needs --demo-margin > 0")
     rows = explore.demo_rows(a)
     if not 1 <= rows < a.batch_size:
         raise UsageError(

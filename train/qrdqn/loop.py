@@ -115,6 +115,8 @@ def train_chunks(
                 board.scalars(i, env_steps, mine, group="greedy")
         log.write(rows)
         shown = "" if greedy is None else f"  greedy {np.mean(greedy['success_rate']):.2f}"
+        if "demo_weight" in summary:  # --demo-advisor-alpha
+            shown += f"  demo weight {np.mean(summary['demo_weight']):.2f}"
         say(
             f"[{env_steps / total_steps:6.1%}] {env_steps:>12,} steps{each}  {rate:>9,.0f} steps/s{every}  "
             f"success {stats['success_rate'].mean():.2f}  held {stats['held_rate'].mean():.2f}  "

@@ -63,6 +63,21 @@ class QuantileNetwork(nn.Module):
         return x.reshape(*obs.shape[:-1], self.num_actions, self.num_quantiles)
 
 
+class Imitator(nn.Module):
+    """input (..., input_size) -> logits (..., num_actions): the imitation network of
+    `--demo-advisor-alpha`, the quantile network's layers with one logit per action. Training only: it is
+    not exported."""
+
+    num_actions: int
+    hidden: int = 64
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        x = nn.relu(nn.Dense(self.hidden)(obs))
+        x = nn.relu(nn.LayerNorm(epsilon=1e-5)(nn.Dense(self.hidden)(x)))
+        return nn.Dense(self.num_actions)(x)
+
+
 def greedy_action(quantiles: jax.Array) -> jax.Array:
     """argmax over actions of the quantile mean."""
     return jnp.argmax(quantiles.mean(-1), axis=-1)

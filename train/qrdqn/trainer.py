@@ -35,7 +35,7 @@ from train.common.sharding import AXIS, compile_stack, on_env_axis, replicated, 
 from train.qrdqn import demos, explore, loop, replay
 from train.qrdqn.config import Args, QRDQNConfig, check_args, make_args
 from train.qrdqn.losses import bootstrap_targets, large_margin_loss, quantile_huber_loss
-from train.qrdqn.networks import QuantileNetwork, greedy_action
+from train.qrdqn.networks import Imitator, QuantileNetwork, greedy_action
 
 # ----------------------------------------------------------------------------------------------
 # The algorithm: make_train(config) -> (init, update, network). Pure functions of (env config, key).
@@ -60,6 +60,9 @@ class RunnerState:
     stack: jax.Array
     # the planner's demonstrations under this member's reward (train.qrdqn.demos), (rows,); None without
     demos: replay.Transition | None = None
+    # --demo-advisor-alpha: the imitation network's parameters and optimiser state; None without
+    imitator: dict | None = None
+    imitator_opt: optax.OptState | None = None
 
 
 def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flights: dict | None = None):
@@ -87,8 +90,13 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
     decay_steps = max(1.0, config.epsilon_fraction * config.total_steps)
     # rows of each batch drawn from the demonstrations (each device its share), the rest from the replay
     demo_rows = explore.demo_rows(config) if flights is not None else 0
+    local_demo_rows = demo_rows // num_devices
     # the margin loss's weight: a row's weight is this times its `taught` value
     margin_unit = config.teacher_margin if config.teacher_margin > 0 else 1.0
+    # ADVISOR on the demonstrations: an imitation network's cross-entropy weighs their margin
+    advisor = demo_rows > 0 and config.demo_advisor_alpha > 0
+    imitator = Imitator(num_actions, config.hidden)
+    imitator_optimiser = optax.adam(config.learning_rate, eps=config.adam_eps)
 
     def epsilon(env_steps):
         frac = jnp.clip(env_steps / decay_steps, 0.0, 1.0)
@@ -98,6 +106,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
         env = BlimpEnv(env_config)
         key, k_net, k_env = jax.random.split(key, 3)
         params = network.init(k_net, jnp.zeros((1, size)))
+        imitation = imitator.init(jax.random.fold_in(k_net, 1), jnp.zeros((1, size))) if advisor else None
         k_env, k_stagger = jax.random.split(k_env)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, n))
         # Stagger the episode clocks so that episodes do not all end (and reset) in lockstep.
@@ -124,6 +133,8 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             else demos.transitions(
                 env_config, flights, config.gamma, config.n_step, config.demo_radius_m, config.obs_stack
             ),
+            imitator=imitation,
+            imitator_opt=None if imitation is None else imitator_optimiser.init(imitation),
         )
 
     def loss_fn(params, obs: jax.Array, action: jax.Array, target: jax.Array, taught: jax.Array):
@@ -201,33 +212,63 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             pick = jax.random.randint(
                 jax.random.fold_in(k_sample, 1), (gradient_steps, demo_rows), 0, runner.demos.reward.shape[0]
             )
-            local = demo_rows // num_devices
+            local = local_demo_rows
             pick = jax.lax.dynamic_slice_in_dim(pick, jax.lax.axis_index(AXIS) * local, local, 1)
             shown = jax.tree.map(lambda x: x[pick], runner.demos)
             batches = jax.tree.map(lambda a, b: jnp.concatenate([a, b], 1), batches, shown)
             weight = scale * explore.demo_margin(config) / margin_unit
             taught = jnp.concatenate([taught, jnp.full((gradient_steps, local), weight)], 1)
 
+        def keep(new, old):
+            return jax.tree.map(lambda a, b: jnp.where(learning, a, b), new, old)
+
+        def imitation_step(imitation, imitation_opt, obs, action, batch_taught):
+            """ADVISOR: the demonstrated rows' (the batch's last `local`) margin times exp(-alpha * the
+            imitation network's cross-entropy on the planner's action), and one imitation step."""
+            shown_obs, shown_action = obs[-local_demo_rows:], action[-local_demo_rows:]
+
+            def cross_entropy(p):
+                log_p = jax.nn.log_softmax(imitator.apply(p, shown_obs))
+                per_row = -jnp.take_along_axis(log_p, shown_action[:, None], axis=1)[:, 0]
+                return jnp.mean(per_row), per_row
+
+            (_, per_row), grads = jax.value_and_grad(cross_entropy, has_aux=True)(imitation)
+            grads = jax.lax.pmean(grads, AXIS)
+            updates, new_opt = imitator_optimiser.update(grads, imitation_opt, imitation)
+            weight = jnp.exp(-config.demo_advisor_alpha * per_row)
+            batch_taught = batch_taught.at[-local_demo_rows:].multiply(weight)
+            mean_weight = jax.lax.pmean(jnp.mean(weight), AXIS)
+            new = optax.apply_updates(imitation, updates)
+            return keep(new, imitation), keep(new_opt, imitation_opt), batch_taught, mean_weight
+
         def gradient_step(carry, xs):
-            (params, opt_state, _), (obs, action, target, batch_taught) = carry, xs
+            (params, opt_state, _, imitation, imitation_opt), (obs, action, target, batch_taught) = carry, xs
+            mean_weight = jnp.float32(1.0)
+            if advisor:
+                imitation, imitation_opt, batch_taught, mean_weight = imitation_step(
+                    imitation, imitation_opt, obs, action, batch_taught
+                )
             loss, grads = jax.value_and_grad(loss_fn)(params, obs, action, target, batch_taught)
             # the mean over devices' shares: the batch's
             loss, grads = jax.lax.pmean((loss, grads), AXIS)
             updates, new_opt_state = optimiser.update(grads, opt_state, params)
             new_params = optax.apply_updates(params, updates)
+            new_carry = (
+                keep(new_params, params),
+                keep(new_opt_state, opt_state),
+                loss,
+                imitation,
+                imitation_opt,
+            )
+            return new_carry, mean_weight
 
-            def keep(new, old):
-                return jax.tree.map(lambda a, b: jnp.where(learning, a, b), new, old)
-
-            return (keep(new_params, params), keep(new_opt_state, opt_state), loss), None
-
-        start = (runner.params, runner.opt_state, runner.loss)
+        start = (runner.params, runner.opt_state, runner.loss, runner.imitator, runner.imitator_opt)
         # the target network does not change within an iteration: every gradient step's targets in one
         # forward pass over all their rows (docs/performance.md#training-throughput)
         next_q = network.apply(runner.target_params, batches.next_obs)  # (gradient_steps, B, A, N)
         targets = bootstrap_targets(next_q, batches.reward, batches.discount)
         xs = (batches.obs, batches.action, targets, taught)
-        (params, opt_state, loss), _ = jax.lax.scan(gradient_step, start, xs)
+        (params, opt_state, loss, imitation, imitation_opt), weights = jax.lax.scan(gradient_step, start, xs)
         # Scheduled in env steps (crossing a multiple), never `step % interval == 0`.
         update_target = (env_steps // config.target_update_interval) > (
             runner.env_steps // config.target_update_interval
@@ -250,6 +291,8 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
         )
         # the agent's own envs, as above
         stats = jax.lax.psum(sums, AXIS) | {"reward_mean": own_reward, "loss": loss}
+        if advisor:  # the demonstrations' mean margin weight, shown on the progress line
+            stats["demo_weight"] = jnp.mean(weights)
         runner = runner.replace(
             params=params,
             target_params=target_params,
@@ -263,6 +306,8 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             loss=loss,
             exploration=explore.after_step(exploration, next_state.done),
             stack=next_stack,
+            imitator=imitation,
+            imitator_opt=imitation_opt,
         )
         return runner, stats
 
@@ -298,6 +343,8 @@ def partition_specs(abstract: RunnerState) -> RunnerState:
         exploration=on_env_axis(abstract.exploration, 0),
         stack=on_env_axis(abstract.stack, 0),
         demos=replicated(abstract.demos),
+        imitator=replicated(abstract.imitator),
+        imitator_opt=replicated(abstract.imitator_opt),
     )
 
 
