@@ -204,3 +204,76 @@ def test_advisor_weighs_the_demonstrations_margin_by_the_imitation_network(fligh
     assert any(not np.allclose(a, b) for a, b in zip(after, before, strict=True))  # it learns
     with pytest.raises(UsageError, match="needs --demo-margin > 0"):
         check_args(make_args(demo_episodes=3, demo_advisor_alpha=1.0, demo_margin=0.0))
+
+
+SHIPPED = "checkpoints/main-qrdqn/policy.npz"
+
+
+@pytest.fixture(scope="module")
+def dagger(flights):
+    _, cache = flights
+    return demos.load_or_fly(CONFIG, SETTINGS, 2, 0, cache, policy=SHIPPED)
+
+
+def test_dagger_flies_the_policy_and_keeps_the_planners_labels(flights, dagger):
+    """--dagger-policy: `action` is what the policy flew (its greedy action on the memory rebuilt from
+    the flight), `label` the planner's decision on the same states; the cache tells the two apart."""
+    from blimpjax.onboard.policy import NumpyPolicy
+
+    policy = NumpyPolicy.load(SHIPPED)
+    read, _ = demos.stacks(dagger, policy.obs_stack, policy.num_actions)
+    greedy = policy.quantiles(np.asarray(read)).mean(-1).argmax(-1)
+    alive = dagger["alive"] > 0
+    np.testing.assert_array_equal(dagger["action"][alive], greedy[alive])
+    assert dagger["label"].dtype == np.int32 and set(np.unique(dagger["label"])) <= set(range(7))
+    assert not np.array_equal(dagger["label"][alive], dagger["action"][alive])  # a planner, not a copy
+    key = demos.cache_key(CONFIG, SETTINGS, 2, 0)
+    assert demos.cache_key(CONFIG, SETTINGS, 2, 0, SHIPPED) != key
+    # the planner's own flights are labelled with their actions; DAgger's with the planner's
+    flown, _ = flights
+    both = demos.combine(flown, dagger)
+    labels = demos.labels(both)
+    rows = int(flown["alive"].sum())
+    np.testing.assert_array_equal(labels[:rows], flown["action"][flown["alive"] > 0])
+    np.testing.assert_array_equal(labels[rows:], dagger["label"][alive])
+    assert labels.shape[0] == demos.transitions(CONFIG, both, 0.9, 2).reward.shape[0]
+
+
+def test_a_dagger_trainer_teaches_the_labels_and_checks_its_flags(flights, dagger):
+    _, cache = flights
+    flags = dict(
+        num_envs=16,
+        total_steps=16 * 4,
+        log_every=4,
+        batch_size=8,
+        gradient_steps=1,
+        learning_starts=0,
+        buffer_size=256,
+        dagger_policy=SHIPPED,
+        dagger_episodes=2,
+        demo_share=0.25,
+        demo_planner_samples=2,
+        demo_planner_horizon=4,
+        demo_planner_every=2,
+        episode_steps=12,
+        target_xy_range_m=(-15.0, 15.0),
+        reward="task",
+        runs_dir=str(cache.parent),
+    )
+    args = make_args(**flags)
+    check_args(args)
+    assert explore.demo_rows(args.algo) == 2  # DAgger's rows alone, without --demo-episodes
+    start, chunk, _ = compile_train(args, jax.devices()[:1], donate=False)
+    configs = stack([CONFIG])
+    runner = start(configs, jax.random.PRNGKey(0)[None])
+    np.testing.assert_array_equal(runner.demo_labels[0], demos.labels(dagger))
+    np.testing.assert_array_equal(runner.demos.action[0], dagger["action"][dagger["alive"] > 0])
+    runner, summary = chunk(configs, runner)
+    assert bool(np.all(summary["finite"]))
+    for bad, message in [
+        ({"dagger_episodes": 0}, "needs both --dagger-policy"),
+        ({"dagger_policy": "nope.npz"}, "--dagger-policy: "),
+        ({"dagger_policy": "checkpoints/ppo-main/policy.npz"}, "not a QR-DQN policy"),
+    ]:
+        with pytest.raises(UsageError, match=message):
+            check_args(make_args(**(flags | bad)))

@@ -95,6 +95,12 @@ class QRDQNConfig:
     demo_radius_m: float | None = None
     """Keep only the demonstrated decisions taken within this distance of the target (m; the planner's
     hovering, while the PID teacher teaches the approach; default: every decision)."""
+    dagger_policy: Path | None = None
+    """DAgger: this policy.npz flies --dagger-episodes more training episodes before training, the planner
+    labels each of its decisions, and the rows join the demonstrations (the returns on the action flown,
+    the margin on the planner's; --demo-share, --demo-radius-m and --demo-margin apply)."""
+    dagger_episodes: int = 0
+    """DAgger: episodes --dagger-policy flies (0: none)."""
     demo_advisor_alpha: float = 0.0
     """ADVISOR's weight on the demonstrations (Weihs et al. 2021, arXiv 2007.12173): a small imitation
     network, trained by cross-entropy on the planner's actions from what the agent sees, scales each
@@ -234,12 +240,28 @@ def check_args(args: Args) -> None:
     sweep.check_shaping_gamma(sweep.env_configs(args.env), a.gamma, "--gamma")
 
 
+def check_dagger_policy(path: Path, preset: str) -> None:
+    """--dagger-policy: a QR-DQN policy.npz of the preset's actions."""
+    from blimpjax.onboard.policy import NumpyPolicy
+
+    try:
+        policy = NumpyPolicy.load(path)
+    except (OSError, ValueError) as error:
+        raise UsageError(f"--dagger-policy: {error}") from None
+    if policy.continuous or policy.metadata.get("preset", "paper") != preset:
+        raise UsageError(f"--dagger-policy {path}: not a QR-DQN policy of the {preset!r} preset")
+
+
 def check_demos(args: Args) -> None:
     """--demo-episodes: the planner flies the preset's discrete actions (any --obs-stack: the memory is
     rebuilt from the flights, train.qrdqn.demos.stacks)."""
     a = args.algo
-    check_flags(a, ["demo_episodes"], lambda v: 0 <= v <= 100_000, "in [0, 100000]")
-    if not a.demo_episodes:
+    check_flags(a, ["demo_episodes", "dagger_episodes"], lambda v: 0 <= v <= 100_000, "in [0, 100000]")
+    if (a.dagger_policy is None) != (a.dagger_episodes == 0):
+        raise UsageError("DAgger needs both --dagger-policy (a policy.npz) and --dagger-episodes (> 0)")
+    if a.dagger_policy is not None:
+        check_dagger_policy(a.dagger_policy, args.env.preset)
+    if not explore.has_demos(a):
         return
     check_flags(a, ["demo_share"], lambda v: 0.0 < v < 1.0, "in (0, 1) with --demo-episodes")
     check_flags(a, ["demo_margin"], lambda v: v is None or v >= 0, ">= 0")

@@ -6,6 +6,12 @@ actions, from the true state and the episode's conditions, which the agent does 
 gradient step then draws `--demo-share` of its batch from these transitions, with DQfD's margin loss
 on their actions (the teacher's `--teacher-margin`), the rest from the replay as before.
 
+DAgger (Ross et al. 2011, arXiv 1011.0686), `--dagger-policy P --dagger-episodes N`: the policy P (a
+policy.npz, e.g. an agent trained with the demonstrations) flies N more training episodes while the
+planner labels each of its decisions from the same true state. Those rows join the demonstrations: the
+returns train on the action the policy flew, the margin loss teaches the planner's label, on the states
+the policy reaches and the planner's own flights never do (a hover that drifts up, say).
+
 The flights do not depend on the reward: they are recorded once (`blimpjax.envs.reward_replay`),
 cached on disk under `--runs-dir`/demos, keyed by everything that changes them, and every member of a
 reward sweep rewards them with its own reward and discount, inside its own `init`.
@@ -13,6 +19,7 @@ reward sweep rewards them with its own reward and discount, inside its own `init
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
@@ -23,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from blimpjax.control.controllers import PolicyController
 from blimpjax.control.planner import Planner, PlannerSettings
 from blimpjax.envs.blimp import BlimpEnv
 from blimpjax.envs.config import EnvConfig
@@ -30,8 +38,10 @@ from blimpjax.envs.reward_replay import before_each_step, record_start, record_s
 from blimpjax.onboard import memory
 from train.qrdqn import replay
 
-# The demonstrations' episodes come from PRNGKey(DEMO_KEY + --seed): not the evaluation's (10_000 + seed).
+# The demonstrations' episodes come from PRNGKey(DEMO_KEY + --seed): not the evaluation's (10_000 + seed);
+# DAgger's from PRNGKey(DAGGER_KEY + --seed), other episodes again.
 DEMO_KEY = 20_000
+DAGGER_KEY = 30_000
 # what a flight depends on besides the reward: the cache's key
 REWARD_FIELDS = (
     "w_success w_track w_act navigate_z navigate_l navigate_psi hover_z hover_l action_weight w_progress "
@@ -40,22 +50,44 @@ REWARD_FIELDS = (
 ).split()
 
 
-def fly(config: EnvConfig, settings: PlannerSettings, episodes: int, key: jax.Array) -> dict[str, Any]:
+def fly(
+    config: EnvConfig,
+    settings: PlannerSettings,
+    episodes: int,
+    key: jax.Array,
+    policy: str | Path | None = None,
+) -> dict[str, Any]:
     """`episodes` planner flights from `key`: per episode and step the observation the decision read
-    (`obs_before`), its action, and `record_step` of the step (numpy, (episodes, steps, ...))."""
+    (`obs_before`), its action, and `record_step` of the step (numpy, (episodes, steps, ...)).
+
+    With `policy` (a policy.npz), DAgger's flights instead: the policy flies, and the planner, riding
+    along and searching at every step from the same true state, labels each decision with the action
+    it would take (`label`); `action` is the policy's, the one flown."""
     env = BlimpEnv(config.replace(auto_reset=False))
-    planner = Planner(config, settings)
+    labelling = policy is not None
+    planner = Planner(config, dataclasses.replace(settings, every=1) if labelling else settings)
+    flier = PolicyController(policy, config) if labelling else None
+
+    def body(carry, _):
+        state, ctrl, flown, alive = carry
+        ctrl = planner.decide_state(ctrl, state)
+        sample = {"obs_before": state.obs, "action": ctrl.decider.action}
+        if labelling:  # the policy's action is flown; the planner's is its label
+            blimp, target = state.pipeline_state, state.info["target_ned"]
+            action, decider = flier.choose(flown.decider, state.obs, blimp, target)
+            flown = flier.start_action(action, decider)
+            sample = sample | {"action": action.astype(jnp.int32), "label": ctrl.decider.action}
+            new, flown = env.step_with(state, flier, flown)
+        else:
+            new, ctrl = env.step_with(state, planner, ctrl)
+        new = jax.tree.map(lambda a, b: jnp.where(alive, a, b), new, state)  # an ended episode stays
+        sample = record_step(new, None, alive) | sample
+        return (new, ctrl, flown, alive & (new.done == 0.0)), sample
 
     def one(state):
-        def body(carry, _):
-            state, ctrl, alive = carry
-            ctrl = planner.decide_state(ctrl, state)
-            new, ctrl = env.step_with(state, planner, ctrl)
-            new = jax.tree.map(lambda a, b: jnp.where(alive, a, b), new, state)  # an ended episode stays
-            sample = record_step(new, None, alive) | {"obs_before": state.obs, "action": ctrl.decider.action}
-            return (new, ctrl, alive & (new.done == 0.0)), sample
-
-        start = (state, planner.init(state.pipeline_state), jnp.bool_(True))
+        blimp = state.pipeline_state
+        flown = flier.init(blimp) if labelling else jnp.int32(0)
+        start = (state, planner.init(blimp), flown, jnp.bool_(True))
         _, samples = jax.lax.scan(body, start, None, length=config.episode_steps)
         return samples | record_start(state, config.success_radius_m)
 
@@ -63,9 +95,11 @@ def fly(config: EnvConfig, settings: PlannerSettings, episodes: int, key: jax.Ar
     return jax.tree.map(np.asarray, flights)
 
 
-def cache_key(config: EnvConfig, settings: PlannerSettings, episodes: int, seed: int) -> str:
+def cache_key(
+    config: EnvConfig, settings: PlannerSettings, episodes: int, seed: int, policy: str | Path | None = None
+) -> str:
     """A short hash of what the flights depend on: the env's fields but the reward's, the planner's
-    settings, the number of episodes and the seed."""
+    settings, the number of episodes and the seed, and the flying policy's file (DAgger's flights)."""
     fields = {}
     for name in EnvConfig.__dataclass_fields__:
         if name in REWARD_FIELDS:
@@ -73,35 +107,46 @@ def cache_key(config: EnvConfig, settings: PlannerSettings, episodes: int, seed:
         value = getattr(config, name)
         static = isinstance(value, bool | int | str)
         fields[name] = value if static else np.asarray(value, np.float32).tolist()  # as the env holds it
-    text = json.dumps(
-        {"env": fields, "planner": settings.__dict__, "episodes": episodes, "seed": seed}, sort_keys=True
-    )
+    what = {"env": fields, "planner": settings.__dict__, "episodes": episodes, "seed": seed}
+    if policy is not None:
+        what["policy"] = hashlib.sha256(Path(policy).read_bytes()).hexdigest()
+    text = json.dumps(what, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def load_or_fly(
-    config: EnvConfig, settings: PlannerSettings, episodes: int, seed: int, cache_dir: Path | None
+    config: EnvConfig,
+    settings: PlannerSettings,
+    episodes: int,
+    seed: int,
+    cache_dir: Path | None,
+    policy: str | Path | None = None,
 ) -> dict[str, np.ndarray]:
     """The demonstrations' flights, from `cache_dir` where they were flown before (else flown, and saved
-    there), with a progress line."""
-    path = None if cache_dir is None else cache_dir / f"{cache_key(config, settings, episodes, seed)}.npz"
+    there), with a progress line; with `policy`, DAgger's: that policy flies, the planner labels."""
+    key = cache_key(config, settings, episodes, seed, policy)
+    path = None if cache_dir is None else cache_dir / f"{key}.npz"
+    what = "planner episodes" if policy is None else f"episodes of {policy}, labelled by the planner,"
     if path is not None and path.is_file():
         with np.load(path) as data:
             flights = {k: data[k] for k in data.files}
-        print(f"demonstrations: {episodes} planner episodes from {path}", flush=True)
+        print(f"demonstrations: {episodes} {what} from {path}", flush=True)
         return flights
+    every = 1 if policy is not None else settings.every
     print(
-        f"demonstrations: flying {episodes} planner episodes ({settings.samples} sequences of "
-        f"{settings.horizon} steps every {settings.every}) ...",
+        f"demonstrations: flying {episodes} {what} ({settings.samples} sequences of "
+        f"{settings.horizon} steps every {every}) ...",
         flush=True,
     )
     started = time.perf_counter()
-    flights = fly(config, settings, episodes, jax.random.PRNGKey(DEMO_KEY + seed))
+    first = DEMO_KEY if policy is None else DAGGER_KEY
+    flights = fly(config, settings, episodes, jax.random.PRNGKey(first + seed), policy)
     wall = time.perf_counter() - started
     reached = float(np.mean(np.max(flights["inside"] * flights["alive"], axis=1)))
     decisions = int(flights["alive"].sum())
+    flier = "the planner" if policy is None else "the policy"
     print(
-        f"demonstrations: {decisions:,} decisions in {wall:.0f} s ({decisions / wall:,.0f}/s), the planner "
+        f"demonstrations: {decisions:,} decisions in {wall:.0f} s ({decisions / wall:,.0f}/s), {flier} "
         f"reached {reached:.0%} of its targets",
         flush=True,
     )
@@ -111,6 +156,20 @@ def load_or_fly(
         np.savez(partial, **flights)
         partial.replace(path)  # a cache file is whole or absent
     return flights
+
+
+def combine(*sets: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Flights of the same episode length as one set, episodes after episodes; the planner's own flights
+    are labelled with their own actions."""
+    labelled = [f if "label" in f else f | {"label": f["action"]} for f in sets]
+    return {k: np.concatenate([f[k] for f in labelled]) for k in labelled[0]}
+
+
+def labels(flights: dict[str, np.ndarray], radius_m: float | None = None) -> np.ndarray:
+    """The action the margin loss teaches on each row of `transitions`: the planner's (its own action on
+    its flights, its label on DAgger's)."""
+    label = np.asarray(flights.get("label", flights["action"]), np.int32)
+    return label.reshape(-1)[valid_rows(flights, radius_m)]
 
 
 def valid_rows(flights: dict[str, np.ndarray], radius_m: float | None = None) -> np.ndarray:

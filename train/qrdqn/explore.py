@@ -155,7 +155,12 @@ def margin_on(algo: Any) -> bool:
     """Whether the trainer's margin loss runs: a margin weight, and a teacher that flies or the planner's
     demonstrations."""
     teacher = algo.teacher_margin > 0 and algo.teacher_share > 0
-    return teacher or (getattr(algo, "demo_episodes", 0) > 0 and demo_margin(algo) > 0)
+    return teacher or (has_demos(algo) and demo_margin(algo) > 0)
+
+
+def has_demos(algo: Any) -> bool:
+    """Whether batches draw from demonstrations: the planner's flights, or DAgger's."""
+    return getattr(algo, "demo_episodes", 0) > 0 or getattr(algo, "dagger_episodes", 0) > 0
 
 
 def demo_margin(algo: Any) -> float:
@@ -166,7 +171,7 @@ def demo_margin(algo: Any) -> float:
 
 def demo_rows(algo: Any) -> int:
     """Rows of each batch drawn from the planner's demonstrations (--demo-share of --batch-size)."""
-    return int(round(algo.demo_share * algo.batch_size)) if algo.demo_episodes else 0
+    return int(round(algo.demo_share * algo.batch_size)) if has_demos(algo) else 0
 
 
 def demo_planner(algo: Any) -> Any:

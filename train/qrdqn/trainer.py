@@ -60,6 +60,8 @@ class RunnerState:
     stack: jax.Array
     # the planner's demonstrations under this member's reward (train.qrdqn.demos), (rows,); None without
     demos: replay.Transition | None = None
+    # the action the margin loss teaches on each demonstrated row: the planner's (its label on DAgger's)
+    demo_labels: jax.Array | None = None
     # --demo-advisor-alpha: the imitation network's parameters and optimiser state; None without
     imitator: dict | None = None
     imitator_opt: optax.OptState | None = None
@@ -133,15 +135,18 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             else demos.transitions(
                 env_config, flights, config.gamma, config.n_step, config.demo_radius_m, config.obs_stack
             ),
+            demo_labels=None if flights is None else jnp.asarray(demos.labels(flights, config.demo_radius_m)),
             imitator=imitation,
             imitator_opt=None if imitation is None else imitator_optimiser.init(imitation),
         )
 
-    def loss_fn(params, obs: jax.Array, action: jax.Array, target: jax.Array, taught: jax.Array):
+    def loss_fn(params, obs, action, target, taught, label):
+        """The quantile loss on the `action` taken, the margin loss on `label` (the same action but on
+        DAgger's rows, where the planner's label is not the action flown)."""
         quantiles = network.apply(params, obs)  # (B, A, N)
         taken = jnp.take_along_axis(quantiles, action[:, None, None], axis=1)[:, 0]
         taught_loss = (
-            large_margin_loss(jnp.mean(quantiles, -1), action, taught) if explore.margin_on(config) else 0.0
+            large_margin_loss(jnp.mean(quantiles, -1), label, taught) if explore.margin_on(config) else 0.0
         )
         # `taught` holds each row's margin weight over `margin_unit`: --teacher-margin on the teacher's rows,
         # --demo-margin on a demonstration's, times the decay's scale
@@ -208,6 +213,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
         # 1.0 on a row of the teacher's envs (with its margin weight, margin_unit)
         taught = explore.taught_rows(envs, config, n, num_devices, scale) * (config.teacher_margin > 0)
         taught = taught * explore.beyond_radius(batches.obs, config.teacher_radius_m)  # --teacher-radius-m
+        labels = batches.action  # what the margin loss teaches: the action taken, but on DAgger's rows
         if demo_rows:  # every device draws the same demonstration rows and keeps its share
             pick = jax.random.randint(
                 jax.random.fold_in(k_sample, 1), (gradient_steps, demo_rows), 0, runner.demos.reward.shape[0]
@@ -216,6 +222,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             pick = jax.lax.dynamic_slice_in_dim(pick, jax.lax.axis_index(AXIS) * local, local, 1)
             shown = jax.tree.map(lambda x: x[pick], runner.demos)
             batches = jax.tree.map(lambda a, b: jnp.concatenate([a, b], 1), batches, shown)
+            labels = jnp.concatenate([labels, runner.demo_labels[pick]], 1)
             weight = scale * explore.demo_margin(config) / margin_unit
             taught = jnp.concatenate([taught, jnp.full((gradient_steps, local), weight)], 1)
 
@@ -242,13 +249,16 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             return keep(new, imitation), keep(new_opt, imitation_opt), batch_taught, mean_weight
 
         def gradient_step(carry, xs):
-            (params, opt_state, _, imitation, imitation_opt), (obs, action, target, batch_taught) = carry, xs
+            (params, opt_state, _, imitation, imitation_opt), (obs, action, target, batch_taught, label) = (
+                carry,
+                xs,
+            )
             mean_weight = jnp.float32(1.0)
             if advisor:
                 imitation, imitation_opt, batch_taught, mean_weight = imitation_step(
-                    imitation, imitation_opt, obs, action, batch_taught
+                    imitation, imitation_opt, obs, label, batch_taught
                 )
-            loss, grads = jax.value_and_grad(loss_fn)(params, obs, action, target, batch_taught)
+            loss, grads = jax.value_and_grad(loss_fn)(params, obs, action, target, batch_taught, label)
             # the mean over devices' shares: the batch's
             loss, grads = jax.lax.pmean((loss, grads), AXIS)
             updates, new_opt_state = optimiser.update(grads, opt_state, params)
@@ -267,7 +277,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
         # forward pass over all their rows (docs/performance.md#training-throughput)
         next_q = network.apply(runner.target_params, batches.next_obs)  # (gradient_steps, B, A, N)
         targets = bootstrap_targets(next_q, batches.reward, batches.discount)
-        xs = (batches.obs, batches.action, targets, taught)
+        xs = (batches.obs, batches.action, targets, taught, labels)
         (params, opt_state, loss, imitation, imitation_opt), weights = jax.lax.scan(gradient_step, start, xs)
         # Scheduled in env steps (crossing a multiple), never `step % interval == 0`.
         update_target = (env_steps // config.target_update_interval) > (
@@ -343,6 +353,7 @@ def partition_specs(abstract: RunnerState) -> RunnerState:
         exploration=on_env_axis(abstract.exploration, 0),
         stack=on_env_axis(abstract.stack, 0),
         demos=replicated(abstract.demos),
+        demo_labels=replicated(abstract.demo_labels),
         imitator=replicated(abstract.imitator),
         imitator_opt=replicated(abstract.imitator_opt),
     )
@@ -353,11 +364,17 @@ def compile_train(args: Args, devices: list, donate: bool = True):
     network)`."""
     configs, algo = sweep.env_configs(args.env), explore.with_teacher_share(args.algo, args.env.preset)
     flights = None
-    if algo.demo_episodes:  # flown once for every member: the flights do not depend on the reward
+    if explore.has_demos(algo):  # flown once for every member: the flights do not depend on the reward
         cache = Path(args.run.demo_cache or Path(args.run.runs_dir) / "demos")
-        flights = demos.load_or_fly(
-            configs[0], explore.demo_planner(algo), algo.demo_episodes, args.run.seed, cache
-        )
+        planner, seed = explore.demo_planner(algo), args.run.seed
+        sets = []
+        if algo.demo_episodes:
+            sets.append(demos.load_or_fly(configs[0], planner, algo.demo_episodes, seed, cache))
+        if algo.dagger_episodes:  # the policy flies, the planner labels
+            sets.append(
+                demos.load_or_fly(configs[0], planner, algo.dagger_episodes, seed, cache, algo.dagger_policy)
+            )
+        flights = demos.combine(*sets)
         try:
             demos.valid_rows(flights, algo.demo_radius_m)
         except ValueError as error:
