@@ -167,45 +167,6 @@ def test_demonstrations_refuse_a_residual_action_space():
     check_args(make_args(demo_episodes=3, obs_stack=4))  # memory: allowed
 
 
-def test_advisor_weighs_the_demonstrations_margin_by_the_imitation_network(flights):
-    """--demo-advisor-alpha: an imitation network learns the planner's actions beside the agent, and the
-    demonstrated rows' margin is scaled by exp(-alpha * its cross-entropy), a weight in (0, 1)."""
-    _, cache = flights
-    args = make_args(
-        num_envs=16,
-        total_steps=16 * 8,
-        log_every=4,
-        batch_size=8,
-        gradient_steps=1,
-        learning_starts=0,
-        buffer_size=256,
-        demo_episodes=3,
-        demo_share=0.25,
-        demo_advisor_alpha=1.0,
-        obs_stack=1,
-        demo_planner_samples=2,
-        demo_planner_horizon=4,
-        demo_planner_every=2,
-        episode_steps=12,
-        target_xy_range_m=(-15.0, 15.0),
-        reward="task",
-        runs_dir=str(cache.parent),
-    )
-    check_args(args)
-    start, chunk, _ = compile_train(args, jax.devices()[:1], donate=False)
-    configs = stack([CONFIG])
-    runner = start(configs, jax.random.PRNGKey(0)[None])
-    before = jax.tree.leaves(runner.imitator)
-    runner, summary = chunk(configs, runner)
-    weight = float(summary["demo_weight"][0])
-    # 7 actions: an untrained imitator's cross-entropy is near log 7, its weight near 1/7
-    assert 0.05 < weight < 1.0 and bool(np.all(summary["finite"]))
-    after = jax.tree.leaves(runner.imitator)
-    assert any(not np.allclose(a, b) for a, b in zip(after, before, strict=True))  # it learns
-    with pytest.raises(UsageError, match="needs --demo-margin > 0"):
-        check_args(make_args(demo_episodes=3, demo_advisor_alpha=1.0, demo_margin=0.0))
-
-
 SHIPPED = "checkpoints/main-qrdqn/policy.npz"
 
 
@@ -239,7 +200,10 @@ def test_dagger_flies_the_policy_and_keeps_the_planners_labels(flights, dagger):
     assert labels.shape[0] == demos.transitions(CONFIG, both, 0.9, 2).reward.shape[0]
 
 
-def test_a_dagger_trainer_teaches_the_labels_and_checks_its_flags(flights, dagger):
+def test_a_dagger_trainer_with_advisor_teaches_the_labels_and_checks_its_flags(flights, dagger):
+    """DAgger's rows alone as the demonstrations, their margin on the planner's labels; with
+    --demo-advisor-alpha an imitation network learns those labels beside the agent, and each row's margin
+    is scaled by exp(-alpha * its cross-entropy), a weight in (0, 1)."""
     _, cache = flights
     flags = dict(
         num_envs=16,
@@ -252,6 +216,7 @@ def test_a_dagger_trainer_teaches_the_labels_and_checks_its_flags(flights, dagge
         dagger_policy=SHIPPED,
         dagger_episodes=2,
         demo_share=0.25,
+        demo_advisor_alpha=1.0,
         demo_planner_samples=2,
         demo_planner_horizon=4,
         demo_planner_every=2,
@@ -268,12 +233,18 @@ def test_a_dagger_trainer_teaches_the_labels_and_checks_its_flags(flights, dagge
     runner = start(configs, jax.random.PRNGKey(0)[None])
     np.testing.assert_array_equal(runner.demo_labels[0], demos.labels(dagger))
     np.testing.assert_array_equal(runner.demos.action[0], dagger["action"][dagger["alive"] > 0])
+    before = jax.tree.leaves(runner.imitator)
     runner, summary = chunk(configs, runner)
     assert bool(np.all(summary["finite"]))
+    # 7 actions: an untrained imitator's cross-entropy is near log 7, its weight near 1/7
+    assert 0.05 < float(summary["demo_weight"][0]) < 1.0
+    after = jax.tree.leaves(runner.imitator)
+    assert any(not np.allclose(a, b) for a, b in zip(after, before, strict=True))  # it learns
     for bad, message in [
         ({"dagger_episodes": 0}, "needs both --dagger-policy"),
         ({"dagger_policy": "nope.npz"}, "--dagger-policy: "),
         ({"dagger_policy": "checkpoints/ppo-main/policy.npz"}, "not a QR-DQN policy"),
+        ({"demo_margin": 0.0}, "--demo-advisor-alpha .* needs --demo-margin > 0"),
     ]:
         with pytest.raises(UsageError, match=message):
             check_args(make_args(**(flags | bad)))
