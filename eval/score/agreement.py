@@ -4,7 +4,8 @@ demonstration flights (`train.qrdqn --demo-episodes`), near the target and beyon
     python -m eval.score.agreement --flights runs/demos/HASH.npz --radius-m 15 \
         runs/NAME/policy-0.npz checkpoints/main-qrdqn/policy.npz --json agreement.json
 
-`--flights` is the cache file the trainer prints (`demonstrations: ... from PATH`). Each policy reads
+`--flights` is the cache file the trainer prints (`demonstrations: ... from PATH`): the planner's own
+flights, or DAgger's (`--dagger-policy`), where the planner's label is compared. Each policy reads
 each demonstrated state as it would in flight: the observation, or with memory (`obs_stack` > 1) the
 stack of the flight's last observations and the planner's actions between them
 (`train.qrdqn.demos.stacks`). The share of states where its greedy action is the planner's measures
@@ -50,7 +51,9 @@ def agreement(flights: dict[str, np.ndarray], policy, radius_m: float) -> dict[s
     near = alive & (np.asarray(before) <= radius_m)
     stacks = np.asarray(demos.stacks(flights, policy.obs_stack, policy.num_actions)[0])
     greedy = policy.quantiles(stacks.reshape(-1, stacks.shape[-1])).mean(-1).argmax(-1)
-    same = greedy.reshape(alive.shape) == np.asarray(flights["action"])
+    # the planner's decision: its own action on its flights, its label on DAgger's (whose `action` was flown)
+    planner = np.asarray(flights.get("label", flights["action"]))
+    same = greedy.reshape(alive.shape) == planner
     share = lambda mask: float(same[mask].mean()) if mask.any() else float("nan")  # noqa: E731
     return {
         "all": share(alive),

@@ -53,6 +53,17 @@ def test_the_shares_are_counted_over_the_steps_flown():
     assert got["beyond_radius"] == pytest.approx(same[alive & ~near].mean())
 
 
+def test_on_dagger_flights_the_label_is_the_planners_decision():
+    """DAgger's flights hold the action flown and the planner's label; the policy's memory reads the
+    actions flown, its greedy action is compared with the label."""
+    flights = _flights()
+    flights["label"] = (flights["action"] + 1) % ACTIONS
+    got = agreement(flights, _ArgmaxOfNewest(), 15.0)
+    greedy = flights["obs_before"][..., :ACTIONS].argmax(-1)
+    alive = flights["alive"] > 0
+    assert got["all"] == pytest.approx((greedy == flights["label"])[alive].mean())
+
+
 def test_bad_input_is_one_error_line(tmp_path, capsys):
     assert main(["--flights", str(tmp_path / "none.npz"), "checkpoints/main-qrdqn/policy.npz"]) == 2
     assert "no demonstration flights" in capsys.readouterr().err
