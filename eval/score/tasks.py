@@ -215,6 +215,8 @@ class PlannerFlags:
     """Policy steps (0.5 s each) of every planner sequence."""
     planner_every: int = 2
     """The planner searches every this many policy steps and flies its plan in between."""
+    planner_centre_s: float = 1.0
+    """Inside the success sphere, the planner's cost pulls toward its centre by up to this many s per s."""
 
 
 def planner_settings(flags: PlannerFlags):
@@ -222,14 +224,17 @@ def planner_settings(flags: PlannerFlags):
     from blimpjax.control.planner import PlannerSettings
 
     settings = PlannerSettings(
-        samples=flags.planner_samples, horizon=flags.planner_horizon, every=flags.planner_every
+        samples=flags.planner_samples,
+        horizon=flags.planner_horizon,
+        every=flags.planner_every,
+        centre_s=flags.planner_centre_s,
     )
     try:
         settings.check()
     except ValueError as error:
         message = str(error)
-        for name in ("samples", "horizon", "every"):
-            message = message.replace(f"planner {name}", f"--planner-{name}")
+        for name in ("samples", "horizon", "every", "centre_s"):
+            message = message.replace(f"planner {name}", f"--planner-{name.replace('_', '-')}")
         raise UsageError(message) from None
     return settings
 

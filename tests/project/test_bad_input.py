@@ -91,6 +91,7 @@ CASES = [
     (tasks, ["--buoyancy", "-1"], "buoyancy must be in"),
     (tasks, ["--controller", "planner", "--planner-every", "0"], "--planner-every must be an integer in [1,"),
     (tasks, ["--controller", "planner", "--planner-every", "50"], "--planner-every (50) must not exceed"),
+    (tasks, ["--controller", "planner", "--planner-centre-s", "-1"], "--planner-centre-s must be >= 0"),
     (tasks, ["--controller", "planner", "--planner-horizon", "abc"], "Error parsing --planner-horizon"),
     (robustness, ["--out", "/proc/x"], "--out /proc/x: cannot write there"),
     (robustness, ["--time-limit", "5"], "--time-limit must be in"),
