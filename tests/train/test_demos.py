@@ -213,7 +213,7 @@ def test_a_dagger_trainer_with_advisor_teaches_the_labels_and_checks_its_flags(f
         gradient_steps=1,
         learning_starts=0,
         buffer_size=256,
-        dagger_policy=SHIPPED,
+        dagger_policy=(SHIPPED,),
         dagger_episodes=2,
         demo_share=0.25,
         demo_advisor_alpha=1.0,
@@ -242,8 +242,9 @@ def test_a_dagger_trainer_with_advisor_teaches_the_labels_and_checks_its_flags(f
     assert any(not np.allclose(a, b) for a, b in zip(after, before, strict=True))  # it learns
     for bad, message in [
         ({"dagger_episodes": 0}, "needs both --dagger-policy"),
-        ({"dagger_policy": "nope.npz"}, "--dagger-policy: "),
-        ({"dagger_policy": "checkpoints/ppo-main/policy.npz"}, "not a QR-DQN policy"),
+        ({"dagger_policy": ()}, "needs both --dagger-policy"),
+        ({"dagger_policy": (SHIPPED, "nope.npz")}, "--dagger-policy: "),
+        ({"dagger_policy": ("checkpoints/ppo-main/policy.npz",)}, "not a QR-DQN policy"),
         ({"demo_margin": 0.0}, "--demo-advisor-alpha .* needs --demo-margin > 0"),
     ]:
         with pytest.raises(UsageError, match=message):

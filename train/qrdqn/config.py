@@ -95,12 +95,13 @@ class QRDQNConfig:
     demo_radius_m: float | None = None
     """Keep only the demonstrated decisions taken within this distance of the target (m; the planner's
     hovering, while the PID teacher teaches the approach; default: every decision)."""
-    dagger_policy: Path | None = None
-    """DAgger: this policy.npz flies --dagger-episodes more training episodes before training, the planner
-    labels each of its decisions, and the rows join the demonstrations (the returns on the action flown,
-    the margin on the planner's; --demo-share, --demo-radius-m and --demo-margin apply)."""
+    dagger_policy: tuple[Path, ...] = ()
+    """DAgger: each of these policy.npz files flies --dagger-episodes training episodes before training, the
+    planner labels each of their decisions, and the rows join the demonstrations (the returns on the action
+    flown, the margin on the planner's; --demo-share, --demo-radius-m and --demo-margin apply). Several:
+    DAgger's rounds, every round's labels kept."""
     dagger_episodes: int = 0
-    """DAgger: episodes --dagger-policy flies (0: none)."""
+    """DAgger: episodes each --dagger-policy flies (0: none)."""
     demo_advisor_alpha: float = 0.0
     """ADVISOR's weight on the demonstrations (Weihs et al. 2021, arXiv 2007.12173): a small imitation
     network, trained by cross-entropy on the planner's actions from what the agent sees, scales each
@@ -257,10 +258,10 @@ def check_demos(args: Args) -> None:
     rebuilt from the flights, train.qrdqn.demos.stacks)."""
     a = args.algo
     check_flags(a, ["demo_episodes", "dagger_episodes"], lambda v: 0 <= v <= 100_000, "in [0, 100000]")
-    if (a.dagger_policy is None) != (a.dagger_episodes == 0):
-        raise UsageError("DAgger needs both --dagger-policy (a policy.npz) and --dagger-episodes (> 0)")
-    if a.dagger_policy is not None:
-        check_dagger_policy(a.dagger_policy, args.env.preset)
+    if (not a.dagger_policy) != (a.dagger_episodes == 0):
+        raise UsageError("DAgger needs both --dagger-policy (policy.npz files) and --dagger-episodes (> 0)")
+    for path in a.dagger_policy:
+        check_dagger_policy(Path(path), args.env.preset)
     if not explore.has_demos(a):
         return
     check_flags(a, ["demo_share"], lambda v: 0.0 < v < 1.0, "in (0, 1) with --demo-episodes")

@@ -370,10 +370,8 @@ def compile_train(args: Args, devices: list, donate: bool = True):
         sets = []
         if algo.demo_episodes:
             sets.append(demos.load_or_fly(configs[0], planner, algo.demo_episodes, seed, cache))
-        if algo.dagger_episodes:  # the policy flies, the planner labels
-            sets.append(
-                demos.load_or_fly(configs[0], planner, algo.dagger_episodes, seed, cache, algo.dagger_policy)
-            )
+        for policy in algo.dagger_policy if algo.dagger_episodes else ():  # it flies, the planner labels
+            sets.append(demos.load_or_fly(configs[0], planner, algo.dagger_episodes, seed, cache, policy))
         flights = demos.combine(*sets)
         try:
             demos.valid_rows(flights, algo.demo_radius_m)
