@@ -120,9 +120,10 @@ def test_the_planner_labels_are_actions_of_the_preset(flights):
     assert set(np.unique(flown["action"])) <= set(range(CONFIG.num_actions))
 
 
-def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flights, capsys):
-    _, cache = flights
-    args = make_args(
+def _tiny_trainer(cache) -> dict:
+    """A trainer of 16 envs and 4 iterations, a quarter of its 8-row batch demonstrated, whose planner
+    flies the fixture's settings on the fixture's episodes (its cache under `cache`)."""
+    return dict(
         num_envs=16,
         total_steps=16 * 4,
         log_every=4,
@@ -130,9 +131,7 @@ def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flight
         gradient_steps=1,
         learning_starts=0,
         buffer_size=256,
-        demo_episodes=3,
         demo_share=0.25,
-        obs_stack=2,  # a memory, rebuilt from the flights
         demo_planner_samples=2,
         demo_planner_horizon=4,
         demo_planner_every=2,
@@ -141,6 +140,12 @@ def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flight
         reward="task",
         runs_dir=str(cache.parent),
     )
+
+
+def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flights, capsys):
+    _, cache = flights
+    # obs_stack 2: a memory, rebuilt from the flights
+    args = make_args(**_tiny_trainer(cache), demo_episodes=3, obs_stack=2)
     check_args(args)
     assert explore.demo_rows(args.algo) == 2 and explore.margin_on(
         explore.with_teacher_share(args.algo, "paper")
@@ -205,26 +210,7 @@ def test_a_dagger_trainer_with_advisor_teaches_the_labels_and_checks_its_flags(f
     --demo-advisor-alpha an imitation network learns those labels beside the agent, and each row's margin
     is scaled by exp(-alpha * its cross-entropy), a weight in (0, 1)."""
     _, cache = flights
-    flags = dict(
-        num_envs=16,
-        total_steps=16 * 4,
-        log_every=4,
-        batch_size=8,
-        gradient_steps=1,
-        learning_starts=0,
-        buffer_size=256,
-        dagger_policy=(SHIPPED,),
-        dagger_episodes=2,
-        demo_share=0.25,
-        demo_advisor_alpha=1.0,
-        demo_planner_samples=2,
-        demo_planner_horizon=4,
-        demo_planner_every=2,
-        episode_steps=12,
-        target_xy_range_m=(-15.0, 15.0),
-        reward="task",
-        runs_dir=str(cache.parent),
-    )
+    flags = _tiny_trainer(cache) | dict(dagger_policy=(SHIPPED,), dagger_episodes=2, demo_advisor_alpha=1.0)
     args = make_args(**flags)
     check_args(args)
     assert explore.demo_rows(args.algo) == 2  # DAgger's rows alone, without --demo-episodes
