@@ -229,14 +229,14 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
         def keep(new, old):
             return jax.tree.map(lambda a, b: jnp.where(learning, a, b), new, old)
 
-        def imitation_step(imitation, imitation_opt, obs, action, batch_taught):
-            """ADVISOR: the demonstrated rows' (the batch's last `local`) margin times exp(-alpha * the
-            imitation network's cross-entropy on the planner's action), and one imitation step."""
-            shown_obs, shown_action = obs[-local_demo_rows:], action[-local_demo_rows:]
+        def imitation_step(imitation, imitation_opt, obs, label, batch_taught):
+            """ADVISOR: the demonstrated rows' (the batch's last `local_demo_rows`) margin times exp(-alpha *
+            the imitation network's cross-entropy on the planner's action `label`), and one imitation step."""
+            shown_obs, shown_label = obs[-local_demo_rows:], label[-local_demo_rows:]
 
             def cross_entropy(p):
                 log_p = jax.nn.log_softmax(imitator.apply(p, shown_obs))
-                per_row = -jnp.take_along_axis(log_p, shown_action[:, None], axis=1)[:, 0]
+                per_row = -jnp.take_along_axis(log_p, shown_label[:, None], axis=1)[:, 0]
                 return jnp.mean(per_row), per_row
 
             (_, per_row), grads = jax.value_and_grad(cross_entropy, has_aux=True)(imitation)
