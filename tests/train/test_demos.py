@@ -235,3 +235,30 @@ def test_a_dagger_trainer_with_advisor_teaches_the_labels_and_checks_its_flags(f
     ]:
         with pytest.raises(UsageError, match=message):
             check_args(make_args(**(flags | bad)))
+
+
+def test_the_margin_teaches_dagger_labels_not_the_actions_flown(dagger, tmp_path):
+    """DAgger's rows train the returns on the action flown and the margin on the planner's label: with every
+    label replaced by the action the flier flew least, a trainer whose batches are half DAgger's rows
+    learns to prefer that action on their states (with the flown action in the margin it never does)."""
+    cache = tmp_path / "runs" / "demos"
+    cache.mkdir(parents=True)
+    alive = dagger["alive"] > 0
+    label = int(np.argmin(np.bincount(dagger["action"][alive], minlength=7)))  # the one flown least
+    relabelled = dagger | {"label": np.full_like(dagger["label"], label)}
+    np.savez(cache / f"{demos.cache_key(CONFIG, SETTINGS, 2, 0, SHIPPED)}.npz", **relabelled)
+    flags = _tiny_trainer(cache) | dict(
+        dagger_policy=(SHIPPED,), dagger_episodes=2, demo_share=0.5, teacher_share=0.0, learning_rate=3e-3
+    )
+    flags |= dict(total_steps=16 * 200, log_every=50, epsilon_start=0.0, epsilon_end=0.0)
+    args = make_args(**flags)
+    check_args(args)
+    start, chunk, network = compile_train(args, jax.devices()[:1], donate=False)
+    configs = stack([CONFIG])
+    runner = start(configs, jax.random.PRNGKey(0)[None])
+    for _ in range(4):
+        runner, _ = chunk(configs, runner)
+    params = jax.tree.map(lambda x: x[0], runner.params)
+    greedy = np.asarray(network.apply(params, runner.demos.obs[0]).mean(-1).argmax(-1))
+    flown = np.asarray(runner.demos.action[0])
+    assert np.mean(greedy == label) > 0.9 > np.mean(flown == label)
