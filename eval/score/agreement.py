@@ -43,17 +43,12 @@ class Args:
 def agreement(flights: dict[str, np.ndarray], policy, radius_m: float) -> dict[str, float]:
     """The share of the flights' decisions (alive steps) where `policy`'s greedy action is the planner's:
     over all of them, within `radius_m` of the target and beyond, and the states counted."""
-    from blimpjax.envs.reward_replay import before_each_step
     from train.qrdqn import demos
 
-    alive = np.asarray(flights["alive"]) > 0
-    before = before_each_step(flights["start_distance_m"], np.asarray(flights["distance_m"]))
-    near = alive & (np.asarray(before) <= radius_m)
+    alive, near = demos.decisions(flights), demos.decisions(flights, radius_m)
     stacks = np.asarray(demos.stacks(flights, policy.obs_stack, policy.num_actions)[0])
     greedy = policy.quantiles(stacks.reshape(-1, stacks.shape[-1])).mean(-1).argmax(-1)
-    # the planner's decision: its own action on its flights, its label on DAgger's (whose `action` was flown)
-    planner = np.asarray(flights.get("label", flights["action"]))
-    same = greedy.reshape(alive.shape) == planner
+    same = greedy.reshape(alive.shape) == demos.planner_actions(flights)
     share = lambda mask: float(same[mask].mean()) if mask.any() else float("nan")  # noqa: E731
     return {
         "all": share(alive),

@@ -158,28 +158,37 @@ def load_or_fly(
     return flights
 
 
+def planner_actions(flights: dict[str, np.ndarray]) -> np.ndarray:
+    """(E, T) int32: the planner's decision at each step, its own action on its flights, its label on
+    DAgger's (whose `action` is the one the policy flew)."""
+    return np.asarray(flights.get("label", flights["action"]), np.int32)
+
+
 def combine(*sets: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Flights of the same episode length as one set, episodes after episodes; the planner's own flights
-    are labelled with their own actions."""
-    labelled = [f if "label" in f else f | {"label": f["action"]} for f in sets]
+    """Flights of the same episode length as one set, episodes after episodes, each labelled with the
+    planner's decisions (`planner_actions`)."""
+    labelled = [f | {"label": planner_actions(f)} for f in sets]
     return {k: np.concatenate([f[k] for f in labelled]) for k in labelled[0]}
 
 
 def labels(flights: dict[str, np.ndarray], radius_m: float | None = None) -> np.ndarray:
-    """The action the margin loss teaches on each row of `transitions`: the planner's (its own action on
-    its flights, its label on DAgger's)."""
-    label = np.asarray(flights.get("label", flights["action"]), np.int32)
-    return label.reshape(-1)[valid_rows(flights, radius_m)]
+    """The action the margin loss teaches on each row of `transitions`: the planner's."""
+    return planner_actions(flights).reshape(-1)[valid_rows(flights, radius_m)]
 
 
-def valid_rows(flights: dict[str, np.ndarray], radius_m: float | None = None) -> np.ndarray:
-    """The flat (episode * steps + step) indices of the steps flown (before an episode ended); with
-    `radius_m`, only those whose decision was taken within that distance of the target."""
+def decisions(flights: dict[str, np.ndarray], radius_m: float | None = None) -> np.ndarray:
+    """(E, T) bool: the steps flown (before an episode ended); with `radius_m`, only those whose decision
+    was taken within that distance of the target."""
     keep = np.asarray(flights["alive"]) > 0
     if radius_m is not None:
         before = before_each_step(flights["start_distance_m"], np.asarray(flights["distance_m"]))
-        keep &= before <= radius_m
-    rows = np.flatnonzero(keep.reshape(-1))
+        keep &= np.asarray(before) <= radius_m
+    return keep
+
+
+def valid_rows(flights: dict[str, np.ndarray], radius_m: float | None = None) -> np.ndarray:
+    """The flat (episode * steps + step) indices of `decisions`; a ValueError where there is none."""
+    rows = np.flatnonzero(decisions(flights, radius_m).reshape(-1))
     if rows.size == 0:
         raise ValueError(f"no demonstrated decision within --demo-radius-m {radius_m} of its target")
     return rows
