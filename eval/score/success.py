@@ -222,7 +222,7 @@ def run(args: Args) -> list[dict]:
             f"|alt err| {row['altitude_error_m']:.1f} m  crashes {row['crash_rate']:.1%}",
             flush=True,
         )
-        print_bands(None, row)
+        print_bands(None, row, reach_times=True)
         held = "  ".join(f"{k} m {v:.0%}" for k, v in row["held_by_target_altitude"].items())
         decisions = args.episodes * config.episode_steps / wall_s
         print(f"held by target altitude: {held}\n{wall_s:.1f} s, {decisions:,.0f} decisions/s", flush=True)

@@ -65,6 +65,35 @@ def test_the_trainers_evaluation_reports_the_same_held_rate(episodes):
     )
 
 
+def test_the_time_to_reach_is_the_end_of_the_first_step_inside(episodes):
+    """`reach_time_s`: the target at the blimp at the first step's end (0.5 s), the one 50 m away never
+    (inf), the climbing blimp's at the end of its first step inside the radius, as the env's own flags say."""
+    _, inside, evaluation = episodes
+    reach_s = np.asarray(evaluation["reach_time_s"])
+    first = int(np.argmax(inside[2] > 0))
+    assert reach_s[0] == 0.5 and np.isinf(reach_s[1])
+    assert first > 0 and reach_s[2] == pytest.approx((first + 1) * 0.5)
+
+
+def test_result_row_gives_the_median_time_to_reach_per_band():
+    from train.common.evaluate import result_row
+
+    inf = np.inf
+    metrics = {
+        "success_rate": 0.6,
+        "reached": np.array([1.0, 1.0, 0.0, 1.0, 0.0]),
+        "held": np.zeros(5),
+        "target_altitude_m": np.array([10.0, 20.0, 15.0, 60.0, 70.0]),
+        "reach_time_s": np.array([100.0, 150.0, inf, 40.0, inf]),
+    }
+    row = result_row(metrics)
+    assert row["median_reach_time_s"] == 100.0  # of 40, 100 and 150: the episodes that reached theirs
+    assert row["median_reach_time_by_target_altitude_s"] == {"0-25": 125.0, "50-75": 40.0}
+    never = result_row(metrics | {"reached": np.zeros(5), "reach_time_s": np.full(5, inf)})
+    assert never["median_reach_time_s"] is None
+    assert never["median_reach_time_by_target_altitude_s"] == {"0-25": None, "50-75": None}
+
+
 def test_the_pid_is_evaluated_like_a_policy_and_eval_success_reports_it(tmp_path, capsys):
     """`evaluate_policy` takes a tick controller (the PID) as it is: its success and held rate are
     those of the same episodes flown with `rollout`; `python -m eval.score.success pid teacher` prints and
@@ -96,6 +125,8 @@ def test_the_pid_is_evaluated_like_a_policy_and_eval_success_reports_it(tmp_path
     assert all(0.0 <= r["held_rate"] <= r["success_rate"] <= 1.0 for r in rows)
     printed = capsys.readouterr().out
     assert "pid: success" in printed and "teacher: success" in printed
+    assert "median time to reach, by target altitude:" in printed
+    assert all("median_reach_time_by_target_altitude_s" in r for r in rows)
 
 
 def test_eval_success_flies_the_episodes_its_flags_ask_for(tmp_path):

@@ -83,6 +83,9 @@ def evaluate_policy(
     fly = jax.vmap(lambda state: rollout(env, controller, state, env_config.episode_steps, record)[1])
     inside, reward, altitude_error, flown, crashed = fly(start)  # each (episodes, steps)
     reached = jnp.max(inside, axis=1)
+    step_s = env.config.ticks_per_step * env.config.dt
+    # the end of the first step that ended inside the sphere (inf where none did)
+    reach_s = jnp.where(reached > 0, (jnp.argmax(inside > 0, axis=1) + 1) * step_s, jnp.inf)
     hold_steps = held_window_steps(env.config)
     # as the env's metrics["episode_held"]
     held = jnp.sum(inside[:, -hold_steps:], axis=1) / hold_steps
@@ -95,6 +98,7 @@ def evaluate_policy(
         "crash_rate": jnp.mean(jnp.sum(crashed, axis=1)),
         "reached": reached,  # per episode, with the target's altitude: where the policy fails
         "held": held,
+        "reach_time_s": reach_s,
         "target_altitude_m": -start.info["target_ned"][:, 2],
     }
 
@@ -128,34 +132,60 @@ def eval_chunks(num_evals: int, num_chunks: int) -> list[int]:
     return sorted({max(1, round(k * num_chunks / num_evals)) for k in range(1, num_evals + 1)})
 
 
-def success_by_altitude(
-    reached: np.ndarray, altitude_m: np.ndarray, band_m: float = 25.0
-) -> dict[str, float]:
-    """The mean of a per-episode rate (reached, held) per band of target altitude ("0-25": ...)."""
+def altitude_bands(altitude_m: np.ndarray, band_m: float = 25.0) -> dict[str, np.ndarray]:
+    """The episodes of each band of target altitude that holds any ("0-25": a boolean mask, ...)."""
     bands = {}
     for low in np.arange(0.0, float(np.max(altitude_m)) + band_m, band_m):
         inside = (altitude_m >= low) & (altitude_m < low + band_m)
         if inside.any():
-            bands[f"{low:.0f}-{low + band_m:.0f}"] = round(float(np.mean(reached[inside])), 4)
+            bands[f"{low:.0f}-{low + band_m:.0f}"] = inside
     return bands
 
 
+def success_by_altitude(
+    reached: np.ndarray, altitude_m: np.ndarray, band_m: float = 25.0
+) -> dict[str, float]:
+    """The mean of a per-episode rate (reached, held) per band of target altitude ("0-25": ...)."""
+    return {
+        band: round(float(np.mean(reached[inside])), 4)
+        for band, inside in altitude_bands(altitude_m, band_m).items()
+    }
+
+
 def result_row(metrics: dict) -> dict:
-    """results.json's numbers of one evaluation: every scalar, and the success and held rate per
-    target-altitude band."""
+    """results.json's numbers of one evaluation: every scalar, the success and held rate per
+    target-altitude band, and the median time to reach the target of the episodes that reached it, in
+    all and per band (None where none did)."""
     metrics = dict(metrics)
     reached, altitude = np.asarray(metrics.pop("reached")), np.asarray(metrics.pop("target_altitude_m"))
     held = np.asarray(metrics.pop("held"))
+    reach_s = np.asarray(metrics.pop("reach_time_s", np.full(reached.shape, np.inf)))
     row = {k: float(v) for k, v in metrics.items()}
     row["success_by_target_altitude"] = success_by_altitude(reached, altitude)
     row["held_by_target_altitude"] = success_by_altitude(held, altitude)
+    row["median_reach_time_s"] = median_reach_time(reach_s)
+    row["median_reach_time_by_target_altitude_s"] = {
+        band: median_reach_time(reach_s[inside]) for band, inside in altitude_bands(altitude).items()
+    }
     return row
 
 
-def print_bands(member: int | None, row: dict) -> None:
+def median_reach_time(reach_s: np.ndarray) -> float | None:
+    """The median of the finite times (the episodes that reached their target), None where none is."""
+    finite = reach_s[np.isfinite(reach_s)]
+    return round(float(np.median(finite)), 2) if finite.size else None
+
+
+def print_bands(member: int | None, row: dict, reach_times: bool = False) -> None:
+    """The success rate per band of target altitude, and with `reach_times` the median time to reach."""
+    who = "" if member is None else f"member {member} "
     if "success_by_target_altitude" in row:
         bands = "  ".join(f"{k} m {v:.0%}" for k, v in row["success_by_target_altitude"].items())
-        print(f"{'' if member is None else f'member {member} '}success by target altitude: {bands}")
+        print(f"{who}success by target altitude: {bands}")
+    if reach_times and row.get("median_reach_time_by_target_altitude_s"):
+        times = row["median_reach_time_by_target_altitude_s"].items()
+        bands = "  ".join(f"{k} m " + ("-" if v is None else f"{v:.0f} s") for k, v in times)
+        print(f"{who}median time to reach, by target altitude: {bands}")
 
 
 def print_table(results: list[dict], names: list[str]) -> None:
