@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import time
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -21,15 +22,39 @@ def _shard(tree, devices):
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec("blimps")))
 
 
-def _best_time(fn, arg, repeats: int):
-    out = fn(*arg)  # compile and warm up
-    jax.block_until_ready(out)
-    best = float("inf")
-    for _ in range(repeats):
+def timed(fn, arg) -> Callable[[], float]:
+    """`fn(*arg)` compiled and warmed up, as a function that runs it once more and returns its seconds."""
+    jax.block_until_ready(fn(*arg))
+
+    def once() -> float:
         start = time.perf_counter()
         jax.block_until_ready(fn(*arg))
-        best = min(best, time.perf_counter() - start)
-    return best
+        return time.perf_counter() - start
+
+    return once
+
+
+def _best_time(fn, arg, repeats: int):
+    once = timed(fn, arg)
+    return min(once() for _ in range(repeats))
+
+
+def alternate(runs: Sequence[Callable[[], float]], rounds: int) -> list[list[float]]:
+    """Each of `runs` (from `timed`) once per round, in turn, for `rounds` rounds: seconds[round][run].
+
+    Two programs timed in alternation see the same drift of a shared machine (a neighbour, the clock),
+    so the ratio of their rates within a round wanders less than the ratio of two bests taken minutes
+    apart."""
+    if rounds < 1:
+        raise ValueError(f"rounds must be at least 1, got {rounds}")
+    return [[run() for run in runs] for _ in range(rounds)]
+
+
+def paired_ratio(rounds: list[list[float]], work: Sequence[float], over: int, under: int) -> dict[str, float]:
+    """The rate of run `over` against run `under` (`work[i]` units per run of i) in each round of
+    `alternate`: its median, minimum and maximum over the rounds."""
+    ratios = sorted((work[over] / r[over]) / (work[under] / r[under]) for r in rounds)
+    return {"median": float(np.median(ratios)), "min": ratios[0], "max": ratios[-1]}
 
 
 def _batch(n: int):
@@ -39,9 +64,9 @@ def _batch(n: int):
     return params, states, commands
 
 
-def physics_ticks_per_second(n: int, ticks: int, repeats: int, devices, **numerics: Any) -> float:
-    """`blimpjax.step` vmapped over n blimps, `lax.scan` over ticks, batch sharded over devices;
-    `numerics` (integrator, substeps, hull_stations) go to `step`."""
+def physics_run(n: int, ticks: int, devices, **numerics: Any) -> Callable[[], float]:
+    """`blimpjax.step` vmapped over n blimps, `lax.scan` over `ticks` ticks, batch sharded over devices,
+    compiled (`timed`); `numerics` (integrator, substeps, hull_stations) go to `step`."""
     vstep = jax.vmap(functools.partial(step, **numerics), in_axes=(0, 0, 0, None))
 
     @jax.jit
@@ -50,12 +75,18 @@ def physics_ticks_per_second(n: int, ticks: int, repeats: int, devices, **numeri
             0
         ]
 
-    seconds = _best_time(run, _shard(_batch(n), devices), repeats)
-    return n * ticks / seconds
+    return timed(run, _shard(_batch(n), devices))
 
 
-def env_ticks_per_second(n: int, steps: int, repeats: int, devices, config: EnvConfig | None = None) -> float:
-    """`BlimpEnv.step` (paper preset, random actions) vmapped over n envs, in physics ticks per second.
+def physics_ticks_per_second(n: int, ticks: int, repeats: int, devices, **numerics: Any) -> float:
+    """`physics_run`'s ticks per second, the best of `repeats` runs."""
+    once = physics_run(n, ticks, devices, **numerics)
+    return n * ticks / min(once() for _ in range(repeats))
+
+
+def env_run(n: int, steps: int, devices, config: EnvConfig | None = None) -> Callable[[], float]:
+    """`BlimpEnv.step` (paper preset, random actions) vmapped over n envs for `steps` steps, compiled
+    (`timed`): `steps * config.ticks_per_step` physics ticks per env.
 
     The episode clocks are staggered as the trainers stagger them, so that episodes end (and the
     auto-reset starts new ones) at the rate they do in training: about n / 400 envs per step."""
@@ -72,8 +103,14 @@ def env_ticks_per_second(n: int, steps: int, repeats: int, devices, config: EnvC
 
         return jax.lax.scan(body, states, jax.random.split(key, steps))[0]
 
-    seconds = _best_time(run, (_shard(states, devices), jax.random.PRNGKey(1)), repeats)
-    return n * steps * env.config.ticks_per_step / seconds
+    return timed(run, (_shard(states, devices), jax.random.PRNGKey(1)))
+
+
+def env_ticks_per_second(n: int, steps: int, repeats: int, devices, config: EnvConfig | None = None) -> float:
+    """`env_run`'s physics ticks per second, the best of `repeats` runs."""
+    config = config or EnvConfig()
+    once = env_run(n, steps, devices, config)
+    return n * steps * config.ticks_per_step / min(once() for _ in range(repeats))
 
 
 def flops_per_tick(n: int = 256, **numerics: Any) -> dict[str, float]:

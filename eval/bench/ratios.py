@@ -6,12 +6,15 @@
 
 1. Simulator: ticks per second of the physics alone (`blimpjax.step`, vmapped, `lax.scan` over
    ticks) and of the RL environment (`BlimpEnv.step`: 5 ticks, observation, reward, noise,
-   auto-reset), in simulated 0.1 s ticks per second. On CPU, XLA runs one fused loop per core
+   auto-reset), in simulated 0.1 s ticks per second, the two timed in turn (`--repeats` rounds) and
+   env / physics the median of the rounds' own ratios. On CPU, XLA runs one fused loop per core
    and device, so the batch is sharded over one host device per core (`--devices`).
 2. The gymnasium env (`blimpjax.integrations.gym.BlimpGymEnv`) stepped one at a time from Python, as a
    single-env trainer drives it, against the vectorised `BlimpEnv`.
 3. Training: `train.qrdqn` env steps per second with its defaults (learning included) per
-   num_envs and device count, each in a subprocess that sees JAX as the main job does.
+   num_envs and device count, each in a subprocess that sees JAX as the main job does, timed in turn
+   with the env alone and the iteration without its gradient steps (training / env: the median of the
+   rounds' ratios).
 4. Side by side (needs the `peers` extra): sb3-contrib's QR-DQN with the paper's
    hyperparameters on the gymnasium env for `--peers-budget` seconds, and `train.qrdqn` for
    `--ours-steps` env steps: env steps per second, their ratio, and the wall time each took to
@@ -42,8 +45,9 @@ class Args:
     """Numbers of blimps simulated together."""
     ticks: int = 200
     """Physics ticks (0.1 s each) per timed run; the environment runs ticks / 5 policy steps."""
-    repeats: int = 3
-    """Timed runs per size; the best is reported."""
+    repeats: int = 5
+    """Timed rounds per size: the physics and the env run in turn once a round; each one's best rate is
+    reported, and env / physics as the median of the rounds' own ratios."""
     devices: int = 0
     """Host devices to shard the batch over on CPU (0: one per core). Ignored on GPU."""
     env: bool = True
@@ -284,10 +288,12 @@ def benchmark(args: Args) -> dict:
 
     from blimpjax.envs.config import EnvConfig
     from eval.bench.kernels import (
-        env_ticks_per_second,
+        alternate,
+        env_run,
         flops_per_tick,
         machine_limits,
-        physics_ticks_per_second,
+        paired_ratio,
+        physics_run,
     )
 
     backend = jax.default_backend()
@@ -318,13 +324,18 @@ def benchmark(args: Args) -> dict:
     header = f"{'blimps':>8} {'physics ticks/s':>16} {'x real time':>12} {'GFLOP/s':>8} {'of matmul':>9}"
     header += f" {'GB/s':>6} {'of cache':>9}"
     if args.env:
-        header += f" {'env ticks/s':>12} {'env steps/s':>12} {'env/physics':>11}"
+        header += f" {'env ticks/s':>12} {'env steps/s':>12} {'env/physics':>11} {'rounds':>9}"
     print(header)
     print("-" * len(header))
     config = EnvConfig(integrator=args.integrator, residual=args.residual)
     for n in progress(args.sizes, "simulator benchmark"):
         shards = len(used) if n % len(used) == 0 else 1
-        phys = physics_ticks_per_second(n, args.ticks, args.repeats, used[:shards], **numerics)
+        runs = [physics_run(n, args.ticks, used[:shards], **numerics)]
+        if args.env:
+            runs.append(env_run(n, args.ticks // 5, used[:shards], config))
+        rounds = alternate(runs, args.repeats)
+        work = [n * args.ticks, n * (args.ticks // 5) * config.ticks_per_step]
+        phys = work[0] / min(r[0] for r in rounds)
         gflops, gbs = phys * flops["flops"] / 1e9, phys * flops["bytes"] / 1e9
         row = {
             "num_blimps": n,
@@ -339,13 +350,17 @@ def benchmark(args: Args) -> dict:
         line = f"{n:>8} {phys:>16,.0f} {phys * 0.1:>12,.0f} {gflops:>8.1f} {row['of_matmul']:>9.0%}"
         line += f" {gbs:>6.1f} {row['of_cache_stream']:>9.0%}"
         if args.env:
-            env_ticks = env_ticks_per_second(n, args.ticks // 5, args.repeats, used[:shards], config)
+            env_ticks = work[1] / min(r[1] for r in rounds)
+            paired = paired_ratio(rounds, work, over=1, under=0)
             row |= {
                 "env_ticks_per_s": env_ticks,
                 "env_steps_per_s": env_ticks / 5,
-                "env_over_physics": env_ticks / phys,
+                "env_over_physics": paired["median"],
+                "env_over_physics_rounds": paired,
+                "env_over_physics_of_bests": env_ticks / phys,
             }
-            line += f" {env_ticks:>12,.0f} {env_ticks / 5:>12,.0f} {env_ticks / phys:>11.2f}"
+            line += f" {env_ticks:>12,.0f} {env_ticks / 5:>12,.0f} {paired['median']:>11.2f}"
+            line += f" {paired['min']:>5.2f}-{paired['max']:.2f}"
         print(line, flush=True)
         rows.append(row)
     result = {

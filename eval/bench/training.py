@@ -9,11 +9,13 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 
-def _chunk_seconds(args: Any, used: list) -> tuple[float, float, Any]:
-    """The compiling first chunk's seconds, the best of two timed chunks after it, and the last summary."""
+def _chunk_run(args: Any, used: list) -> tuple[float, Callable[[], float], Callable[[], Any]]:
+    """The compiling first chunk's seconds, a function that times one more chunk (seconds), and one that
+    gives the last chunk's summary."""
     import jax
 
     from train.common import sweep
@@ -22,21 +24,20 @@ def _chunk_seconds(args: Any, used: list) -> tuple[float, float, Any]:
 
     init, update, _ = compile_train(args, used)
     configs = stack(sweep.env_configs(args.env)[:1])
-    runner = init(configs, jax.random.PRNGKey(0)[None])
-    start = time.perf_counter()
-    runner, summary = update(configs, runner)  # compile and fill the replay buffer a little
-    jax.block_until_ready(summary)
-    compile_s, best = time.perf_counter() - start, float("inf")
-    for _ in range(2):
+    state = {"runner": init(configs, jax.random.PRNGKey(0)[None])}
+
+    def once() -> float:
         start = time.perf_counter()
-        runner, summary = update(configs, runner)
-        jax.block_until_ready(summary)
-        best = min(best, time.perf_counter() - start)
-    return compile_s, best, summary
+        state["runner"], state["summary"] = update(configs, state["runner"])
+        jax.block_until_ready(state["summary"])
+        return time.perf_counter() - start
+
+    compile_s = once()  # compile and fill the replay buffer a little
+    return compile_s, once, lambda: state["summary"]
 
 
 def training_steps_per_second(
-    num_envs: int, iterations: int, devices: int = 0, profile: bool = True, **flags: Any
+    num_envs: int, iterations: int, devices: int = 0, profile: bool = True, repeats: int = 5, **flags: Any
 ) -> dict:
     """The main job's defaults at `num_envs` (and any other `flags`, e.g. batch_size), learning
     from the first iteration, over `devices` devices.
@@ -44,7 +45,9 @@ def training_steps_per_second(
     With `profile`, the same process also times, on the same devices: the env alone (`BlimpEnv.step`
     with random actions, `eval.bench.kernels`), and the iteration without its gradient steps (acting, the
     teacher, the env, the replay insert and the batch gather); the rest of an iteration is the
-    gradient steps."""
+    gradient steps. The programs run in turn, one chunk each a round, for `repeats` rounds
+    (`eval.bench.kernels.alternate`): each figure is its best round, training / env the median of the
+    rounds' own ratios."""
     import dataclasses
 
     import jax.numpy as jnp
@@ -61,7 +64,21 @@ def training_steps_per_second(
         **flags,
     )
     used = launch.select_devices(devices, {"num-envs": num_envs, "batch-size": args.batch_size})
-    compile_s, seconds, summary = _chunk_seconds(args, used)
+    compile_s, train_once, summary = _chunk_run(args, used)
+    runs = [train_once]
+    if profile:
+        from eval.bench.kernels import env_run
+        from train.common import sweep
+
+        config = sweep.env_configs(args.env)[0]
+        runs.append(env_run(num_envs, iterations, used, config))
+        # no gradient step: what is left is the actor's side of an iteration
+        actor = dataclasses.replace(args, algo=dataclasses.replace(args.algo, gradient_steps=0))
+        runs.append(_chunk_run(actor, used)[1])
+    from eval.bench.kernels import alternate, paired_ratio
+
+    rounds = alternate(runs, repeats)
+    seconds = min(r[0] for r in rounds)
     g = args.algo.gradient_steps_per_iteration()
     row = {
         "num_envs": num_envs,
@@ -73,24 +90,22 @@ def training_steps_per_second(
         "env_steps_per_s": num_envs * iterations / seconds,
         "gradient_steps_per_s": g * iterations / seconds,
         "first_chunk_s": compile_s,
-        "loss_finite": bool(jnp.all(jnp.isfinite(summary["loss"]))),
+        "rounds": repeats,
+        "loss_finite": bool(jnp.all(jnp.isfinite(summary()["loss"]))),
     }
     if not profile:
         return row
-    from eval.bench.kernels import env_ticks_per_second
-    from train.common import sweep
-
-    config = sweep.env_configs(args.env)[0]
-    env_alone = env_ticks_per_second(num_envs, iterations, 3, used, config) / config.ticks_per_step
-    # no gradient step: what is left is the actor's side of an iteration
-    actor = dataclasses.replace(args, algo=dataclasses.replace(args.algo, gradient_steps=0))
-    _, actor_s, _ = _chunk_seconds(actor, used)
+    env_s, actor_s = min(r[1] for r in rounds), min(r[2] for r in rounds)
+    # both count env steps: iterations x num_envs each
+    paired = paired_ratio(rounds, [num_envs * iterations] * 3, over=0, under=1)
     return row | {
-        "env_alone_steps_per_s": env_alone,
-        "training_over_env": row["env_steps_per_s"] / env_alone,
+        "env_alone_steps_per_s": num_envs * iterations / env_s,
+        "training_over_env": paired["median"],
+        "training_over_env_rounds": paired,
+        "training_over_env_of_bests": env_s / seconds,
         "iteration_ms": 1e3 * seconds / iterations,
         "actor_ms": 1e3 * actor_s / iterations,
-        "env_alone_ms": 1e3 * num_envs / env_alone,
+        "env_alone_ms": 1e3 * env_s / iterations,
         "gradient_steps_ms": 1e3 * (seconds - actor_s) / iterations,
     }
 
