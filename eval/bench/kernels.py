@@ -35,7 +35,11 @@ def timed(fn, arg) -> Callable[[], float]:
 
 
 def _best_time(fn, arg, repeats: int):
-    once = timed(fn, arg)
+    return best_seconds(timed(fn, arg), repeats)
+
+
+def best_seconds(once: Callable[[], float], repeats: int) -> float:
+    """The fastest of `repeats` runs of `once` (from `timed`)."""
     return min(once() for _ in range(repeats))
 
 
@@ -81,7 +85,7 @@ def physics_run(n: int, ticks: int, devices, **numerics: Any) -> Callable[[], fl
 def physics_ticks_per_second(n: int, ticks: int, repeats: int, devices, **numerics: Any) -> float:
     """`physics_run`'s ticks per second, the best of `repeats` runs."""
     once = physics_run(n, ticks, devices, **numerics)
-    return n * ticks / min(once() for _ in range(repeats))
+    return n * ticks / best_seconds(once, repeats)
 
 
 def env_run(n: int, steps: int, devices, config: EnvConfig | None = None) -> Callable[[], float]:
@@ -104,13 +108,6 @@ def env_run(n: int, steps: int, devices, config: EnvConfig | None = None) -> Cal
         return jax.lax.scan(body, states, jax.random.split(key, steps))[0]
 
     return timed(run, (_shard(states, devices), jax.random.PRNGKey(1)))
-
-
-def env_ticks_per_second(n: int, steps: int, repeats: int, devices, config: EnvConfig | None = None) -> float:
-    """`env_run`'s physics ticks per second, the best of `repeats` runs."""
-    config = config or EnvConfig()
-    once = env_run(n, steps, devices, config)
-    return n * steps * config.ticks_per_step / min(once() for _ in range(repeats))
 
 
 def flops_per_tick(n: int = 256, **numerics: Any) -> dict[str, float]:
