@@ -159,7 +159,7 @@ def result_row(metrics: dict) -> dict:
     metrics = dict(metrics)
     reached, altitude = np.asarray(metrics.pop("reached")), np.asarray(metrics.pop("target_altitude_m"))
     held = np.asarray(metrics.pop("held"))
-    reach_s = np.asarray(metrics.pop("reach_time_s", np.full(reached.shape, np.inf)))
+    reach_s = np.asarray(metrics.pop("reach_time_s"))
     row = {k: float(v) for k, v in metrics.items()}
     row["success_by_target_altitude"] = success_by_altitude(reached, altitude)
     row["held_by_target_altitude"] = success_by_altitude(held, altitude)

@@ -65,7 +65,7 @@ def fly(
     it would take (`label`); `action` is the policy's, the one flown."""
     env = BlimpEnv(config.replace(auto_reset=False))
     labelling = policy is not None
-    planner = Planner(config, dataclasses.replace(settings, every=1) if labelling else settings)
+    planner = Planner(config, search_settings(settings, policy))
     flier = PolicyController(policy, config) if labelling else None
 
     def body(carry, _):
@@ -93,6 +93,12 @@ def fly(
 
     flights = jax.jit(jax.vmap(one))(jax.vmap(env.reset)(jax.random.split(key, episodes)))
     return jax.tree.map(np.asarray, flights)
+
+
+def search_settings(settings: PlannerSettings, policy: str | Path | None = None) -> PlannerSettings:
+    """The planner's settings as it flies: as given, or, labelling a policy's flights, searching at every
+    step (each decision of the policy gets a label)."""
+    return settings if policy is None else dataclasses.replace(settings, every=1)
 
 
 def cache_key(
@@ -132,10 +138,9 @@ def load_or_fly(
             flights = {k: data[k] for k in data.files}
         print(f"demonstrations: {episodes} {what} from {path}", flush=True)
         return flights
-    every = 1 if policy is not None else settings.every
     print(
         f"demonstrations: flying {episodes} {what} ({settings.samples} sequences of "
-        f"{settings.horizon} steps every {every}) ...",
+        f"{settings.horizon} steps every {search_settings(settings, policy).every}) ...",
         flush=True,
     )
     started = time.perf_counter()
