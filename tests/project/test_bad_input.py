@@ -66,6 +66,8 @@ CASES = [
     (qrdqn, ["--teacher-margin", "-1"], "--teacher-margin must be >= 0"),
     (qrdqn, ["--teacher-decay", "2"], "--teacher-decay must be in [0, 1]"),
     (qrdqn, ["--teacher-radius-m", "0.5"], "--teacher-radius-m must be in [1, 100] m"),
+    (qrdqn, ["--planner-envs", "3000"], "--planner-envs 3000: the planner flies some of the teacher's envs"),
+    (qrdqn, ["--planner-envs", "8", "--demo-planner-every", "0"], "--demo-planner-every must be an integer"),
     (qrdqn, ["--residual", "lqr"], "'--residual'. Expected one of ('none', 'pid')"),
     (qrdqn, ["--correction-limit", "3"], "--correction-limit must be in"),
     (ppo, ["--residual", "lqr"], "invalid choice 'lqr' for argument '--residual'"),

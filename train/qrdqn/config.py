@@ -107,12 +107,16 @@ class QRDQNConfig:
     network, trained by cross-entropy on the planner's actions from what the agent sees, scales each
     demonstrated row's margin by exp(-alpha * its cross-entropy), so that the margin fades where the
     planner's decision cannot be told from the agent's input (0: off)."""
+    planner_envs: int = 0
+    """The planner in the loop: the privileged planner flies the first P of the teacher's envs (the PID the
+    rest), searching with the --demo-planner-* budget, its actions taught by the margin loss as the PID's are
+    (train/qrdqn/planned.py; 0: none)."""
     demo_planner_samples: int = 16
-    """The demonstrations' planner: sequences per search."""
+    """The planner's budget, for its demonstrations and --planner-envs: sequences per search."""
     demo_planner_horizon: int = 40
-    """The demonstrations' planner: policy steps per sequence."""
+    """The planner's budget: policy steps per sequence."""
     demo_planner_every: int = 2
-    """The demonstrations' planner: a search every this many policy steps."""
+    """The planner's budget: a search every this many policy steps."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip [0.5]."""
     hidden: int = 64
@@ -262,6 +266,7 @@ def check_demos(args: Args) -> None:
         raise UsageError("DAgger needs both --dagger-policy (policy.npz files) and --dagger-episodes (> 0)")
     for path in a.dagger_policy:
         check_dagger_policy(Path(path), args.env.preset)
+    check_planner_envs(args)
     if not explore.has_demos(a):
         return
     check_flags(a, ["demo_share"], lambda v: 0.0 < v < 1.0, "in (0, 1) with --demo-episodes")
@@ -275,12 +280,33 @@ def check_demos(args: Args) -> None:
         raise UsageError(
             f"--demo-share {a.demo_share} of --batch-size {a.batch_size}: at least one row, and one left"
         )
+    check_planner(args, "--demo-episodes")
+
+
+def check_planner(args: Args, flag: str) -> None:
+    """What every use of the planner needs: the preset's own actions, and a valid --demo-planner-* budget."""
     if args.env.residual != "none":
         raise UsageError(
-            "--demo-episodes needs --residual none (the planner flies the preset's own actions, not "
+            f"{flag} needs --residual none (the planner flies the preset's own actions, not "
             f"corrections on a PID's); got --residual {args.env.residual}"
         )
     try:
-        explore.demo_planner(a).check()
+        explore.demo_planner(args.algo).check()
     except ValueError as error:
         raise UsageError(f"--demo-{str(error).replace('planner ', 'planner-', 1)}") from None
+
+
+def check_planner_envs(args: Args) -> None:
+    """--planner-envs: some of the teacher's envs, on the paper preset (the devices' share is checked where
+    the devices are known, train.qrdqn.trainer.compile_train)."""
+    a = explore.with_teacher_share(args.algo, args.env.preset)
+    check_flags(a, ["planner_envs"], lambda v: v >= 0, ">= 0")
+    if a.planner_envs == 0:
+        return
+    teachers = round(a.teacher_share * a.num_envs)
+    if a.planner_envs > teachers:
+        raise UsageError(
+            f"--planner-envs {a.planner_envs}: the planner flies some of the teacher's envs, and "
+            f"--teacher-share {a.teacher_share} of --num-envs {a.num_envs} gives {teachers}"
+        )
+    check_planner(args, "--planner-envs")

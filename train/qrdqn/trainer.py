@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 from pathlib import Path
+from typing import Any
 
 import flax.struct as struct
 import jax
@@ -32,7 +33,7 @@ from train.common.evaluate import curve_evaluator, finish_run
 from train.common.launch import UsageError
 from train.common.resume import resumed_config
 from train.common.sharding import AXIS, compile_stack, on_env_axis, replicated, stack, to_host
-from train.qrdqn import demos, explore, loop, replay
+from train.qrdqn import demos, explore, loop, planned, replay
 from train.qrdqn.config import Args, QRDQNConfig, check_args, make_args
 from train.qrdqn.losses import bootstrap_targets, large_margin_loss, quantile_huber_loss
 from train.qrdqn.networks import Imitator, QuantileNetwork, greedy_action
@@ -65,12 +66,21 @@ class RunnerState:
     # --demo-advisor-alpha: the imitation network's parameters and optimiser state; None without
     imitator: dict | None = None
     imitator_opt: optax.OptState | None = None
+    # --planner-envs: the planner's carry for each device's first envs (train.qrdqn.planned); None without
+    planner_carry: planned.PlannedEnvs | None = None
 
 
-def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flights: dict | None = None):
+def make_train(
+    config: QRDQNConfig,
+    num_actions: int,
+    num_devices: int = 1,
+    flights: dict | None = None,
+    planner: Any = None,
+):
     """`init(env_config, key)` builds the whole (global) training state of one agent;
     `update(env_config, runner)` runs `log_every` iterations on one device's shard of it. `flights`:
-    the planner's demonstration flights (`train.qrdqn.demos.load_or_fly`), or None.
+    the planner's demonstration flights (`train.qrdqn.demos.load_or_fly`), or None. `planner`: the
+    planner that flies the first `config.planner_envs` envs (`train.qrdqn.planned.make_planner`), or None.
 
     `update` is written for `shard_map` over the mesh axis `AXIS` of `num_devices` devices (one
     device is a mesh of one): each device steps its `num_envs / num_devices` envs, writes their
@@ -98,6 +108,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
     # ADVISOR on the demonstrations: an imitation network's cross-entropy weighs their margin
     advisor = demo_rows > 0 and config.demo_advisor_alpha > 0
     imitator = Imitator(num_actions, config.hidden)
+    planner_envs = config.planner_envs if planner is not None else 0
     imitator_optimiser = optax.adam(config.learning_rate, eps=config.adam_eps)
 
     def epsilon(env_steps):
@@ -138,6 +149,11 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             demo_labels=None if flights is None else jnp.asarray(demos.labels(flights, config.demo_radius_m)),
             imitator=imitation,
             imitator_opt=None if imitation is None else imitator_optimiser.init(imitation),
+            # every device keeps the carry of its first planner_envs envs (only device 0's fly: the
+            # global first envs)
+            planner_carry=None
+            if planner is None
+            else planned.init(num_devices * planner_envs, planner.settings.horizon),
         )
 
     def loss_fn(params, obs, action, target, taught, label):
@@ -175,7 +191,17 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             mine,
             scale,
         )
+        planned_envs = runner.planner_carry
+        if planner is not None:  # the first planner_envs of the teacher's envs: the planner's actions
+            by_planner, planned_envs = planned.act(planner, planned_envs, state, runner.env_steps // n)
+            index = offset + jnp.arange(planner_envs)
+            flies = (index < planner_envs) & (
+                explore.flown_by_teacher(index, n, config.teacher_share * scale) > 0
+            )
+            action = action.at[:planner_envs].set(jnp.where(flies, by_planner, action[:planner_envs]))
         next_state = jax.vmap(env.step)(state, action)
+        if planner is not None:
+            planned_envs = planned.after_step(planned_envs, next_state.done[:planner_envs])
         crashed = next_state.done * (1.0 - next_state.info["truncation"])
         # The input the step ended on, before any reset; a fresh episode starts its memory afresh.
         final = memory.push(runner.stack, next_state.info["final_obs"], action, k, num_actions, jnp)
@@ -318,6 +344,7 @@ def make_train(config: QRDQNConfig, num_actions: int, num_devices: int = 1, flig
             stack=next_stack,
             imitator=imitation,
             imitator_opt=imitation_opt,
+            planner_carry=planned_envs,
         )
         return runner, stats
 
@@ -356,6 +383,7 @@ def partition_specs(abstract: RunnerState) -> RunnerState:
         demo_labels=replicated(abstract.demo_labels),
         imitator=replicated(abstract.imitator),
         imitator_opt=replicated(abstract.imitator_opt),
+        planner_carry=on_env_axis(abstract.planner_carry, 0),
     )
 
 
@@ -377,7 +405,15 @@ def compile_train(args: Args, devices: list, donate: bool = True):
             demos.valid_rows(flights, algo.demo_radius_m)
         except ValueError as error:
             raise UsageError(str(error)) from None
-    init, update, network = make_train(algo, configs[0].num_actions, len(devices), flights)
+    planner = None
+    if algo.planner_envs:  # on every device its first envs: they must be the global first ones on device 0
+        if algo.planner_envs > algo.num_envs // len(devices):
+            raise UsageError(
+                f"--planner-envs {algo.planner_envs} must fit one device's envs "
+                f"({algo.num_envs // len(devices)} of --num-envs {algo.num_envs} on {len(devices)} devices)"
+            )
+        planner = planned.make_planner(configs[0], explore.demo_planner(algo))
+    init, update, network = make_train(algo, configs[0].num_actions, len(devices), flights, planner)
     start, chunk = compile_stack(init, update, partition_specs, configs[0], devices, donate)
     return start, chunk, network
 
