@@ -129,3 +129,32 @@ def test_a_trainer_with_planner_envs_flies_them_by_the_planner_and_the_rest_as_b
     assert ours.max() < CONFIG.num_actions
     with pytest.raises(UsageError, match="--planner-envs 12 must fit one device's envs"):
         compile_train(_tiny(planner_envs=12, teacher_share=0.75), [jax.devices()[0]] * 2)
+
+
+def test_the_radius_keeps_the_pids_margin_beyond_it_and_the_planners_everywhere():
+    """--teacher-radius-m with --planner-envs: each device's share of the rows, the planner's envs (0, 1)
+    taught near the target, the PID's (2-5) only beyond 15 m."""
+    from types import SimpleNamespace
+
+    from blimpjax.onboard.layout import OBS_NAMES, OBS_SCALE
+    from train.common.sharding import AXIS
+    from train.qrdqn import explore
+
+    algo = SimpleNamespace(planner_envs=2, teacher_radius_m=15.0)
+    rows_env = jnp.array([[0, 2, 1, 5]])  # one batch of 4 rows, 2 per device
+    obs = np.zeros((1, 4, len(OBS_NAMES)), np.float32)
+    planar = OBS_NAMES.index("planar_distance")
+    obs[0, :, planar] = np.array([5.0, 5.0, 40.0, 40.0]) / OBS_SCALE[planar]  # near, near, far, far
+    taught = jnp.ones((1, 4))
+
+    def on_device(d):
+        mine = lambda x: jax.lax.dynamic_slice_in_dim(x, d * 2, 2, 1)  # noqa: E731
+        return explore.taught_beyond_radius(mine(taught), mine(jnp.asarray(obs)), rows_env, algo, 2)
+
+    got = jax.vmap(on_device, axis_name=AXIS)(jnp.arange(2))
+    # device 0: env 0 (planner, near) taught, env 2 (PID, near) not; device 1: env 1 (planner) and 5 (PID),
+    # both far, taught
+    np.testing.assert_array_equal(np.asarray(got)[:, 0], [[1.0, 0.0], [1.0, 1.0]])
+    none = SimpleNamespace(planner_envs=0, teacher_radius_m=None)
+    rows = jax.vmap(lambda d: explore.planner_rows(rows_env, none, 2), axis_name=AXIS)(jnp.arange(2))
+    np.testing.assert_array_equal(np.asarray(rows), np.zeros((2, 1, 2)))

@@ -83,7 +83,8 @@ class QRDQNConfig:
     teacher_radius_m: float | None = None
     """The margin loss teaches the teacher's actions only where the observed target is farther than this (m,
     3-D, 1-100): the PID teaches the approach and, within the radius, the agent learns to hold the target on
-    its own returns; the teacher still flies its envs everywhere (default: the margin everywhere)."""
+    its own returns; the teacher still flies its envs everywhere; the planner's envs (--planner-envs) are
+    taught everywhere (default: the margin everywhere)."""
     demo_episodes: int = 0
     """Demonstrations: episodes the privileged planner flies once before training, kept beside the replay
     with the margin loss on their actions (DQfD; train/qrdqn/demos.py; 0: none) [0]."""

@@ -194,7 +194,30 @@ def taught_rows(
     if not margin_on(algo):
         return jnp.zeros((rows_env.shape[0], size))
     flown = scale * flown_by_teacher(rows_env, num_envs, algo.teacher_share * scale)
-    return jax.lax.dynamic_slice_in_dim(flown, jax.lax.axis_index(AXIS) * size, size, 1)
+    return device_rows(flown, devices)
+
+
+def taught_beyond_radius(
+    taught: jax.Array, obs: jax.Array, rows_env: jax.Array, algo: Any, devices: int
+) -> jax.Array:
+    """The rows' margin weights `taught` (batches, rows) with --teacher-radius-m applied: the PID's rows
+    taught only where their observation `obs` puts the target beyond the radius, the planner's
+    (--planner-envs, `planner_rows`) everywhere."""
+    near = 1.0 - beyond_radius(obs, algo.teacher_radius_m)
+    return taught * (1.0 - near * (1.0 - planner_rows(rows_env, algo, devices)))
+
+
+def planner_rows(rows_env: jax.Array, algo: Any, devices: int) -> jax.Array:
+    """(batches, batch_size / devices): 1.0 for the rows of this device's share of each batch whose env is
+    one the planner flies (--planner-envs: the first of all envs), else 0.0."""
+    return device_rows((rows_env < getattr(algo, "planner_envs", 0)).astype(jnp.float32), devices)
+
+
+def device_rows(rows: jax.Array, devices: int) -> jax.Array:
+    """This device's share of every batch's rows `rows` (batches, batch_size): the trainer scatters each
+    batch over the devices in order."""
+    size = rows.shape[1] // devices
+    return jax.lax.dynamic_slice_in_dim(rows, jax.lax.axis_index(AXIS) * size, size, 1)
 
 
 _PLANAR, _ALTITUDE = OBS_NAMES.index("planar_distance"), OBS_NAMES.index("altitude_difference")

@@ -238,7 +238,7 @@ def make_train(
         )
         # 1.0 on a row of the teacher's envs (with its margin weight, margin_unit)
         taught = explore.taught_rows(envs, config, n, num_devices, scale) * (config.teacher_margin > 0)
-        taught = taught * explore.beyond_radius(batches.obs, config.teacher_radius_m)  # --teacher-radius-m
+        taught = explore.taught_beyond_radius(taught, batches.obs, envs, config, num_devices)
         labels = batches.action  # what the margin loss teaches: the action taken, but on DAgger's rows
         if demo_rows:  # every device draws the same demonstration rows and keeps its share
             pick = jax.random.randint(
