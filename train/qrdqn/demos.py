@@ -36,7 +36,8 @@ from blimpjax.envs.blimp import BlimpEnv
 from blimpjax.envs.config import EnvConfig
 from blimpjax.envs.reward_replay import before_each_step, record_start, record_step, step_rewards
 from blimpjax.onboard import memory
-from train.qrdqn import replay
+from train.common.launch import UsageError
+from train.qrdqn import explore, replay
 
 # The demonstrations' episodes come from PRNGKey(DEMO_KEY + --seed): not the evaluation's (10_000 + seed);
 # DAgger's from PRNGKey(DAGGER_KEY + --seed), other episodes again.
@@ -254,3 +255,22 @@ def transitions(
     rows = valid_rows(flights, radius_m)
     flat = lambda x: x.reshape((-1,) + x.shape[2:])[rows]  # noqa: E731
     return jax.tree.map(flat, replay.n_step(window, dones, gamma))
+
+
+def for_training(config: EnvConfig, algo: Any, run: Any) -> dict[str, Any]:
+    """The trainer's demonstrations (`algo`: the QRDQNConfig; `run`: the RunConfig): the planner's flights
+    (--demo-episodes) and each DAgger policy's (--dagger-policy), from the cache or flown, combined; a
+    UsageError where no row is left to learn from."""
+    cache = Path(run.demo_cache or Path(run.runs_dir) / "demos")
+    planner, seed = explore.demo_planner(algo), run.seed
+    sets = []
+    if algo.demo_episodes:
+        sets.append(load_or_fly(config, planner, algo.demo_episodes, seed, cache))
+    for policy in algo.dagger_policy if algo.dagger_episodes else ():  # it flies, the planner labels
+        sets.append(load_or_fly(config, planner, algo.dagger_episodes, seed, cache, policy))
+    flights = combine(*sets)
+    try:
+        valid_rows(flights, algo.demo_radius_m)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    return flights

@@ -25,6 +25,8 @@ from blimpjax.control.teacher import teacher_action
 from blimpjax.envs.config import EnvConfig
 from blimpjax.envs.lanes import where_computed
 from blimpjax.envs.pid import PIDState
+from train.common.launch import UsageError
+from train.qrdqn import explore
 
 # what an auto-reset env's info carries for its next episodes, which a planned rollout does not need
 _RESET_INFO = ("episode_key", "episode_index", "clock", "next_episode", "next_ready")
@@ -44,6 +46,19 @@ def make_planner(config: EnvConfig, settings: PlannerSettings) -> Planner:
     """The planner of the planner-flown envs: `config` a concrete env config (a sweep's first member's:
     the planner's cost does not read the reward)."""
     return Planner(config, settings, name="planner-teacher")
+
+
+def for_training(config: EnvConfig, algo: Any, devices: int) -> Planner:
+    """The planner of --planner-envs (`algo`: the QRDQNConfig), at the --demo-planner-* budget. Every device
+    plans for its own first envs, so they are the global first ones only if they fit device 0: a UsageError
+    otherwise."""
+    local = algo.num_envs // devices
+    if algo.planner_envs > local:
+        raise UsageError(
+            f"--planner-envs {algo.planner_envs} must fit one device's envs "
+            f"({local} of --num-envs {algo.num_envs} on {devices} devices)"
+        )
+    return make_planner(config, explore.demo_planner(algo))
 
 
 def init(envs: int, horizon: int) -> PlannedEnvs:

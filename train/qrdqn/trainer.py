@@ -391,28 +391,9 @@ def compile_train(args: Args, devices: list, donate: bool = True):
     """`make_train` for the stack of a sweep's members, jitted, sharded over `devices`: `(start, chunk,
     network)`."""
     configs, algo = sweep.env_configs(args.env), explore.with_teacher_share(args.algo, args.env.preset)
-    flights = None
-    if explore.has_demos(algo):  # flown once for every member: the flights do not depend on the reward
-        cache = Path(args.run.demo_cache or Path(args.run.runs_dir) / "demos")
-        planner, seed = explore.demo_planner(algo), args.run.seed
-        sets = []
-        if algo.demo_episodes:
-            sets.append(demos.load_or_fly(configs[0], planner, algo.demo_episodes, seed, cache))
-        for policy in algo.dagger_policy if algo.dagger_episodes else ():  # it flies, the planner labels
-            sets.append(demos.load_or_fly(configs[0], planner, algo.dagger_episodes, seed, cache, policy))
-        flights = demos.combine(*sets)
-        try:
-            demos.valid_rows(flights, algo.demo_radius_m)
-        except ValueError as error:
-            raise UsageError(str(error)) from None
-    planner = None
-    if algo.planner_envs:  # on every device its first envs: they must be the global first ones on device 0
-        if algo.planner_envs > algo.num_envs // len(devices):
-            raise UsageError(
-                f"--planner-envs {algo.planner_envs} must fit one device's envs "
-                f"({algo.num_envs // len(devices)} of --num-envs {algo.num_envs} on {len(devices)} devices)"
-            )
-        planner = planned.make_planner(configs[0], explore.demo_planner(algo))
+    # flown once for every member: the flights do not depend on the reward
+    flights = demos.for_training(configs[0], algo, args.run) if explore.has_demos(algo) else None
+    planner = planned.for_training(configs[0], algo, len(devices)) if algo.planner_envs else None
     init, update, network = make_train(algo, configs[0].num_actions, len(devices), flights, planner)
     start, chunk = compile_stack(init, update, partition_specs, configs[0], devices, donate)
     return start, chunk, network
