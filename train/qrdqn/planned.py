@@ -8,8 +8,8 @@ planner searches with the `--demo-planner-*` budget: every `every` iterations fo
 (one search of P x samples rollouts), and at once for an env whose episode has just started, so that
 no env flies the last episode's plan. Between searches each env flies its plan.
 
-The cost: each search steps P x samples x (horizon + horizon) planning envs (the samples and the
-teacher's own plan), horizon steps in sequence, beside the iteration's one step of the num_envs.
+The cost: each search steps P x (samples + 1) planning envs (the samples and the teacher's own plan) for
+horizon steps in sequence, beside the iteration's one step of the num_envs.
 """
 
 from __future__ import annotations
