@@ -120,32 +120,10 @@ def test_the_planner_labels_are_actions_of_the_preset(flights):
     assert set(np.unique(flown["action"])) <= set(range(CONFIG.num_actions))
 
 
-def _tiny_trainer(cache) -> dict:
-    """A trainer of 16 envs and 4 iterations, a quarter of its 8-row batch demonstrated, whose planner
-    flies the fixture's settings on the fixture's episodes (its cache under `cache`)."""
-    return dict(
-        num_envs=16,
-        total_steps=16 * 4,
-        log_every=4,
-        batch_size=8,
-        gradient_steps=1,
-        learning_starts=0,
-        buffer_size=256,
-        demo_share=0.25,
-        demo_planner_samples=2,
-        demo_planner_horizon=4,
-        demo_planner_every=2,
-        episode_steps=12,
-        target_xy_range_m=(-15.0, 15.0),
-        reward="task",
-        runs_dir=str(cache.parent),
-    )
-
-
-def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flights, capsys):
+def test_a_trainer_draws_its_share_of_every_batch_from_the_demonstrations(flights, capsys, tiny_trainer):
     _, cache = flights
     # obs_stack 2: a memory, rebuilt from the flights
-    args = make_args(**_tiny_trainer(cache), demo_episodes=3, obs_stack=2)
+    args = make_args(**tiny_trainer | dict(runs_dir=str(cache.parent)), demo_episodes=3, obs_stack=2)
     check_args(args)
     assert explore.demo_rows(args.algo) == 2 and explore.margin_on(
         explore.with_teacher_share(args.algo, "paper")
@@ -205,12 +183,13 @@ def test_dagger_flies_the_policy_and_keeps_the_planners_labels(flights, dagger):
     assert labels.shape[0] == demos.transitions(CONFIG, both, 0.9, 2).reward.shape[0]
 
 
-def test_a_dagger_trainer_with_advisor_teaches_the_labels_and_checks_its_flags(flights, dagger):
+def test_a_dagger_trainer_with_advisor_teaches_the_labels_and_checks_its_flags(flights, dagger, tiny_trainer):
     """DAgger's rows alone as the demonstrations, their margin on the planner's labels; with
     --demo-advisor-alpha an imitation network learns those labels beside the agent, and each row's margin
     is scaled by exp(-alpha * its cross-entropy), a weight in (0, 1)."""
     _, cache = flights
-    flags = _tiny_trainer(cache) | dict(dagger_policy=(SHIPPED,), dagger_episodes=2, demo_advisor_alpha=1.0)
+    flags = tiny_trainer | dict(runs_dir=str(cache.parent), dagger_policy=(SHIPPED,), dagger_episodes=2)
+    flags |= dict(demo_advisor_alpha=1.0)
     args = make_args(**flags)
     check_args(args)
     assert explore.demo_rows(args.algo) == 2  # DAgger's rows alone, without --demo-episodes
@@ -237,7 +216,7 @@ def test_a_dagger_trainer_with_advisor_teaches_the_labels_and_checks_its_flags(f
             check_args(make_args(**(flags | bad)))
 
 
-def test_the_margin_teaches_dagger_labels_not_the_actions_flown(dagger, tmp_path):
+def test_the_margin_teaches_dagger_labels_not_the_actions_flown(dagger, tmp_path, tiny_trainer):
     """DAgger's rows train the returns on the action flown and the margin on the planner's label: with every
     label replaced by the action the flier flew least, a trainer whose batches are half DAgger's rows
     learns to prefer that action on their states (with the flown action in the margin it never does)."""
@@ -247,8 +226,13 @@ def test_the_margin_teaches_dagger_labels_not_the_actions_flown(dagger, tmp_path
     label = int(np.argmin(np.bincount(dagger["action"][alive], minlength=7)))  # the one flown least
     relabelled = dagger | {"label": np.full_like(dagger["label"], label)}
     np.savez(cache / f"{demos.cache_key(CONFIG, SETTINGS, 2, 0, SHIPPED)}.npz", **relabelled)
-    flags = _tiny_trainer(cache) | dict(
-        dagger_policy=(SHIPPED,), dagger_episodes=2, demo_share=0.5, teacher_share=0.0, learning_rate=3e-3
+    flags = tiny_trainer | dict(
+        runs_dir=str(cache.parent),
+        dagger_policy=(SHIPPED,),
+        dagger_episodes=2,
+        demo_share=0.5,
+        teacher_share=0.0,
+        learning_rate=3e-3,
     )
     flags |= dict(total_steps=16 * 200, log_every=50, epsilon_start=0.0, epsilon_end=0.0)
     args = make_args(**flags)

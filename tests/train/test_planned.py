@@ -14,6 +14,7 @@ from blimpjax.envs.blimp import BlimpEnv, idle_command
 from blimpjax.envs.config import make_config
 from blimpjax.envs.rollout import rollout
 from blimpjax.physics import dynamics
+from train.common import sweep
 from train.common.launch import UsageError
 from train.common.sharding import stack
 from train.qrdqn import planned
@@ -88,39 +89,21 @@ def test_a_fresh_episode_is_searched_at_once_and_the_rest_fly_their_plans(planne
     np.testing.assert_array_equal(np.asarray(ended.teacher.speed_integral), [kept[0], kept[1], 0.0])
 
 
-def _tiny(**flags):
-    return make_args(
-        num_envs=16,
-        total_steps=16 * 4,
-        log_every=4,
-        batch_size=8,
-        gradient_steps=1,
-        learning_starts=0,
-        buffer_size=256,
-        demo_planner_samples=2,
-        demo_planner_horizon=4,
-        demo_planner_every=2,
-        episode_steps=12,
-        reward="task",
-        **flags,
-    )
-
-
-def _run(planner_envs):
-    args = _tiny(planner_envs=planner_envs)
+def _run(flags):
+    args = make_args(**flags)
     check_args(args)
     start, chunk, _ = compile_train(args, jax.devices()[:1], donate=False)
-    configs = stack([make_config("paper", episode_steps=12)])
+    configs = stack(sweep.env_configs(args.env))
     runner = start(configs, jax.random.PRNGKey(0)[None])
     runner, summary = chunk(configs, runner)
     assert bool(np.all(summary["finite"]))
     return runner
 
 
-def test_a_trainer_with_planner_envs_flies_them_by_the_planner_and_the_rest_as_before():
+def test_a_trainer_with_planner_envs_flies_them_by_the_planner_and_the_rest_as_before(tiny_trainer):
     """The same run with and without 4 planner envs: the PID teacher's other 4 envs and their actions are
     the same, the planner's 4 fly other actions; more than a device holds is refused."""
-    with_planner, without = _run(4), _run(0)
+    with_planner, without = _run(tiny_trainer | dict(planner_envs=4)), _run(tiny_trainer)
     assert with_planner.planner_carry.plan.shape == (1, 4, 4) and without.planner_carry is None
     # the actions of the 4 iterations, in the n-step window (its last 4 of 5 steps)
     ours, theirs = np.asarray(with_planner.window.action[0, 1:]), np.asarray(without.window.action[0, 1:])
@@ -128,7 +111,8 @@ def test_a_trainer_with_planner_envs_flies_them_by_the_planner_and_the_rest_as_b
     assert (ours[:, :4] != theirs[:, :4]).any()  # the planner's envs
     assert ours.max() < CONFIG.num_actions
     with pytest.raises(UsageError, match="--planner-envs 12 must fit one device's envs"):
-        compile_train(_tiny(planner_envs=12, teacher_share=0.75), [jax.devices()[0]] * 2)
+        flags = tiny_trainer | dict(planner_envs=12, teacher_share=0.75)
+        compile_train(make_args(**flags), [jax.devices()[0]] * 2)
 
 
 def test_the_radius_keeps_the_pids_margin_beyond_it_and_the_planners_everywhere():
