@@ -242,6 +242,7 @@ def check_args(args: Args) -> None:
     explore.check_teacher(a.teacher_share, a.teacher_margin, args.env.preset, args.env.residual)
     check_flags(a, ["teacher_radius_m"], lambda v: v is None or 1.0 <= v <= 100.0, "in [1, 100] m")
     check_demos(args)
+    check_planner_envs(args)
     # every swept flag has a value; EnvConfig validates every weight, radius and range
     sweep.check_shaping_gamma(sweep.env_configs(args.env), a.gamma, "--gamma")
 
@@ -267,7 +268,6 @@ def check_demos(args: Args) -> None:
         raise UsageError("DAgger needs both --dagger-policy (policy.npz files) and --dagger-episodes (> 0)")
     for path in a.dagger_policy:
         check_dagger_policy(Path(path), args.env.preset)
-    check_planner_envs(args)
     if not explore.has_demos(a):
         return
     check_flags(a, ["demo_share"], lambda v: 0.0 < v < 1.0, "in (0, 1) with --demo-episodes")
@@ -298,8 +298,8 @@ def check_planner(args: Args, flag: str) -> None:
 
 
 def check_planner_envs(args: Args) -> None:
-    """--planner-envs: some of the teacher's envs, on the paper preset (the devices' share is checked where
-    the devices are known, train.qrdqn.trainer.compile_train)."""
+    """--planner-envs: some of the teacher's envs, on the paper preset (that they fit one device is checked
+    where the devices are known, train.qrdqn.planned.for_training)."""
     a = explore.with_teacher_share(args.algo, args.env.preset)
     check_flags(a, ["planner_envs"], lambda v: v >= 0, ">= 0")
     if a.planner_envs == 0:

@@ -210,7 +210,7 @@ def taught_beyond_radius(
 def planner_rows(rows_env: jax.Array, algo: Any, devices: int) -> jax.Array:
     """(batches, batch_size / devices): 1.0 for the rows of this device's share of each batch whose env is
     one the planner flies (--planner-envs: the first of all envs), else 0.0."""
-    return device_rows((rows_env < getattr(algo, "planner_envs", 0)).astype(jnp.float32), devices)
+    return device_rows((rows_env < algo.planner_envs).astype(jnp.float32), devices)
 
 
 def device_rows(rows: jax.Array, devices: int) -> jax.Array:

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from blimpjax.control.planner import Planner, PlannerSettings
+from blimpjax.control.planner import Planner
 from blimpjax.control.teacher import teacher_action
 from blimpjax.envs.config import EnvConfig
 from blimpjax.envs.lanes import where_computed
@@ -42,14 +42,9 @@ class PlannedEnvs:
     fresh: jax.Array  # (P,) bool
 
 
-def make_planner(config: EnvConfig, settings: PlannerSettings) -> Planner:
-    """The planner of the planner-flown envs: `config` a concrete env config (a sweep's first member's:
-    the planner's cost does not read the reward)."""
-    return Planner(config, settings, name="planner-teacher")
-
-
 def for_training(config: EnvConfig, algo: Any, devices: int) -> Planner:
-    """The planner of --planner-envs (`algo`: the QRDQNConfig), at the --demo-planner-* budget. Every device
+    """The planner of --planner-envs (`algo`: the QRDQNConfig), at the --demo-planner-* budget; `config` a
+    concrete env config (a sweep's first member's: the planner's cost does not read the reward). Every device
     plans for its own first envs, so they are the global first ones only if they fit device 0: a UsageError
     otherwise."""
     local = algo.num_envs // devices
@@ -58,7 +53,7 @@ def for_training(config: EnvConfig, algo: Any, devices: int) -> Planner:
             f"--planner-envs {algo.planner_envs} must fit one device's envs "
             f"({local} of --num-envs {algo.num_envs} on {devices} devices)"
         )
-    return make_planner(config, explore.demo_planner(algo))
+    return Planner(config, explore.demo_planner(algo), name="planner-teacher")
 
 
 def init(envs: int, horizon: int) -> PlannedEnvs:

@@ -80,7 +80,7 @@ def make_train(
     """`init(env_config, key)` builds the whole (global) training state of one agent;
     `update(env_config, runner)` runs `log_every` iterations on one device's shard of it. `flights`:
     the planner's demonstration flights (`train.qrdqn.demos.load_or_fly`), or None. `planner`: the
-    planner that flies the first `config.planner_envs` envs (`train.qrdqn.planned.make_planner`), or None.
+    planner that flies the first `config.planner_envs` envs (`train.qrdqn.planned.for_training`), or None.
 
     `update` is written for `shard_map` over the mesh axis `AXIS` of `num_devices` devices (one
     device is a mesh of one): each device steps its `num_envs / num_devices` envs, writes their
